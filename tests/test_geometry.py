@@ -17,8 +17,15 @@ from continuum_servo.geometry import (
 
 @pytest.mark.parametrize(
     ("angle", "expected"),
-    [(0.0, 0.0), (math.pi, -math.pi), (-math.pi, -math.pi), (3 * math.pi / 2, -math.pi / 2),
-     (-3 * math.pi / 2, math.pi / 2), (7.0, 7.0 - 2 * math.pi), (-1e-18, -1e-18)],
+    [
+        (0.0, 0.0),
+        (math.pi, -math.pi),
+        (-math.pi, -math.pi),
+        (3 * math.pi / 2, -math.pi / 2),
+        (-3 * math.pi / 2, math.pi / 2),
+        (7.0, 7.0 - 2 * math.pi),
+        (-1e-18, -1e-18),
+    ],
 )
 def test_wrap_angle_half_open_interval(angle, expected):
     assert wrap_angle(angle) == pytest.approx(expected, abs=1e-15)

@@ -25,11 +25,13 @@ CAMERA = PinholeCamera()
 def test_ninety_degree_bend_closed_form():
     length = SECTION.length_mm
     for phi in (0.0, math.pi / 2, 2.0):
-        pose = tip_pose_from_bending(bending_from_curvature(math.pi / 2 / length, phi, length),
-                                     length)
+        pose = tip_pose_from_bending(
+            bending_from_curvature(math.pi / 2 / length, phi, length), length
+        )
         side = 2 * length / math.pi
-        np.testing.assert_allclose(pose[:3, 3], [side * math.cos(phi), side * math.sin(phi), side],
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            pose[:3, 3], [side * math.cos(phi), side * math.sin(phi), side], atol=1e-12
+        )
         # The tip tangent points sideways, along the bending direction.
         np.testing.assert_allclose(pose[:3, 2], [math.cos(phi), math.sin(phi), 0.0], atol=1e-12)
         np.testing.assert_allclose(pose[:3, :3].T @ pose[:3, :3], np.eye(3), atol=1e-12)
@@ -52,8 +54,11 @@ def test_small_bend_matches_arc_formula():
     kappa, phi, length = 0.004, 0.7, 20.0
     pose = tip_pose_from_bending(bending_from_curvature(kappa, phi, length), length)
     t = kappa * length
-    expected = [math.cos(phi) * (1 - math.cos(t)) / kappa,
-                math.sin(phi) * (1 - math.cos(t)) / kappa, math.sin(t) / kappa]
+    expected = [
+        math.cos(phi) * (1 - math.cos(t)) / kappa,
+        math.sin(phi) * (1 - math.cos(t)) / kappa,
+        math.sin(t) / kappa,
+    ]
     np.testing.assert_allclose(pose[:3, 3], expected, rtol=1e-12, atol=1e-14)
 
 

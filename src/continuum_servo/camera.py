@@ -37,8 +37,9 @@ class PinholeCamera:
 
     def __post_init__(self) -> None:
         if self.width_px < 8 or self.height_px < 8:
-            raise ValueError(f"camera size must be at least 8 x 8 px, got "
-                             f"{self.width_px} x {self.height_px}")
+            raise ValueError(
+                f"camera size must be at least 8 x 8 px, got {self.width_px} x {self.height_px}"
+            )
         if not 1.0 < self.hfov_deg < 170.0:
             raise ValueError(f"camera hfov_deg must be in (1, 170), got {self.hfov_deg}")
 
@@ -60,7 +61,7 @@ class PinholeCamera:
         return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
     def project(self, points_cam_mm: ArrayLike) -> NDArray[np.float64]:
-        r"""Project camera-frame points to pixels, :math:`u = f x / z + c_x`, :math:`v = f y / z + c_y`.
+        r"""Project camera-frame points to pixels: :math:`u = f x / z + c_x, v = f y / z + c_y`.
 
         Parameters
         ----------

@@ -14,8 +14,8 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "angle_of",
-    "rotation_matrix",
     "rotate",
+    "rotation_matrix",
     "signed_angle",
     "unsigned_angle",
     "wrap_angle",

@@ -131,9 +131,7 @@ def bending_from_tendons(q_mm: ArrayLike, section: TendonSection) -> NDArray[np.
     return q @ section.bending_matrix.T
 
 
-def curvature_from_bending(
-    bending_rad: ArrayLike, length_mm: float
-) -> tuple[float, float]:
+def curvature_from_bending(bending_rad: ArrayLike, length_mm: float) -> tuple[float, float]:
     """Curvature ``kappa`` (1/mm) and bending-plane angle ``phi`` (rad) of a bending vector.
 
     ``phi`` is 0 for a straight section (any value would do).
