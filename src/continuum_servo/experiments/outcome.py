@@ -1,0 +1,119 @@
+"""Classify a trial from its pixel-distance record: converged, orbiting, stalled, diverged.
+
+The rules (docs/results.md repeats them for readers of ``summary.json``):
+
+1. **converged**: the distance to the image centre is at most ``tol_px`` (10 px) from
+   some time to the end of the trial, and that final stretch lasts at least
+   ``hold_s`` (3 s). ``time_to_converge_s`` is the start of that stretch.
+2. **diverged**: not converged, and the marker is lost (out of view) over the last
+   ``hold_s``, or the final distance exceeds the initial one by more than ``tol_px``
+   (the loop pushed the target away).
+3. **orbiting**: not converged nor diverged, and over the last ``window_s`` (10 s) the
+   target's bearing about the centre turned by at least ``orbit_sweep_deg`` (90 deg)
+   net: the mismatch turns the motion around the target instead of toward it.
+4. **stalled**: anything else: the target stays off centre and the loop no longer
+   closes in on it (friction ate the command, or convergence is too slow to finish).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = ["OUTCOMES", "OutcomeRules", "TrialOutcome", "classify_trial"]
+
+OUTCOMES = ("converged", "orbiting", "stalled", "diverged")
+
+
+@dataclass(frozen=True)
+class OutcomeRules:
+    """Thresholds of the outcome rules (module docstring)."""
+
+    tol_px: float = 10.0
+    hold_s: float = 3.0
+    window_s: float = 10.0
+    orbit_sweep_deg: float = 90.0
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """What :func:`classify_trial` concludes.
+
+    Attributes
+    ----------
+    outcome : str
+        One of :data:`OUTCOMES`.
+    converged : bool
+    time_to_converge_s : float or None
+        Start of the final stretch within tolerance; None if not converged.
+    final_distance_px : float or None
+        Last finite distance; None if the marker was never seen.
+    """
+
+    outcome: str
+    converged: bool
+    time_to_converge_s: float | None
+    final_distance_px: float | None
+
+
+def classify_trial(
+    t_s: ArrayLike,
+    target_px: ArrayLike,
+    centre_px: ArrayLike,
+    rules: OutcomeRules | None = None,
+) -> TrialOutcome:
+    """Apply the outcome rules to one trial.
+
+    Parameters
+    ----------
+    t_s : array_like, shape (T,)
+        Frame times in seconds, increasing.
+    target_px : array_like, shape (T, 2)
+        Marker centre per frame in px; NaN rows where the marker was not seen.
+    centre_px : array_like, shape (2,)
+        Image centre (the set-point).
+    rules : OutcomeRules, optional
+
+    Returns
+    -------
+    TrialOutcome
+    """
+    rules = rules or OutcomeRules()
+    t = np.asarray(t_s, dtype=np.float64)
+    xy = np.asarray(target_px, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] != t.shape[0]:
+        raise ValueError(f"target_px must have shape ({t.shape[0]}, 2), got {xy.shape}")
+    rel = xy - np.asarray(centre_px, dtype=np.float64)
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    seen = np.isfinite(dist)
+    if t.size == 0 or not seen.any():
+        return TrialOutcome("diverged", False, None, None)
+    final = float(dist[seen][-1])
+    end = t[-1]
+
+    # 1. Converged: the last frame outside tolerance (or unseen) ends before end - hold_s.
+    bad = ~seen | (dist > rules.tol_px)
+    if not bad[-1]:
+        last_bad = np.flatnonzero(bad)
+        start_idx = int(last_bad[-1]) + 1 if last_bad.size else 0
+        if end - t[start_idx] >= rules.hold_s - 1e-9:
+            return TrialOutcome("converged", True, float(t[start_idx]), final)
+
+    # 2. Diverged: lost at the end, or pushed away.
+    tail = t >= end - rules.hold_s
+    initial = float(dist[seen][0])
+    if not seen[tail].any() or final > initial + rules.tol_px:
+        return TrialOutcome("diverged", False, None, final)
+
+    # 3. Orbiting: total bearing swept in the last window while moving.
+    window = (t >= end - rules.window_s) & seen
+    if np.count_nonzero(window) >= 3:
+        # Net (signed) sweep, so detection jitter around a stalled target adds nothing.
+        bearing = np.unwrap(np.arctan2(rel[window, 1], rel[window, 0]))
+        sweep = abs(float(bearing[-1] - bearing[0]))
+        if sweep >= math.radians(rules.orbit_sweep_deg):
+            return TrialOutcome("orbiting", False, None, final)
+    return TrialOutcome("stalled", False, None, final)
