@@ -100,3 +100,29 @@ def test_markdown_table():
     lines = text.splitlines()
     assert lines[0] == "| env | alpha | converged | d | missing |"
     assert lines[2] == "| no-bend | 0.95 | yes | 3.142 | - |"
+
+
+def _series(env, alpha, estimator="iir", seed=0):
+    from continuum_servo.experiments.plots import TrialSeries
+
+    t = _times(5)
+    ang = t
+    target = CENTRE + (80 * np.exp(-t))[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    d = np.hypot(*(target - CENTRE).T)
+    return TrialSeries(
+        env, estimator, alpha, seed, t, target, d, -30 * (1 - np.exp(-t)), np.full_like(t, -30.0)
+    )
+
+
+def test_figures_are_written_as_png(tmp_path):
+    from continuum_servo.experiments.plots import plot_distance, plot_target_path, plot_theta_hat
+
+    series = [_series(e, a) for e in ("no-bend", "one-bend") for a in (1.0, 0.95)]
+    for fn, name in (
+        (plot_distance, "d.png"),
+        (plot_theta_hat, "t.png"),
+        (plot_target_path, "p.png"),
+    ):
+        out = fn(series, tmp_path / name)
+        assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_target_path(series, tmp_path / "x.png", env="two-bend") is None

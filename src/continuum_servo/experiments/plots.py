@@ -1,0 +1,206 @@
+"""Figures of the paper's study, drawn from measured trial series.
+
+matplotlib is imported lazily (Agg backend) so that the maths never depends on it.
+
+- :func:`plot_distance`: pixel distance to the target over time, one panel per
+  environment, one line per alpha (the paper's Fig. 5).
+- :func:`plot_target_path`: the target's path in pixel space for two alphas in one
+  environment (the paper's Fig. 1: alpha 1 against 0.95 in one-bend).
+- :func:`plot_theta_hat`: theta_hat over time against the true correction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["TrialSeries", "plot_distance", "plot_target_path", "plot_theta_hat"]
+
+
+@dataclass(frozen=True)
+class TrialSeries:
+    """Per-frame signals of one trial needed by the figures.
+
+    Attributes
+    ----------
+    env, estimator : str
+    alpha : float
+    seed : int
+    t_s : ndarray, shape (T,)
+    target_px : ndarray, shape (T, 2)
+        Marker centre (NaN where not seen).
+    distance_px : ndarray, shape (T,)
+    theta_hat_deg : ndarray, shape (T,)
+    true_correction_deg : ndarray, shape (T,)
+        Minus the simulated roll (what theta_hat should reach).
+    image_size_px : tuple of int
+        ``(width, height)``.
+    """
+
+    env: str
+    estimator: str
+    alpha: float
+    seed: int
+    t_s: NDArray[np.float64]
+    target_px: NDArray[np.float64]
+    distance_px: NDArray[np.float64]
+    theta_hat_deg: NDArray[np.float64]
+    true_correction_deg: NDArray[np.float64]
+    image_size_px: tuple[int, int] = (400, 380)
+
+    @property
+    def label(self) -> str:
+        """Legend label: ``alpha = 0.95`` for the paper's IIR, else the estimator name too."""
+        if self.estimator == "iir":
+            return f"alpha = {self.alpha:g}"
+        if self.estimator == "none":
+            return "none (alpha = 1)"
+        return f"{self.estimator} (alpha = {self.alpha:g})"
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _envs(series: Sequence[TrialSeries]) -> list[str]:
+    return list(dict.fromkeys(s.env for s in series))
+
+
+def _colours(series: Sequence[TrialSeries]) -> dict[str, Any]:
+    plt = _pyplot()
+    labels = list(dict.fromkeys(s.label for s in sorted(series, key=lambda s: -s.alpha)))
+    cmap = plt.get_cmap("tab10")
+    return {label: cmap(i % 10) for i, label in enumerate(labels)}
+
+
+def _panels(series: Sequence[TrialSeries], ylabel: str, title: str) -> tuple[Any, Any, list[str]]:
+    plt = _pyplot()
+    envs = _envs(series)
+    fig, axes = plt.subplots(
+        len(envs), 1, figsize=(8.0, 2.6 * len(envs) + 0.6), sharex=True, squeeze=False
+    )
+    for ax, env in zip(axes[:, 0], envs, strict=True):
+        ax.set_title(env, fontsize=10)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(title)
+    return fig, axes[:, 0], envs
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    out = Path(path)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    _pyplot().close(fig)
+    return out
+
+
+def plot_distance(series: Sequence[TrialSeries], path: str | Path, *, tol_px: float = 10.0) -> Path:
+    """Pixel distance to the target over time (the paper's Fig. 5); returns the PNG path."""
+    fig, axes, envs = _panels(series, "distance (px)", "Pixel distance to target")
+    colours = _colours(series)
+    for ax, env in zip(axes, envs, strict=True):
+        seen: set[str] = set()
+        for s in (s for s in series if s.env == env):
+            ax.plot(
+                s.t_s,
+                s.distance_px,
+                color=colours[s.label],
+                lw=1.0,
+                label=None if s.label in seen else s.label,
+            )
+            seen.add(s.label)
+        ax.axhline(tol_px, color="0.4", ls=":", lw=0.8)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=8, loc="upper right")
+    return _save(fig, path)
+
+
+def plot_theta_hat(series: Sequence[TrialSeries], path: str | Path) -> Path:
+    """theta_hat over time, with the true correction dashed; returns the PNG path."""
+    fig, axes, envs = _panels(series, "theta_hat (deg)", "Orientation estimate")
+    colours = _colours(series)
+    for ax, env in zip(axes, envs, strict=True):
+        in_env = [s for s in series if s.env == env]
+        seen: set[str] = set()
+        for s in in_env:
+            ax.plot(
+                s.t_s,
+                s.theta_hat_deg,
+                color=colours[s.label],
+                lw=1.0,
+                label=None if s.label in seen else s.label,
+            )
+            seen.add(s.label)
+        if in_env:
+            ref = in_env[0]
+            ax.plot(
+                ref.t_s,
+                ref.true_correction_deg,
+                color="k",
+                ls="--",
+                lw=1.0,
+                label="true correction (-roll)",
+            )
+        ax.legend(fontsize=8, loc="best")
+    return _save(fig, path)
+
+
+def plot_target_path(
+    series: Sequence[TrialSeries],
+    path: str | Path,
+    *,
+    env: str = "one-bend",
+    alphas: tuple[float, float] = (1.0, 0.95),
+) -> Path | None:
+    """Target path in pixel space for two alphas in one environment (the paper's Fig. 1).
+
+    Uses the first trial (lowest seed) of each alpha. Returns the PNG path, or None
+    when ``series`` has no trial for that environment and those alphas.
+    """
+    chosen = []
+    for a in alphas:
+        cands = sorted(
+            (
+                s
+                for s in series
+                if s.env == env and abs(s.alpha - a) < 1e-9 and s.estimator in ("iir", "none")
+            ),
+            key=lambda s: s.seed,
+        )
+        if cands:
+            chosen.append(cands[0])
+    if not chosen:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.0, 5.8))
+    w, h = chosen[0].image_size_px
+    ax.add_patch(plt.Rectangle((0, 0), w - 1, h - 1, fill=False, color="0.5", lw=1))
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    colours = _colours(chosen)
+    for s in chosen:
+        xy = s.target_px
+        ax.plot(xy[:, 0], xy[:, 1], color=colours[s.label], lw=1.0, label=s.label)
+        first = np.flatnonzero(np.isfinite(xy[:, 0]))
+        if first.size:
+            ax.plot(*xy[first[0]], "o", color=colours[s.label], ms=5)
+    ax.plot(cx, cy, "k+", ms=14, mew=2, label="image centre")
+    ax.set_xlim(-10, w + 10)
+    ax.set_ylim(h + 10, -10)  # y down, as on screen
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (px)")
+    ax.set_ylabel("y (px)")
+    ax.set_title(f"Target path in the image, {env}")
+    ax.legend(fontsize=8, loc="upper right")
+    return _save(fig, path)
