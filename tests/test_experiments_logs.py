@@ -126,3 +126,40 @@ def test_figures_are_written_as_png(tmp_path):
         out = fn(series, tmp_path / name)
         assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert plot_target_path(series, tmp_path / "x.png", env="two-bend") is None
+
+
+def test_overlay_video_round_trip(tmp_path):
+    import cv2
+
+    from continuum_servo.experiments.video import OverlayVideoWriter, draw_overlay
+
+    frame = np.full((380, 400), 90, np.uint8)
+    img = draw_overlay(
+        frame,
+        centre_px=CENTRE,
+        target_px=(300.0, 100.0),
+        points_prev=[[50, 50]],
+        points_curr=[[52, 50]],
+        command_px=(3.0, -2.0),
+        theta_hat_rad=0.3,
+        t_s=1.0,
+    )
+    assert img.shape == (380, 400, 3)
+    assert tuple(img[100, 290]) != (90, 90, 90)  # marker circle drawn left of the centre
+    path = tmp_path / "v.mp4"
+    with OverlayVideoWriter(path, 30, (400, 380)) as w:
+        for _ in range(5):
+            w.write(img)
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 5
+
+
+def test_overlay_video_bad_name(tmp_path):
+    from continuum_servo.errors import InputError
+    from continuum_servo.experiments.video import OverlayVideoWriter
+
+    with pytest.raises(InputError, match="--video"):
+        OverlayVideoWriter(tmp_path / "v.gif", 30, (400, 380))
