@@ -1,0 +1,281 @@
+"""Target marker detection: the pixel position the controller drives to the image centre.
+
+Two detectors share one interface, ``detect(frame, roi_hint=None) -> (2,) px or None``:
+
+- :class:`ArucoMarkerDetector`: an ArUco square (``cv2.aruco.ArucoDetector``, sub-pixel
+  corner refinement); the centre is where the diagonals of the four refined corners cross,
+  the exact image of the square's centre under any perspective (a homography maps lines
+  to lines), which the mean of the corners is only for affine views.
+- :class:`DotMarkerDetector`: a coloured dot (HSV threshold, largest blob, centroid from
+  image moments) for BGR frames, an intensity threshold on grayscale frames.
+
+With ``roi_hint`` (e.g. the last centre) the search runs in a window around it first and
+falls back to the whole frame, which keeps a 30 fps loop cheap.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from continuum_servo.errors import InputError
+from continuum_servo.vision.image import as_gray
+
+__all__ = [
+    "ArucoMarkerDetector",
+    "DotMarkerDetector",
+    "MarkerDetector",
+    "make_marker_detector",
+    "quad_centre",
+]
+
+
+class MarkerDetector(Protocol):
+    """What the controller needs from a marker detector."""
+
+    def detect(
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+    ) -> NDArray[np.float64] | None:
+        """Marker centre ``(x, y)`` px, shape (2,), or None when not visible."""
+        ...
+
+
+def _roi(
+    shape: tuple[int, ...], hint: ArrayLike | None, half_px: int
+) -> tuple[int, int, int, int] | None:
+    """Window ``(x0, y0, x1, y1)`` of half-side ``half_px`` around ``hint``, clipped, or None."""
+    if hint is None:
+        return None
+    hx, hy = np.asarray(hint, dtype=np.float64).reshape(2)
+    if not (np.isfinite(hx) and np.isfinite(hy)):
+        return None
+    h, w = shape[:2]
+    x0, y0 = max(0, round(hx) - half_px), max(0, round(hy) - half_px)
+    x1, y1 = min(w, round(hx) + half_px + 1), min(h, round(hy) + half_px + 1)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    return x0, y0, x1, y1
+
+
+def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
+    r"""Crossing of the diagonals of a quadrilateral, the projective centre of a square.
+
+    Solves :math:`c_0 + a (c_2 - c_0) = c_1 + b (c_3 - c_1)` for ``a`` and returns
+    :math:`c_0 + a (c_2 - c_0)`; falls back to the mean of the corners when the diagonals
+    are (numerically) parallel.
+
+    Parameters
+    ----------
+    corners_px : array_like, shape (4, 2)
+        Corners in order around the quadrilateral, px.
+
+    Returns
+    -------
+    ndarray, shape (2,)
+    """
+    c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
+    d0, d1 = c[2] - c[0], c[3] - c[1]
+    denom = d0[0] * d1[1] - d0[1] * d1[0]
+    if abs(denom) < 1e-9 * (d0 @ d0 + d1 @ d1):
+        return c.mean(axis=0)
+    r = c[1] - c[0]
+    a = (r[0] * d1[1] - r[1] * d1[0]) / denom
+    return c[0] + a * d0
+
+
+class ArucoMarkerDetector:
+    """ArUco marker centre with sub-pixel corner refinement.
+
+    Parameters
+    ----------
+    dictionary : str
+        Name of a predefined ``cv2.aruco`` dictionary (default ``"DICT_4X4_50"``).
+    marker_id : int
+        Id of the target marker in that dictionary (default 0); other markers are ignored.
+    roi_half_px : int
+        Half-side of the window searched around ``roi_hint`` first (default 60 px); it must
+        hold the whole marker.
+
+    Raises
+    ------
+    InputError
+        Unknown dictionary or an id outside it.
+    """
+
+    def __init__(
+        self, dictionary: str = "DICT_4X4_50", marker_id: int = 0, roi_half_px: int = 60
+    ) -> None:
+        code = getattr(cv2.aruco, dictionary, None) if dictionary.startswith("DICT_") else None
+        if not isinstance(code, int):
+            raise InputError(f"marker option 'dictionary': unknown ArUco dictionary {dictionary!r}")
+        self.dictionary = cv2.aruco.getPredefinedDictionary(code)
+        n_markers = self.dictionary.bytesList.shape[0]
+        if not 0 <= marker_id < n_markers:
+            raise InputError(
+                f"marker option 'marker_id': {marker_id} not in {dictionary} (0..{n_markers - 1})"
+            )
+        if roi_half_px < 8:
+            raise InputError(f"marker option 'roi_half_px': must be >= 8, got {roi_half_px}")
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+        self.marker_id = marker_id
+        self.roi_half_px = roi_half_px
+
+    def detect(
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+    ) -> NDArray[np.float64] | None:
+        """Centre of marker ``marker_id``, shape (2,) px, or None when it is not visible.
+
+        Parameters
+        ----------
+        frame : ndarray of uint8, shape (H, W) or (H, W, 3)
+        roi_hint : array_like, shape (2,), optional
+            Where the marker probably is (last centre), px.
+        """
+        gray = as_gray(frame)
+        window = _roi(gray.shape, roi_hint, self.roi_half_px)
+        if window is not None:
+            x0, y0, x1, y1 = window
+            found = self._find(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+            if found is not None:
+                return found + np.array([x0, y0], dtype=np.float64)
+        return self._find(gray)
+
+    def corners(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+        """The four refined corners of marker ``marker_id``, shape (4, 2) px, or None."""
+        corners, ids, _ = self._detector.detectMarkers(as_gray(frame))
+        if ids is None:
+            return None
+        hits = np.flatnonzero(ids.ravel() == self.marker_id)
+        if len(hits) == 0:
+            return None
+        return np.asarray(corners[hits[0]], dtype=np.float64).reshape(4, 2)
+
+    def _find(self, gray: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+        quad = self.corners(gray)
+        return None if quad is None else quad_centre(quad)
+
+
+class DotMarkerDetector:
+    """Centroid of a coloured (BGR) or dark / bright (grayscale) dot.
+
+    BGR frames: pixels whose HSV value lies in ``[hsv_low, hsv_high]`` (OpenCV ranges,
+    H in [0, 180); a low hue above the high hue wraps through 0, for red); grayscale frames:
+    pixels below (``gray_polarity="dark"``) or above (``"bright"``) ``gray_threshold``.
+    The largest connected blob of at least ``min_area_px`` pixels is the dot; its centre is
+    the centroid of the blob's pixels, :math:`(m_{10} / m_{00}, m_{01} / m_{00})`.
+
+    Parameters
+    ----------
+    hsv_low, hsv_high : tuple of 3 int
+        HSV bounds (default a saturated red: ``(170, 120, 70)`` to ``(10, 255, 255)``).
+    gray_threshold : int
+        Intensity threshold for grayscale frames (default 40).
+    gray_polarity : {"dark", "bright"}
+        Whether the dot is darker or brighter than the threshold.
+    min_area_px : int
+        Smallest blob accepted (default 12 px).
+    roi_half_px : int
+        Half-side of the window searched around ``roi_hint`` first (default 60 px).
+    """
+
+    def __init__(
+        self,
+        hsv_low: tuple[int, int, int] = (170, 120, 70),
+        hsv_high: tuple[int, int, int] = (10, 255, 255),
+        gray_threshold: int = 40,
+        gray_polarity: Literal["dark", "bright"] = "dark",
+        min_area_px: int = 12,
+        roi_half_px: int = 60,
+    ) -> None:
+        for name, bound in (("hsv_low", hsv_low), ("hsv_high", hsv_high)):
+            b = tuple(int(v) for v in bound)
+            if len(b) != 3 or not (0 <= b[0] < 180 and 0 <= b[1] <= 255 and 0 <= b[2] <= 255):
+                raise InputError(
+                    f"marker option '{name}': expected (H in 0..179, S, V in 0..255), got {bound}"
+                )
+        if not 0 <= gray_threshold <= 255:
+            raise InputError(
+                f"marker option 'gray_threshold': must be in 0..255, got {gray_threshold}"
+            )
+        if gray_polarity not in ("dark", "bright"):
+            raise InputError(
+                f"marker option 'gray_polarity': expected 'dark' or 'bright', got {gray_polarity!r}"
+            )
+        if min_area_px < 1 or roi_half_px < 8:
+            raise InputError("marker options 'min_area_px' >= 1 and 'roi_half_px' >= 8 required")
+        self.hsv_low = np.array(hsv_low, dtype=np.uint8)
+        self.hsv_high = np.array(hsv_high, dtype=np.uint8)
+        self.gray_threshold = int(gray_threshold)
+        self.gray_polarity = gray_polarity
+        self.min_area_px = int(min_area_px)
+        self.roi_half_px = int(roi_half_px)
+
+    def detect(
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+    ) -> NDArray[np.float64] | None:
+        """Dot centre, shape (2,) px, or None when no blob is large enough.
+
+        Parameters
+        ----------
+        frame : ndarray of uint8, shape (H, W) or (H, W, 3)
+            BGR uses the HSV range, grayscale the intensity threshold.
+        roi_hint : array_like, shape (2,), optional
+            Where the dot probably is (last centre), px.
+        """
+        as_gray(frame)  # validates dtype and shape
+        window = _roi(frame.shape, roi_hint, self.roi_half_px)
+        if window is not None:
+            x0, y0, x1, y1 = window
+            found = self._find(frame[y0:y1, x0:x1])
+            if found is not None:
+                return found + np.array([x0, y0], dtype=np.float64)
+        return self._find(frame)
+
+    def mask(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """Binary mask (0 / 255) of the pixels that belong to a dot, shape (H, W)."""
+        if frame.ndim == 3:
+            hsv = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_BGR2HSV)
+            lo, hi = self.hsv_low, self.hsv_high
+            if lo[0] <= hi[0]:
+                return cv2.inRange(hsv, lo, hi)
+            # hue range wraps through 0 (red): [lo_h, 179] or [0, hi_h]
+            upper = cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]], dtype=np.uint8))
+            lower = cv2.inRange(hsv, np.array([0, lo[1], lo[2]], dtype=np.uint8), hi)
+            return cv2.bitwise_or(upper, lower)
+        mode = cv2.THRESH_BINARY_INV if self.gray_polarity == "dark" else cv2.THRESH_BINARY
+        # THRESH_BINARY keeps > t; the dark dot wants < t, i.e. not (>= t) = not (> t - 1)
+        t = self.gray_threshold - 1 if self.gray_polarity == "dark" else self.gray_threshold
+        _, m = cv2.threshold(np.ascontiguousarray(frame), t, 255, mode)
+        return m
+
+    def _find(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+        n, _, stats, centroids = cv2.connectedComponentsWithStats(self.mask(frame), connectivity=8)
+        if n <= 1:
+            return None
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        best = int(np.argmax(areas))
+        if areas[best] < self.min_area_px:
+            return None
+        return np.asarray(centroids[best + 1], dtype=np.float64)
+
+
+def make_marker_detector(kind: str, **options: object) -> ArucoMarkerDetector | DotMarkerDetector:
+    """Marker detector by name: ``"aruco"`` or ``"dot"``, with its keyword options.
+
+    Raises
+    ------
+    InputError
+        Unknown kind or option.
+    """
+    classes = {"aruco": ArucoMarkerDetector, "dot": DotMarkerDetector}
+    if kind not in classes:
+        raise InputError(f"marker kind: expected one of {sorted(classes)}, got {kind!r}")
+    try:
+        return classes[kind](**options)  # type: ignore[arg-type]
+    except TypeError as exc:
+        raise InputError(f"marker options for {kind!r}: {exc}") from None

@@ -1,0 +1,277 @@
+"""Robust global image motion from point tracks: the measurement ``v`` of the paper.
+
+Each track is a pair ``(p_i, q_i)`` of pixel positions in the previous and current frame.
+An aggregator turns the N displacements ``d_i = q_i - p_i`` into one image motion (px per
+frame, x right, y down) plus the similarity ``q = s R(phi) (p - c) + c + t`` that explains
+them, where ``c`` is the image centre. Two aggregators are registered in
+:data:`AGGREGATORS`:
+
+``"median"``
+    ``flow`` = component-wise median of the displacements (the paper's aggregate optical
+    flow, robust to up to half the tracks being wrong); ``rotation_rad`` and ``scale`` =
+    medians over point pairs of the change of angle and log-length of the vector joining
+    them (a Theil-Sen estimate of ``R(phi)`` and ``s``, no iteration).
+``"similarity"``
+    ``cv2.estimateAffinePartial2D`` with RANSAC (then Levenberg-Marquardt refinement on
+    the inliers); ``flow`` = the fitted motion of the image centre, ``t``.
+
+Reference: Verghese et al., "Model-free Visual Control for Continuum Robot Manipulators
+via Orientation Adaptation", Sec. III (optical flow ``v`` from Lucas-Kanade tracks of
+Shi-Tomasi corners).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "AGGREGATORS",
+    "ImageMotion",
+    "SimilarityFit",
+    "fit_median",
+    "fit_similarity_ransac",
+    "invalid_motion",
+    "motion_quality",
+]
+
+# Pairs whose joining vector is shorter than this carry too little angle information
+# (a 0.05 px tracking error over 8 px is already 0.4 deg).
+_MIN_PAIR_BASELINE_PX = 8.0
+_EMPTY_POINTS = np.zeros((0, 2), dtype=np.float32)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ImageMotion:
+    """One image-motion measurement between two frames.
+
+    Attributes
+    ----------
+    flow : ndarray, shape (2,)
+        Global image motion ``(v_x, v_y)`` in px per frame, x right, y down: the motion of
+        the scene (and of the target marker on it) in the image. Zeros when invalid.
+    points_prev, points_curr : ndarray of float32, shape (N, 2)
+        The tracks that passed the checks (status, forward-backward, border), ``(x, y)`` px.
+    ids : ndarray of int64, shape (N,)
+        Stable track identities (the tracker never reuses one).
+    inliers : ndarray of bool, shape (N,)
+        Tracks consistent with the fitted similarity within ``inlier_px``.
+    rotation_rad : float
+        Angle ``phi`` of the fitted similarity; ``R(phi)`` turns +x toward +y (clockwise on
+        screen since y points down). 0 when invalid.
+    scale : float
+        Scale ``s`` of the fitted similarity (> 1: the scene grows, e.g. the tip advances).
+        1 when invalid.
+    quality : float
+        In [0, 1], see :func:`motion_quality`; exactly 0 when invalid.
+    n_tracks : int
+        N, the number of tracks that passed the checks.
+    valid : bool
+        Whether ``flow`` can be used.
+    reason : str
+        Why the measurement is invalid ("" when valid).
+    """
+
+    flow: NDArray[np.float64]
+    points_prev: NDArray[np.float32]
+    points_curr: NDArray[np.float32]
+    ids: NDArray[np.int64]
+    inliers: NDArray[np.bool_]
+    rotation_rad: float
+    scale: float
+    quality: float
+    n_tracks: int
+    valid: bool
+    reason: str = ""
+
+
+def invalid_motion(
+    reason: str,
+    points_prev: NDArray[np.float32] = _EMPTY_POINTS,
+    points_curr: NDArray[np.float32] = _EMPTY_POINTS,
+    ids: NDArray[np.int64] | None = None,
+    inliers: NDArray[np.bool_] | None = None,
+) -> ImageMotion:
+    """An invalid measurement: zero flow, zero rotation, unit scale, quality 0.
+
+    The tracks, when given, are kept for diagnostics (plots, logs).
+    """
+    n = len(points_prev)
+    return ImageMotion(
+        flow=np.zeros(2),
+        points_prev=points_prev,
+        points_curr=points_curr,
+        ids=np.zeros(0, dtype=np.int64) if ids is None else ids,
+        inliers=np.zeros(n, dtype=bool) if inliers is None else inliers,
+        rotation_rad=0.0,
+        scale=1.0,
+        quality=0.0,
+        n_tracks=n,
+        valid=False,
+        reason=reason,
+    )
+
+
+class SimilarityFit(NamedTuple):
+    """What an aggregator returns; ``None`` from an aggregator means no fit exists.
+
+    flow : ndarray, shape (2,), px/frame; rotation_rad : float; scale : float;
+    inliers : ndarray of bool, shape (N,).
+    """
+
+    flow: NDArray[np.float64]
+    rotation_rad: float
+    scale: float
+    inliers: NDArray[np.bool_]
+
+
+Aggregator = Callable[
+    [NDArray[np.float32], NDArray[np.float32], NDArray[np.float64], float], SimilarityFit | None
+]
+
+
+def fit_median(
+    points_prev: NDArray[np.float32],
+    points_curr: NDArray[np.float32],
+    centre_px: NDArray[np.float64],
+    inlier_px: float,
+) -> SimilarityFit | None:
+    r"""Median displacement, with a Theil-Sen similarity for rotation, scale and inliers.
+
+    .. math::
+        v = \operatorname{median}_i (q_i - p_i), \qquad
+        \phi = \operatorname{median}_k \angle(p_{j_k} - p_{i_k},\, q_{j_k} - q_{i_k}), \qquad
+        \log s = \operatorname{median}_k \log\frac{|q_{j_k} - q_{i_k}|}{|p_{j_k} - p_{i_k}|}
+
+    over the pairs ``(i, i + N/2 mod N)`` at least 8 px apart. Track ``i`` is an inlier
+    when :math:`|q_i - c - s R(\phi)(p_i - c) - t| < ` ``inlier_px`` with ``t`` the median
+    of the per-track translations, so a rotating scene does not turn tracks far from the
+    centre into outliers. The reported ``flow`` is ``v`` (not ``t``): with pure translation
+    both agree; with rotation ``v`` is the motion at the median track position.
+
+    Parameters
+    ----------
+    points_prev, points_curr : ndarray of float32, shape (N, 2)
+    centre_px : ndarray, shape (2,)
+        Image centre ``c``.
+    inlier_px : float
+        Residual below which a track counts as an inlier, px.
+
+    Returns
+    -------
+    SimilarityFit or None
+        None with fewer than 2 tracks.
+    """
+    n = len(points_prev)
+    if n < 2:
+        return None
+    p = points_prev.astype(np.float64)
+    q = points_curr.astype(np.float64)
+    flow = np.median(q - p, axis=0)
+    j = (np.arange(n) + n // 2) % n
+    vp = p[j] - p
+    vq = q[j] - q
+    len_p = np.hypot(vp[:, 0], vp[:, 1])
+    keep = len_p >= _MIN_PAIR_BASELINE_PX
+    if np.any(keep):
+        vp, vq, len_p = vp[keep], vq[keep], len_p[keep]
+        cross = vp[:, 0] * vq[:, 1] - vp[:, 1] * vq[:, 0]
+        dot = vp[:, 0] * vq[:, 0] + vp[:, 1] * vq[:, 1]
+        rotation = float(np.median(np.arctan2(cross, dot)))
+        len_q = np.hypot(vq[:, 0], vq[:, 1])
+        scale = float(np.exp(np.median(np.log(np.maximum(len_q, 1e-12) / len_p))))
+    else:  # all tracks within a few px of each other: no rotation information
+        rotation, scale = 0.0, 1.0
+    cos_s, sin_s = scale * np.cos(rotation), scale * np.sin(rotation)
+    r = p - centre_px
+    # per-track translation at the centre implied by the (s, phi) estimate
+    t_i = q - centre_px
+    t_i[:, 0] -= cos_s * r[:, 0] - sin_s * r[:, 1]
+    t_i[:, 1] -= sin_s * r[:, 0] + cos_s * r[:, 1]
+    res = t_i - np.median(t_i, axis=0)
+    inliers = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1] < inlier_px * inlier_px
+    return SimilarityFit(flow, rotation, scale, inliers)
+
+
+def fit_similarity_ransac(
+    points_prev: NDArray[np.float32],
+    points_curr: NDArray[np.float32],
+    centre_px: NDArray[np.float64],
+    inlier_px: float,
+) -> SimilarityFit | None:
+    r"""RANSAC similarity (``cv2.estimateAffinePartial2D``), translation at the image centre.
+
+    The fitted map is :math:`q = A p + b` with :math:`A = s R(\phi)`, so
+
+    .. math::
+        s = \sqrt{A_{00}^2 + A_{10}^2}, \qquad \phi = \operatorname{atan2}(A_{10}, A_{00}),
+        \qquad v = A c + b - c .
+
+    OpenCV's RANSAC draws its samples from an internal generator with a fixed seed, so the
+    result is deterministic.
+
+    Parameters
+    ----------
+    points_prev, points_curr : ndarray of float32, shape (N, 2)
+    centre_px : ndarray, shape (2,)
+        Image centre ``c``.
+    inlier_px : float
+        RANSAC reprojection threshold, px.
+
+    Returns
+    -------
+    SimilarityFit or None
+        None with fewer than 2 tracks or when RANSAC finds no model.
+    """
+    if len(points_prev) < 2:
+        return None
+    a, mask = cv2.estimateAffinePartial2D(
+        points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=inlier_px
+    )
+    if a is None:
+        return None
+    flow = a[:, :2] @ centre_px + a[:, 2] - centre_px
+    scale = float(np.hypot(a[0, 0], a[1, 0]))
+    rotation = float(np.arctan2(a[1, 0], a[0, 0]))
+    return SimilarityFit(flow, rotation, scale, mask.ravel().astype(bool))
+
+
+AGGREGATORS: dict[str, Aggregator] = {"median": fit_median, "similarity": fit_similarity_ransac}
+"""Aggregators by name: ``f(points_prev, points_curr, centre_px, inlier_px) -> SimilarityFit``."""
+
+
+def motion_quality(
+    n_inliers: int, n_tracks: int, n_full: int, fb_error_px: float, fb_max_px: float | None
+) -> float:
+    r"""Measurement quality in [0, 1] from inliers, track count and forward-backward error.
+
+    .. math::
+        Q = \frac{n_{in}}{N} \cdot \min\left(1, \frac{n_{in}}{n_{full}}\right)
+            \cdot \max\left(0, 1 - \frac{e_{fb}}{e_{fb,max}}\right)
+
+    The first factor is the agreement between tracks, the second how many tracks back the
+    measurement (``n_full``: the count at which it is fully trusted, the tracker's
+    ``min_tracks``), the third how well tracks retrace their path (1 without the check).
+
+    Parameters
+    ----------
+    n_inliers, n_tracks : int
+        Inlier and total track counts (``n_inliers <= n_tracks``).
+    n_full : int
+        Inlier count at which the second factor reaches 1 (>= 1).
+    fb_error_px : float
+        Median forward-backward error of the inliers, px.
+    fb_max_px : float or None
+        The forward-backward gate; None when the check is off.
+    """
+    if n_tracks <= 0 or n_inliers <= 0:
+        return 0.0
+    q = (n_inliers / n_tracks) * min(1.0, n_inliers / max(n_full, 1))
+    if fb_max_px is not None and fb_max_px > 0:
+        q *= max(0.0, 1.0 - fb_error_px / fb_max_px)
+    return float(min(1.0, max(0.0, q)))
