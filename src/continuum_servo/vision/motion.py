@@ -36,6 +36,7 @@ __all__ = [
     "SimilarityFit",
     "fit_median",
     "fit_similarity_ransac",
+    "inlier_tolerance_px",
     "invalid_motion",
     "motion_quality",
 ]
@@ -131,8 +132,22 @@ class SimilarityFit(NamedTuple):
 
 
 Aggregator = Callable[
-    [NDArray[np.float32], NDArray[np.float32], NDArray[np.float64], float], SimilarityFit | None
+    [NDArray[np.float32], NDArray[np.float32], NDArray[np.float64], float, float],
+    SimilarityFit | None,
 ]
+
+
+def inlier_tolerance_px(
+    median_flow: NDArray[np.float64], inlier_px: float, inlier_rel: float
+) -> float:
+    r"""Residual below which a track agrees with the fit: :math:`\tau = \tau_0 + \rho |v|`.
+
+    A wide-angle endoscope (100 deg) sees a flow field that is not a similarity: a camera
+    rotation moves points at the edge of the view about 2.4 times faster than at the centre
+    (:math:`1 + \tan^2 50^\circ`), and lens distortion adds to it, in proportion to the
+    motion. The tolerance therefore grows with the median motion :math:`|v|`.
+    """
+    return inlier_px + inlier_rel * float(np.hypot(median_flow[0], median_flow[1]))
 
 
 def fit_median(
@@ -140,6 +155,7 @@ def fit_median(
     points_curr: NDArray[np.float32],
     centre_px: NDArray[np.float64],
     inlier_px: float,
+    inlier_rel: float = 0.0,
 ) -> SimilarityFit | None:
     r"""Median displacement, with a Theil-Sen similarity for rotation, scale and inliers.
 
@@ -149,7 +165,8 @@ def fit_median(
         \log s = \operatorname{median}_k \log\frac{|q_{j_k} - q_{i_k}|}{|p_{j_k} - p_{i_k}|}
 
     over the pairs ``(i, i + N/2 mod N)`` at least 8 px apart. Track ``i`` is an inlier
-    when :math:`|q_i - c - s R(\phi)(p_i - c) - t| < ` ``inlier_px`` with ``t`` the median
+    when :math:`|q_i - c - s R(\phi)(p_i - c) - t| < \tau` (:func:`inlier_tolerance_px`),
+    ``t`` the median
     of the per-track translations, so a rotating scene does not turn tracks far from the
     centre into outliers. The reported ``flow`` is ``v`` (not ``t``): with pure translation
     both agree; with rotation ``v`` is the motion at the median track position.
@@ -159,8 +176,8 @@ def fit_median(
     points_prev, points_curr : ndarray of float32, shape (N, 2)
     centre_px : ndarray, shape (2,)
         Image centre ``c``.
-    inlier_px : float
-        Residual below which a track counts as an inlier, px.
+    inlier_px, inlier_rel : float
+        Tolerance :math:`\tau = ` ``inlier_px + inlier_rel * |v|``, px.
 
     Returns
     -------
@@ -194,7 +211,8 @@ def fit_median(
     t_i[:, 0] -= cos_s * r[:, 0] - sin_s * r[:, 1]
     t_i[:, 1] -= sin_s * r[:, 0] + cos_s * r[:, 1]
     res = t_i - np.median(t_i, axis=0)
-    inliers = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1] < inlier_px * inlier_px
+    tol = inlier_tolerance_px(flow, inlier_px, inlier_rel)
+    inliers = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1] < tol * tol
     return SimilarityFit(flow, rotation, scale, inliers)
 
 
@@ -203,6 +221,7 @@ def fit_similarity_ransac(
     points_curr: NDArray[np.float32],
     centre_px: NDArray[np.float64],
     inlier_px: float,
+    inlier_rel: float = 0.0,
 ) -> SimilarityFit | None:
     r"""RANSAC similarity (``cv2.estimateAffinePartial2D``), translation at the image centre.
 
@@ -220,8 +239,9 @@ def fit_similarity_ransac(
     points_prev, points_curr : ndarray of float32, shape (N, 2)
     centre_px : ndarray, shape (2,)
         Image centre ``c``.
-    inlier_px : float
-        RANSAC reprojection threshold, px.
+    inlier_px, inlier_rel : float
+        RANSAC reprojection threshold ``inlier_px + inlier_rel * |median(q - p)|``, px
+        (:func:`inlier_tolerance_px`).
 
     Returns
     -------
@@ -230,8 +250,13 @@ def fit_similarity_ransac(
     """
     if len(points_prev) < 2:
         return None
+    tol = inlier_px
+    if inlier_rel > 0.0:
+        tol = inlier_tolerance_px(
+            np.median(points_curr - points_prev, axis=0), inlier_px, inlier_rel
+        )
     a, mask = cv2.estimateAffinePartial2D(
-        points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=inlier_px
+        points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=tol
     )
     if a is None:
         return None
@@ -242,7 +267,7 @@ def fit_similarity_ransac(
 
 
 AGGREGATORS: dict[str, Aggregator] = {"median": fit_median, "similarity": fit_similarity_ransac}
-"""Aggregators by name: ``f(points_prev, points_curr, centre_px, inlier_px) -> SimilarityFit``."""
+"""Aggregators by name: ``f(points_prev, points_curr, centre_px, inlier_px, inlier_rel)``."""
 
 
 def motion_quality(

@@ -74,8 +74,10 @@ class TrackerConfig(FrozenModel):
         (default 8).
     aggregation : {"median", "similarity"}
         How tracks become one image motion (default "median").
-    inlier_px : float
-        Residual below which a track agrees with the fitted motion (default 1.0 px).
+    inlier_px, inlier_rel : float
+        A track agrees with the fitted motion when its residual is below
+        ``inlier_px + inlier_rel * |median motion|`` (defaults 1.0 px and 0.25): the
+        wide-angle view's flow departs from a similarity in proportion to the motion.
     min_inliers : int
         Fewest agreeing tracks for a valid measurement (default 8).
     min_inlier_fraction : float
@@ -100,6 +102,7 @@ class TrackerConfig(FrozenModel):
     border_px: int = Field(8, ge=0)
     aggregation: Literal["median", "similarity"] = "median"
     inlier_px: float = Field(1.0, gt=0.0)
+    inlier_rel: float = Field(0.25, ge=0.0, le=1.0)
     min_inliers: int = Field(8, ge=2)
     min_inlier_fraction: float = Field(0.5, gt=0.0, le=1.0)
     min_contrast: float = Field(4.0, ge=0.0)
@@ -284,7 +287,7 @@ class FeatureTracker:
         n = len(pp)
         if n < c.min_inliers:
             return invalid_motion(f"too few tracks ({n} < {c.min_inliers})", pp, pc, ids)
-        fit = self._aggregate(pp, pc, self._centre, c.inlier_px)
+        fit = self._aggregate(pp, pc, self._centre, c.inlier_px, c.inlier_rel)
         if fit is None:
             return invalid_motion("no motion fit", pp, pc, ids)
         n_in = int(np.count_nonzero(fit.inliers))
