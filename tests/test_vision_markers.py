@@ -1,0 +1,155 @@
+"""Marker detection on photographs with markers pasted through known homographies."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from continuum_servo.errors import InputError
+from continuum_servo.vision import (
+    ArucoMarkerDetector,
+    DotMarkerDetector,
+    make_marker_detector,
+    quad_centre,
+)
+from test_vision_motion import H, W, crop, photo
+
+DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+SIDE, QUIET = 60, 12  # marker side and white quiet zone in the source image, px
+
+
+def paste_aruco(background: np.ndarray, marker_id: int, quad_px: np.ndarray):
+    """Paste marker ``marker_id`` so that its outer corners land on ``quad_px`` (4, 2).
+
+    Returns the image and the exact centre: the homography image of the marker's centre.
+    In the source image the marker's pixels are QUIET .. QUIET + SIDE - 1, so its outer
+    edges lie half a pixel outside them (OpenCV: pixel centres at integers).
+    """
+    n = SIDE + 2 * QUIET
+    src = np.full((n, n), 255, np.uint8)
+    src[QUIET : QUIET + SIDE, QUIET : QUIET + SIDE] = cv2.aruco.generateImageMarker(
+        DICT, marker_id, SIDE
+    )
+    lo, hi = QUIET - 0.5, QUIET + SIDE - 0.5
+    corners = np.float32([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+    hmg = cv2.getPerspectiveTransform(corners, np.float32(quad_px))
+    warped = cv2.warpPerspective(src, hmg, (W, H), flags=cv2.INTER_LINEAR)
+    inside = cv2.warpPerspective(np.full_like(src, 255), hmg, (W, H), flags=cv2.INTER_NEAREST)
+    out = np.where(inside > 0, warped, background).astype(np.uint8)
+    c = (lo + hi) / 2.0
+    centre = cv2.perspectiveTransform(np.float64([[[c, c]]]), hmg).reshape(2)
+    return out, centre
+
+
+def random_quad(rng: np.random.Generator, tilt: float) -> np.ndarray:
+    """A perspective view of a square: random centre, size, roll and corner jitter."""
+    centre = rng.uniform([90.0, 90.0], [W - 90.0, H - 90.0])
+    half = rng.uniform(28.0, 45.0)
+    roll = rng.uniform(-np.pi, np.pi)
+    sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64) * half
+    rot = np.array([[np.cos(roll), -np.sin(roll)], [np.sin(roll), np.cos(roll)]])
+    return centre + sq @ rot.T + rng.uniform(-tilt, tilt, (4, 2)) * half
+
+
+def test_quad_centre_is_the_projective_centre() -> None:
+    rng = np.random.default_rng(0)
+    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    for _ in range(20):
+        hmg = np.eye(3) + rng.normal(0, 0.2, (3, 3))
+        hmg[2, :2] *= 0.5
+        pts = cv2.perspectiveTransform(unit[None], hmg)[0]
+        truth = cv2.perspectiveTransform(np.array([[[0.5, 0.5]]]), hmg).reshape(2)
+        assert np.allclose(quad_centre(pts), truth, atol=1e-9)
+    # a parallelogram's mean and diagonal crossing coincide; degenerate: falls back to the mean
+    para = np.array([[0.0, 0.0], [4.0, 1.0], [6.0, 4.0], [2.0, 3.0]])
+    assert np.allclose(quad_centre(para), para.mean(axis=0))
+    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    assert np.allclose(quad_centre(line), line.mean(axis=0))
+
+
+@pytest.mark.parametrize(("name", "seed"), [("camera", 1), ("astronaut", 2), ("brick", 3)])
+def test_aruco_centre_within_half_a_pixel_under_perspective(name: str, seed: int) -> None:
+    bg = crop(photo(name))
+    rng = np.random.default_rng(seed)
+    det = make_marker_detector("aruco", marker_id=7)
+    for _ in range(6):
+        img, truth = paste_aruco(bg, 7, random_quad(rng, tilt=0.15))
+        found = det.detect(img)
+        assert found is not None
+        assert np.linalg.norm(found - truth) < 0.5
+        # a hint near the marker searches a window first and gives the same centre
+        near = det.detect(img, roi_hint=truth + rng.uniform(-10, 10, 2))
+        assert near is not None and np.linalg.norm(near - truth) < 0.5
+        # a hint far away falls back to the whole frame
+        far = det.detect(img, roi_hint=(W - 1 - truth[0], H - 1 - truth[1]))
+        assert far is not None and np.linalg.norm(far - truth) < 0.5
+
+
+def test_aruco_not_visible_or_other_id_gives_none() -> None:
+    bg = crop(photo("coffee"))
+    det = ArucoMarkerDetector(marker_id=3)
+    assert det.detect(bg) is None
+    img, _ = paste_aruco(bg, 4, random_quad(np.random.default_rng(1), 0.05))
+    assert det.detect(img) is None
+    assert ArucoMarkerDetector(marker_id=4).detect(img) is not None
+    # half off the frame: not detected rather than a wrong centre
+    img2, _ = paste_aruco(bg, 3, np.array([[-40.0, 100], [20, 100], [20, 160], [-40, 160]]))
+    assert det.detect(img2) is None
+
+
+def _paste_dot(img: np.ndarray, centre: np.ndarray, radius: float, colour) -> np.ndarray:
+    shift = 4  # sub-pixel centre and radius in 1/16 px
+    c = np.round(centre * (1 << shift)).astype(int)
+    out = img.copy()
+    cv2.circle(out, (int(c[0]), int(c[1])), round(radius * (1 << shift)), colour, -1,
+               cv2.LINE_AA, shift)  # fmt: skip
+    return out
+
+
+def test_dot_centre_in_colour_and_gray() -> None:
+    rng = np.random.default_rng(9)
+    gray_bg = crop(photo("camera"))
+    bgr_bg = cv2.cvtColor(gray_bg, cv2.COLOR_GRAY2BGR)  # colourless scene: only the dot is red
+    bright_bg = (64 + gray_bg.astype(np.uint16) * 191 // 255).astype(np.uint8)  # all >= 64
+    det = DotMarkerDetector()
+    for _ in range(8):
+        centre = rng.uniform([60.0, 60.0], [W - 60.0, H - 60.0])
+        radius = rng.uniform(5.0, 14.0)
+        img = _paste_dot(bgr_bg, centre, radius, (40, 40, 210))
+        found = det.detect(img)
+        assert found is not None and np.linalg.norm(found - centre) < 0.5
+        hinted = det.detect(img, roi_hint=centre + 5.0)
+        assert hinted is not None and np.linalg.norm(hinted - centre) < 0.5
+        dark = _paste_dot(bright_bg, centre, radius, 10)
+        found = det.detect(dark)
+        assert found is not None and np.linalg.norm(found - centre) < 0.5
+    assert det.detect(bgr_bg) is None  # no red anywhere
+    assert det.detect(bright_bg) is None  # nothing below the threshold
+    tiny = _paste_dot(bgr_bg, np.array([100.0, 100.0]), 1.0, (40, 40, 210))
+    assert det.detect(tiny) is None  # smaller than min_area_px
+
+
+def test_dot_hue_range_without_wrap() -> None:
+    bgr = cv2.cvtColor(crop(photo("brick")), cv2.COLOR_GRAY2BGR)
+    centre = np.array([123.4, 234.6])
+    img = _paste_dot(bgr, centre, 9.0, (200, 60, 20))  # blue: hue about 110
+    det = make_marker_detector("dot", hsv_low=(100, 120, 70), hsv_high=(130, 255, 255))
+    found = det.detect(img)
+    assert found is not None and np.linalg.norm(found - centre) < 0.5
+    assert DotMarkerDetector().detect(img) is None  # the red default does not see it
+
+
+def test_bad_marker_options_raise_input_error() -> None:
+    with pytest.raises(InputError, match="marker kind"):
+        make_marker_detector("qr")
+    with pytest.raises(InputError, match="dictionary"):
+        make_marker_detector("aruco", dictionary="DICT_NOPE")
+    with pytest.raises(InputError, match="marker_id"):
+        make_marker_detector("aruco", marker_id=50)
+    with pytest.raises(InputError, match="hsv_low"):
+        make_marker_detector("dot", hsv_low=(200, 0, 0))
+    with pytest.raises(InputError, match="options"):
+        make_marker_detector("dot", colour="red")
+    with pytest.raises(ValueError):
+        ArucoMarkerDetector().detect(np.zeros((H, W), np.float32))
