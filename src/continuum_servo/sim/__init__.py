@@ -1,0 +1,43 @@
+"""The simulated catheter in a tortuous path, and its endoscope camera.
+
+Contract (docs/architecture.md, "Simulator")::
+
+    env = load_environment("one-bend")   # preset name or TOML file
+    sim = SimulatedCatheter(env, seed=0)
+    frame = sim.reset(seed=0)            # uint8 (H, W); (H, W, 3) BGR for a dot marker
+    frame = sim.step(q_setpoint_mm)      # shape (n,), one camera frame (1 / fps s)
+
+docs/simulator.md describes the model and the presets.
+"""
+
+from continuum_servo.sim.catheter import SimulatedCatheter
+from continuum_servo.sim.environment import (
+    PHYSICS,
+    PRESETS,
+    Bend,
+    CameraConfig,
+    Effects,
+    Environment,
+    FrictionConfig,
+    PathPhysics,
+    RobotConfig,
+    SceneConfig,
+    derive_effects,
+    load_environment,
+)
+
+__all__ = [
+    "PHYSICS",
+    "PRESETS",
+    "Bend",
+    "CameraConfig",
+    "Effects",
+    "Environment",
+    "FrictionConfig",
+    "PathPhysics",
+    "RobotConfig",
+    "SceneConfig",
+    "SimulatedCatheter",
+    "derive_effects",
+    "load_environment",
+]

@@ -1,0 +1,223 @@
+"""The simulated catheter: the robot the controller steers, seen through its tip camera.
+
+The controller sees only frames and sends only tendon set-points; everything else here
+(tip pose, roll, marker position) is ground truth for logs and tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from continuum_servo.camera import PinholeCamera
+from continuum_servo.kinematics import TendonSection, tip_pose_from_bending
+from continuum_servo.sim.environment import Environment
+from continuum_servo.sim.plant import TendonPlant
+from continuum_servo.sim.render import EndoscopeRenderer, distort_normalized
+from continuum_servo.sim.scene import Fixture, build_fixture
+
+__all__ = ["SimulatedCatheter"]
+
+
+class SimulatedCatheter:
+    """A tendon-driven bending section at the end of a tortuous path, with its camera.
+
+    Parameters
+    ----------
+    env : Environment
+        Path effects, scene, camera and robot (:func:`load_environment`).
+    seed : int or None
+        Seed of the generator behind every random draw (texture, marker placement,
+        sensor noise). The constructor resets with it.
+
+    Notes
+    -----
+    Each :meth:`step` integrates ``1 / fps`` s in ``env.robot.substeps`` physics
+    sub-steps (:class:`~continuum_servo.sim.plant.TendonPlant`), then renders the view
+    from the true tip pose (:class:`~continuum_servo.sim.render.EndoscopeRenderer`).
+    Same seed and same set-points give identical frames.
+
+    Examples
+    --------
+    >>> sim = SimulatedCatheter(load_environment("one-bend"), seed=0)
+    >>> frame = sim.reset(seed=0)
+    >>> frame = sim.step(np.zeros(sim.section.n_tendons))
+    """
+
+    def __init__(self, env: Environment, seed: int | None = 0) -> None:
+        self.env = env
+        self.effects = env.effects
+        self.camera: PinholeCamera = env.pinhole_camera
+        self.section: TendonSection = env.section
+        self.fps: float = env.camera.fps
+        self.dt_s: float = 1.0 / self.fps
+        self.q_limit_mm: float = env.robot.q_limit_mm
+        self.rate_limit_mm_s: float = env.robot.rate_limit_mm_s
+        self.fixture_distance_mm: float = env.fixture_distance_mm
+        self.plane_z_mm: float = env.robot.length_mm + env.fixture_distance_mm
+        fx = self.effects
+        self._plant = TendonPlant(
+            self.section,
+            roll_rad=fx.roll_rad,
+            roll_drift_rad_per_s=fx.roll_drift_rad_per_s,
+            gain=fx.gain,
+            anisotropy=fx.anisotropy,
+            backlash_mm=fx.backlash_mm,
+            hysteresis_mm=fx.hysteresis_mm,
+            q_limit_mm=self.q_limit_mm,
+            rate_limit_mm_s=self.rate_limit_mm_s,
+            motor_tau_s=env.robot.motor_tau_s,
+        )
+        self._seeds = np.random.default_rng(seed)
+        self._fixture_cache: tuple[int, Fixture] | None = None
+        self._frames = 0
+        self._poses: list[NDArray[np.float64]] = []
+        self.reset(seed=seed)
+
+    # -- episode ----------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> NDArray[np.uint8]:
+        """Straighten the section, rebuild the scene and return the frame at rest.
+
+        Parameters
+        ----------
+        seed : int or None
+            New seed; ``None`` draws the next one from the constructor's generator.
+
+        Returns
+        -------
+        ndarray, shape (H, W) uint8, or (H, W, 3) BGR for a dot marker
+        """
+        if seed is None:
+            seed = int(self._seeds.integers(0, 2**63))
+        scene_seq, noise_seq = np.random.SeedSequence(seed).spawn(2)
+        if self._fixture_cache is None or self._fixture_cache[0] != seed:
+            fixture = build_fixture(self.env.scene, self.camera, np.random.default_rng(scene_seq))
+            self._fixture_cache = (seed, fixture)
+        self.fixture = self._fixture_cache[1]
+        self._renderer = EndoscopeRenderer(
+            self.camera,
+            self.fixture,
+            plane_z_mm=self.plane_z_mm,
+            rest_distance_mm=self.fixture_distance_mm,
+            rng=np.random.default_rng(noise_seq),
+            noise_std=self.effects.noise_std,
+            falloff_power=self.env.camera.falloff_power,
+            border_level=self.env.camera.border_level,
+            auto_exposure=self.env.camera.auto_exposure,
+        )
+        self._plant.reset()
+        self._frames = 0
+        pose = self.tip2base
+        self._poses = [pose]
+        return self._renderer.render([pose])
+
+    def step(self, q_setpoint_mm: ArrayLike) -> NDArray[np.uint8]:
+        """Command tendon set-points, advance one camera frame (``1 / fps`` s), return it.
+
+        Parameters
+        ----------
+        q_setpoint_mm : array_like, shape (n,)
+            Tendon set-points, mm, pull positive; clipped to ``+-q_limit_mm``.
+
+        Returns
+        -------
+        ndarray, shape (H, W) uint8, or (H, W, 3) BGR for a dot marker
+
+        Raises
+        ------
+        ValueError
+            Wrong shape or non-finite set-points (a programming error, not user input).
+        """
+        target = self._plant.clip_setpoint(q_setpoint_mm)
+        n_sub = self.env.robot.substeps
+        dt = self.dt_s / n_sub
+        cam = self.env.camera
+        keep: set[int] = set()
+        if cam.exposure_s > 0:
+            # Poses at sub-steps spread over the exposure (the frame's last exposure_s).
+            n_exposed = min(n_sub, max(1, round(cam.exposure_s / dt)))
+            picks = np.linspace(n_sub - n_exposed, n_sub - 1, cam.blur_samples)
+            keep = {int(i) for i in picks.round()}
+        poses = []
+        for i in range(n_sub):
+            self._plant.substep(target, dt)
+            if i in keep:
+                poses.append(self.tip2base)
+        self._frames += 1
+        if not poses:
+            poses = [self.tip2base]
+        self._poses = poses
+        return self._renderer.render(poses)
+
+    def render(self) -> NDArray[np.uint8]:
+        """Render the current state again (new sensor noise), without advancing time."""
+        return self._renderer.render(self._poses)
+
+    # -- ground truth -----------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        """Simulated time since reset, s (frames / fps)."""
+        return self._frames / self.fps
+
+    @property
+    def q_motor_mm(self) -> NDArray[np.float64]:
+        """Motor (proximal tendon) positions, shape (n,), mm."""
+        return self._plant.q_motor_mm.copy()
+
+    @property
+    def q_distal_mm(self) -> NDArray[np.float64]:
+        """Distal tendon displacements after friction, shape (n,), mm."""
+        return self._plant.q_distal_mm.copy()
+
+    @property
+    def true_roll_rad(self) -> float:
+        """True actuation roll ``psi(t)`` in [-pi, pi) (the controller should find -psi)."""
+        return self._plant.roll_rad
+
+    @property
+    def bending_rad(self) -> NDArray[np.float64]:
+        """True bending vector ``kappa L (cos phi, sin phi)``, shape (2,), rad."""
+        return self._plant.bending_rad
+
+    @property
+    def tip2base(self) -> NDArray[np.float64]:
+        """True tip (camera) pose in the base frame, shape (4, 4), mm."""
+        return tip_pose_from_bending(self._plant.bending_rad, self.section.length_mm)
+
+    @property
+    def marker_base_mm(self) -> NDArray[np.float64]:
+        """Marker centre in the base frame, shape (3,), mm."""
+        x, y = self.fixture.marker_centre_mm
+        return np.array([x, y, self.plane_z_mm])
+
+    def project_px(self, points_base_mm: ArrayLike) -> NDArray[np.float64]:
+        """Image position of base-frame points in the current view (distortion included).
+
+        Parameters
+        ----------
+        points_base_mm : array_like, shape (..., 3)
+
+        Returns
+        -------
+        ndarray, shape (..., 2)
+            Pixels ``(x, y)``; NaN for points behind the camera.
+        """
+        pose = self.tip2base
+        p = np.asarray(points_base_mm, dtype=np.float64)
+        p_cam = (p - pose[:3, 3]) @ pose[:3, :3]
+        z = p_cam[..., 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
+        if self.camera.k1 != 0.0:
+            xy = distort_normalized(xy, self.camera.k1)
+        return self.camera.focal_px * xy + self.camera.centre_px
+
+    def marker_px(self) -> NDArray[np.float64] | None:
+        """Marker centre in the image, shape (2,), or None when it is out of view."""
+        px = self.project_px(self.marker_base_mm)
+        if not np.all(np.isfinite(px)):
+            return None
+        w, h = self.camera.width_px, self.camera.height_px
+        if not (-0.5 <= px[0] <= w - 0.5 and -0.5 <= px[1] <= h - 0.5):
+            return None
+        return px

@@ -1,0 +1,387 @@
+"""Environments: a tortuous path (its bends) and the effects it has on the catheter.
+
+An environment file describes the path by its bends (angle, radius). The effects the
+controller has to live with are *derived* from those bends through the physical model
+below (docs/simulator.md explains each one), and every effect can be overridden by an
+explicit key:
+
+- actuation roll ``psi``: ``roll_deg = base_roll + roll_per_bend * sum|theta_j|``
+  (torsion picked up in the bends), creeping at
+  ``roll_drift = creep * sum|theta_j| * (r_shaft / R_j)`` (viscoelastic relaxation of the
+  jacket, driven by its bending strain ``r_shaft / R``);
+- capstan friction: tendon gain ``exp(-mu * W)`` with the total wrap ``W = W_0 + sum|theta_j|``;
+- backlash ``b_0 + 2 c W`` (a tendon crosses its lumen's clearance ``c`` on every reversal,
+  which changes its path length by ``2 c`` per radian of wrap);
+- hysteresis ``h_per_loss * (1 - exp(-mu W))`` (the tension lost to friction, times the
+  tendon's compliance, is the stretch to reverse before the tip follows fully).
+
+All the coefficients sit in one table, :data:`PHYSICS`, so they are easy to tune.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, model_validator
+
+from continuum_servo.camera import PinholeCamera
+from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
+from continuum_servo.errors import InputError
+from continuum_servo.kinematics import TendonSection
+
+__all__ = [
+    "PHYSICS",
+    "PRESETS",
+    "Bend",
+    "CameraConfig",
+    "Effects",
+    "Environment",
+    "FrictionConfig",
+    "PathPhysics",
+    "RobotConfig",
+    "SceneConfig",
+    "load_environment",
+    "read_texture",
+]
+
+
+@dataclass(frozen=True)
+class PathPhysics:
+    """Coefficients of the path model: the one table to tune the presets by.
+
+    Attributes
+    ----------
+    base_roll_deg : float
+        Roll present without any bend: the endoscope is mounted on the tip with an
+        unknown roll relative to the tendon lumens, and the distal section is pre-twisted.
+    roll_per_bend_deg_per_deg : float
+        Torsion picked up per degree of bend: tendon tension in a curved lumen that is not
+        in the bend plane presses the shaft sideways, and the wall friction holds the twist.
+    creep_deg_per_s : float
+        Roll creep per unit of ``sum|theta_j| * r_shaft / R_j`` (rad): the polymer jacket
+        relaxes at a rate set by its bending strain ``r_shaft / R``.
+    shaft_radius_mm : float
+        Outer radius of the catheter (2.2 mm diameter).
+    mu : float
+        Coulomb friction coefficient of steel tendon in its lumen (capstan law).
+    residual_wrap_deg : float
+        Wrap of a "straight" path: a 1 m shaft is never perfectly straight.
+    backlash_base_mm : float
+        Slack in the drive (pulley, termination) in a straight path.
+    lumen_clearance_mm : float
+        Radial clearance ``c`` of a tendon in its lumen; a reversal moves it across.
+    hysteresis_per_loss_mm : float
+        Tendon stretch per unit of relative tension lost to friction (tension times the
+        compliance of 1 m of 0.1 mm steel wire, about 2 N * 0.06 mm/N).
+    noise_std : float
+        Sensor noise of the endoscope, grey levels (of 255).
+    """
+
+    base_roll_deg: float = 60.0
+    roll_per_bend_deg_per_deg: float = 40.0 / 90.0
+    creep_deg_per_s: float = 1.0
+    shaft_radius_mm: float = 1.1
+    mu: float = 0.2
+    residual_wrap_deg: float = 20.0
+    backlash_base_mm: float = 0.01
+    lumen_clearance_mm: float = 0.015
+    hysteresis_per_loss_mm: float = 0.12
+    noise_std: float = 3.0
+
+
+PHYSICS = PathPhysics()
+"""The coefficients used by every environment (see :class:`PathPhysics`)."""
+
+
+class Bend(FrozenModel):
+    """One bend of the path (a length of tubing bent to a circular arc)."""
+
+    angle_deg: float = Field(gt=0.0, le=360.0, description="bend angle, degrees")
+    radius_mm: float = Field(gt=0.0, le=10_000.0, description="bend radius, mm")
+
+
+class FrictionConfig(FrozenModel):
+    """Overrides of the tendon friction; ``None`` means derived from the bends."""
+
+    mu: float | None = Field(default=None, ge=0.0, le=2.0)
+    backlash_mm: float | None = Field(default=None, ge=0.0, le=2.0)
+    hysteresis_mm: float | None = Field(default=None, ge=0.0, le=2.0)
+
+
+class SceneConfig(FrozenModel):
+    """The test fixture in front of the tip."""
+
+    fixture_distance_mm: float = Field(default=15.0, gt=1.0, le=200.0)
+    texture: str = Field(default="generated", min_length=1)
+    extent_mm: float = Field(default=120.0, gt=10.0, le=1000.0)
+    px_per_mm: float = Field(default=12.0, gt=1.0, le=50.0)
+    marker: Literal["aruco", "dot"] = "aruco"
+    marker_id: int = Field(default=0, ge=0, le=49)
+    marker_size_mm: float = Field(default=6.0, gt=0.5, le=50.0)
+    marker_offset_px: tuple[float, float] | None = None
+    marker_offset_min_px: float = Field(default=80.0, ge=0.0, le=1000.0)
+    marker_offset_max_px: float = Field(default=130.0, ge=0.0, le=1000.0)
+
+    @model_validator(mode="after")
+    def _offset_range(self) -> SceneConfig:
+        if self.marker_offset_max_px < self.marker_offset_min_px:
+            raise ValueError("marker_offset_max_px must be >= marker_offset_min_px")
+        return self
+
+
+class CameraConfig(FrozenModel):
+    """The endoscope: pinhole intrinsics and image formation."""
+
+    width_px: int = Field(default=400, ge=16, le=4096)
+    height_px: int = Field(default=380, ge=16, le=4096)
+    hfov_deg: float = Field(default=100.0, gt=10.0, lt=160.0)
+    k1: float = Field(default=0.0, ge=-0.5, le=0.5)
+    fps: float = Field(default=30.0, gt=0.0, le=1000.0)
+    falloff_power: float = Field(default=3.0, ge=0.0, le=10.0)
+    auto_exposure: bool = True
+    exposure_s: float = Field(default=0.0, ge=0.0, le=1.0)
+    blur_samples: int = Field(default=4, ge=2, le=32)
+    border_level: int = Field(default=25, ge=0, le=255)
+
+    @property
+    def pinhole(self) -> PinholeCamera:
+        """The :class:`PinholeCamera` (also the controller's nominal camera)."""
+        return PinholeCamera(self.width_px, self.height_px, self.hfov_deg, self.k1)
+
+
+class RobotConfig(FrozenModel):
+    """The bending section and its motors."""
+
+    length_mm: float = Field(default=20.0, gt=1.0, le=500.0)
+    tendon_radius_mm: float = Field(default=0.8, gt=0.01, le=50.0)
+    n_tendons: int = Field(default=4, ge=3, le=16)
+    q_limit_mm: float = Field(default=1.0, gt=0.0, le=50.0)
+    rate_limit_mm_s: float = Field(default=4.0, gt=0.0, le=1000.0)
+    motor_tau_s: float = Field(default=0.03, ge=0.0, le=5.0)
+    substeps: int = Field(default=10, ge=1, le=1000)
+
+    @property
+    def section(self) -> TendonSection:
+        """The :class:`TendonSection` (also the controller's nominal model)."""
+        return TendonSection(self.length_mm, self.tendon_radius_mm, self.n_tendons)
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Effective parameters of an environment (derived, or overridden by the file).
+
+    Attributes
+    ----------
+    wrap_rad : float
+        Total wrap angle ``W`` of the tendons in the path.
+    roll_rad, roll_drift_rad_per_s : float
+        Actuation roll ``psi(0)`` in (-pi, pi] and its creep rate.
+    mu, gain : float
+        Friction coefficient and capstan gain ``exp(-mu W)`` of the distal displacement.
+    backlash_mm, hysteresis_mm : float
+        Motor travel after a reversal before the tip starts to follow (backlash) and,
+        beyond that, before it follows fully (hysteresis).
+    anisotropy : float
+        Relative gain difference ``a`` between the antagonistic pairs.
+    noise_std : float
+        Image noise, grey levels.
+    """
+
+    wrap_rad: float
+    roll_rad: float
+    roll_drift_rad_per_s: float
+    mu: float
+    gain: float
+    backlash_mm: float
+    hysteresis_mm: float
+    anisotropy: float
+    noise_std: float
+
+    def summary(self) -> dict[str, str]:
+        """The effects in user units (degrees), formatted for display."""
+        return {
+            "wrap": f"{math.degrees(self.wrap_rad):.0f} deg",
+            "roll": f"{math.degrees(self.roll_rad):.1f} deg",
+            "roll drift": f"{math.degrees(self.roll_drift_rad_per_s):.3f} deg/s",
+            "mu": f"{self.mu:.3f}",
+            "gain": f"{self.gain:.3f}",
+            "backlash": f"{self.backlash_mm:.3f} mm",
+            "hysteresis": f"{self.hysteresis_mm:.3f} mm",
+            "anisotropy": f"{self.anisotropy:.3f}",
+            "noise": f"{self.noise_std:.1f} grey levels",
+        }
+
+
+class Environment(FrozenModel):
+    """A tortuous path, the scene at its exit, the endoscope and the robot.
+
+    Effect keys left out (``None``) are derived from ``bends`` (see :attr:`effects`).
+    """
+
+    name: str = Field(default="custom", min_length=1)
+    description: str = ""
+    bends: tuple[Bend, ...] = ()
+    roll_deg: float | None = Field(default=None, gt=-180.0, le=180.0)
+    roll_drift_deg_per_s: float | None = Field(default=None, ge=-10.0, le=10.0)
+    anisotropy: float = Field(default=0.0, ge=-0.9, le=0.9)
+    noise_std: float | None = Field(default=None, ge=0.0, le=64.0)
+    friction: FrictionConfig = FrictionConfig()
+    scene: SceneConfig = SceneConfig()
+    camera: CameraConfig = CameraConfig()
+    robot: RobotConfig = RobotConfig()
+
+    @property
+    def effects(self) -> Effects:
+        """Effective parameters: explicit keys where given, else derived from the bends."""
+        return derive_effects(self)
+
+    @property
+    def fixture_distance_mm(self) -> float:
+        """Ground-truth depth of the fixture plane in front of the straight tip, mm."""
+        return self.scene.fixture_distance_mm
+
+    @property
+    def pinhole_camera(self) -> PinholeCamera:
+        """The camera the renderer uses; also the controller's nominal camera."""
+        return self.camera.pinhole
+
+    @property
+    def section(self) -> TendonSection:
+        """The bending section the plant uses; also the controller's nominal model."""
+        return self.robot.section
+
+    def with_texture(self, texture: str | Path, *, source: str = "--texture") -> Environment:
+        """A copy that renders ``texture`` (an image file); unreadable: InputError naming it."""
+        path = str(texture)
+        read_texture(path, source=source)
+        return self.model_copy(update={"scene": self.scene.model_copy(update={"texture": path})})
+
+
+def derive_effects(env: Environment, physics: PathPhysics = PHYSICS) -> Effects:
+    r"""Effects of the path's bends through the model of the module docstring.
+
+    .. math::
+        W = W_0 + \sum_j |\theta_j|, \quad g = e^{-\mu W}, \quad
+        \psi = \psi_0 + k_\psi \sum_j |\theta_j|, \quad
+        \dot\psi = k_c \sum_j |\theta_j| \frac{r_s}{R_j}
+
+    with backlash ``b_0 + 2 c W`` and hysteresis ``h (1 - g)``.
+    """
+    bend_sum_rad = sum(math.radians(b.angle_deg) for b in env.bends)
+    strain_sum_rad = sum(
+        math.radians(b.angle_deg) * physics.shaft_radius_mm / b.radius_mm for b in env.bends
+    )
+    wrap_rad = math.radians(physics.residual_wrap_deg) + bend_sum_rad
+    fr = env.friction
+    mu = physics.mu if fr.mu is None else fr.mu
+    gain = math.exp(-mu * wrap_rad)
+    backlash = (
+        physics.backlash_base_mm + 2.0 * physics.lumen_clearance_mm * wrap_rad
+        if fr.backlash_mm is None
+        else fr.backlash_mm
+    )
+    hysteresis = (
+        physics.hysteresis_per_loss_mm * (1.0 - gain)
+        if fr.hysteresis_mm is None
+        else fr.hysteresis_mm
+    )
+    if env.roll_deg is None:
+        roll_deg = physics.base_roll_deg + physics.roll_per_bend_deg_per_deg * math.degrees(
+            bend_sum_rad
+        )
+        roll_deg = (roll_deg + 180.0) % 360.0 - 180.0
+        roll_deg = 180.0 if roll_deg == -180.0 else roll_deg
+    else:
+        roll_deg = env.roll_deg
+    drift = (
+        physics.creep_deg_per_s * strain_sum_rad
+        if env.roll_drift_deg_per_s is None
+        else env.roll_drift_deg_per_s
+    )
+    return Effects(
+        wrap_rad=wrap_rad,
+        roll_rad=math.radians(roll_deg),
+        roll_drift_rad_per_s=math.radians(drift),
+        mu=mu,
+        gain=gain,
+        backlash_mm=backlash,
+        hysteresis_mm=hysteresis,
+        anisotropy=env.anisotropy,
+        noise_std=physics.noise_std if env.noise_std is None else env.noise_std,
+    )
+
+
+def read_texture(path: str | Path, *, source: str) -> NDArray[np.uint8]:
+    """Read a texture image (BGR, uint8); unreadable: InputError naming ``source`` and it."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{source}: texture '{p}' not found")
+    image = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{source}: texture '{p}' is not a readable image")
+    return image
+
+
+def _preset(name: str, description: str, bends: tuple[tuple[float, float], ...]) -> Environment:
+    return Environment(
+        name=name,
+        description=description,
+        bends=tuple(Bend(angle_deg=a, radius_mm=r) for a, r in bends),
+    )
+
+
+PRESETS: MappingProxyType[str, Environment] = MappingProxyType(
+    {
+        env.name: env
+        for env in (
+            _preset("no-bend", "straight nylon tube (the paper's 'no bend')", ()),
+            _preset("one-bend", "one 90 deg bend of radius 30 mm", ((90.0, 30.0),)),
+            _preset(
+                "two-bend", "two 90 deg bends of radius 30 mm (an S)", ((90.0, 30.0), (90.0, 30.0))
+            ),
+        )
+    }
+)
+"""The paper's three fixtures (zero, one and two bends of nylon tubing), by name."""
+
+
+def load_environment(source: str | Path) -> Environment:
+    """An environment from a preset name or a TOML file.
+
+    Parameters
+    ----------
+    source : str or Path
+        A key of :data:`PRESETS` or the path of a TOML file with the keys of
+        :class:`Environment` (docs/simulator.md). A relative ``scene.texture`` path is
+        taken relative to the file.
+
+    Raises
+    ------
+    InputError
+        Unknown preset, unreadable file, TOML syntax, unknown key, wrong type, value out
+        of range or unreadable texture: one line naming the file and the field.
+    """
+    text = str(source)
+    if text in PRESETS:
+        return PRESETS[text]
+    path = Path(text)
+    if not path.suffix == ".toml" and not path.exists():
+        names = ", ".join(PRESETS)
+        raise InputError(f"unknown environment '{text}' (presets: {names}; or a .toml file)")
+    data = load_toml(path)
+    data.setdefault("name", path.stem)
+    env = model_from_mapping(Environment, data, str(path))
+    texture = env.scene.texture
+    if texture != "generated":
+        tex_path = Path(texture)
+        if not tex_path.is_absolute():
+            tex_path = path.parent / tex_path
+        env = env.with_texture(tex_path, source=f"{path}: field 'scene.texture'")
+    return env

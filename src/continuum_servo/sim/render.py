@@ -1,0 +1,249 @@
+r"""The endoscope renderer: the fixture plane seen from the true tip pose.
+
+A plane seen by a pinhole camera is a homography of its texture. With the tip pose
+``tip2base = (R, t)``, intrinsics ``K`` and the texel-to-plane map ``M``
+(:meth:`Fixture.plane_from_texture`),
+
+.. math:: x_{img} \sim H\,(u, v, 1)^\top, \qquad H = K R^\top (M - t\,e_3^\top)
+
+and ``cv2.warpPerspective`` renders it. Then, per frame and without float images:
+
+- LED-ring fall-off: a point source at the lens lights a fronto-parallel plane with
+  irradiance :math:`\propto \cos^3\alpha` (inverse square of the distance
+  :math:`Z/\cos\alpha` times the incidence cosine); the exponent is ``falloff_power``.
+  It is precomputed as a uint8 map and applied by one ``cv2.multiply``. Without auto
+  exposure the multiply's scale also carries the overall :math:`\cos\alpha_0 (D / d)^2`
+  change of the light reaching the plane along the optical axis as the tip moves (``d``
+  the distance along the axis, ``alpha_0`` the incidence there); with it (the default,
+  as USB endoscopes do) the camera's gain holds the level of the view at rest;
+- sensor noise: rounded Gaussian noise drawn once per reset from the seeded generator
+  into a pool of several frames, split in its positive and negative parts (two uint8
+  arrays); each frame adds and subtracts (saturating) a window of the pools that starts
+  at a random offset. A window is a shifted copy of the pool, but offsets jump by
+  thousands of pixels from frame to frame, so the noise has no coherent motion;
+- optional motion blur: the mean of warps at several poses over the exposure;
+- optional radial distortion ``x_d = x_u (1 + k1 |x_u|^2)`` (normalized coordinates):
+  a precomputed undistortion of every output pixel, the homography applied to it, and
+  ``cv2.remap``.
+
+Rays that miss the plane (beyond its horizon, at large bending) see the dark tube,
+``border_level``, as does the view past the fixture's edge.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from continuum_servo.camera import PinholeCamera
+from continuum_servo.sim.scene import Fixture
+
+__all__ = ["EndoscopeRenderer", "distort_normalized", "undistort_normalized"]
+
+_NOISE_POOL_FRAMES = 8
+_MAX_LIGHT_GAIN = 4.0
+
+
+def distort_normalized(xy: NDArray[np.float64], k1: float) -> NDArray[np.float64]:
+    """Radial distortion of normalized coordinates, ``x_d = x_u (1 + k1 r_u^2)``, (..., 2)."""
+    r2 = np.sum(xy * xy, axis=-1, keepdims=True)
+    return xy * (1.0 + k1 * r2)
+
+
+def undistort_normalized(
+    xy_d: NDArray[np.float64], k1: float, *, iterations: int = 30
+) -> NDArray[np.float64]:
+    """Invert :func:`distort_normalized` by fixed-point iteration ``x_u = x_d / (1 + k1 r_u^2)``."""
+    xy = np.array(xy_d, dtype=np.float64)
+    for _ in range(iterations):
+        r2 = np.sum(xy * xy, axis=-1, keepdims=True)
+        xy = xy_d / (1.0 + k1 * r2)
+    return xy
+
+
+class EndoscopeRenderer:
+    """Renders camera frames of a :class:`Fixture` from tip poses.
+
+    Parameters
+    ----------
+    camera : PinholeCamera
+        Intrinsics; ``camera.k1`` switches radial distortion on.
+    fixture : Fixture
+    plane_z_mm : float
+        Base-frame z of the fixture plane (section length plus fixture distance).
+    rest_distance_mm : float
+        Distance ``D`` of the plane from the straight tip: the light level at rest.
+    rng : numpy.random.Generator
+        Draws the noise pool now and the per-frame offsets later.
+    noise_std : float
+        Sensor noise standard deviation, grey levels.
+    falloff_power : float
+        Exponent ``p`` of the ``cos^p`` illumination fall-off.
+    border_level : int
+        Grey level of what is not the fixture.
+    auto_exposure : bool
+        Hold the overall level (camera gain) instead of following the light on the axis.
+    """
+
+    def __init__(
+        self,
+        camera: PinholeCamera,
+        fixture: Fixture,
+        *,
+        plane_z_mm: float,
+        rest_distance_mm: float,
+        rng: np.random.Generator,
+        noise_std: float,
+        falloff_power: float,
+        border_level: int,
+        auto_exposure: bool,
+    ) -> None:
+        self.camera = camera
+        self.fixture = fixture
+        self.plane_z_mm = plane_z_mm
+        self.rest_distance_mm = rest_distance_mm
+        self._rng = rng
+        self.auto_exposure = auto_exposure
+        self._k = camera.matrix
+        self._k_inv = np.linalg.inv(self._k)
+        self._plane_from_tex = fixture.plane_from_texture(plane_z_mm)
+        w, h = camera.width_px, camera.height_px
+        self._size = (w, h)
+        channels = fixture.texture.shape[2] if fixture.texture.ndim == 3 else 1
+        self._shape = (h, w) if channels == 1 else (h, w, channels)
+        self._border = (border_level,) * channels if channels > 1 else border_level
+        grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).astype(np.float64)
+        xy_d = (grid - camera.centre_px) / camera.focal_px
+        self._xy_u = undistort_normalized(xy_d, camera.k1) if camera.k1 != 0.0 else None
+        xy = xy_d if self._xy_u is None else self._xy_u
+        cos_alpha = 1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1))
+        falloff = np.round(255.0 * cos_alpha**falloff_power).astype(np.uint8)
+        self._falloff = falloff if channels == 1 else np.repeat(falloff[..., None], channels, 2)
+        self._frame_len = int(np.prod(self._shape))
+        if noise_std > 0:
+            noise = np.rint(rng.normal(0.0, noise_std, _NOISE_POOL_FRAMES * self._frame_len))
+            self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
+            self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        else:
+            self._noise_pos = self._noise_neg = None
+        self._warped = np.empty(self._shape, np.uint8)
+
+    def homography(self, tip2base: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``H`` (3 x 3) from texture pixels to undistorted image pixels (module docstring)."""
+        rot = tip2base[:3, :3]
+        t = tip2base[:3, 3]
+        plane = self._plane_from_tex.copy()
+        plane[:, 2] -= t
+        return self._k @ rot.T @ plane
+
+    def light_gain(self, tip2base: NDArray[np.float64]) -> float:
+        """Light on the plane along the optical axis relative to rest, ``cos a (D / d)^2``.
+
+        1 with auto exposure (the camera's gain compensates).
+        """
+        if self.auto_exposure:
+            return 1.0
+        axis = tip2base[:3, 2]
+        height = self.plane_z_mm - tip2base[2, 3]
+        cos_a = axis[2]
+        if cos_a <= 1e-6:
+            return 0.0
+        d = height / cos_a
+        return min(_MAX_LIGHT_GAIN, cos_a * (self.rest_distance_mm / d) ** 2)
+
+    def render(self, poses: list[NDArray[np.float64]]) -> NDArray[np.uint8]:
+        """One frame: the mean view over ``poses`` (one pose: no blur), lit and noisy.
+
+        Parameters
+        ----------
+        poses : list of ndarray, shape (4, 4)
+            Tip poses ``tip2base`` over the exposure; the last is the frame's pose.
+
+        Returns
+        -------
+        ndarray, shape (H, W) or (H, W, 3), uint8
+        """
+        if len(poses) == 1:
+            view = self._view(poses[0], self._warped)
+        else:
+            acc = np.zeros(self._shape, np.float32)
+            for pose in poses:
+                cv2.accumulate(self._view(pose, self._warped), acc)
+            view = cv2.convertScaleAbs(acc, alpha=1.0 / len(poses))
+        frame = cv2.multiply(view, self._falloff, scale=self.light_gain(poses[-1]) / 255.0)
+        if self._noise_pos is not None:
+            start = int(self._rng.integers(0, (_NOISE_POOL_FRAMES - 1) * self._frame_len))
+            window = slice(start, start + self._frame_len)
+            cv2.add(frame, self._noise_pos[window].reshape(self._shape), dst=frame)
+            cv2.subtract(frame, self._noise_neg[window].reshape(self._shape), dst=frame)
+        return frame
+
+    def _view(self, tip2base: NDArray[np.float64], out: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The unlit fixture seen from ``tip2base`` into ``out``."""
+        hom = self.homography(tip2base)
+        tex = self.fixture.texture
+        if self._xy_u is None:
+            cv2.warpPerspective(
+                tex, hom, self._size, dst=out, flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=self._border,
+            )  # fmt: skip
+            self._mask_beyond_horizon(tip2base, out)
+            return out
+        # Distorted: map every output pixel's undistorted ray through H^-1 to the texture.
+        tex_from_norm = np.linalg.inv(hom) @ self._k
+        xy = self._xy_u
+        den = (
+            tex_from_norm[2, 0] * xy[..., 0]
+            + tex_from_norm[2, 1] * xy[..., 1]
+            + tex_from_norm[2, 2]
+        )
+        hits = self._ray_depth_sign(tip2base, xy) > 0
+        den = np.where(hits, den, 1.0)
+        maps = [
+            np.where(
+                hits,
+                (m[0] * xy[..., 0] + m[1] * xy[..., 1] + m[2]) / den,
+                -1e6,
+            ).astype(np.float32)
+            for m in tex_from_norm[:2]
+        ]
+        cv2.remap(
+            tex, maps[0], maps[1], cv2.INTER_LINEAR, dst=out,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=self._border,
+        )  # fmt: skip
+        return out
+
+    def _ray_depth_sign(
+        self, tip2base: NDArray[np.float64], xy_norm: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``e_z . R (x, y, 1)``: positive where the ray through ``xy_norm`` meets the plane."""
+        n = tip2base[2, :3]  # e_z^T R: the plane normal in the camera frame
+        return n[0] * xy_norm[..., 0] + n[1] * xy_norm[..., 1] + n[2]
+
+    def _mask_beyond_horizon(self, tip2base: NDArray[np.float64], out: NDArray[np.uint8]) -> None:
+        """Fill the image half-plane whose rays miss the fixture plane (none near rest)."""
+        w, h = self._size
+        line = tip2base[2, :3] @ self._k_inv  # (a, b, c): a x + b y + c > 0 meets the plane
+        corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+        side = corners @ line[:2] + line[2]
+        if np.all(side > 0):
+            return
+        polygon = _clip_polygon(corners, line)
+        if len(polygon) >= 3:
+            cv2.fillConvexPoly(out, np.round(polygon).astype(np.int32), self._border)
+
+
+def _clip_polygon(polygon: NDArray[np.float64], line: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Part of a convex polygon where ``a x + b y + c <= 0`` (Sutherland-Hodgman, one edge)."""
+    out = []
+    vals = polygon @ line[:2] + line[2]
+    n = len(polygon)
+    for i in range(n):
+        p, q = polygon[i], polygon[(i + 1) % n]
+        vp, vq = vals[i], vals[(i + 1) % n]
+        if vp <= 0:
+            out.append(p)
+        if (vp <= 0) != (vq <= 0):
+            out.append(p + (q - p) * (vp / (vp - vq)))
+    return np.array(out) if out else np.zeros((0, 2))

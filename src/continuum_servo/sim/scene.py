@@ -1,0 +1,228 @@
+"""The test fixture: a textured plane with trackable features and an optical marker.
+
+The fixture plane is perpendicular to the base axis, ``fixture_distance_mm`` in front of
+the straight tip. Plane coordinates ``(X, Y)`` (mm) are base-frame x and y; texture
+pixel ``(u, v)`` shows the point ``X = (u - c_u) / s, Y = (v - c_v) / s`` with ``s``
+texture pixels per mm and ``(c_u, c_v)`` the texture's centre (pixel centres at integer
+coordinates, as in OpenCV). The paper "manually added" features to track; the generated
+texture does the same: a faint paper grain with dark printed shapes scattered over it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from continuum_servo.camera import PinholeCamera
+from continuum_servo.errors import InputError
+from continuum_servo.sim.environment import SceneConfig, read_texture
+
+__all__ = ["Fixture", "build_fixture", "generate_texture"]
+
+_ARUCO_DICT = cv2.aruco.DICT_4X4_50
+_ARUCO_MODULES = 6  # 4 x 4 data bits plus a one-module black border
+_DOT_BGR = (40, 40, 210)  # a red dot on a beige fixture
+_FEATURES_PER_MM2 = 0.03
+
+
+@dataclass(frozen=True)
+class Fixture:
+    """A rendered fixture texture and where its marker sits.
+
+    Attributes
+    ----------
+    texture : ndarray, shape (Ht, Wt) or (Ht, Wt, 3), uint8
+        Grey (ArUco marker) or BGR (dot marker) texture.
+    px_per_mm : float
+        Texture pixels per mm of the plane, ``s``.
+    marker_centre_mm : ndarray, shape (2,)
+        Marker centre ``(X, Y)`` on the plane, mm.
+    marker_size_mm : float
+        Side of the ArUco marker's black square as drawn (whole texels) or the dot's
+        diameter, mm.
+    """
+
+    texture: NDArray[np.uint8]
+    px_per_mm: float
+    marker_centre_mm: NDArray[np.float64]
+    marker_size_mm: float
+
+    @property
+    def centre_px(self) -> NDArray[np.float64]:
+        """Texture pixel ``(c_u, c_v)`` that shows the plane origin, shape (2,)."""
+        h, w = self.texture.shape[:2]
+        return np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+
+    def plane_from_texture(self, plane_z_mm: float) -> NDArray[np.float64]:
+        """``M`` (3 x 3) with ``M (u, v, 1) = (X, Y, Z)``, the base-frame point of a texel."""
+        s = self.px_per_mm
+        cu, cv = self.centre_px
+        return np.array([[1.0 / s, 0.0, -cu / s], [0.0, 1.0 / s, -cv / s], [0.0, 0.0, plane_z_mm]])
+
+
+def generate_texture(rng: np.random.Generator, size_px: int, px_per_mm: float) -> NDArray[np.uint8]:
+    """A seeded grey fixture texture: smooth shading, paper grain, dark printed shapes.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    size_px : int
+        Side of the square texture.
+    px_per_mm : float
+        Scale, used to size the shapes (0.6 to 2.5 mm) and their density (0.03 per mm^2).
+
+    Returns
+    -------
+    ndarray, shape (size_px, size_px), uint8
+    """
+    shading = cv2.resize(
+        rng.standard_normal((12, 12), dtype=np.float32),
+        (size_px, size_px),
+        interpolation=cv2.INTER_CUBIC,
+    )
+    grain = cv2.GaussianBlur(rng.standard_normal((size_px, size_px), dtype=np.float32), (0, 0), 1.2)
+    # Float32 keeps generation fast; the levels stay far from 0 and 255 before the shapes.
+    tex = cv2.convertScaleAbs(190.0 + 14.0 * shading + 12.0 * grain)
+    area_mm2 = (size_px / px_per_mm) ** 2
+    for _ in range(int(_FEATURES_PER_MM2 * area_mm2)):
+        _draw_feature(tex, rng, px_per_mm)
+    return cv2.GaussianBlur(tex, (0, 0), 0.6)
+
+
+def _draw_feature(tex: NDArray[np.uint8], rng: np.random.Generator, px_per_mm: float) -> None:
+    """One dark printed shape (disc, rotated square, triangle or cross) at a random place."""
+    h, w = tex.shape
+    centre = rng.uniform([0.0, 0.0], [w, h])
+    radius = rng.uniform(0.3, 1.25) * px_per_mm
+    level = int(rng.integers(15, 95))
+    kind = int(rng.integers(4))
+    shift = 4  # sub-pixel vertices
+    scale = 1 << shift
+    if kind == 0:
+        cv2.circle(
+            tex, tuple((centre * scale).astype(int)), int(radius * scale), level, -1,
+            cv2.LINE_AA, shift,
+        )  # fmt: skip
+        return
+    angle = rng.uniform(0.0, 2.0 * math.pi)
+    if kind == 3:
+        _draw_cross(tex, centre, radius, angle, level)
+        return
+    n_vertices = 4 if kind == 1 else 3
+    t = angle + 2.0 * math.pi * np.arange(n_vertices) / n_vertices
+    rad = np.full(n_vertices, radius)
+    pts = centre + rad[:, None] * np.stack([np.cos(t), np.sin(t)], axis=1)
+    cv2.fillPoly(tex, [np.round(pts * scale).astype(np.int32)], level, cv2.LINE_AA, shift)
+
+
+def _draw_cross(
+    tex: NDArray[np.uint8], centre: NDArray[np.float64], radius: float, angle: float, level: int
+) -> None:
+    """Two crossing bars of length ``2 radius`` and width ``radius / 2``."""
+    for a in (angle, angle + math.pi / 2):
+        d = np.array([math.cos(a), math.sin(a)])
+        n = np.array([-d[1], d[0]])
+        hw = 0.25 * radius
+        pts = np.array(
+            [
+                centre + radius * d + hw * n,
+                centre + radius * d - hw * n,
+                centre - radius * d - hw * n,
+                centre - radius * d + hw * n,
+            ]
+        )
+        cv2.fillPoly(tex, [np.round(pts * 16).astype(np.int32)], level, cv2.LINE_AA, 4)
+
+
+def _fixture_texture(
+    scene: SceneConfig, rng: np.random.Generator, colour: bool
+) -> NDArray[np.uint8]:
+    size_px = round(scene.extent_mm * scene.px_per_mm)
+    if scene.texture == "generated":
+        grey = generate_texture(rng, size_px, scene.px_per_mm)
+        if not colour:
+            return grey
+        # A warm beige print: scale B and G below R.
+        tint = np.array([0.86, 0.95, 1.0])
+        return np.clip(grey[..., None] * tint, 0, 255).astype(np.uint8)
+    image = read_texture(scene.texture, source="scene.texture")
+    h, w = image.shape[:2]
+    # The image's width spans the fixture; its height keeps the aspect ratio.
+    size = (size_px, max(16, round(size_px * h / w)))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image if colour else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def build_fixture(scene: SceneConfig, camera: PinholeCamera, rng: np.random.Generator) -> Fixture:
+    """The fixture of an environment: texture plus marker, from a seeded generator.
+
+    The marker centre sits ``marker_offset_px`` from the image centre in the view at
+    rest (straight tip): ``X = o_x D / f``, ``Y = o_y D / f`` with ``D`` the fixture
+    distance and ``f`` the focal length. Without an explicit offset, the offset has a
+    uniformly random direction and a length uniform in
+    ``[marker_offset_min_px, marker_offset_max_px]``.
+
+    Raises
+    ------
+    InputError
+        The texture cannot be read, or the marker would not lie on the fixture.
+    """
+    colour = scene.marker == "dot"
+    tex = _fixture_texture(scene, rng, colour)
+    s = scene.px_per_mm
+    if scene.marker_offset_px is None:
+        angle = rng.uniform(-math.pi, math.pi)
+        radius = rng.uniform(scene.marker_offset_min_px, scene.marker_offset_max_px)
+        offset_px = radius * np.array([math.cos(angle), math.sin(angle)])
+    else:
+        offset_px = np.asarray(scene.marker_offset_px, dtype=np.float64)
+    wanted_mm = offset_px * scene.fixture_distance_mm / camera.focal_px
+    h, w = tex.shape[:2]
+    centre_tex = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) + wanted_mm * s
+    half = 0.5 * scene.marker_size_mm * s * (1.0 + 2.0 / _ARUCO_MODULES)
+    if (
+        np.any(centre_tex - half < 0)
+        or centre_tex[0] + half > w - 1
+        or centre_tex[1] + half > h - 1
+    ):
+        raise InputError(
+            "scene.marker_offset_px: the marker falls outside the fixture "
+            f"({scene.extent_mm} mm wide); reduce the offset or enlarge scene.extent_mm"
+        )
+    if colour:
+        centre_tex, size_px = _draw_dot(tex, centre_tex, 0.5 * scene.marker_size_mm * s)
+    else:
+        centre_tex, size_px = _draw_aruco(
+            tex, centre_tex, scene.marker_size_mm * s, scene.marker_id
+        )
+    marker_mm = (centre_tex - np.array([(w - 1) / 2.0, (h - 1) / 2.0])) / s
+    return Fixture(tex, s, marker_mm, size_px / s)
+
+
+def _draw_aruco(
+    tex: NDArray[np.uint8], centre_px: NDArray[np.float64], side_px: float, marker_id: int
+) -> tuple[NDArray[np.float64], float]:
+    """Paste an ArUco marker with a white quiet zone; returns its exact centre and side (texels)."""
+    module = max(1, round(side_px / _ARUCO_MODULES))
+    side = module * _ARUCO_MODULES
+    dictionary = cv2.aruco.getPredefinedDictionary(_ARUCO_DICT)
+    marker = cv2.aruco.generateImageMarker(dictionary, marker_id, side, borderBits=1)
+    u0, v0 = np.round(centre_px - (side - 1) / 2.0).astype(int)
+    tex[v0 - module : v0 + side + module, u0 - module : u0 + side + module] = 255
+    tex[v0 : v0 + side, u0 : u0 + side] = marker
+    return np.array([u0 + (side - 1) / 2.0, v0 + (side - 1) / 2.0]), float(side)
+
+
+def _draw_dot(
+    tex: NDArray[np.uint8], centre_px: NDArray[np.float64], radius_px: float
+) -> tuple[NDArray[np.float64], float]:
+    """Draw the coloured dot (anti-aliased, sub-pixel centre); returns centre and diameter."""
+    shift = 4
+    c = np.round(centre_px * (1 << shift)).astype(int)
+    cv2.circle(tex, (int(c[0]), int(c[1])), round(radius_px * (1 << shift)), _DOT_BGR, -1,
+               cv2.LINE_AA, shift)  # fmt: skip
+    return c / float(1 << shift), 2.0 * radius_px

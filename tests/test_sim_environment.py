@@ -1,0 +1,147 @@
+"""Environments: presets, effects derived from the bends, overrides, bad files."""
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from continuum_servo.errors import InputError
+from continuum_servo.sim import PHYSICS, PRESETS, Environment, load_environment
+
+
+def _expected_effects(bend_angles_deg: list[float], radii_mm: list[float]) -> dict[str, float]:
+    """The path model of docs/simulator.md, written out by hand from the PHYSICS table."""
+    bends_rad = sum(math.radians(a) for a in bend_angles_deg)
+    wrap = math.radians(PHYSICS.residual_wrap_deg) + bends_rad
+    gain = math.exp(-PHYSICS.mu * wrap)
+    strain = sum(
+        math.radians(a) * PHYSICS.shaft_radius_mm / r
+        for a, r in zip(bend_angles_deg, radii_mm, strict=True)
+    )
+    return {
+        "wrap_rad": wrap,
+        "gain": gain,
+        "roll_rad": math.radians(
+            PHYSICS.base_roll_deg + PHYSICS.roll_per_bend_deg_per_deg * sum(bend_angles_deg)
+        ),
+        "roll_drift_rad_per_s": math.radians(PHYSICS.creep_deg_per_s * strain),
+        "backlash_mm": PHYSICS.backlash_base_mm + 2 * PHYSICS.lumen_clearance_mm * wrap,
+        "hysteresis_mm": PHYSICS.hysteresis_per_loss_mm * (1 - gain),
+    }
+
+
+@pytest.mark.parametrize(
+    ("name", "angles", "radii"),
+    [("no-bend", [], []), ("one-bend", [90.0], [30.0]), ("two-bend", [90.0, 90.0], [30.0, 30.0])],
+)
+def test_presets_derive_their_effects_from_the_bends(name, angles, radii):
+    env = load_environment(name)
+    assert env is PRESETS[name]
+    fx = env.effects
+    for key, value in _expected_effects(angles, radii).items():
+        assert getattr(fx, key) == pytest.approx(value, rel=1e-12, abs=1e-15), key
+    assert env.fixture_distance_mm == 15.0
+    assert env.pinhole_camera.width_px == 400 and env.pinhole_camera.height_px == 380
+
+
+def test_presets_order_the_paper_observations():
+    """Roll just past 90 deg in one bend, further in two; more bends lose more gain."""
+    fx = [load_environment(n).effects for n in ("no-bend", "one-bend", "two-bend")]
+    rolls = [math.degrees(f.roll_rad) for f in fx]
+    assert 55 <= rolls[0] <= 70 and 90 < rolls[1] <= 110 and 130 <= rolls[2] <= 150
+    assert fx[0].gain > fx[1].gain > fx[2].gain
+    assert fx[0].backlash_mm < fx[1].backlash_mm < fx[2].backlash_mm
+    assert fx[0].roll_drift_rad_per_s == 0 < fx[1].roll_drift_rad_per_s < fx[2].roll_drift_rad_per_s
+
+
+def test_explicit_keys_override_every_effect(tmp_path: Path):
+    path = tmp_path / "mine.toml"
+    path.write_text(
+        """
+description = "a test path"
+roll_deg = -170
+roll_drift_deg_per_s = 0.5
+anisotropy = 0.2
+noise_std = 7.5
+
+[[bends]]
+angle_deg = 45
+radius_mm = 20
+
+[friction]
+mu = 0.1
+backlash_mm = 0.05
+hysteresis_mm = 0.0
+
+[scene]
+marker = "dot"
+marker_offset_px = [100, -20]
+"""
+    )
+    env = load_environment(path)
+    fx = env.effects
+    assert env.name == "mine"
+    assert fx.roll_rad == pytest.approx(math.radians(-170))
+    assert fx.roll_drift_rad_per_s == pytest.approx(math.radians(0.5))
+    assert fx.gain == pytest.approx(math.exp(-0.1 * math.radians(PHYSICS.residual_wrap_deg + 45)))
+    assert (fx.backlash_mm, fx.hysteresis_mm, fx.anisotropy, fx.noise_std) == (0.05, 0, 0.2, 7.5)
+    assert env.scene.marker == "dot" and env.scene.marker_offset_px == (100.0, -20.0)
+
+
+def test_derived_roll_wraps_into_half_open_interval():
+    env = Environment(bends=[{"angle_deg": 270, "radius_mm": 30}])  # 60 + 120 = 180 deg
+    assert math.degrees(env.effects.roll_rad) == pytest.approx(180.0)
+    env = Environment(bends=[{"angle_deg": 360, "radius_mm": 30}])  # 60 + 160 = 220 deg
+    assert math.degrees(env.effects.roll_rad) == pytest.approx(-140.0)
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("rol_deg = 10\n", "rol_deg"),
+        ("[friction]\nmuu = 0.1\n", "friction.muu"),
+        ('roll_deg = "a lot"\n', "roll_deg"),
+        ("roll_deg = -180\n", "roll_deg"),
+        ("roll_deg = 180.5\n", "roll_deg"),
+        ("noise_std = -1\n", "noise_std"),
+        ("[[bends]]\nangle_deg = 0\nradius_mm = 10\n", "bends.0.angle_deg"),
+        ("[scene]\nmarker = 'square'\n", "scene.marker"),
+        ("[robot]\nn_tendons = 2.5\n", "robot.n_tendons"),
+    ],
+)
+def test_bad_files_name_the_file_and_the_field(tmp_path: Path, text: str, field: str):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        load_environment(path)
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert str(path) in msg and f"'{field}'" in msg
+
+
+def test_toml_syntax_and_missing_files_are_one_line_errors(tmp_path: Path):
+    path = tmp_path / "broken.toml"
+    path.write_text("roll_deg = = 3\n")
+    with pytest.raises(InputError, match=r"broken\.toml: invalid TOML") as info:
+        load_environment(path)
+    assert "\n" not in str(info.value)
+    with pytest.raises(InputError, match=r"nothere\.toml: file not found"):
+        load_environment(tmp_path / "nothere.toml")
+    with pytest.raises(InputError, match="unknown environment 'three-bend'"):
+        load_environment("three-bend")
+
+
+def test_texture_paths_resolve_next_to_the_file_and_are_checked(tmp_path: Path):
+    image = np.full((50, 80, 3), 128, np.uint8)
+    cv2.imwrite(str(tmp_path / "tex.png"), image)
+    (tmp_path / "env.toml").write_text('[scene]\ntexture = "tex.png"\n')
+    env = load_environment(tmp_path / "env.toml")
+    assert Path(env.scene.texture) == tmp_path / "tex.png"
+    (tmp_path / "notimage.png").write_text("hello")
+    (tmp_path / "env2.toml").write_text('[scene]\ntexture = "notimage.png"\n')
+    with pytest.raises(InputError, match=r"env2.toml: field 'scene.texture'.*notimage.png"):
+        load_environment(tmp_path / "env2.toml")
+    with pytest.raises(InputError, match=r"--texture: texture '.*missing.png' not found"):
+        PRESETS["one-bend"].with_texture(tmp_path / "missing.png")

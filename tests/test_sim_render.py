@@ -1,0 +1,224 @@
+"""The rendered endoscope view against closed-form pinhole geometry; roll; determinism."""
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from continuum_servo.geometry import signed_angle
+from continuum_servo.kinematics import image_jacobian, tendons_from_bending
+from continuum_servo.sim import PRESETS, Environment, SimulatedCatheter, load_environment
+
+NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0}
+F_PX = 200.0 / math.tan(math.radians(50.0))  # focal length of the 400 px wide, 100 deg camera
+CENTRE = np.array([199.5, 189.5])
+L_MM, D_MM = 20.0, 15.0
+
+
+def _settle(sim: SimulatedCatheter, q_mm: np.ndarray, frames: int = 60) -> np.ndarray:
+    frame = None
+    for _ in range(frames):
+        frame = sim.step(q_mm)
+    return frame
+
+
+def _aruco_corners(frame: np.ndarray) -> np.ndarray:
+    """The four corners (4, 2) of the one ArUco marker in a frame, sub-pixel refined."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), params
+    )
+    corners, ids, _ = detector.detectMarkers(frame)
+    assert ids is not None and list(ids.ravel()) == [0]
+    return corners[0].reshape(4, 2).astype(np.float64)
+
+
+def _aruco_centre(frame: np.ndarray) -> np.ndarray:
+    """Marker centre in a frame: the intersection of the detected corners' diagonals."""
+    c = _aruco_corners(frame)
+    # Solve c0 + s (c2 - c0) = c1 + t (c3 - c1).
+    a = np.stack([c[2] - c[0], c[1] - c[3]], axis=1)
+    s, _ = np.linalg.solve(a, c[1] - c[0])
+    return c[0] + s * (c[2] - c[0])
+
+
+def _hand_projection(bending: tuple[float, float], marker_mm: np.ndarray) -> np.ndarray:
+    """Pinhole image of the marker after a planar bend about y (b_x) or x (b_y), by hand."""
+    bx, by = bending
+    if by == 0.0:
+        c, s = math.cos(bx), math.sin(bx)
+        rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # R_y(theta)
+        pos = L_MM * np.array([(1 - c) / bx, 0.0, s / bx])
+    else:
+        c, s = math.cos(by), math.sin(by)
+        rot = np.array([[1, 0, 0], [0, c, s], [0, -s, c]])  # R_x(-theta)
+        pos = L_MM * np.array([0.0, (1 - c) / by, s / by])
+    p = rot.T @ (marker_mm - pos)
+    return F_PX * p[:2] / p[2] + CENTRE
+
+
+def _ideal_env(**keys) -> Environment:
+    keys.setdefault("friction", NO_FRICTION)
+    keys.setdefault("roll_drift_deg_per_s", 0.0)
+    return Environment(**keys)
+
+
+@pytest.mark.parametrize("bending", [(0.2, 0.0), (0.0, -0.15), (0.0, 0.25)])
+def test_known_tip_rotation_moves_the_marker_by_the_pinhole_prediction(bending):
+    offset = np.array([100.0, -40.0])
+    env = _ideal_env(roll_deg=0.0, scene={"marker_offset_px": tuple(offset)})
+    sim = SimulatedCatheter(env, seed=1)
+    rest = sim.reset(seed=1)
+    marker_mm = np.array([*(offset * D_MM / F_PX), L_MM + D_MM])
+    np.testing.assert_allclose(sim.marker_base_mm, marker_mm, atol=0.5 / 12)  # texel rounding
+    marker_mm = sim.marker_base_mm
+    np.testing.assert_allclose(sim.marker_px(), CENTRE + offset, atol=0.5)
+    moved = _settle(sim, tendons_from_bending(np.array(bending), sim.section))
+    expected = _hand_projection(bending, marker_mm)
+    np.testing.assert_allclose(sim.marker_px(), expected, atol=1e-9)
+    rest_expected = CENTRE + marker_mm[:2] * F_PX / D_MM
+    seen_rest, seen_moved = _aruco_centre(rest), _aruco_centre(moved)
+    np.testing.assert_allclose(seen_rest, rest_expected, atol=1.0)
+    np.testing.assert_allclose(seen_moved, expected, atol=1.0)
+    assert np.hypot(*(expected - rest_expected)) > 20.0
+    np.testing.assert_allclose(seen_moved - seen_rest, expected - rest_expected, atol=1.0)
+
+
+@pytest.mark.parametrize("roll_deg", [0.0, 60.0, 100.0, 140.0, -35.0, -170.0, 180.0])
+@pytest.mark.parametrize("friction", ["ideal", "preset"])
+def test_roll_rotates_the_image_motion_by_psi(roll_deg, friction):
+    """A command the model predicts to move the image along +x moves it at angle psi."""
+    keys = {"roll_deg": roll_deg, "roll_drift_deg_per_s": 0.0}
+    if friction == "ideal":
+        keys["friction"] = NO_FRICTION
+    env = Environment(bends=PRESETS["one-bend"].bends, **keys)
+    sim = SimulatedCatheter(env, seed=0)
+    # The scene point seen at the image centre at rest, on the fixture plane.
+    point = np.array([0.0, 0.0, sim.plane_z_mm])
+    jac = image_jacobian(np.zeros(4), sim.section, sim.camera, depth_mm=sim.fixture_distance_mm)
+    dq = np.linalg.pinv(jac) @ np.array([60.0, 0.0])
+    _settle(sim, dq)
+    motion = sim.project_px(point) - sim.camera.centre_px
+    assert np.hypot(*motion) > 5.0
+    angle = math.degrees(signed_angle([1.0, 0.0], motion))
+    assert abs((angle - roll_deg + 180.0) % 360.0 - 180.0) < 2.0
+
+
+def test_same_seed_and_commands_give_identical_frames():
+    env = load_environment("two-bend")
+    commands = np.random.default_rng(5).normal(0.0, 0.2, (25, 4))
+    runs = []
+    for _ in range(2):
+        sim = SimulatedCatheter(env, seed=11)
+        frames = [sim.reset(seed=11)] + [sim.step(q) for q in commands]
+        runs.append(np.stack(frames))
+    assert np.array_equal(runs[0], runs[1])
+    other = SimulatedCatheter(env, seed=12)
+    assert not np.array_equal(other.reset(seed=12), runs[0][0])
+    # reset without a seed continues the constructor's generator, reproducibly
+    a, b = SimulatedCatheter(env, seed=3), SimulatedCatheter(env, seed=3)
+    assert np.array_equal(a.reset(), b.reset())
+
+
+def test_marker_is_off_centre_and_sized_like_the_paper_view():
+    env = load_environment("one-bend")
+    for seed in range(6):
+        sim = SimulatedCatheter(env, seed=seed)
+        frame = sim.reset(seed=seed)
+        assert frame.shape == (380, 400) and frame.dtype == np.uint8
+        distance = np.hypot(*(sim.marker_px() - sim.camera.centre_px))
+        assert 79.0 <= distance <= 131.0
+        corners = _aruco_corners(frame)
+        sides_px = np.hypot(*(corners - np.roll(corners, 1, axis=0)).T)
+        assert np.all((sides_px > 60) & (sides_px < 80))
+        np.testing.assert_allclose(_aruco_centre(frame), sim.marker_px(), atol=1.0)
+
+
+def test_falloff_and_noise_statistics(tmp_path: Path):
+    """A uniform texture renders as level * cos^p(alpha); noise has the asked deviation."""
+    cv2.imwrite(str(tmp_path / "grey.png"), np.full((64, 64), 200, np.uint8))
+    env = _ideal_env(noise_std=0.0, scene={"marker_offset_px": (120.0, 0.0)}).with_texture(
+        tmp_path / "grey.png"
+    )
+    sim = SimulatedCatheter(env, seed=0)
+    frame = sim.reset(seed=0).astype(np.float64)
+    xs = np.arange(0, 120)  # left half of the middle row, away from the marker
+    alpha = np.arctan(np.hypot(xs - 199.5, 0.5) / F_PX)
+    expected = 200.0 * np.round(255 * np.cos(alpha) ** 3) / 255
+    np.testing.assert_allclose(frame[190, xs], expected, atol=1.0)
+    noisy = SimulatedCatheter(env.model_copy(update={"noise_std": 4.0}), seed=0)
+    diff = noisy.render().astype(np.float64) - noisy.render().astype(np.float64)
+    centre = diff[120:260, 100:300]
+    assert np.std(centre) / math.sqrt(2) == pytest.approx(math.sqrt(16 + 1 / 12), rel=0.05)
+    assert abs(np.mean(centre)) < 0.1
+
+
+@pytest.mark.parametrize("auto_exposure", [True, False])
+def test_rays_beyond_the_horizon_see_the_dark_tube(auto_exposure):
+    camera = {"falloff_power": 0.0, "auto_exposure": auto_exposure}
+    env = _ideal_env(roll_deg=0.0, noise_std=0.0, camera=camera)
+    sim = SimulatedCatheter(env, seed=0)
+    frame = _settle(sim, tendons_from_bending(np.array([1.2, 0.0]), sim.section))
+    pose = sim.tip2base
+    ys, xs = np.mgrid[0:380:7, 0:400:7]
+    rays = np.stack([(xs - 199.5) / F_PX, (ys - 189.5) / F_PX, np.ones_like(xs, float)], -1)
+    toward_plane = rays @ pose[:3, :3].T @ [0.0, 0.0, 1.0]
+    beyond = toward_plane < -0.02
+    assert beyond.any() and (~beyond).any()
+    # Light along the axis: cos a (D / d)^2 of the rest level, with d the axial distance.
+    cos_a = pose[2, 2]
+    gain = 1.0 if auto_exposure else cos_a * (D_MM * cos_a / (L_MM + D_MM - pose[2, 3])) ** 2
+    assert np.all(frame[ys[beyond], xs[beyond]] == round(25 * gain))
+    seen = frame[ys[~beyond], xs[~beyond]]
+    assert np.any(seen != round(25 * gain))  # the fixture, not the tube
+    if auto_exposure:
+        assert seen.std() > 5
+
+
+def test_radial_distortion_moves_the_marker_corners_as_modelled():
+    offset = (110.0, 60.0)
+    plain = SimulatedCatheter(_ideal_env(scene={"marker_offset_px": offset}), seed=0)
+    env = _ideal_env(scene={"marker_offset_px": offset}, camera={"k1": -0.2})
+    sim = SimulatedCatheter(env, seed=0)
+    frame = sim.reset(seed=0)
+    xy_u = (plain.marker_px() - CENTRE) / F_PX
+    expected = CENTRE + F_PX * xy_u * (1 - 0.2 * np.sum(xy_u**2))
+    np.testing.assert_allclose(sim.marker_px(), expected, atol=1e-9)
+    half = sim.fixture.marker_size_mm / 2
+    # ArUco corner order: top-left, top-right, bottom-right, bottom-left.
+    corners_mm = sim.marker_base_mm + half * np.array(
+        [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+    )
+    np.testing.assert_allclose(_aruco_corners(frame), sim.project_px(corners_mm), atol=1.0)
+
+
+def test_dot_marker_gives_colour_frames_with_the_dot_where_modelled():
+    env = _ideal_env(noise_std=0.0, scene={"marker": "dot", "marker_offset_px": (-90.0, 50.0)})
+    sim = SimulatedCatheter(env, seed=2)
+    frame = sim.reset(seed=2)
+    assert frame.shape == (380, 400, 3)
+    b, g, r = (frame[..., i].astype(int) for i in range(3))
+    red = (r > 2 * g + 20) & (r > 2 * b + 20)
+    ys, xs = np.nonzero(red)
+    np.testing.assert_allclose([xs.mean(), ys.mean()], sim.marker_px(), atol=1.0)
+
+
+def test_motion_blur_spreads_edges_during_motion():
+    base = {"roll_deg": 0.0, "noise_std": 0.0, "robot": {"substeps": 30}}
+    sharp = SimulatedCatheter(_ideal_env(**base), seed=0)
+    camera = {"exposure_s": 0.03, "blur_samples": 16}
+    blurred = SimulatedCatheter(_ideal_env(**base, camera=camera), seed=0)
+    q = tendons_from_bending(np.array([0.5, 0.0]), sharp.section)
+    frame_sharp, frame_blur = sharp.step(q), blurred.step(q)
+    np.testing.assert_allclose(sharp.bending_rad, blurred.bending_rad)
+    # The view moves ~50 px in the exposure: the mean of the shifted views loses edge energy.
+    energy = [np.sum(np.diff(f.astype(np.float64), axis=1) ** 2) for f in (frame_sharp, frame_blur)]
+    assert energy[1] < 0.3 * energy[0]
+    # At rest nothing moves during the exposure: the blurred frame equals the sharp one.
+    sharp.reset(seed=0)
+    blurred.reset(seed=0)
+    still = np.zeros(4)
+    assert np.array_equal(sharp.step(still), blurred.step(still))
