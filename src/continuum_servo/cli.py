@@ -88,6 +88,125 @@ def snapshot(
     typer.echo(f"wrote {out} ({frame.shape[1]} x {frame.shape[0]} px, env {environment.name})")
 
 
+def _emit_json(event: dict) -> None:
+    """Print one event as a JSON line and flush it (a supervising process reads it live)."""
+    import json
+
+    typer.echo(json.dumps(event, allow_nan=False))
+
+
+@app.command("fake-robot")
+def fake_robot(
+    listen: str = typer.Option(
+        "127.0.0.1:9870", "--listen", help="HOST:PORT (port 0: a free one) or serial://DEVICE."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated scene and noise."),
+    state_only: bool = typer.Option(False, "--state-only", help="Stream STATE only, no frames."),
+    encoding: str = typer.Option("png", "--encoding", help="Frame encoding: png, raw or jpeg."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    heartbeat_timeout: float = typer.Option(
+        0.3, "--heartbeat-timeout", help="Hold after this long without a heartbeat, s."
+    ),
+    allow_remote: bool = typer.Option(
+        False, "--allow-remote", help="Allow listening on a non-loopback address."
+    ),
+) -> None:
+    """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
+    from continuum_servo.hardware.fake_robot import serve_fake_robot
+    from continuum_servo.hardware.protocol import FrameEncoding
+
+    encodings = {"png": FrameEncoding.PNG, "raw": FrameEncoding.RAW, "jpeg": FrameEncoding.JPEG}
+    if encoding not in encodings:
+        raise InputError(f"--encoding: expected one of png, raw, jpeg, got {encoding!r}")
+    serve_fake_robot(
+        listen,
+        env=env,
+        seed=seed,
+        send_frames=not state_only,
+        encoding=encodings[encoding],
+        seconds=seconds,
+        heartbeat_timeout_s=heartbeat_timeout,
+        allow_remote=allow_remote,
+        emit=_emit_json,
+    )
+
+
+@app.command()
+def servo(
+    camera: str = typer.Option(
+        ..., "--camera", help="Camera index, stream URL, video file, image folder, or 'robot'."
+    ),
+    robot: str | None = typer.Option(
+        None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
+    ),
+    alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
+    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="TOML file with the rig's nominal model (docs/hardware.md)."
+    ),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Compute and log, send no set-points."),
+    record: Path | None = typer.Option(  # noqa: B008
+        None, "--record", help="Record frames, commands and timestamps to this folder."
+    ),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    allow_remote: bool = typer.Option(
+        False, "--allow-remote", help="Allow a non-loopback robot address."
+    ),
+    verbose: bool = typer.Option(False, "--verbose", help="Print every step as a JSON line."),
+) -> None:
+    """Run the visual servo on real frames against a robot link; JSON events on stdout."""
+    from continuum_servo.adaptation import make_estimator
+    from continuum_servo.hardware.servo import load_rig, servo_session
+
+    if alpha is not None and estimator != "iir":
+        raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
+    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    servo_session(
+        camera=camera,
+        robot=robot,
+        rig=load_rig(None if rig is None else str(rig)),
+        estimator=make_estimator(estimator, **params),
+        estimator_meta={"estimator": estimator, **params},
+        dry_run=dry_run,
+        seconds=seconds,
+        record=None if record is None else str(record),
+        allow_remote=allow_remote,
+        verbose=verbose,
+        emit=_emit_json,
+    )
+
+
+@app.command()
+def replay(
+    directory: Path = typer.Argument(..., help="A folder recorded with --record."),  # noqa: B008
+    alpha: list[float] | None = typer.Option(  # noqa: B008
+        None, "--alpha", help="IIR alpha to replay (repeatable, to compare)."
+    ),
+    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    out: Path | None = typer.Option(  # noqa: B008
+        None, "--out", help="Output folder (default: DIRECTORY/replay)."
+    ),
+) -> None:
+    """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
+    import math
+
+    from continuum_servo.recording import load_recording
+    from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
+
+    recording = load_recording(directory)
+    estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
+    result = replay_recording(recording, estimators)
+    csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
+    typer.echo(f"replayed {len(recording)} frames from {directory}")
+    for label, theta in result.theta_hat_rad.items():
+        n_used = int(result.accepted[label].sum())
+        typer.echo(
+            f"  {label}: final theta_hat {math.degrees(theta[-1]):.2f} deg ({n_used} updates)"
+        )
+    typer.echo(f"wrote {csv_path} and {png_path}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point.
 

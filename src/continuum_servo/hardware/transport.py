@@ -74,7 +74,7 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-def _parse_host_port(text: str, option: str) -> tuple[str, int]:
+def _parse_host_port(text: str, option: str, *, allow_port_zero: bool) -> tuple[str, int]:
     if text.startswith("["):  # [IPv6]:port
         host, sep, rest = text[1:].partition("]")
         port_text = rest[1:] if rest.startswith(":") else ""
@@ -88,12 +88,15 @@ def _parse_host_port(text: str, option: str) -> tuple[str, int]:
             )
     if not host:
         raise InputError(f"{option}: '{text}': the host is missing (e.g. 127.0.0.1)")
-    if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
-        raise InputError(f"{option}: '{text}': port must be an integer in [1, 65535]")
+    lowest = 0 if allow_port_zero else 1
+    if not port_text.isdigit() or not lowest <= int(port_text) <= 65535:
+        raise InputError(f"{option}: '{text}': port must be an integer in [{lowest}, 65535]")
     return host, int(port_text)
 
 
-def parse_endpoint(text: str, *, option: str = "--robot", allow_remote: bool = False) -> Endpoint:
+def parse_endpoint(
+    text: str, *, option: str = "--robot", allow_remote: bool = False, allow_port_zero: bool = False
+) -> Endpoint:
     """Parse ``udp://HOST:PORT``, ``HOST:PORT`` (UDP) or ``serial://DEVICE[?baud=N]``.
 
     Parameters
@@ -105,6 +108,8 @@ def parse_endpoint(text: str, *, option: str = "--robot", allow_remote: bool = F
     allow_remote : bool
         Permit a non-loopback UDP host. Without it only 127.0.0.0/8, ::1 and
         ``localhost`` are accepted.
+    allow_port_zero : bool
+        Accept port 0 (a listening socket then picks a free port).
 
     Returns
     -------
@@ -135,7 +140,9 @@ def parse_endpoint(text: str, *, option: str = "--robot", allow_remote: bool = F
     if "://" in text and not text.startswith("udp://"):
         scheme = text.split("://", 1)[0]
         raise InputError(f"{option}: '{text}': scheme '{scheme}' unknown (use udp:// or serial://)")
-    host, port = _parse_host_port(text.removeprefix("udp://"), option)
+    host, port = _parse_host_port(
+        text.removeprefix("udp://"), option, allow_port_zero=allow_port_zero
+    )
     if not allow_remote and not _is_loopback(host):
         raise InputError(
             f"{option}: host '{host}' is not loopback; pass --allow-remote to use a remote robot"

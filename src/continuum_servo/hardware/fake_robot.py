@@ -1,0 +1,225 @@
+"""A fake robot: the simulated catheter behind the robot end of the link.
+
+``continuum-servo fake-robot --listen 127.0.0.1:9870`` runs :class:`FakeRobot`: every
+camera period it receives what the controller sent (:class:`RobotReceiver`: limits,
+heartbeat watchdog, HOLD, ESTOP), steps the simulator to the resulting set-point, and
+sends back a STATE and, unless disabled, the rendered frame. It is the reference a
+motor-controller firmware can be checked against, and lets the whole hardware path run
+on one machine.
+
+Events (listening, hold, resume, summary) are reported through a callback as dicts;
+the CLI prints them as JSON lines.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from continuum_servo.errors import InputError
+from continuum_servo.hardware.link import Channel, RobotReceiver
+from continuum_servo.hardware.protocol import FrameEncoding, StateFlags
+from continuum_servo.hardware.signals import stop_on_signals
+from continuum_servo.hardware.transport import (
+    Endpoint,
+    UdpTransport,
+    open_transport,
+    parse_endpoint,
+)
+from continuum_servo.sim import SimulatedCatheter, load_environment
+
+__all__ = ["FakeRobot", "open_fake_robot", "serve_fake_robot"]
+
+EventSink = Callable[[dict[str, Any]], None]
+
+
+class FakeRobot:
+    """The simulated catheter serving the robot side of the protocol.
+
+    Parameters
+    ----------
+    receiver : RobotReceiver
+        Built with the simulator's tendon count and position limit.
+    sim : SimulatedCatheter
+    send_frames : bool
+        Stream the rendered camera frames (FRAME) as well as STATE.
+    encoding : FrameEncoding
+        How frames are encoded (PNG: lossless).
+    on_event : callable, optional
+        Receives ``{"event": "hold", "reason": ..., "t_s": ...}``, ``"resume"`` events.
+    """
+
+    def __init__(
+        self,
+        receiver: RobotReceiver,
+        sim: SimulatedCatheter,
+        *,
+        send_frames: bool = True,
+        encoding: FrameEncoding = FrameEncoding.PNG,
+        on_event: EventSink | None = None,
+    ) -> None:
+        self.receiver = receiver
+        self.sim = sim
+        self.send_frames = send_frames
+        self.encoding = encoding
+        self.on_event = on_event
+        self.ticks = 0
+        self.max_abs_applied_mm = 0.0
+        self._was_holding: bool | None = None
+        self._holds_seen: dict[str, int] = {}
+
+    def tick(self) -> None:
+        """One camera period: apply the current target, step the simulator, report."""
+        target = self.receiver.target_mm(self.sim.q_motor_mm)
+        self._report_hold_changes()
+        frame = self.sim.step(target)
+        self.ticks += 1
+        self.max_abs_applied_mm = max(self.max_abs_applied_mm, float(np.max(np.abs(target))))
+        self.receiver.send_state(self.sim.q_motor_mm, target)
+        if self.send_frames:
+            self.receiver.send_frame(frame, capture_t_s=time.time(), encoding=self.encoding)
+
+    def _report_hold_changes(self) -> None:
+        holding = bool(self.receiver.flags() & StateFlags.HOLDING)
+        if self.on_event is None:
+            self._was_holding = holding
+            return
+        for reason, count in self.receiver.holds.items():
+            if count > self._holds_seen.get(reason, 0):
+                self.on_event({"event": "hold", "reason": reason, "t_s": self.sim.t_s})
+        self._holds_seen = dict(self.receiver.holds)
+        if self._was_holding and not holding:
+            self.on_event({"event": "resume", "t_s": self.sim.t_s})
+        self._was_holding = holding
+
+    def run(
+        self,
+        *,
+        seconds: float | None = None,
+        stop: Callable[[], bool] | None = None,
+    ) -> dict[str, Any]:
+        """Serve in real time, one tick per camera period, until ``seconds`` or ``stop()``.
+
+        Between ticks the receiver polls, so set-points are taken as they arrive.
+
+        Returns
+        -------
+        dict
+            :meth:`summary`.
+        """
+        period_s = self.sim.dt_s
+        start = time.monotonic()
+        next_tick = start
+        while (seconds is None or time.monotonic() - start < seconds) and not (stop and stop()):
+            now = time.monotonic()
+            if now >= next_tick:
+                self.receiver.poll(0.0)
+                self.tick()
+                # Skip missed periods instead of bursting to catch up.
+                next_tick = max(next_tick + period_s, now)
+            self.receiver.poll(max(0.0, min(next_tick - time.monotonic(), 0.01)))
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        """Ticks, simulated time, largest applied set-point, and the receiver's counters."""
+        return {
+            "event": "summary",
+            "ticks": self.ticks,
+            "sim_t_s": self.sim.t_s,
+            "q_limit_mm": self.receiver.q_limit_mm,
+            "max_abs_applied_mm": self.max_abs_applied_mm,
+            **self.receiver.counters(),
+        }
+
+    def close(self) -> None:
+        """Close the link."""
+        self.receiver.channel.close()
+
+
+def open_fake_robot(
+    listen: Endpoint,
+    sim: SimulatedCatheter,
+    *,
+    send_frames: bool = True,
+    encoding: FrameEncoding = FrameEncoding.PNG,
+    heartbeat_timeout_s: float = 0.3,
+    max_age_s: float | None = 0.5,
+    on_event: EventSink | None = None,
+) -> FakeRobot:
+    """Bind ``listen`` (UDP or serial) and build the fake robot around ``sim``.
+
+    A ``listening`` event gives the bound address (useful with port 0).
+    """
+    transport = open_transport(listen, server=True)
+    receiver = RobotReceiver(
+        Channel(transport, max_age_s=max_age_s),
+        n_tendons=sim.section.n_tendons,
+        q_limit_mm=sim.q_limit_mm,
+        heartbeat_timeout_s=heartbeat_timeout_s,
+    )
+    if on_event is not None:
+        if isinstance(transport, UdpTransport):
+            host, port = transport.local_address
+            address = str(Endpoint("udp", host=host, port=port))
+        else:
+            address = str(listen)
+        on_event({"event": "listening", "address": address, "frames": send_frames})
+    return FakeRobot(receiver, sim, send_frames=send_frames, encoding=encoding, on_event=on_event)
+
+
+def serve_fake_robot(
+    listen: str,
+    *,
+    env: str = "no-bend",
+    seed: int = 0,
+    send_frames: bool = True,
+    encoding: FrameEncoding = FrameEncoding.PNG,
+    seconds: float | None = None,
+    heartbeat_timeout_s: float = 0.3,
+    allow_remote: bool = False,
+    emit: EventSink,
+) -> dict[str, Any]:
+    """What ``continuum-servo fake-robot`` does: serve until ``seconds`` or a signal.
+
+    Parameters
+    ----------
+    listen : str
+        ``HOST:PORT``, ``udp://HOST:PORT`` (port 0: a free one, reported in the
+        ``listening`` event) or ``serial://DEVICE``; loopback unless ``allow_remote``.
+    env : str
+        Simulator environment: preset name or TOML file.
+    emit : callable
+        Receives the events (listening, hold, resume, summary).
+
+    Returns
+    -------
+    dict
+        The summary (also emitted).
+    """
+    if seconds is not None and not seconds > 0:
+        raise InputError(f"--seconds: must be > 0, got {seconds}")
+    if not heartbeat_timeout_s > 0:
+        raise InputError(f"--heartbeat-timeout: must be > 0 s, got {heartbeat_timeout_s}")
+    endpoint = parse_endpoint(
+        listen, option="--listen", allow_remote=allow_remote, allow_port_zero=True
+    )
+    sim = SimulatedCatheter(load_environment(env), seed=seed)
+    robot = open_fake_robot(
+        endpoint,
+        sim,
+        send_frames=send_frames,
+        encoding=encoding,
+        heartbeat_timeout_s=heartbeat_timeout_s,
+        on_event=emit,
+    )
+    summary: dict[str, Any] = {}
+    try:
+        with stop_on_signals() as stopped:
+            summary = robot.run(seconds=seconds, stop=stopped)
+    finally:
+        robot.close()
+        emit(summary or robot.summary())
+    return summary

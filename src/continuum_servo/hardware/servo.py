@@ -1,0 +1,425 @@
+"""The controller on real frames against a robot link: ``continuum-servo servo``.
+
+Per frame (from a camera, a video, an image folder, or FRAME messages from the robot):
+detect the marker, track features, let :class:`~continuum_servo.control.ServoController`
+step, and send the set-points over the link. Safety, in order:
+
+- no frame within ``frame_timeout_s``: hold (nothing is sent but heartbeats);
+- robot lost (no valid STATE within the link's timeout): hold, and forget the last
+  command so that no stale command is paired with the next flow;
+- the robot reports HOLDING or ESTOP: continue from the positions it holds;
+- ``dry_run``: everything is computed, logged and recorded, but no SETPOINT is sent
+  (heartbeats still are, so a robot on the link stays alive and holds still).
+
+Every hold is counted by reason in the :class:`ServoSummary`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from continuum_servo.adaptation import OrientationEstimator
+from continuum_servo.camera import PinholeCamera
+from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
+from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
+from continuum_servo.errors import InputError
+from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
+from continuum_servo.hardware.protocol import StateFlags
+from continuum_servo.hardware.signals import stop_on_signals
+from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.jacobians import ModelJacobian
+from continuum_servo.kinematics import TendonSection
+from continuum_servo.recording import Recorder
+from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig
+from continuum_servo.vision.markers import make_marker_detector
+from continuum_servo.vision.sources import FrameSource, open_source
+
+__all__ = [
+    "RigConfig",
+    "ServoStep",
+    "ServoSummary",
+    "link_frames",
+    "load_rig",
+    "run_servo",
+    "servo_session",
+    "source_frames",
+]
+
+Frame = tuple[float, NDArray[np.uint8]]
+
+
+class RigConfig(FrozenModel):
+    """The nominal model of a rig: what the controller assumes (loadable from TOML).
+
+    The defaults are the simulator's default robot and camera, so ``servo`` against
+    ``fake-robot`` needs no file.
+
+    Parameters
+    ----------
+    length_mm, tendon_radius_mm, n_tendons : float, float, int
+        Bending section (constant-curvature model).
+    hfov_deg : float
+        Endoscope horizontal field of view; the image size comes from the frames.
+    depth_mm : float
+        Nominal distance of the scene along the optical axis, mm.
+    marker : {"aruco", "dot"}
+        Target marker detector.
+    controller : ControllerConfig
+        Gains and tendon limits (mm, mm/s) of the controller; ``dt_s`` is the frame period.
+    tracker : TrackerConfig
+    """
+
+    length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
+    tendon_radius_mm: float = Field(0.8, gt=0.0, allow_inf_nan=False)
+    n_tendons: int = Field(4, ge=3, le=16)
+    hfov_deg: float = Field(100.0, gt=1.0, lt=170.0)
+    depth_mm: float = Field(15.0, gt=0.0, allow_inf_nan=False)
+    marker: Literal["aruco", "dot"] = "aruco"
+    controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
+    tracker: TrackerConfig = TrackerConfig()
+
+    @property
+    def section(self) -> TendonSection:
+        """The nominal :class:`TendonSection`."""
+        return TendonSection(self.length_mm, self.tendon_radius_mm, self.n_tendons)
+
+
+def load_rig(path: str | None) -> RigConfig:
+    """The rig file's :class:`RigConfig`, or the defaults for ``None``; errors name the file."""
+    if path is None:
+        return RigConfig()
+    return model_from_mapping(RigConfig, load_toml(path), str(path))
+
+
+@dataclass(frozen=True)
+class ServoStep:
+    """What one frame did, for logs (and the dry-run printout).
+
+    ``output`` is None when the step was skipped (robot lost); ``reason`` then says why.
+    """
+
+    k: int
+    t_s: float
+    target_px: NDArray[np.float64] | None
+    motion: ImageMotion | None
+    output: ControlOutput | None
+    sent: bool
+    reason: str
+
+
+@dataclass
+class ServoSummary:
+    """Counts of a servo run."""
+
+    frames: int = 0
+    setpoints_sent: int = 0
+    holds: Counter[str] = field(default_factory=Counter)
+    theta_hat_rad: float = 0.0
+    max_abs_setpoint_mm: float = 0.0
+    first_distance_px: float | None = None
+    last_distance_px: float | None = None
+    wall_s: float = 0.0
+    link: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly form, angles in degrees."""
+        return {
+            "event": "summary",
+            "frames": self.frames,
+            "setpoints_sent": self.setpoints_sent,
+            "holds": dict(self.holds),
+            "theta_hat_deg": float(np.degrees(self.theta_hat_rad)),
+            "max_abs_setpoint_mm": self.max_abs_setpoint_mm,
+            "first_distance_px": self.first_distance_px,
+            "last_distance_px": self.last_distance_px,
+            "wall_s": self.wall_s,
+            "link": self.link,
+        }
+
+
+def link_frames(link: RobotLink) -> Callable[[float], Frame | None]:
+    """A frame getter reading FRAME messages from ``link`` (the ``--camera robot`` case).
+
+    The getter waits at most ``timeout_s`` for the next complete frame; frames that
+    arrived together are served in order, the time is the robot's capture time.
+    """
+    queue: list[tuple[NDArray[np.uint8], float]] = []
+    t0: list[float] = []
+
+    def get(timeout_s: float) -> Frame | None:
+        deadline = time.monotonic() + timeout_s
+        while not queue:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            queue.extend(link.poll(min(left, 0.01)))
+            link.keepalive()
+        image, capture_t_s = queue.pop(0)
+        if not t0:
+            t0.append(capture_t_s)
+        return capture_t_s - t0[0], image
+
+    return get
+
+
+def source_frames(
+    frames: Iterator[Frame], raw: Callable[[], NDArray[np.uint8] | None]
+) -> Callable[[float], Frame | None]:
+    """A frame getter over a :class:`~continuum_servo.vision.sources.FrameSource` iterator.
+
+    ``raw()`` returns the source's raw (BGR or gray) last frame, which the marker
+    detector needs for a coloured dot. The end of a file source ends the run.
+    """
+
+    def get(timeout_s: float) -> Frame | None:
+        t_s, gray = next(frames)
+        image = raw()
+        return t_s, gray if image is None else image
+
+    return get
+
+
+def run_servo(
+    rig: RigConfig,
+    estimator: OrientationEstimator,
+    next_frame: Callable[[float], Frame | None],
+    link: RobotLink | None,
+    *,
+    dry_run: bool = False,
+    seconds: float | None = None,
+    frame_timeout_s: float = 0.5,
+    recorder: Recorder | None = None,
+    on_step: Callable[[ServoStep], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> ServoSummary:
+    """Run the visual servo until ``seconds``, the end of the frames, or ``stop()``.
+
+    Parameters
+    ----------
+    rig : RigConfig
+    estimator : OrientationEstimator
+    next_frame : callable
+        ``next_frame(timeout_s) -> (t_s, frame) or None`` (:func:`link_frames`,
+        :func:`source_frames`); raising StopIteration ends the run.
+    link : RobotLink or None
+        None: no robot (``dry_run`` on a camera or a file).
+    dry_run : bool
+        Compute and log, never send a SETPOINT.
+    seconds : float, optional
+        Wall-clock duration.
+    frame_timeout_s : float
+        Hold when no frame arrived for this long.
+    recorder : Recorder, optional
+        Receives every controlled frame.
+    on_step : callable, optional
+        Called with a :class:`ServoStep` per frame.
+
+    Returns
+    -------
+    ServoSummary
+    """
+    if link is None and not dry_run:
+        raise ValueError("run_servo needs a robot link unless dry_run")
+    summary = ServoSummary()
+    tracker = FeatureTracker(rig.tracker)
+    detector = make_marker_detector(rig.marker)
+    controller: ServoController | None = None
+    q_mm = np.zeros(rig.n_tendons)
+    last_seen: NDArray[np.float64] | None = None
+    start = time.monotonic()
+    k = 0
+    try:
+        while seconds is None or time.monotonic() - start < seconds:
+            if stop is not None and stop():
+                break
+            try:
+                got = next_frame(frame_timeout_s)
+            except StopIteration:
+                break
+            if link is not None:
+                link.poll(0.0)
+                link.keepalive()
+            lost = link is not None and not link.robot_alive()
+            if got is None or lost:
+                # No frame, or robot lost (no valid STATE in time): hold, and forget the
+                # last command so that no later flow is paired with it.
+                summary.holds["robot_lost" if lost else "no_frame"] += 1
+                if controller is not None:
+                    controller.reset()
+                if got is not None:
+                    tracker.update(got[1])  # keep tracking, so the next flow is fresh
+                    summary.frames += 1
+                    if on_step is not None:
+                        on_step(ServoStep(k, got[0], None, None, None, False, "robot_lost"))
+                    k += 1
+                continue
+            t_s, frame = got
+            if controller is None:
+                h, w = frame.shape[:2]
+                camera = PinholeCamera(w, h, rig.hfov_deg)
+                jac = ModelJacobian(rig.section, camera, rig.depth_mm)
+                controller = ServoController(rig.controller, jac, estimator, camera.centre_px)
+            target = detector.detect(frame, roi_hint=last_seen)
+            motion = tracker.update(frame)
+            if target is not None:
+                last_seen = target
+                dist = float(np.linalg.norm(target - controller.centre_px))
+                if summary.first_distance_px is None:
+                    summary.first_distance_px = dist
+                summary.last_distance_px = dist
+            summary.frames += 1
+            state = link.state if link is not None else None
+            if state is not None and state.flags & (StateFlags.HOLDING | StateFlags.ESTOP):
+                # The robot holds where its motors are: continue from there.
+                q_mm = np.asarray(state.q_applied_mm, dtype=np.float64).copy()
+            out = controller.step(target, motion, q_mm)
+            sent = False
+            if out.held:
+                summary.holds[out.reason] += 1
+            elif link is not None and not dry_run:
+                link.send_setpoints(out.q_setpoint_mm)
+                summary.setpoints_sent += 1
+                sent = True
+            q_mm = out.q_setpoint_mm
+            summary.max_abs_setpoint_mm = max(
+                summary.max_abs_setpoint_mm, float(np.max(np.abs(q_mm)))
+            )
+            summary.theta_hat_rad = out.theta_hat_rad
+            if recorder is not None:
+                recorder.write_step(t_s, frame, out, motion, target)
+            if on_step is not None:
+                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason))
+            k += 1
+    finally:
+        summary.wall_s = time.monotonic() - start
+        if link is not None:
+            summary.link = link.counters()
+    return summary
+
+
+def _step_event(step: ServoStep) -> dict[str, Any]:
+    out = step.output
+    event: dict[str, Any] = {
+        "event": "step",
+        "k": step.k,
+        "t_s": round(step.t_s, 6),
+        "target_px": None if step.target_px is None else [float(v) for v in step.target_px],
+        "sent": step.sent,
+        "reason": step.reason,
+    }
+    if out is not None:
+        event["command_px"] = [float(v) for v in out.command_px]
+        event["q_setpoint_mm"] = [float(v) for v in out.q_setpoint_mm]
+        event["theta_hat_deg"] = float(np.degrees(out.theta_hat_rad))
+    return event
+
+
+def servo_session(
+    *,
+    camera: str,
+    robot: str | None,
+    rig: RigConfig,
+    estimator: OrientationEstimator,
+    estimator_meta: dict[str, Any],
+    dry_run: bool = False,
+    seconds: float | None = None,
+    record: str | None = None,
+    allow_remote: bool = False,
+    state_timeout_s: float = 0.5,
+    frame_timeout_s: float = 0.5,
+    verbose: bool = False,
+    emit: Callable[[dict[str, Any]], None],
+) -> ServoSummary:
+    """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
+
+    Parameters
+    ----------
+    camera : str
+        Camera index, stream URL, video file, image folder, or ``"robot"`` for the
+        frames the robot streams over the link.
+    robot : str or None
+        Robot URL (``udp://127.0.0.1:9870``, ``serial:///dev/ttyUSB0``); may be None
+        only with ``dry_run``.
+    estimator_meta : dict
+        Name and parameters of the estimator, for the recording's ``meta.json``.
+    verbose : bool
+        Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
+        point of a dry run).
+    emit : callable
+        Receives the events (``step``, ``summary``).
+
+    Returns
+    -------
+    ServoSummary
+    """
+    if seconds is not None and not seconds > 0:
+        raise InputError(f"--seconds: must be > 0, got {seconds}")
+    if robot is None and not dry_run:
+        raise InputError("--robot: required unless --dry-run")
+    if camera == "robot" and robot is None:
+        raise InputError("--camera: 'robot' needs --robot (the frames come over the link)")
+    endpoint = (
+        None
+        if robot is None
+        else parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
+    )
+    link: NetworkRobotLink | None = None
+    source: FrameSource | None = None
+    recorder: Recorder | None = None
+    try:
+        if endpoint is not None:
+            link = NetworkRobotLink(
+                Channel(open_transport(endpoint, server=False)), state_timeout_s=state_timeout_s
+            )
+        if camera == "robot":
+            assert link is not None
+            next_frame = link_frames(link)
+        else:
+            source = open_source(camera)
+            frames = iter(source)
+            opened = source
+            next_frame = source_frames(frames, lambda: opened.last_frame)
+        if record is not None:
+            recorder = Recorder(
+                record,
+                n_tendons=rig.n_tendons,
+                meta={
+                    "command": "servo",
+                    "camera": camera,
+                    "robot": robot,
+                    "dry_run": dry_run,
+                    "rig": rig.model_dump(mode="json"),
+                    **estimator_meta,
+                },
+            )
+        log_steps = verbose or dry_run
+        with stop_on_signals() as stopped:
+            summary = run_servo(
+                rig,
+                estimator,
+                next_frame,
+                link,
+                dry_run=dry_run,
+                seconds=seconds,
+                frame_timeout_s=frame_timeout_s,
+                recorder=recorder,
+                on_step=(lambda step: emit(_step_event(step))) if log_steps else None,
+                stop=stopped,
+            )
+    finally:
+        if link is not None:
+            link.close()  # sends HOLD
+        if recorder is not None:
+            recorder.close()
+        if source is not None:
+            source.close()
+    emit(summary.as_dict())
+    return summary

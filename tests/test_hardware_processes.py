@@ -1,0 +1,209 @@
+"""Real processes on 127.0.0.1: a fake-robot and a servo against it.
+
+Each process is started with ``python -m continuum_servo.cli``; its stdout is JSON lines
+(events). Every process is killed in teardown, with timeouts, whatever happens.
+"""
+
+import json
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from continuum_servo.recording import load_recording
+
+
+class _Process:
+    """A CLI process whose JSON stdout lines are collected by a reader thread."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "continuum_servo.cli", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.events: list[dict] = []
+        self._queue: queue.Queue = queue.Queue()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            event = json.loads(line)
+            self.events.append(event)
+            self._queue.put(event)
+
+    def wait_event(self, name: str, timeout_s: float = 30.0, **match) -> dict:
+        deadline = time.monotonic() + timeout_s
+        for event in self.events:
+            if event.get("event") == name and all(event.get(k) == v for k, v in match.items()):
+                return event
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                event = self._queue.get(timeout=left)
+            except queue.Empty:
+                break
+            if event.get("event") == name and all(event.get(k) == v for k, v in match.items()):
+                return event
+        raise AssertionError(f"no {name} event {match} within {timeout_s} s: {self.stderr_tail()}")
+
+    def stderr_tail(self) -> str:
+        if self.proc.poll() is None:
+            return "(still running)"
+        return self.proc.stderr.read()[-2000:]
+
+    def finish(self, timeout_s: float = 20.0) -> int:
+        """Wait for a normal exit (SIGTERM first if still running after the timeout)."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            return self.proc.wait(timeout=5)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)  # in case a test left it stopped
+            self.proc.kill()
+        self.proc.wait(timeout=5)
+        self._reader.join(timeout=5)
+
+
+@pytest.fixture
+def processes():
+    started: list[_Process] = []
+
+    def start(*args: str) -> _Process:
+        p = _Process(*args)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        p.kill()
+
+
+def _fake_robot(start, *extra: str) -> tuple[_Process, str]:
+    robot = start("fake-robot", "--listen", "127.0.0.1:0", "--env", "no-bend", *extra)
+    address = robot.wait_event("listening")["address"]
+    assert address.startswith("udp://127.0.0.1:")
+    return robot, address
+
+
+def _stop(robot: _Process) -> dict:
+    robot.proc.send_signal(signal.SIGTERM)
+    assert robot.finish() == 0
+    return robot.wait_event("summary")
+
+
+def test_servo_drives_fake_robot_within_limits_and_records(processes, tmp_path):
+    robot, address = _fake_robot(processes)
+    port = int(address.rsplit(":", 1)[1])
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:  # garbage first: counted by the robot, never applied
+        raw.sendto(b"hello robot", ("127.0.0.1", port))
+        raw.sendto(b"CSRV" + bytes(40), ("127.0.0.1", port))
+    finally:
+        raw.close()
+    servo = processes(
+        "servo", "--camera", "robot", "--robot", address, "--alpha", "0.9",
+        "--seconds", "3", "--record", str(tmp_path / "rec"),
+    )  # fmt: skip
+    assert servo.finish() == 0, servo.stderr_tail()
+    s = servo.wait_event("summary")
+    r = _stop(robot)
+    # Closed loop on the rendered frames: the marker approaches the image centre.
+    assert s["setpoints_sent"] > 30
+    assert s["last_distance_px"] < 0.5 * s["first_distance_px"]
+    # Limits: the controller's (1 mm by default) and the robot's.
+    assert s["max_abs_setpoint_mm"] <= 1.0 + 1e-12
+    assert r["max_abs_applied_mm"] <= r["q_limit_mm"] + 1e-12
+    # Every set-point sent over loopback arrived and was applied; nothing was rejected.
+    assert r["accepted"]["SETPOINT"] == s["setpoints_sent"]
+    assert s["link"]["rejected"] == {}
+    assert r["rejected"] == {"short": 1, "version": 1}  # 11 bytes; version byte 0
+    # The robot held before a controller spoke, and on the servo's HOLD at exit.
+    assert r["holds"] == {"no_controller": 1, "hold_message": 1}
+    rec = load_recording(tmp_path / "rec")
+    assert len(rec) == s["frames"] and rec.meta["alpha"] == 0.9
+
+
+def test_heartbeat_loss_makes_both_sides_hold(processes):
+    robot, address = _fake_robot(processes)
+    servo = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "7")
+    robot.wait_event("resume", timeout_s=20)  # the servo is commanding
+    time.sleep(0.5)
+    servo.proc.send_signal(signal.SIGSTOP)  # the controller freezes: no heartbeats
+    hold = robot.wait_event("hold", timeout_s=5, reason="heartbeat_lost")
+    time.sleep(0.7)
+    servo.proc.send_signal(signal.SIGCONT)
+    # A new set-point after the loss resumes the robot.
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        resumes = [e for e in robot.events if e["event"] == "resume" and e["t_s"] > hold["t_s"]]
+        if resumes:
+            break
+        time.sleep(0.05)
+    assert resumes, "robot did not resume after the controller came back"
+    time.sleep(0.5)
+    robot.proc.send_signal(signal.SIGSTOP)  # the robot freezes: no STATE, no frames
+    time.sleep(1.2)
+    robot.proc.send_signal(signal.SIGCONT)
+    assert servo.finish() == 0, servo.stderr_tail()
+    s = servo.wait_event("summary")
+    r = _stop(robot)
+    assert s["holds"].get("robot_lost", 0) >= 1
+    assert s["link"]["robot_lost"] >= 1
+    # STATE and FRAME packets queued while the servo was stopped arrived too late.
+    assert s["link"]["rejected"].get("stale", 0) >= 1
+    assert r["holds"]["heartbeat_lost"] >= 1
+    assert r["rejected"].get("stale", 0) >= 1  # the servo's backlog after the robot's stop
+
+
+def test_dry_run_computes_commands_but_sends_no_setpoints(processes, tmp_path):
+    import cv2
+    import numpy as np
+
+    from continuum_servo.sim import SimulatedCatheter, load_environment
+
+    sim = SimulatedCatheter(load_environment("no-bend"), seed=3)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    frame = sim.reset(seed=3)
+    for k in range(12):
+        assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
+        frame = sim.step(np.zeros(4))
+    robot, address = _fake_robot(processes, "--state-only")
+    servo = processes(
+        "servo", "--camera", str(folder), "--robot", address, "--dry-run", "--seconds", "20"
+    )
+    assert servo.finish() == 0, servo.stderr_tail()
+    s = servo.wait_event("summary")
+    r = _stop(robot)
+    steps = [e for e in servo.events if e["event"] == "step"]
+    assert len(steps) == s["frames"] == 12  # the folder ends the run
+    moving = [e for e in steps if e["reason"] == "moving"]
+    assert moving and all(not e["sent"] for e in steps)
+    assert all(np.hypot(*e["command_px"]) > 0 for e in moving)
+    assert s["setpoints_sent"] == 0 and "SETPOINT" not in s["link"]["sent"]
+    # The robot heard heartbeats (and the final HOLD) but no set-point: it never moved.
+    assert r["accepted"].get("HEARTBEAT", 0) >= 1 and "SETPOINT" not in r["accepted"]
+    assert r["holds"] == {"no_controller": 1}
+    assert r["max_abs_applied_mm"] == 0.0
+
+
+def test_bad_addresses_exit_2_with_one_line(processes):
+    for args in (
+        ("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1"),
+        ("servo", "--camera", "robot", "--robot", "udp://10.0.0.1:9870", "--seconds", "1"),
+        ("servo", "--camera", "robot", "--seconds", "1"),
+    ):
+        p = processes(*args)
+        assert p.proc.wait(timeout=30) == 2
+        err = p.proc.stderr.read().strip()
+        assert err.startswith("error: ") and "\n" not in err, err
