@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from continuum_servo.errors import InputError
-from continuum_servo.sim import PHYSICS, PRESETS, Environment, load_environment
+from continuum_servo.sim import PHYSICS, PRESETS, Environment, SimulatedCatheter, load_environment
 
 
 def _expected_effects(bend_angles_deg: list[float], radii_mm: list[float]) -> dict[str, float]:
@@ -145,3 +145,14 @@ def test_texture_paths_resolve_next_to_the_file_and_are_checked(tmp_path: Path):
         load_environment(tmp_path / "env2.toml")
     with pytest.raises(InputError, match=r"--texture: texture '.*missing.png' not found"):
         PRESETS["one-bend"].with_texture(tmp_path / "missing.png")
+
+
+EXAMPLES = sorted((Path(__file__).parents[1] / "examples" / "environments").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_example_environment_files_load_and_render(path: Path):
+    env = load_environment(path)
+    assert env.name == path.stem
+    frame = SimulatedCatheter(env, seed=0).step(np.zeros(env.robot.n_tendons))
+    assert frame.shape[:2] == (env.camera.height_px, env.camera.width_px)

@@ -10,6 +10,7 @@ import pytest
 from continuum_servo.geometry import signed_angle
 from continuum_servo.kinematics import image_jacobian, tendons_from_bending
 from continuum_servo.sim import PRESETS, Environment, SimulatedCatheter, load_environment
+from continuum_servo.sim.render import distort_normalized, undistort_normalized
 
 NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0}
 F_PX = 200.0 / math.tan(math.radians(50.0))  # focal length of the 400 px wide, 100 deg camera
@@ -222,3 +223,15 @@ def test_motion_blur_spreads_edges_during_motion():
     blurred.reset(seed=0)
     still = np.zeros(4)
     assert np.array_equal(sharp.step(still), blurred.step(still))
+
+
+@pytest.mark.parametrize("k1", [-0.2, -0.05, 0.1, 0.4])
+def test_undistortion_inverts_distortion_inside_the_image_circle(k1):
+    xy = np.random.default_rng(0).uniform(-1.2, 1.2, (2000, 2))
+    r2 = np.sum(xy**2, axis=1)
+    inside = 1 + 3 * k1 * r2 > 0.05  # the forward map is monotone there
+    back = undistort_normalized(distort_normalized(xy, k1), k1)
+    np.testing.assert_allclose(back[inside], xy[inside], atol=1e-9)
+    if k1 < 0:  # beyond the largest distorted radius 2 / (3 sqrt(-3 k1)) the lens shows nothing
+        r_max = 2 / (3 * math.sqrt(-3 * k1))
+        assert np.all(np.isnan(undistort_normalized(np.array([[r_max * 1.01, 0.0]]), k1)))

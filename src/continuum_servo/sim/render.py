@@ -52,14 +52,25 @@ def distort_normalized(xy: NDArray[np.float64], k1: float) -> NDArray[np.float64
 
 
 def undistort_normalized(
-    xy_d: NDArray[np.float64], k1: float, *, iterations: int = 30
+    xy_d: NDArray[np.float64], k1: float, *, iterations: int = 20
 ) -> NDArray[np.float64]:
-    """Invert :func:`distort_normalized` by fixed-point iteration ``x_u = x_d / (1 + k1 r_u^2)``."""
-    xy = np.array(xy_d, dtype=np.float64)
+    r"""Invert :func:`distort_normalized`; NaN where no undistorted ray maps there.
+
+    Newton's method on the radius, :math:`k_1 r_u^3 + r_u - r_d = 0`, from
+    :math:`r_u = r_d`: monotone for :math:`k_1 > 0` (convex) and, for :math:`k_1 < 0`
+    (barrel), from below inside the lens' image circle
+    :math:`r_d \le 	frac{2}{3} / \sqrt{-3 k_1}`; outside it the lens shows nothing.
+    """
+    xy_d = np.asarray(xy_d, dtype=np.float64)
+    r_d = np.hypot(xy_d[..., 0], xy_d[..., 1])
+    r_u = r_d.copy()
     for _ in range(iterations):
-        r2 = np.sum(xy * xy, axis=-1, keepdims=True)
-        xy = xy_d / (1.0 + k1 * r2)
-    return xy
+        r_u = r_u - (k1 * r_u**3 + r_u - r_d) / (3.0 * k1 * r_u**2 + 1.0)
+    if k1 < 0:
+        r_u = np.where(r_d <= 2.0 / 3.0 / np.sqrt(-3.0 * k1), r_u, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(r_d > 0, r_u / np.where(r_d > 0, r_d, 1.0), 1.0)
+    return xy_d * scale[..., None]
 
 
 class EndoscopeRenderer:
@@ -117,7 +128,7 @@ class EndoscopeRenderer:
         xy_d = (grid - camera.centre_px) / camera.focal_px
         self._xy_u = undistort_normalized(xy_d, camera.k1) if camera.k1 != 0.0 else None
         xy = xy_d if self._xy_u is None else self._xy_u
-        cos_alpha = 1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1))
+        cos_alpha = np.nan_to_num(1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1)))
         falloff = np.round(255.0 * cos_alpha**falloff_power).astype(np.uint8)
         self._falloff = falloff if channels == 1 else np.repeat(falloff[..., None], channels, 2)
         self._frame_len = int(np.prod(self._shape))
