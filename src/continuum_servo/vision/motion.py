@@ -47,6 +47,13 @@ _MIN_PAIR_BASELINE_PX = 8.0
 _EMPTY_POINTS = np.zeros((0, 2), dtype=np.float32)
 
 
+def _median(x: NDArray) -> NDArray[np.float64] | float:
+    """Median along axis 0 (same value as ``np.median``, a fifth of its overhead on N ~ 100)."""
+    s = np.sort(x, axis=0)
+    n = len(s)
+    return 0.5 * (s[(n - 1) // 2].astype(np.float64) + s[n // 2])
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class ImageMotion:
     """One image-motion measurement between two frames.
@@ -164,7 +171,7 @@ def fit_median(
         \phi = \operatorname{median}_k \angle(p_{j_k} - p_{i_k},\, q_{j_k} - q_{i_k}), \qquad
         \log s = \operatorname{median}_k \log\frac{|q_{j_k} - q_{i_k}|}{|p_{j_k} - p_{i_k}|}
 
-    over the pairs ``(i, i + N/2 mod N)`` at least 8 px apart. Track ``i`` is an inlier
+    over the disjoint pairs ``(i, i + ceil(N/2))`` at least 8 px apart. Track ``i`` is an inlier
     when :math:`|q_i - c - s R(\phi)(p_i - c) - t| < \tau` (:func:`inlier_tolerance_px`),
     ``t`` the median
     of the per-track translations, so a rotating scene does not turn tracks far from the
@@ -187,32 +194,27 @@ def fit_median(
     n = len(points_prev)
     if n < 2:
         return None
-    p = points_prev.astype(np.float64)
-    q = points_curr.astype(np.float64)
-    flow = np.median(q - p, axis=0)
-    j = (np.arange(n) + n // 2) % n
-    vp = p[j] - p
-    vq = q[j] - q
-    len_p = np.hypot(vp[:, 0], vp[:, 1])
-    keep = len_p >= _MIN_PAIR_BASELINE_PX
+    # points as complex numbers x + iy: rotation and scale become one complex factor
+    zp = points_prev.astype(np.float64).view(np.complex128).ravel()
+    zq = points_curr.astype(np.float64).view(np.complex128).ravel()
+    flow = _median((zq - zp).view(np.float64).reshape(n, 2))
+    k = n - n // 2  # disjoint pairs (i, i + k): independent samples, views without copies
+    vp = zp[k:] - zp[: n - k]
+    vq = zq[k:] - zq[: n - k]
+    keep = np.abs(vp) >= _MIN_PAIR_BASELINE_PX
     if np.any(keep):
-        vp, vq, len_p = vp[keep], vq[keep], len_p[keep]
-        cross = vp[:, 0] * vq[:, 1] - vp[:, 1] * vq[:, 0]
-        dot = vp[:, 0] * vq[:, 0] + vp[:, 1] * vq[:, 1]
-        rotation = float(np.median(np.arctan2(cross, dot)))
-        len_q = np.hypot(vq[:, 0], vq[:, 1])
-        scale = float(np.exp(np.median(np.log(np.maximum(len_q, 1e-12) / len_p))))
+        ratio = vq[keep] / vp[keep]  # s e^{i phi} for each pair
+        rotation = float(_median(np.angle(ratio)))
+        scale = float(np.exp(_median(np.log(np.maximum(np.abs(ratio), 1e-12)))))
     else:  # all tracks within a few px of each other: no rotation information
         rotation, scale = 0.0, 1.0
-    cos_s, sin_s = scale * np.cos(rotation), scale * np.sin(rotation)
-    r = p - centre_px
+    zc = complex(centre_px[0], centre_px[1])
     # per-track translation at the centre implied by the (s, phi) estimate
-    t_i = q - centre_px
-    t_i[:, 0] -= cos_s * r[:, 0] - sin_s * r[:, 1]
-    t_i[:, 1] -= sin_s * r[:, 0] + cos_s * r[:, 1]
-    res = t_i - np.median(t_i, axis=0)
+    t_i = (zq - zc) - scale * np.exp(1j * rotation) * (zp - zc)
+    t_med = _median(t_i.view(np.float64).reshape(n, 2))
+    res = t_i - complex(t_med[0], t_med[1])
     tol = inlier_tolerance_px(flow, inlier_px, inlier_rel)
-    inliers = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1] < tol * tol
+    inliers = res.real * res.real + res.imag * res.imag < tol * tol
     return SimilarityFit(flow, rotation, scale, inliers)
 
 
@@ -252,9 +254,7 @@ def fit_similarity_ransac(
         return None
     tol = inlier_px
     if inlier_rel > 0.0:
-        tol = inlier_tolerance_px(
-            np.median(points_curr - points_prev, axis=0), inlier_px, inlier_rel
-        )
+        tol = inlier_tolerance_px(_median(points_curr - points_prev), inlier_px, inlier_rel)
     a, mask = cv2.estimateAffinePartial2D(
         points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=tol
     )
@@ -271,7 +271,11 @@ AGGREGATORS: dict[str, Aggregator] = {"median": fit_median, "similarity": fit_si
 
 
 def motion_quality(
-    n_inliers: int, n_tracks: int, n_full: int, fb_error_px: float, fb_max_px: float | None
+    n_inliers: int,
+    n_tracks: int,
+    n_full: int,
+    fb_errors_px: NDArray[np.float32] | None,
+    fb_max_px: float | None,
 ) -> float:
     r"""Measurement quality in [0, 1] from inliers, track count and forward-backward error.
 
@@ -289,14 +293,15 @@ def motion_quality(
         Inlier and total track counts (``n_inliers <= n_tracks``).
     n_full : int
         Inlier count at which the second factor reaches 1 (>= 1).
-    fb_error_px : float
-        Median forward-backward error of the inliers, px.
+    fb_errors_px : ndarray, shape (n_inliers,), or None
+        Forward-backward errors of the inliers, px; :math:`e_{fb}` is their median.
+        None when the check is off.
     fb_max_px : float or None
-        The forward-backward gate; None when the check is off.
+        The forward-backward gate :math:`e_{fb,max}`; None when the check is off.
     """
     if n_tracks <= 0 or n_inliers <= 0:
         return 0.0
     q = (n_inliers / n_tracks) * min(1.0, n_inliers / max(n_full, 1))
-    if fb_max_px is not None and fb_max_px > 0:
-        q *= max(0.0, 1.0 - fb_error_px / fb_max_px)
+    if fb_errors_px is not None and fb_max_px is not None and len(fb_errors_px):
+        q *= max(0.0, 1.0 - float(_median(fb_errors_px)) / fb_max_px)
     return float(min(1.0, max(0.0, q)))

@@ -299,8 +299,8 @@ class FeatureTracker:
             return invalid_motion(
                 f"inconsistent flow ({n_in} of {n} tracks agree)", pp, pc, ids, fit.inliers
             )
-        fb_med = float(np.median(fb_err[fit.inliers])) if fb_err is not None else 0.0
-        quality = motion_quality(n_in, n, c.min_tracks, fb_med, c.fb_check)
+        fb_in = fb_err[fit.inliers] if fb_err is not None else None
+        quality = motion_quality(n_in, n, c.min_tracks, fb_in, c.fb_check)
         return ImageMotion(
             flow=np.asarray(fit.flow, dtype=np.float64),
             points_prev=pp,
