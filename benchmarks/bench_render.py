@@ -15,17 +15,24 @@ import numpy as np
 
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
-N_FRAMES = 600
+N_FRAMES = 300
 
 
-def _rate(label: str, fn, n: int = N_FRAMES) -> float:
+def _rate(label: str, fn, n: int = N_FRAMES, repeats: int = 5) -> float:
+    """Best of ``repeats`` runs of ``n`` frames (the least disturbed by other processes)."""
     fn(0)
-    start = time.perf_counter()
-    for i in range(n):
-        fn(i)
-    per_frame_s = (time.perf_counter() - start) / n
-    print(f"{label:<44s} {1.0 / per_frame_s:9.0f} frames/s {1e3 * per_frame_s:7.3f} ms/frame")
-    return per_frame_s
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        runs.append((time.perf_counter() - start) / n)
+    best, median = min(runs), sorted(runs)[len(runs) // 2]
+    print(
+        f"{label:<44s} {1.0 / best:7.0f} frames/s {1e3 * best:6.3f} ms/frame "
+        f"(median of {repeats}: {1e3 * median:.3f} ms)"
+    )
+    return best
 
 
 def _commands(sim: SimulatedCatheter) -> np.ndarray:
@@ -37,7 +44,7 @@ def _commands(sim: SimulatedCatheter) -> np.ndarray:
 
 def main() -> None:
     cv2.setNumThreads(1)
-    print(f"opencv {cv2.__version__}, 1 thread, {N_FRAMES} frames each")
+    print(f"opencv {cv2.__version__}, 1 thread, best of 5 runs of {N_FRAMES} frames")
     results = {}
     for label, env_name, update in (
         ("default (aruco, warp + fall-off + noise)", "one-bend", {}),

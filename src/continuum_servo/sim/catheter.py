@@ -39,6 +39,7 @@ class SimulatedCatheter:
 
     Examples
     --------
+    >>> from continuum_servo.sim import load_environment
     >>> sim = SimulatedCatheter(load_environment("one-bend"), seed=0)
     >>> frame = sim.reset(seed=0)
     >>> frame = sim.step(np.zeros(sim.section.n_tendons))

@@ -127,6 +127,9 @@ class EndoscopeRenderer:
         grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).astype(np.float64)
         xy_d = (grid - camera.centre_px) / camera.focal_px
         self._xy_u = undistort_normalized(xy_d, camera.k1) if camera.k1 != 0.0 else None
+        if self._xy_u is not None:
+            rays = np.nan_to_num(self._xy_u, nan=0.0).astype(np.float32)
+            self._rays_u = np.ascontiguousarray(rays.reshape(-1, 1, 2))
         xy = xy_d if self._xy_u is None else self._xy_u
         cos_alpha = np.nan_to_num(1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1)))
         falloff = np.round(255.0 * cos_alpha**falloff_power).astype(np.uint8)
@@ -201,26 +204,14 @@ class EndoscopeRenderer:
             )  # fmt: skip
             self._mask_beyond_horizon(tip2base, out)
             return out
-        # Distorted: map every output pixel's undistorted ray through H^-1 to the texture.
+        # Distorted: map every output pixel's undistorted ray through H^-1 to the texture;
+        # rays outside the lens' image circle or missing the plane see the border.
         tex_from_norm = np.linalg.inv(hom) @ self._k
-        xy = self._xy_u
-        den = (
-            tex_from_norm[2, 0] * xy[..., 0]
-            + tex_from_norm[2, 1] * xy[..., 1]
-            + tex_from_norm[2, 2]
-        )
-        hits = self._ray_depth_sign(tip2base, xy) > 0
-        den = np.where(hits, den, 1.0)
-        maps = [
-            np.where(
-                hits,
-                (m[0] * xy[..., 0] + m[1] * xy[..., 1] + m[2]) / den,
-                -1e6,
-            ).astype(np.float32)
-            for m in tex_from_norm[:2]
-        ]
+        maps = cv2.perspectiveTransform(self._rays_u, tex_from_norm).reshape(*self._size[::-1], 2)
+        hits = self._ray_depth_sign(tip2base, self._xy_u) > 0  # NaN (no ray) compares False
+        np.copyto(maps, np.float32(-1e6), where=~hits[..., None])
         cv2.remap(
-            tex, maps[0], maps[1], cv2.INTER_LINEAR, dst=out,
+            tex, maps, None, cv2.INTER_LINEAR, dst=out,
             borderMode=cv2.BORDER_CONSTANT, borderValue=self._border,
         )  # fmt: skip
         return out

@@ -114,8 +114,7 @@ def _draw_feature(tex: NDArray[np.uint8], rng: np.random.Generator, px_per_mm: f
         return
     n_vertices = 4 if kind == 1 else 3
     t = angle + 2.0 * math.pi * np.arange(n_vertices) / n_vertices
-    rad = np.full(n_vertices, radius)
-    pts = centre + rad[:, None] * np.stack([np.cos(t), np.sin(t)], axis=1)
+    pts = centre + radius * np.stack([np.cos(t), np.sin(t)], axis=1)
     cv2.fillPoly(tex, [np.round(pts * scale).astype(np.int32)], level, cv2.LINE_AA, shift)
 
 
