@@ -56,7 +56,7 @@ def test_angle_kind_checked():
 @pytest.mark.parametrize(
     ("command", "flow", "kwargs"),
     [
-        ([5.0, 0.0], [0.2, 0.0], {}),  # flow below min_flow_px = 0.3
+        ([5.0, 0.0], [0.2, 0.0], {}),  # flow below min_flow_px = 0.5
         ([0.1, 0.2], [5.0, 0.0], {}),  # command below min_command_px
         ([5.0, 0.0], [0.0, 5.0], {"valid": False}),
         ([5.0, 0.0], [0.0, 5.0], {"quality": 0.1}),  # below min_quality 0.5 (set below)
@@ -215,8 +215,8 @@ def test_kalman_adaptive_variance_from_flow_and_quality():
     # A long flow vector is trusted more: larger gain on the same prior.
     short, long_ = KalmanEstimator(p), KalmanEstimator(p)
     c = np.array([5.0, 0.0])
-    short.update(c, rotate(c, 0.3) * 0.1)  # |v| = 0.5 px
-    long_.update(c, rotate(c, 0.3) * 1.0)  # |v| = 5 px
+    assert short.update(c, rotate(c, 0.3) * 0.2)  # |v| = 1 px
+    assert long_.update(c, rotate(c, 0.3) * 1.0)  # |v| = 5 px
     assert long_.last_gain > short.last_gain
 
 

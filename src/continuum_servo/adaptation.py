@@ -124,7 +124,9 @@ class MeasurementParams(FrozenModel):
     Parameters
     ----------
     min_flow_px : float
-        Update only if the flow ``|v|`` (px/frame) exceeds this.
+        Update only if the flow ``|v|`` (px/frame) exceeds this. Below about half a
+        pixel a KLT median flow's direction is off by several degrees (tracking noise,
+        sub-pixel bias), and friction may have eaten the motion.
     min_command_px : float
         Update only if the command ``|c|`` (px/frame) exceeds this.
     min_quality : float
@@ -133,8 +135,8 @@ class MeasurementParams(FrozenModel):
         ``signed``: atan2 (ours); ``acos``: the paper's unsigned eq. (11), for comparison.
     """
 
-    min_flow_px: float = Field(0.3, ge=0.0, allow_inf_nan=False)
-    min_command_px: float = Field(0.3, ge=0.0, allow_inf_nan=False)
+    min_flow_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
+    min_command_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
     min_quality: float = Field(0.0, ge=0.0, le=1.0)
     angle: AngleKind = "signed"
 

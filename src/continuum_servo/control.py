@@ -68,9 +68,13 @@ class ControllerConfig(FrozenModel):
     Parameters
     ----------
     gain_per_frame : float
-        Proportional gain ``K_p``: the fraction of the error commanded per frame.
+        Proportional gain ``K_p``: the fraction of the error commanded per frame
+        (0.05: a time constant of 20 frames, 0.67 s at 30 fps).
     max_step_px : float
-        Saturation of ``|u|``, px per frame.
+        Saturation of ``|u|``, px per frame. Small enough that a target off by 130 px
+        stays in view while the correction is still being learnt (a wrong correction of
+        170 degrees first drives it away), and that the motors' lag (about one frame)
+        turns the command only a little between a command and its measured flow.
     damping_px_per_mm : float
         ``lambda`` of the damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1``; the
         model's singular values are ~250 px/mm, so 10 barely changes a regular J.
@@ -83,8 +87,8 @@ class ControllerConfig(FrozenModel):
         Frame period (1/30 s for the paper's 30 fps endoscope).
     """
 
-    gain_per_frame: float = Field(0.08, gt=0.0, le=1.0)
-    max_step_px: float = Field(8.0, gt=0.0, allow_inf_nan=False)
+    gain_per_frame: float = Field(0.05, gt=0.0, le=1.0)
+    max_step_px: float = Field(4.0, gt=0.0, allow_inf_nan=False)
     damping_px_per_mm: float = Field(10.0, ge=0.0, allow_inf_nan=False)
     q_limit_mm: float = Field(1.5, gt=0.0, allow_inf_nan=False)
     rate_limit_mm_s: float = Field(3.0, gt=0.0, allow_inf_nan=False)
