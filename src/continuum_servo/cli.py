@@ -207,6 +207,65 @@ def replay(
     typer.echo(f"wrote {csv_path} and {png_path}")
 
 
+@app.command()
+def teleop(
+    measure: bool = typer.Option(
+        False, "--measure", help="Measure pushed-vs-seen angles in simulation and print them."
+    ),
+    env: list[str] | None = typer.Option(  # noqa: B008
+        None, "--env", help="With --measure: environments (repeatable; default: the presets)."
+    ),
+    camera: str | None = typer.Option(
+        None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
+    ),
+    robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
+    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
+    look: bool = typer.Option(False, "--look", help="Arrows turn the view (content moves back)."),
+    rig: Path | None = typer.Option(None, "--rig", help="Rig TOML file."),  # noqa: B008
+    dry_run: bool = typer.Option(False, "--dry-run", help="Compute and log, send no set-points."),
+    record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+) -> None:
+    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
+    from continuum_servo.adaptation import make_estimator
+    from continuum_servo.experiments.logs import markdown_table
+
+    if measure:
+        from continuum_servo.sim import PRESETS
+        from continuum_servo.teleop import measure_teleop_table
+
+        rows = measure_teleop_table(
+            env or list(PRESETS), alpha=alpha, seconds=12.0 if seconds is None else seconds
+        )
+        columns = ["env", "estimator", "median_abs_deg", "p90_abs_deg", "mean_signed_deg"]
+        columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
+        typer.echo(markdown_table(rows, columns), nl=False)
+        return
+    from continuum_servo.hardware.servo import load_rig
+    from continuum_servo.teleop import teleop_session
+
+    if camera is None:
+        raise InputError("--camera: required (or --measure)")
+    params = {"alpha": alpha} if estimator == "iir" else {}
+    teleop_session(
+        camera=camera,
+        robot=robot,
+        rig=load_rig(None if rig is None else str(rig)),
+        estimator=make_estimator(estimator, **params),
+        estimator_meta={"estimator": estimator, **params},
+        speed_px=speed,
+        look=look,
+        dry_run=dry_run,
+        seconds=seconds,
+        record=None if record is None else str(record),
+        allow_remote=allow_remote,
+        emit=_emit_json,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point.
 

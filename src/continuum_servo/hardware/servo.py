@@ -43,11 +43,13 @@ from continuum_servo.vision.markers import make_marker_detector
 from continuum_servo.vision.sources import FrameSource, open_source
 
 __all__ = [
+    "Aim",
     "RigConfig",
     "ServoStep",
     "ServoSummary",
     "link_frames",
     "load_rig",
+    "marker_aim",
     "run_servo",
     "servo_session",
     "source_frames",
@@ -187,6 +189,24 @@ def source_frames(
     return get
 
 
+Aim = Callable[[NDArray[np.uint8], NDArray[np.float64]], NDArray[np.float64] | None]
+"""``aim(frame, centre_px) -> target_px`` (2,) or None: the pixel driven to the centre."""
+
+
+def marker_aim(kind: str) -> Aim:
+    """Aim at the detected marker, searching around the last detection first."""
+    detector = make_marker_detector(kind)
+    last_seen: list[NDArray[np.float64]] = []
+
+    def aim(frame: NDArray[np.uint8], centre_px: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        found = detector.detect(frame, roi_hint=last_seen[-1] if last_seen else None)
+        if found is not None:
+            last_seen[:] = [found]
+        return found
+
+    return aim
+
+
 def run_servo(
     rig: RigConfig,
     estimator: OrientationEstimator,
@@ -199,6 +219,7 @@ def run_servo(
     recorder: Recorder | None = None,
     on_step: Callable[[ServoStep], None] | None = None,
     stop: Callable[[], bool] | None = None,
+    aim: Aim | None = None,
 ) -> ServoSummary:
     """Run the visual servo until ``seconds``, the end of the frames, or ``stop()``.
 
@@ -221,6 +242,13 @@ def run_servo(
         Receives every controlled frame.
     on_step : callable, optional
         Called with a :class:`ServoStep` per frame.
+    stop : callable, optional
+        Checked every frame; True ends the run.
+    aim : callable, optional
+        ``aim(frame, centre_px) -> target_px or None``: where the controller should
+        drive from. Default: the rig's marker detector (the visual servo task). Teleop
+        passes a virtual target instead (:mod:`continuum_servo.teleop`), and the model
+        Jacobian is then linearized at the image centre.
 
     Returns
     -------
@@ -230,10 +258,11 @@ def run_servo(
         raise ValueError("run_servo needs a robot link unless dry_run")
     summary = ServoSummary()
     tracker = FeatureTracker(rig.tracker)
-    detector = make_marker_detector(rig.marker)
+    aim_is_marker = aim is None
+    if aim is None:
+        aim = marker_aim(rig.marker)
     controller: ServoController | None = None
     q_mm = np.zeros(rig.n_tendons)
-    last_seen: NDArray[np.float64] | None = None
     start = time.monotonic()
     k = 0
     try:
@@ -265,12 +294,11 @@ def run_servo(
             if controller is None:
                 h, w = frame.shape[:2]
                 camera = PinholeCamera(w, h, rig.hfov_deg)
-                jac = ModelJacobian(rig.section, camera, rig.depth_mm)
+                jac = ModelJacobian(rig.section, camera, rig.depth_mm, at_target=aim_is_marker)
                 controller = ServoController(rig.controller, jac, estimator, camera.centre_px)
-            target = detector.detect(frame, roi_hint=last_seen)
+            target = aim(frame, controller.centre_px)
             motion = tracker.update(frame)
             if target is not None:
-                last_seen = target
                 dist = float(np.linalg.norm(target - controller.centre_px))
                 if summary.first_distance_px is None:
                     summary.first_distance_px = dist
@@ -336,6 +364,8 @@ def servo_session(
     state_timeout_s: float = 0.5,
     frame_timeout_s: float = 0.5,
     verbose: bool = False,
+    aim: Aim | None = None,
+    stop: Callable[[], bool] | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -353,6 +383,9 @@ def servo_session(
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
+    aim, stop : callable, optional
+        As in :func:`run_servo` (teleop passes the operator's); ``stop`` is checked
+        besides SIGINT/SIGTERM.
     emit : callable
         Receives the events (``step``, ``summary``).
 
@@ -412,7 +445,8 @@ def servo_session(
                 frame_timeout_s=frame_timeout_s,
                 recorder=recorder,
                 on_step=(lambda step: emit(_step_event(step))) if log_steps else None,
-                stop=stopped,
+                stop=lambda: stopped() or (stop is not None and stop()),
+                aim=aim,
             )
     finally:
         if link is not None:
