@@ -156,3 +156,15 @@ def test_example_environment_files_load_and_render(path: Path):
     assert env.name == path.stem
     frame = SimulatedCatheter(env, seed=0).step(np.zeros(env.robot.n_tendons))
     assert frame.shape[:2] == (env.camera.height_px, env.camera.width_px)
+
+
+def test_a_marker_off_the_fixture_is_rejected_at_load(tmp_path: Path):
+    path = tmp_path / "far.toml"
+    path.write_text("[scene]\nextent_mm = 30\nmarker_offset_px = [150, 0]\n")
+    with pytest.raises(InputError, match=r"far\.toml: field 'scene': .*off the 30 mm fixture"):
+        load_environment(path)
+    path.write_text("[scene]\nextent_mm = 30\nmarker_offset_max_px = 150\n")
+    with pytest.raises(InputError, match=r"field 'scene'"):
+        load_environment(path)
+    path.write_text("[scene]\nextent_mm = 30\nmarker_offset_px = [60, -60]\n")
+    assert load_environment(path).scene.extent_mm == 30

@@ -235,3 +235,14 @@ def test_undistortion_inverts_distortion_inside_the_image_circle(k1):
     if k1 < 0:  # beyond the largest distorted radius 2 / (3 sqrt(-3 k1)) the lens shows nothing
         r_max = 2 / (3 * math.sqrt(-3 * k1))
         assert np.all(np.isnan(undistort_normalized(np.array([[r_max * 1.01, 0.0]]), k1)))
+
+
+def test_marker_out_of_view_and_points_behind_the_camera():
+    env = _ideal_env(roll_deg=0.0, scene={"marker_offset_px": (100.0, 0.0)})
+    sim = SimulatedCatheter(env, seed=0)
+    assert sim.marker_px() is not None
+    # Bending toward -x turns the view away from the marker at +x: it leaves the image.
+    _settle(sim, tendons_from_bending(np.array([-0.6, 0.0]), sim.section))
+    px = sim.project_px(sim.marker_base_mm)
+    assert px[0] > 400 and sim.marker_px() is None
+    assert np.all(np.isnan(sim.project_px([0.0, 0.0, 0.0])))  # the base, behind the tip

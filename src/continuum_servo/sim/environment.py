@@ -29,7 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
@@ -233,9 +233,30 @@ class Environment(FrozenModel):
     anisotropy: float = Field(default=0.0, ge=-0.9, le=0.9)
     noise_std: float | None = Field(default=None, ge=0.0, le=64.0)
     friction: FrictionConfig = FrictionConfig()
-    scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
+    scene: SceneConfig = SceneConfig()
     robot: RobotConfig = RobotConfig()
+
+    @field_validator("scene")
+    @classmethod
+    def _marker_on_fixture(cls, scene: SceneConfig, info: ValidationInfo) -> SceneConfig:
+        """The marker (with its quiet zone) must lie on the fixture wherever it is placed."""
+        camera = info.data.get("camera")
+        if camera is None:  # the camera table failed validation: reported on its own
+            return scene
+        mm_per_px = scene.fixture_distance_mm / camera.pinhole.focal_px
+        if scene.marker_offset_px is None:
+            reach_px = scene.marker_offset_max_px
+        else:
+            reach_px = max(abs(scene.marker_offset_px[0]), abs(scene.marker_offset_px[1]))
+        # Quiet zone: one module of six around the marker; one texel for rounding.
+        reach_mm = reach_px * mm_per_px + 0.5 * scene.marker_size_mm * (1 + 2 / 6)
+        if reach_mm + 1.0 / scene.px_per_mm > 0.5 * scene.extent_mm:
+            raise ValueError(
+                f"the marker reaches {reach_mm:.1f} mm from the centre, off the "
+                f"{scene.extent_mm:g} mm fixture (reduce marker_offset_px or enlarge extent_mm)"
+            )
+        return scene
 
     @property
     def effects(self) -> Effects:

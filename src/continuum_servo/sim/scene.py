@@ -18,7 +18,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from continuum_servo.camera import PinholeCamera
-from continuum_servo.errors import InputError
 from continuum_servo.sim.environment import SceneConfig, read_texture
 
 __all__ = ["Fixture", "build_fixture", "generate_texture"]
@@ -168,7 +167,7 @@ def build_fixture(scene: SceneConfig, camera: PinholeCamera, rng: np.random.Gene
     Raises
     ------
     InputError
-        The texture cannot be read, or the marker would not lie on the fixture.
+        The texture cannot be read.
     """
     colour = scene.marker == "dot"
     tex = _fixture_texture(scene, rng, colour)
@@ -188,10 +187,7 @@ def build_fixture(scene: SceneConfig, camera: PinholeCamera, rng: np.random.Gene
         or centre_tex[0] + half > w - 1
         or centre_tex[1] + half > h - 1
     ):
-        raise InputError(
-            "scene.marker_offset_px: the marker falls outside the fixture "
-            f"({scene.extent_mm} mm wide); reduce the offset or enlarge scene.extent_mm"
-        )
+        raise ValueError("the marker falls off the fixture (Environment validates this)")
     if colour:
         centre_tex, size_px = _draw_dot(tex, centre_tex, 0.5 * scene.marker_size_mm * s)
     else:
