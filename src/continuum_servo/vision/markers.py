@@ -167,12 +167,15 @@ class DotMarkerDetector:
     H in [0, 180); a low hue above the high hue wraps through 0, for red); grayscale frames:
     pixels below (``gray_polarity="dark"``) or above (``"bright"``) ``gray_threshold``.
     The largest connected blob of at least ``min_area_px`` pixels is the dot; its centre is
-    the centroid of the blob's pixels, :math:`(m_{10} / m_{00}, m_{01} / m_{00})`.
+    the centroid of the blob's pixels, :math:`(m_{10} / m_{00}, m_{01} / m_{00})`. A blob
+    that the ``roi_hint`` window cuts is discarded for a whole-frame search; a dot cut by
+    the frame edge still gives the centroid of its visible part.
 
     Parameters
     ----------
     hsv_low, hsv_high : tuple of 3 int
-        HSV bounds (default a saturated red: ``(170, 120, 70)`` to ``(10, 255, 255)``).
+        HSV bounds (default a saturated red: ``(170, 120, 30)`` to ``(10, 255, 255)``; the low
+        value bound is low because the LED fall-off darkens the edge of the view).
     gray_threshold : int
         Intensity threshold for grayscale frames (default 40).
     gray_polarity : {"dark", "bright"}
@@ -185,7 +188,7 @@ class DotMarkerDetector:
 
     def __init__(
         self,
-        hsv_low: tuple[int, int, int] = (170, 120, 70),
+        hsv_low: tuple[int, int, int] = (170, 120, 30),
         hsv_high: tuple[int, int, int] = (10, 255, 255),
         gray_threshold: int = 40,
         gray_polarity: Literal["dark", "bright"] = "dark",
@@ -228,13 +231,20 @@ class DotMarkerDetector:
             Where the dot probably is (last centre), px.
         """
         as_gray(frame)  # validates dtype and shape
+        h, w = frame.shape[:2]
         window = _roi(frame.shape, roi_hint, self.roi_half_px)
         if window is not None:
             x0, y0, x1, y1 = window
             found = self._find(frame[y0:y1, x0:x1])
             if found is not None:
-                return found + np.array([x0, y0], dtype=np.float64)
-        return self._find(frame)
+                centre, (bx0, by0, bx1, by1) = found
+                # a blob cut by a window edge inside the image is only part of the dot
+                cut = (bx0 == 0 < x0) or (by0 == 0 < y0) or (bx1 == x1 - x0 and x1 < w)
+                cut = cut or (by1 == y1 - y0 and y1 < h)
+                if not cut:
+                    return centre + np.array([x0, y0], dtype=np.float64)
+        found = self._find(frame)
+        return None if found is None else found[0]
 
     def mask(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """Binary mask (0 / 255) of the pixels that belong to a dot, shape (H, W)."""
@@ -253,7 +263,10 @@ class DotMarkerDetector:
         _, m = cv2.threshold(np.ascontiguousarray(frame), t, 255, mode)
         return m
 
-    def _find(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+    def _find(
+        self, frame: NDArray[np.uint8]
+    ) -> tuple[NDArray[np.float64], tuple[int, int, int, int]] | None:
+        """Centroid of the largest blob and its bounding box ``(x0, y0, x1, y1)`` (exclusive)."""
         n, _, stats, centroids = cv2.connectedComponentsWithStats(self.mask(frame), connectivity=8)
         if n <= 1:
             return None
@@ -261,7 +274,8 @@ class DotMarkerDetector:
         best = int(np.argmax(areas))
         if areas[best] < self.min_area_px:
             return None
-        return np.asarray(centroids[best + 1], dtype=np.float64)
+        x, y, bw, bh = (int(v) for v in stats[best + 1, :4])
+        return np.asarray(centroids[best + 1], dtype=np.float64), (x, y, x + bw, y + bh)
 
 
 def make_marker_detector(kind: str, **options: object) -> ArucoMarkerDetector | DotMarkerDetector:
