@@ -103,7 +103,7 @@ def fake_robot(
     env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated scene and noise."),
     state_only: bool = typer.Option(False, "--state-only", help="Stream STATE only, no frames."),
-    encoding: str = typer.Option("png", "--encoding", help="Frame encoding: png, raw or jpeg."),
+    encoding: str = typer.Option("raw", "--encoding", help="Frame encoding: raw, png or jpeg."),
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     heartbeat_timeout: float = typer.Option(
         0.3, "--heartbeat-timeout", help="Hold after this long without a heartbeat, s."

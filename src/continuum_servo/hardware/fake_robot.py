@@ -47,7 +47,8 @@ class FakeRobot:
     send_frames : bool
         Stream the rendered camera frames (FRAME) as well as STATE.
     encoding : FrameEncoding
-        How frames are encoded (PNG: lossless).
+        How frames are encoded: RAW (default; 0.15 ms per 400 x 380 frame, 4.6 MB/s at 30
+        fps), PNG (lossless, ~5 ms per frame, for slower links) or JPEG (lossy).
     on_event : callable, optional
         Receives ``{"event": "hold", "reason": ..., "t_s": ...}``, ``"resume"`` events.
     """
@@ -58,7 +59,7 @@ class FakeRobot:
         sim: SimulatedCatheter,
         *,
         send_frames: bool = True,
-        encoding: FrameEncoding = FrameEncoding.PNG,
+        encoding: FrameEncoding = FrameEncoding.RAW,
         on_event: EventSink | None = None,
     ) -> None:
         self.receiver = receiver
@@ -144,7 +145,7 @@ def open_fake_robot(
     sim: SimulatedCatheter,
     *,
     send_frames: bool = True,
-    encoding: FrameEncoding = FrameEncoding.PNG,
+    encoding: FrameEncoding = FrameEncoding.RAW,
     heartbeat_timeout_s: float = 0.3,
     max_age_s: float | None = 0.5,
     on_event: EventSink | None = None,
@@ -176,7 +177,7 @@ def serve_fake_robot(
     env: str = "no-bend",
     seed: int = 0,
     send_frames: bool = True,
-    encoding: FrameEncoding = FrameEncoding.PNG,
+    encoding: FrameEncoding = FrameEncoding.RAW,
     seconds: float | None = None,
     heartbeat_timeout_s: float = 0.3,
     allow_remote: bool = False,

@@ -414,7 +414,7 @@ class RobotReceiver:
         self,
         image: NDArray[np.uint8],
         capture_t_s: float,
-        encoding: FrameEncoding = FrameEncoding.PNG,
+        encoding: FrameEncoding = FrameEncoding.RAW,
     ) -> None:
         """Send a camera frame as FRAME chunks."""
         self._frame_id = (self._frame_id + 1) & 0xFFFFFFFF

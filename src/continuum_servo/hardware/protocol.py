@@ -454,7 +454,7 @@ def frame_chunks(
     *,
     frame_id: int,
     capture_t_s: float,
-    encoding: FrameEncoding = FrameEncoding.PNG,
+    encoding: FrameEncoding = FrameEncoding.RAW,
     max_chunk_bytes: int = MAX_PACKET_BYTES - HEADER.size - _FRAME_HEAD.size - _CRC.size,
     jpeg_quality: int = 95,
 ) -> list[FrameChunk]:
