@@ -4,6 +4,7 @@ Each process is started with ``python -m continuum_servo.cli``; its stdout is JS
 (events). Every process is killed in teardown, with timeouts, whatever happens.
 """
 
+import csv
 import json
 import queue
 import signal
@@ -15,6 +16,7 @@ import time
 
 import pytest
 
+from continuum_servo.cli import main
 from continuum_servo.recording import load_recording
 
 
@@ -131,6 +133,15 @@ def test_servo_drives_fake_robot_within_limits_and_records(processes, tmp_path):
     assert r["holds"] == {"no_controller": 1, "hold_message": 1}
     rec = load_recording(tmp_path / "rec")
     assert len(rec) == s["frames"] and rec.meta["alpha"] == 0.9
+    # Replay the recording offline with two alphas.
+    with pytest.raises(SystemExit) as info:
+        main(["replay", str(tmp_path / "rec"), "--alpha", "0.5", "--alpha", "0.9"])
+    assert info.value.code == 0
+    with (tmp_path / "rec" / "replay" / "replay.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(rec)
+    assert {"theta_hat_deg_iir_alpha0.5", "theta_hat_deg_iir_alpha0.9"} <= set(rows[0])
+    assert (tmp_path / "rec" / "replay" / "replay.png").stat().st_size > 1000
 
 
 def test_heartbeat_loss_makes_both_sides_hold(processes):
@@ -202,6 +213,8 @@ def test_bad_addresses_exit_2_with_one_line(processes):
         ("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1"),
         ("servo", "--camera", "robot", "--robot", "udp://10.0.0.1:9870", "--seconds", "1"),
         ("servo", "--camera", "robot", "--seconds", "1"),
+        ("servo", "--camera", "robot", "--robot", "127.0.0.1:9", "--rig", "missing.toml"),
+        ("fake-robot", "--encoding", "gif", "--seconds", "1"),
     ):
         p = processes(*args)
         assert p.proc.wait(timeout=30) == 2

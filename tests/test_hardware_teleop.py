@@ -105,3 +105,14 @@ def test_correction_makes_the_view_move_where_the_operator_pushes():
     # With it, the typical error is a fraction of that.
     assert np.median(a1) < 0.35 * np.median(a0)
     assert abs(math.degrees(with_corr.theta_hat_rad) + roll_deg) < 15.0
+
+
+def test_teleop_measure_cli_prints_the_table(capsys):
+    from continuum_servo.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["teleop", "--measure", "--env", "no-bend", "--seconds", "5"])
+    assert info.value.code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("| env | estimator | median_abs_deg")
+    assert [ln.split("|")[2].strip() for ln in lines[2:]] == ["none", "iir alpha=0.95"]
