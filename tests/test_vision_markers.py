@@ -153,3 +153,13 @@ def test_bad_marker_options_raise_input_error() -> None:
         make_marker_detector("dot", colour="red")
     with pytest.raises(ValueError):
         ArucoMarkerDetector().detect(np.zeros((H, W), np.float32))
+
+
+def test_dot_cut_by_the_search_window_falls_back_to_the_whole_frame() -> None:
+    bgr = cv2.cvtColor(crop(photo("camera")), cv2.COLOR_GRAY2BGR)
+    centre = np.array([200.3, 180.7])
+    img = _paste_dot(bgr, centre, 45.0, (40, 40, 210))  # wider than the 121 px window
+    det = DotMarkerDetector(roi_half_px=60)
+    for hint in (centre + (40.0, 0.0), centre + (0.0, -45.0), centre):
+        found = det.detect(img, roi_hint=hint)
+        assert found is not None and np.linalg.norm(found - centre) < 0.5
