@@ -17,6 +17,7 @@ Every source keeps the last raw frame (BGR where the source gives colour) in
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -45,7 +46,7 @@ IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".
 Frame = tuple[float, NDArray[np.uint8]]
 
 
-class FrameSource:
+class FrameSource(ABC):
     """Base of all sources: an iterable of ``(timestamp_s, gray frame)``, closable.
 
     ``last_frame`` holds the raw frame behind the last yielded one (BGR or gray).
@@ -57,15 +58,16 @@ class FrameSource:
     def __init__(self) -> None:
         self.last_frame: NDArray[np.uint8] | None = None
 
+    @abstractmethod
     def __iter__(self) -> Iterator[Frame]:
-        raise NotImplementedError
+        """Yield ``(timestamp_s, gray frame of shape (H, W), uint8)`` until the source ends."""
 
     def _emit(self, t_s: float, raw: NDArray[np.uint8]) -> Frame:
         self.last_frame = raw
         return float(t_s), as_gray(raw, name=f"frame from {self.name}")
 
-    def close(self) -> None:
-        """Release what the source holds (no-op by default)."""
+    def close(self) -> None:  # noqa: B027 - sources without resources need no override
+        """Release what the source holds (nothing by default)."""
 
     def __enter__(self) -> FrameSource:
         return self
@@ -85,8 +87,9 @@ class _CaptureSource(FrameSource):
             self._cap.release()
             raise InputError(f"{name}: cannot open")
 
+    @abstractmethod
     def _timestamp(self, k: int) -> float:
-        raise NotImplementedError
+        """Timestamp of the k-th frame read, s."""
 
     def __iter__(self) -> Iterator[Frame]:
         k = 0
