@@ -154,6 +154,9 @@ def servo(
         False, "--allow-remote", help="Allow a non-loopback robot address."
     ),
     verbose: bool = typer.Option(False, "--verbose", help="Print every step as a JSON line."),
+    max_age: float = typer.Option(
+        0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
+    ),
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import make_estimator
@@ -161,6 +164,8 @@ def servo(
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
+    if max_age < 0:
+        raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
     servo_session(
         camera=camera,
@@ -172,6 +177,7 @@ def servo(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        max_age_s=None if max_age == 0 else max_age,
         verbose=verbose,
         emit=_emit_json,
     )

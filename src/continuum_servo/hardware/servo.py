@@ -363,6 +363,7 @@ def servo_session(
     allow_remote: bool = False,
     state_timeout_s: float = 0.5,
     frame_timeout_s: float = 0.5,
+    max_age_s: float | None = 0.5,
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
@@ -380,6 +381,9 @@ def servo_session(
         only with ``dry_run``.
     estimator_meta : dict
         Name and parameters of the estimator, for the recording's ``meta.json``.
+    max_age_s : float or None
+        Reject robot packets older than this (clocks must agree); None: no clock
+        check, for a motor controller without a synchronized clock.
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
@@ -410,7 +414,8 @@ def servo_session(
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False)), state_timeout_s=state_timeout_s
+                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                state_timeout_s=state_timeout_s,
             )
         if camera == "robot":
             assert link is not None
