@@ -143,14 +143,15 @@ def main() -> None:
     # aggregation alone, on the tracks of the clip
     pairs = [(m.points_prev, m.points_curr) for m in results[("median", 1.0)] if m.n_tracks >= 8]
     c = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+    clock = time.perf_counter
     for name, fn in AGGREGATORS.items():
-        best = np.inf
+        per_call = np.full(len(pairs), np.inf)
         for _ in range(REPEATS):
-            start = time.perf_counter()
-            for pp, pc in pairs:
+            for j, (pp, pc) in enumerate(pairs):
+                start = clock()
                 fn(pp, pc, c, 1.0, 0.25)
-            best = min(best, time.perf_counter() - start)
-        print(f"aggregation '{name}' alone: {1e6 * best / len(pairs):7.1f} us per frame")
+                per_call[j] = min(per_call[j], clock() - start)
+        print(f"aggregation '{name}' alone: {1e6 * per_call.mean():7.1f} us per frame")
     print("targets: ratio <= 1.2, re-detection < 10% of frames")
 
 

@@ -160,6 +160,7 @@ def test_dot_cut_by_the_search_window_falls_back_to_the_whole_frame() -> None:
     centre = np.array([200.3, 180.7])
     img = _paste_dot(bgr, centre, 45.0, (40, 40, 210))  # wider than the 121 px window
     det = DotMarkerDetector(roi_half_px=60)
-    for hint in (centre + (40.0, 0.0), centre + (0.0, -45.0), centre):
+    for offset in ((40.0, 0.0), (0.0, -45.0), (0.0, 0.0)):
+        hint = centre + np.array(offset)
         found = det.detect(img, roi_hint=hint)
         assert found is not None and np.linalg.norm(found - centre) < 0.5

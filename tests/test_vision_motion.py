@@ -120,8 +120,7 @@ def test_identical_frames_give_exactly_zero_flow(method: str, name: str) -> None
     m = measure_motion(ref, ref.copy(), method=method)
     assert m.valid
     assert np.array_equal(m.flow, np.zeros(2))
-    # the RANSAC fit's refinement may leave rounding-level rotation; the flow stays exact
-    assert abs(m.rotation_rad) < 1e-12 and abs(m.scale - 1.0) < 1e-12
+    assert m.rotation_rad == 0.0 and m.scale == 1.0
     assert np.array_equal(m.points_prev, m.points_curr)
 
 

@@ -12,8 +12,9 @@ them, where ``c`` is the image centre. Two aggregators are registered in
     medians over point pairs of the change of angle and log-length of the vector joining
     them (a Theil-Sen estimate of ``R(phi)`` and ``s``, no iteration).
 ``"similarity"``
-    ``cv2.estimateAffinePartial2D`` with RANSAC (then Levenberg-Marquardt refinement on
-    the inliers); ``flow`` = the fitted motion of the image centre, ``t``.
+    ``cv2.estimateAffinePartial2D`` with RANSAC for the inliers, then the closed-form
+    least-squares similarity on them; ``flow`` = the fitted motion of the image centre,
+    ``t``.
 
 Reference: Verghese et al., "Model-free Visual Control for Continuum Robot Manipulators
 via Orientation Adaptation", Sec. III (optical flow ``v`` from Lucas-Kanade tracks of
@@ -225,16 +226,21 @@ def fit_similarity_ransac(
     inlier_px: float,
     inlier_rel: float = 0.0,
 ) -> SimilarityFit | None:
-    r"""RANSAC similarity (``cv2.estimateAffinePartial2D``), translation at the image centre.
+    r"""RANSAC similarity, refined by least squares on its inliers; translation at the centre.
 
-    The fitted map is :math:`q = A p + b` with :math:`A = s R(\phi)`, so
+    ``cv2.estimateAffinePartial2D`` (RANSAC, without its Levenberg-Marquardt refinement)
+    picks the inliers; on them, with points as complex numbers :math:`z = x + iy` and the
+    map :math:`z_q = \alpha z_p + \beta`, :math:`\alpha = s e^{i\phi}`, the least-squares
+    fit is closed-form (the model is linear in :math:`\alpha, \beta`, so this is the
+    minimum OpenCV's iterative refinement converges to, at a fraction of its cost):
 
     .. math::
-        s = \sqrt{A_{00}^2 + A_{10}^2}, \qquad \phi = \operatorname{atan2}(A_{10}, A_{00}),
-        \qquad v = A c + b - c .
+        \alpha = \frac{\sum_i (z_{q,i} - \bar z_q)\,\overline{(z_{p,i} - \bar z_p)}}
+                       {\sum_i |z_{p,i} - \bar z_p|^2}, \qquad
+        v = \alpha c + \beta - c = (\bar z_q - \bar z_p) + (\alpha - 1)(c - \bar z_p),
 
-    OpenCV's RANSAC draws its samples from an internal generator with a fixed seed, so the
-    result is deterministic.
+    :math:`s = |\alpha|`, :math:`\phi = \arg \alpha`. OpenCV's RANSAC draws its samples
+    from an internal generator with a fixed seed, so the result is deterministic.
 
     Parameters
     ----------
@@ -248,7 +254,8 @@ def fit_similarity_ransac(
     Returns
     -------
     SimilarityFit or None
-        None with fewer than 2 tracks or when RANSAC finds no model.
+        None with fewer than 2 tracks, when RANSAC finds no model, or when its inliers
+        all sit at one point.
     """
     if len(points_prev) < 2:
         return None
@@ -256,14 +263,26 @@ def fit_similarity_ransac(
     if inlier_rel > 0.0:
         tol = inlier_tolerance_px(_median(points_curr - points_prev), inlier_px, inlier_rel)
     a, mask = cv2.estimateAffinePartial2D(
-        points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=tol
+        points_prev, points_curr, method=cv2.RANSAC, ransacReprojThreshold=tol, refineIters=0
     )
     if a is None:
         return None
-    flow = a[:, :2] @ centre_px + a[:, 2] - centre_px
-    scale = float(np.hypot(a[0, 0], a[1, 0]))
-    rotation = float(np.arctan2(a[1, 0], a[0, 0]))
-    return SimilarityFit(flow, rotation, scale, mask.ravel().astype(bool))
+    inliers = mask.ravel().astype(bool)
+    p = points_prev[inliers].astype(np.float64)
+    q = points_curr[inliers].astype(np.float64)
+    mp, mq = p.mean(axis=0), q.mean(axis=0)
+    dpx, dpy = (p - mp).T
+    dqx, dqy = (q - mq).T
+    # real arithmetic, so that identical point sets give alpha = 1 exactly (zero flow)
+    den = float(np.sum(dpx * dpx + dpy * dpy))
+    if not den > 0.0:
+        return None
+    alpha = complex(np.sum(dqx * dpx + dqy * dpy), np.sum(dqy * dpx - dqx * dpy)) / den
+    v = complex(mq[0] - mp[0], mq[1] - mp[1]) + (alpha - 1.0) * complex(
+        centre_px[0] - mp[0], centre_px[1] - mp[1]
+    )
+    flow = np.array([v.real, v.imag])
+    return SimilarityFit(flow, float(np.angle(alpha)), abs(alpha), inliers)
 
 
 AGGREGATORS: dict[str, Aggregator] = {"median": fit_median, "similarity": fit_similarity_ransac}
