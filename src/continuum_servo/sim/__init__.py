@@ -7,7 +7,8 @@ Contract (docs/architecture.md, "Simulator")::
     frame = sim.reset(seed=0)            # uint8 (H, W); (H, W, 3) BGR for a dot marker
     frame = sim.step(q_setpoint_mm)      # shape (n,), one camera frame (1 / fps s)
 
-docs/simulator.md describes the model and the presets.
+docs/simulator.md describes the model and the presets; docs/faults.md the fault injection
+(``FaultyCatheter``, ``faults_from_spec``).
 """
 
 from continuum_servo.sim.catheter import SimulatedCatheter
@@ -25,19 +26,33 @@ from continuum_servo.sim.environment import (
     derive_effects,
     load_environment,
 )
+from continuum_servo.sim.faults import (
+    CAMERA_FAULTS,
+    FaultConfig,
+    FaultSchedule,
+    FaultyCatheter,
+    SlackTendon,
+    faults_from_spec,
+)
 
 __all__ = [
+    "CAMERA_FAULTS",
     "PHYSICS",
     "PRESETS",
     "Bend",
     "CameraConfig",
     "Effects",
     "Environment",
+    "FaultConfig",
+    "FaultSchedule",
+    "FaultyCatheter",
     "FrictionConfig",
     "PathPhysics",
     "RobotConfig",
     "SceneConfig",
     "SimulatedCatheter",
+    "SlackTendon",
     "derive_effects",
+    "faults_from_spec",
     "load_environment",
 ]

@@ -150,6 +150,10 @@ class SimulatedCatheter:
         self._poses = poses
         return self._renderer.render(poses)
 
+    def set_slack(self, tendon: int) -> None:
+        """From now until the next reset, tendon ``tendon`` no longer moves the tip (a fault)."""
+        self._plant.set_slack(tendon)
+
     def render(self) -> NDArray[np.uint8]:
         """Render the current state again (new sensor noise), without advancing time."""
         return self._renderer.render(self._poses)

@@ -35,6 +35,7 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.kinematics import TendonSection
+from continuum_servo.sim.faults import FaultConfig
 
 __all__ = [
     "PHYSICS",
@@ -223,6 +224,8 @@ class Environment(FrozenModel):
     """A tortuous path, the scene at its exit, the endoscope and the robot.
 
     Effect keys left out (``None``) are derived from ``bends`` (see :attr:`effects`).
+    ``faults`` (none by default) are injected by
+    :class:`~continuum_servo.sim.faults.FaultyCatheter` (docs/faults.md).
     """
 
     name: str = Field(default="custom", min_length=1)
@@ -236,6 +239,22 @@ class Environment(FrozenModel):
     camera: CameraConfig = CameraConfig()
     scene: SceneConfig = SceneConfig()
     robot: RobotConfig = RobotConfig()
+    faults: FaultConfig = FaultConfig()
+
+    @field_validator("faults")
+    @classmethod
+    def _slack_tendons_exist(cls, faults: FaultConfig, info: ValidationInfo) -> FaultConfig:
+        """A slack tendon must be one of the robot's (docs/faults.md)."""
+        robot = info.data.get("robot")
+        if robot is None:  # the robot table failed validation: reported on its own
+            return faults
+        for slack in faults.slack:
+            if slack.tendon >= robot.n_tendons:
+                raise ValueError(
+                    f"slack tendon {slack.tendon} does not exist (the robot has "
+                    f"{robot.n_tendons} tendons, 0 to {robot.n_tendons - 1})"
+                )
+        return faults
 
     @field_validator("scene")
     @classmethod

@@ -146,13 +146,23 @@ class TendonPlant:
         self.t_s = 0.0
         self.q_motor_mm = np.zeros(section.n_tendons)
         self.q_distal_mm = np.zeros(section.n_tendons)
+        self.slack = np.zeros(section.n_tendons, dtype=bool)
 
     def reset(self) -> None:
-        """Straight section, motors at 0, friction centred, ``t = 0``."""
+        """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon."""
         self._friction.reset()
         self.t_s = 0.0
         self.q_motor_mm = np.zeros(self.section.n_tendons)
         self.q_distal_mm = np.zeros(self.section.n_tendons)
+        self.slack[:] = False
+
+    def set_slack(self, tendon: int) -> None:
+        """Tendon ``tendon`` stops transmitting: its distal displacement stays where it is.
+
+        A fault (:mod:`continuum_servo.sim.faults`): the tendon slipped at its motor-side
+        termination, so the motor turns on but the sheath's friction holds the distal end.
+        """
+        self.slack[tendon] = True
 
     def clip_setpoint(self, q_setpoint_mm: ArrayLike) -> NDArray[np.float64]:
         """Check the shape and clip to the position limits, shape (n,)."""
@@ -188,5 +198,6 @@ class TendonPlant:
         self.q_motor_mm = motor_substep(
             self.q_motor_mm, target_mm, dt_s, self.motor_tau_s, self.rate_limit_mm_s
         )
-        self.q_distal_mm = self.tendon_gains * self._friction(self.q_motor_mm)
+        q_distal = self.tendon_gains * self._friction(self.q_motor_mm)
+        self.q_distal_mm = np.where(self.slack, self.q_distal_mm, q_distal)
         self.t_s += dt_s

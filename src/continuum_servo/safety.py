@@ -1,0 +1,284 @@
+"""Controller-side safety: a frame gate and a watchdog in front of the visual servo.
+
+Every camera period the loop hands :meth:`SafetyMonitor.admit` what arrived (a
+``(timestamp_s, frame)`` pair, or None) and the current time. A frame reaches the tracker,
+the marker detector and the controller only if the :class:`FrameGate` accepts it:
+
+===================  ===============================================================
+reason               rejected when
+===================  ===============================================================
+``no_frame``         nothing arrived in the period
+``malformed_frame``  not a uint8 ``(H, W)`` or ``(H, W, 3)`` array of the first frame's shape
+``non_finite``       a float frame with NaN or inf, or a NaN or infinite timestamp
+``out_of_order``     timestamp not later than the last accepted frame's
+``saturated_frame``  at least ``max_saturated_fraction`` of the pixels at 255 (glare)
+``blank_frame``      intensity standard deviation below ``min_contrast``: no image content
+                     (dark: LED off, lens covered; or uniform)
+``duplicate_frame``  bit-for-bit equal to one of the last ``duplicate_window`` accepted
+                     frames (a real sensor never repeats its noise: a frozen camera)
+===================  ===============================================================
+
+The checks run in this order and the first that fails names the reason.
+
+On a rejected frame the loop holds: the set-points stay, the controller forgets its last
+command (:meth:`~continuum_servo.control.ServoController.reset`) so that no later flow is
+paired with it, and the estimator learns nothing. The :class:`Watchdog` adds the time
+rule: when no frame was accepted for ``frame_timeout_s`` the hold reason becomes
+``watchdog``, and the first frame accepted after it is flagged ``resumed``: the loop
+resets its tracker too, since the previous frame is too old to measure motion against.
+
+The measurement itself (marker lost, invalid or non-finite motion) is checked by the
+controller, which holds with its own reasons (:data:`~continuum_servo.control.HoldReason`).
+This module knows nothing of the simulator (docs/faults.md).
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from continuum_servo.config import FrozenModel
+
+__all__ = [
+    "Admission",
+    "FrameGate",
+    "GateReason",
+    "SafetyConfig",
+    "SafetyMonitor",
+    "Watchdog",
+]
+
+GateReason = Literal[
+    "no_frame",
+    "malformed_frame",
+    "non_finite",
+    "out_of_order",
+    "duplicate_frame",
+    "blank_frame",
+    "saturated_frame",
+    "watchdog",
+]
+
+# Every 4th row: the statistics cost some 20 us on a 400 x 380 frame and still average
+# over ~38 000 pixels.
+_ROW_STRIDE = 4
+
+
+class SafetyConfig(FrozenModel):
+    """Thresholds of the frame gate and the watchdog.
+
+    Parameters
+    ----------
+    frame_timeout_s : float
+        Watchdog timeout: hold as ``watchdog`` when no frame was accepted for this long
+        (default 0.25 s, 7.5 periods at 30 fps).
+    min_contrast : float
+        Frames whose intensity standard deviation is below this (grey levels) are blank
+        (default 4, as the tracker's ``min_contrast``; a dark frame with the endoscope's
+        3-level noise clipped at 0 has about 1.8, a rendered view about 35).
+    max_saturated_fraction : float
+        Frames with at least this fraction of pixels at 255 are saturated (glare;
+        default 0.5).
+    duplicate_window : int
+        How many recently accepted frames a new one is compared with, bit for bit.
+    """
+
+    frame_timeout_s: float = Field(0.25, gt=0.0, le=60.0, allow_inf_nan=False)
+    min_contrast: float = Field(4.0, ge=0.0, le=128.0)
+    max_saturated_fraction: float = Field(0.5, gt=0.0, le=1.0)
+    duplicate_window: int = Field(8, ge=1, le=1000)
+
+
+class FrameGate:
+    """Accepts or rejects each delivered frame (the table of the module docstring).
+
+    Parameters
+    ----------
+    config : SafetyConfig, optional
+    """
+
+    def __init__(self, config: SafetyConfig | None = None) -> None:
+        self.config = SafetyConfig() if config is None else config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the accepted frames (shape, timestamps, contents)."""
+        self._shape: tuple[int, ...] | None = None
+        self._last_timestamp_s = -math.inf
+        self._recent: deque[tuple[int, NDArray[np.uint8]]] = deque(
+            maxlen=self.config.duplicate_window
+        )
+
+    def check(self, frame: object, timestamp_s: float) -> GateReason | None:
+        """Check one delivered frame; remember it if accepted.
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W) or (H, W, 3)
+            The frame as delivered (anything else is rejected, not raised on).
+        timestamp_s : float
+            Its capture time, s.
+
+        Returns
+        -------
+        str or None
+            None if accepted, else the reason (module docstring).
+        """
+        if not isinstance(frame, np.ndarray) or not (
+            frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 3)
+        ):
+            return "malformed_frame"
+        if frame.dtype != np.uint8:
+            if np.issubdtype(frame.dtype, np.floating) and not np.all(np.isfinite(frame)):
+                return "non_finite"
+            return "malformed_frame"
+        if min(frame.shape[:2]) < 8 or (self._shape is not None and frame.shape != self._shape):
+            return "malformed_frame"
+        try:
+            t = float(timestamp_s)
+        except (TypeError, ValueError):
+            return "non_finite"
+        if not math.isfinite(t):
+            return "non_finite"
+        if t <= self._last_timestamp_s:
+            return "out_of_order"
+        exposure = _exposure_reason(frame, self.config)
+        if exposure is not None:
+            return exposure
+        frame = np.ascontiguousarray(frame)
+        digest = zlib.crc32(frame.data)
+        if any(d == digest and np.array_equal(f, frame) for d, f in self._recent):
+            return "duplicate_frame"
+        self._shape = frame.shape
+        self._last_timestamp_s = t
+        self._recent.append((digest, frame.copy()))
+        return None
+
+
+def _exposure_reason(frame: NDArray[np.uint8], config: SafetyConfig) -> GateReason | None:
+    """``saturated_frame`` or ``blank_frame`` from every 4th row, None if exposed."""
+    rows = frame[::_ROW_STRIDE]
+    if rows.ndim == 3:
+        rows = cv2.cvtColor(np.ascontiguousarray(rows), cv2.COLOR_BGR2GRAY)
+    if np.count_nonzero(rows == 255) >= config.max_saturated_fraction * rows.size:
+        return "saturated_frame"
+    _, std = cv2.meanStdDev(rows)
+    if float(std[0, 0]) < config.min_contrast:
+        return "blank_frame"
+    return None
+
+
+class Watchdog:
+    """Fires when no frame was accepted for ``timeout_s``.
+
+    Parameters
+    ----------
+    timeout_s : float
+        Longest gap between accepted frames, s (of whatever clock the loop uses:
+        simulated time in a trial, ``time.monotonic()`` on hardware).
+    """
+
+    def __init__(self, timeout_s: float) -> None:
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
+        self.timeout_s = float(timeout_s)
+        self._last_s: float | None = None
+
+    def feed(self, now_s: float) -> None:
+        """An acceptable frame arrived at ``now_s`` (also arms a new watchdog)."""
+        self._last_s = float(now_s)
+
+    def expired(self, now_s: float) -> bool:
+        """Whether more than ``timeout_s`` passed since the last :meth:`feed`.
+
+        An unfed watchdog (no frame ever accepted) is not expired: the loop has nothing
+        to hold against yet, and holds anyway for want of a frame.
+        """
+        return self._last_s is not None and now_s - self._last_s > self.timeout_s
+
+    def reset(self) -> None:
+        """Unarm (as constructed)."""
+        self._last_s = None
+
+
+@dataclass(frozen=True)
+class Admission:
+    """The monitor's verdict on one camera period.
+
+    Attributes
+    ----------
+    accepted : bool
+        The frame may go to the tracker, the detector and the controller.
+    reason : str
+        ``""`` when accepted, else a :data:`GateReason` (``watchdog`` once the timeout
+        has passed, whatever the gate said).
+    resumed : bool
+        Accepted after the watchdog fired: the loop resets its tracker and controller.
+    """
+
+    accepted: bool
+    reason: GateReason | Literal[""]
+    resumed: bool = False
+
+
+class SafetyMonitor:
+    """The frame gate and the watchdog together: what a control loop calls per period.
+
+    Parameters
+    ----------
+    config : SafetyConfig, optional
+
+    Examples
+    --------
+    >>> monitor = SafetyMonitor(SafetyConfig(frame_timeout_s=0.25))
+    >>> verdict = monitor.admit(now_s, delivery)  # doctest: +SKIP
+    >>> if not verdict.accepted:  # doctest: +SKIP
+    ...     controller.reset()  # hold: set-points stay, nothing is learnt
+    """
+
+    def __init__(self, config: SafetyConfig | None = None) -> None:
+        self.config = SafetyConfig() if config is None else config
+        self.gate = FrameGate(self.config)
+        self.watchdog = Watchdog(self.config.frame_timeout_s)
+        self.counts: Counter[str] = Counter()
+        self._fired = False
+
+    def reset(self) -> None:
+        """Forget every frame and unarm the watchdog."""
+        self.gate.reset()
+        self.watchdog.reset()
+        self.counts.clear()
+        self._fired = False
+
+    def admit(self, now_s: float, delivery: tuple[float, object] | None) -> Admission:
+        """Judge what arrived in one period.
+
+        Parameters
+        ----------
+        now_s : float
+            The loop's clock now, s (not the frame's timestamp, which may be wrong).
+        delivery : (float, ndarray) or None
+            ``(timestamp_s, frame)`` as delivered, or None if nothing arrived.
+
+        Returns
+        -------
+        Admission
+        """
+        reason = "no_frame" if delivery is None else self.gate.check(delivery[1], delivery[0])
+        if reason is None:
+            self.watchdog.feed(now_s)
+            resumed, self._fired = self._fired, False
+            return Admission(True, "", resumed)
+        if self.watchdog.expired(now_s):
+            self._fired = True
+            reason = "watchdog"
+        self.counts[reason] += 1
+        return Admission(False, reason)
