@@ -1,0 +1,396 @@
+"""One closed-loop trial: simulated catheter -> tracker and marker detector -> controller.
+
+:func:`run_trial` wires the pieces exactly as on the rig: the controller sees only the
+rendered frames (through :class:`~continuum_servo.vision.FeatureTracker` and a marker
+detector) and sends only tendon set-points; the simulator's ground truth (true roll,
+true marker position, motor positions) is recorded for evaluation and never reaches the
+controller. Every frame's signals land in a :class:`TrialRecord`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, model_validator
+
+from continuum_servo.adaptation import (
+    KalmanEstimator,
+    OrientationEstimator,
+    kalman_steady_state,
+    make_estimator,
+)
+from continuum_servo.config import FrozenModel
+from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
+from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
+from continuum_servo.kinematics import image_jacobian
+from continuum_servo.sim import Environment, SimulatedCatheter, load_environment
+from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
+
+__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
+
+FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, dict[str, Any]], None]
+"""``on_frame(k, frame, motion, output, row)``, called after the controller's step on frame k.
+
+``row`` holds the frame's signals under the per-frame log's column names
+(:func:`continuum_servo.experiments.logs.trial_csv_columns`, plus ``held``, ``reason``,
+``flow_valid``, ``flow_quality`` and the ground truth ``true_target_x_px``,
+``true_target_y_px``), in user units (degrees), None where there is no value.
+"""
+
+
+class TrialConfig(FrozenModel):
+    """What one trial runs (validated, immutable; saved next to its results).
+
+    Parameters
+    ----------
+    env : str or Environment
+        Preset name, path to an environment TOML file, or an :class:`Environment`.
+    estimator : {"none", "iir", "kalman"}
+    alpha : float, optional
+        The IIR filter's alpha (default 0.95); only for ``estimator="iir"``.
+    estimator_params : dict
+        Further estimator parameters (``form``, ``angle``, ``min_flow_px``, the Kalman
+        sigmas, ...), see :mod:`continuum_servo.adaptation`.
+    jacobian : {"model", "broyden"}
+        Constant-curvature model, or Broyden's update started from the model at the
+        straight configuration.
+    broyden_eta : float
+        Gain of the Broyden update.
+    seconds : float
+        Simulated duration.
+    seed : int
+        Seed of the simulator (scene, marker placement, image noise).
+    controller : ControllerConfig, optional
+        Default: the :class:`ControllerConfig` defaults with the robot's tendon limits
+        and the camera's frame period.
+    tracker : TrackerConfig
+        Default: up to 200 corners (re-detect below 100). The median flow's angle
+        noise falls with the number of tracks; over 24 ideal-environment trials (8 rolls,
+        3 seeds) the final ``theta_hat`` error was 0.98 deg rms (max 2.0) with 200
+        corners against 1.24 deg rms (max 3.3) with the tracker's default 100, for about
+        0.3 ms more per frame.
+    model_depth_mm : float, optional
+        Nominal scene depth of the model Jacobian; default the fixture distance.
+    """
+
+    env: str | Environment = "one-bend"
+    estimator: Literal["none", "iir", "kalman"] = "iir"
+    alpha: float | None = Field(None, ge=0.0, le=1.0)
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    jacobian: Literal["model", "broyden"] = "model"
+    broyden_eta: float = Field(0.5, gt=0.0, le=1.0)
+    seconds: float = Field(20.0, gt=0.0, le=3600.0)
+    seed: int = Field(0, ge=0)
+    controller: ControllerConfig | None = None
+    tracker: TrackerConfig = TrackerConfig(max_features=200, min_tracks=100)
+    model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _alpha_only_for_iir(self) -> TrialConfig:
+        if self.alpha is not None and self.estimator != "iir":
+            raise ValueError(f"alpha applies to estimator 'iir' only, not {self.estimator!r}")
+        if "alpha" in self.estimator_params:
+            raise ValueError("give alpha as the 'alpha' field, not in estimator_params")
+        return self
+
+    def environment(self) -> Environment:
+        """The :class:`Environment` (loading a preset or file; bad input: InputError)."""
+        return self.env if isinstance(self.env, Environment) else load_environment(self.env)
+
+    def make_estimator(self) -> OrientationEstimator:
+        """The configured estimator (bad parameters: InputError naming the field)."""
+        params = dict(self.estimator_params)
+        if self.estimator == "iir":
+            params["alpha"] = 0.95 if self.alpha is None else self.alpha
+        return make_estimator(self.estimator, **params)
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    """Every frame's signals of one trial; ``T`` frames, ``n`` tendons.
+
+    Missing values (marker not seen, no accepted measurement) are NaN here; the CSV
+    writer turns them into empty cells.
+
+    Attributes
+    ----------
+    config : TrialConfig
+    env_name : str
+    alpha : float
+        Effective alpha: the IIR's, 1 for ``none``, ``1 - K_inf`` for ``kalman``.
+    centre_px : ndarray, shape (2,)
+    t_s : ndarray, shape (T,)
+        Time of each frame.
+    target_px : ndarray, shape (T, 2)
+        Detected marker centre (NaN where not seen).
+    distance_px : ndarray, shape (T,)
+        ``|target - centre|`` from the detection (NaN where not seen).
+    true_target_px : ndarray, shape (T, 2)
+        Ground-truth marker centre from the simulator (NaN when out of view).
+    theta_hat_rad, theta_meas_rad : ndarray, shape (T,)
+        Correction used on the frame, and the measurement accepted on it (NaN if none).
+    flow_px : ndarray, shape (T, 2)
+        Image motion measured between frames k-1 and k.
+    flow_valid : ndarray of bool, shape (T,)
+    flow_quality : ndarray, shape (T,)
+    command_px : ndarray, shape (T, 2)
+        ``c = J dq`` sent after frame k.
+    q_setpoint_mm, q_motor_mm : ndarray, shape (T, n)
+        Set-points sent after frame k, and the motors' positions at frame k.
+    true_roll_rad : ndarray, shape (T,)
+        The simulator's actuation roll ``psi`` at frame k (``theta_hat`` should reach
+        ``-psi``).
+    held : ndarray of bool, shape (T,)
+    reason : tuple of str, length T
+    wall_s : float
+        Wall-clock time of the whole loop (rendering, tracking, detection, control).
+    stage_s : dict of str to float
+        Wall-clock time spent in each stage: ``render`` (simulator step and rendering),
+        ``detect`` (marker), ``track`` (KLT and image motion), ``control``.
+    """
+
+    config: TrialConfig
+    env_name: str
+    alpha: float
+    centre_px: NDArray[np.float64]
+    t_s: NDArray[np.float64]
+    target_px: NDArray[np.float64]
+    distance_px: NDArray[np.float64]
+    true_target_px: NDArray[np.float64]
+    theta_hat_rad: NDArray[np.float64]
+    theta_meas_rad: NDArray[np.float64]
+    flow_px: NDArray[np.float64]
+    flow_valid: NDArray[np.bool_]
+    flow_quality: NDArray[np.float64]
+    command_px: NDArray[np.float64]
+    q_setpoint_mm: NDArray[np.float64]
+    q_motor_mm: NDArray[np.float64]
+    true_roll_rad: NDArray[np.float64]
+    held: NDArray[np.bool_]
+    reason: tuple[str, ...]
+    wall_s: float
+    stage_s: dict[str, float]
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames ``T``."""
+        return int(self.t_s.shape[0])
+
+    @property
+    def true_distance_px(self) -> NDArray[np.float64]:
+        """``|true target - centre|`` per frame, shape (T,)."""
+        return np.linalg.norm(self.true_target_px - self.centre_px, axis=1)
+
+    @property
+    def ms_per_frame(self) -> float:
+        """Mean wall-clock cost of one frame, ms."""
+        return 1e3 * self.wall_s / max(self.n_frames, 1)
+
+    def stage_ms_per_frame(self) -> dict[str, float]:
+        """Mean wall-clock cost of each stage per frame, ms."""
+        return {k: 1e3 * v / max(self.n_frames, 1) for k, v in self.stage_s.items()}
+
+
+def _effective_alpha(estimator: OrientationEstimator) -> float:
+    params = estimator.params
+    if isinstance(estimator, KalmanEstimator):
+        return 1.0 - kalman_steady_state(params.sigma_w_rad, params.sigma_v_rad)[1]
+    return float(getattr(params, "alpha", 1.0))
+
+
+def _jacobian(cfg: TrialConfig, env: Environment) -> JacobianProvider:
+    depth = env.fixture_distance_mm if cfg.model_depth_mm is None else cfg.model_depth_mm
+    camera, section = env.pinhole_camera, env.section
+    if cfg.jacobian == "broyden":
+        initial = image_jacobian(np.zeros(section.n_tendons), section, camera, depth_mm=depth)
+        return BroydenJacobian(initial, eta=cfg.broyden_eta)
+    return ModelJacobian(section, camera, depth)
+
+
+def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
+    if cfg.controller is not None:
+        return cfg.controller
+    return ControllerConfig(
+        q_limit_mm=env.robot.q_limit_mm,
+        rate_limit_mm_s=env.robot.rate_limit_mm_s,
+        dt_s=1.0 / env.camera.fps,
+    )
+
+
+def _none_if_nan(value: float) -> float | None:
+    return value if np.isfinite(value) else None
+
+
+def _row(
+    k: int,
+    t_s: NDArray[np.float64],
+    target: NDArray[np.float64],
+    true_target: NDArray[np.float64],
+    theta_meas: NDArray[np.float64],
+    out: ControlOutput,
+    motion: ImageMotion,
+    true_roll: NDArray[np.float64],
+    centre_px: NDArray[np.float64],
+) -> dict[str, Any]:
+    """Frame k's signals under the log's column names (degrees, None for missing)."""
+    tx, ty = (float(v) for v in target[k])
+    row: dict[str, Any] = {
+        "t_s": float(t_s[k]),
+        "target_x_px": _none_if_nan(tx),
+        "target_y_px": _none_if_nan(ty),
+        "distance_px": _none_if_nan(float(np.hypot(tx - centre_px[0], ty - centre_px[1]))),
+        "theta_hat_deg": math.degrees(out.theta_hat_rad),
+        "theta_meas_deg": _none_if_nan(float(np.degrees(theta_meas[k]))),
+        "flow_x_px": float(motion.flow[0]),
+        "flow_y_px": float(motion.flow[1]),
+        "cmd_x_px": float(out.command_px[0]),
+        "cmd_y_px": float(out.command_px[1]),
+        "true_roll_deg": float(np.degrees(true_roll[k])),
+        "held": bool(out.held),
+        "reason": out.reason,
+        "flow_valid": bool(motion.valid),
+        "flow_quality": float(motion.quality),
+        "true_target_x_px": _none_if_nan(float(true_target[k, 0])),
+        "true_target_y_px": _none_if_nan(float(true_target[k, 1])),
+    }
+    for i, qi in enumerate(out.q_setpoint_mm):
+        row[f"q{i}_mm"] = float(qi)
+    return row
+
+
+def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:
+    """Run one closed-loop trial on rendered frames and record every frame.
+
+    Per frame ``k``: detect the marker and track features in the frame, let the
+    controller step (it learns from the flow, then commands), send the set-points, and
+    render frame ``k + 1``. The first frame gives no motion, so the controller holds on
+    it. The marker detector searches around the last detection first.
+
+    Parameters
+    ----------
+    config : TrialConfig
+    on_frame : callable, optional
+        ``on_frame(k, frame, motion, output, row)`` after each step (a CSV log, a video
+        writer), see :data:`FrameCallback`.
+
+    Returns
+    -------
+    TrialRecord
+    """
+    env = config.environment()
+    camera = env.pinhole_camera
+    estimator = config.make_estimator()
+    controller = ServoController(
+        _controller_config(config, env), _jacobian(config, env), estimator, camera.centre_px
+    )
+    sim = SimulatedCatheter(env, seed=config.seed)
+    tracker = FeatureTracker(config.tracker)
+    detector = make_marker_detector(env.scene.marker)
+    n = env.section.n_tendons
+    n_frames = max(1, round(config.seconds * env.camera.fps))
+
+    t_s = np.empty(n_frames)
+    target = np.full((n_frames, 2), np.nan)
+    true_target = np.empty((n_frames, 2))
+    theta_hat = np.empty(n_frames)
+    theta_meas = np.full(n_frames, np.nan)
+    flow = np.empty((n_frames, 2))
+    flow_valid = np.empty(n_frames, dtype=bool)
+    flow_quality = np.empty(n_frames)
+    command = np.empty((n_frames, 2))
+    q_set = np.empty((n_frames, n))
+    q_motor = np.empty((n_frames, n))
+    true_roll = np.empty(n_frames)
+    held = np.empty(n_frames, dtype=bool)
+    reason: list[str] = []
+
+    q = np.zeros(n)
+    last_seen: NDArray[np.float64] | None = None
+    stage_s = dict.fromkeys(("render", "detect", "track", "control"), 0.0)
+    clock = time.perf_counter
+    start = clock()
+    frame = sim.reset(seed=config.seed)
+    stage_s["render"] += clock() - start
+    for k in range(n_frames):
+        t0 = clock()
+        detected = detector.detect(frame, roi_hint=last_seen)
+        t1 = clock()
+        motion = tracker.update(frame)
+        t2 = clock()
+        out = controller.step(detected, motion, q)
+        t3 = clock()
+        stage_s["detect"] += t1 - t0
+        stage_s["track"] += t2 - t1
+        stage_s["control"] += t3 - t2
+        q = out.q_setpoint_mm
+        if detected is not None:
+            last_seen = detected
+            target[k] = detected
+        t_s[k] = sim.t_s
+        truth = sim.marker_px()
+        true_target[k] = np.nan if truth is None else truth
+        theta_hat[k] = out.theta_hat_rad
+        if out.theta_meas_rad is not None:
+            theta_meas[k] = out.theta_meas_rad
+        flow[k] = motion.flow
+        flow_valid[k] = motion.valid
+        flow_quality[k] = motion.quality
+        command[k] = out.command_px
+        q_set[k] = q
+        q_motor[k] = sim.q_motor_mm
+        true_roll[k] = sim.true_roll_rad
+        held[k] = out.held
+        reason.append(out.reason)
+        if on_frame is not None:
+            on_frame(
+                k,
+                frame,
+                motion,
+                out,
+                _row(
+                    k,
+                    t_s,
+                    target,
+                    true_target,
+                    theta_meas,
+                    out,
+                    motion,
+                    true_roll,
+                    camera.centre_px,
+                ),
+            )
+        if k + 1 < n_frames:
+            t4 = clock()
+            frame = sim.step(q)
+            stage_s["render"] += clock() - t4
+    wall_s = clock() - start
+
+    return TrialRecord(
+        config=config,
+        env_name=env.name,
+        alpha=_effective_alpha(estimator),
+        centre_px=camera.centre_px,
+        t_s=t_s,
+        target_px=target,
+        distance_px=np.linalg.norm(target - camera.centre_px, axis=1),
+        true_target_px=true_target,
+        theta_hat_rad=theta_hat,
+        theta_meas_rad=theta_meas,
+        flow_px=flow,
+        flow_valid=flow_valid,
+        flow_quality=flow_quality,
+        command_px=command,
+        q_setpoint_mm=q_set,
+        q_motor_mm=q_motor,
+        true_roll_rad=true_roll,
+        held=held,
+        reason=tuple(reason),
+        wall_s=wall_s,
+        stage_s=stage_s,
+    )
