@@ -55,6 +55,16 @@ def _as_vec2(v: ArrayLike, name: str) -> NDArray[np.float64]:
     return arr
 
 
+def _scaled(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``v / max(|v_x|, |v_y|)``: same direction, so products neither overflow nor underflow.
+
+    Zero vectors stay zero; a non-finite component gives NaN.
+    """
+    m = np.max(np.abs(v), axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        return np.where(m > 0, v / np.where(m > 0, m, 1.0), v)
+
+
 def signed_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64] | float:
     r"""Signed angle that rotates ``from_vec`` onto ``to_vec``.
 
@@ -62,7 +72,9 @@ def signed_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64] 
               \quad a \times b = a_x b_y - a_y b_x
 
     so that ``R(theta) @ a`` is parallel to ``b``. The result lies in
-    :math:`[-\pi, \pi)`. A zero vector gives 0.
+    :math:`[-\pi, \pi)`. A zero vector gives 0. Each vector is first divided by its
+    largest component, so any finite vectors work (1e300 or 1e-300 px alike); a
+    non-finite component gives NaN.
 
     Parameters
     ----------
@@ -78,8 +90,8 @@ def signed_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64] 
     --------
     unsigned_angle : the paper's ``acos`` form (eq. 9 of Verghese et al.), no sign.
     """
-    a = _as_vec2(from_vec, "from_vec")
-    b = _as_vec2(to_vec, "to_vec")
+    a = _scaled(_as_vec2(from_vec, "from_vec"))
+    b = _scaled(_as_vec2(to_vec, "to_vec"))
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     dot = a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
     return wrap_angle(np.arctan2(cross, dot))
@@ -92,7 +104,7 @@ def unsigned_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64
 
     Kept for comparison only: it has no sign, so a mismatch of -60 degrees reads as
     +60 degrees and a correction built on it doubles the error (tests show it).
-    A zero vector gives 0.
+    A zero vector gives 0; scaled as :func:`signed_angle`.
 
     Parameters
     ----------
@@ -103,8 +115,8 @@ def unsigned_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64
     float or ndarray
         Angle in radians in ``[0, pi]``, shape ``(...)``.
     """
-    a = _as_vec2(from_vec, "from_vec")
-    b = _as_vec2(to_vec, "to_vec")
+    a = _scaled(_as_vec2(from_vec, "from_vec"))
+    b = _scaled(_as_vec2(to_vec, "to_vec"))
     na = np.hypot(a[..., 0], a[..., 1])
     nb = np.hypot(b[..., 0], b[..., 1])
     denom = na * nb
