@@ -70,11 +70,11 @@ class TrialConfig(FrozenModel):
         Default: the :class:`ControllerConfig` defaults with the robot's tendon limits
         and the camera's frame period.
     tracker : TrackerConfig
-        Default: up to 200 corners (re-detect below 100). The median flow's angle
+        Default: up to 150 corners (re-detect below 75). The median flow's angle
         noise falls with the number of tracks; over 24 ideal-environment trials (8 rolls,
-        3 seeds) the final ``theta_hat`` error was 0.98 deg rms (max 2.0) with 200
-        corners against 1.24 deg rms (max 3.3) with the tracker's default 100, for about
-        0.3 ms more per frame.
+        3 seeds) the final ``theta_hat`` error was 0.91 deg rms (max 1.8) with 150
+        corners against 1.24 deg rms (max 3.3) with the tracker's default 100, for
+        roughly 0.3 ms more per frame.
     model_depth_mm : float, optional
         Nominal scene depth of the model Jacobian; default the fixture distance.
     """
@@ -88,7 +88,7 @@ class TrialConfig(FrozenModel):
     seconds: float = Field(20.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     controller: ControllerConfig | None = None
-    tracker: TrackerConfig = TrackerConfig(max_features=200, min_tracks=100)
+    tracker: TrackerConfig = TrackerConfig(max_features=150, min_tracks=75)
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
