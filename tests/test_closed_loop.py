@@ -14,7 +14,8 @@ Outcomes checked against the theory (docs/method.md):
   doubled mismatch for ``psi > 0``;
 - the paper's literal modular average fails near 180 deg, the circular form does not;
 - once ``theta_hat`` has converged the distance to the centre decreases every frame;
-- the Broyden Jacobian alone converges where the uncorrected model fails.
+- the Broyden Jacobian alone converges where the uncorrected model fails;
+- the full Kalman filter (gain on the innovation) converges within a few frames.
 """
 
 import math
@@ -161,6 +162,25 @@ def test_broyden_alone_converges_in_an_ideal_environment(roll_deg):
     both = _trial(roll_deg, seconds=8.0, jacobian="broyden")
     assert both.true_distance_px[-1] < 5.0
     assert abs(both.theta_hat_rad[-1]) < 10.0 * DEG
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_kalman_converges_in_a_few_frames(adaptive):
+    # sigma_theta(0) = pi: the first gain is ~1, so the estimate jumps to the first
+    # measurement instead of creeping toward it (the paper's eq. 14 would do the reverse).
+    rec = run_trial(
+        TrialConfig(
+            env=ideal_environment(-170.0),
+            estimator="kalman",
+            estimator_params={"adaptive_variance": adaptive},
+            seconds=5.0,
+            seed=3,
+        )
+    )
+    first = int(np.flatnonzero(np.isfinite(rec.theta_meas_rad))[0])
+    assert _theta_error_rad(rec)[first] < 20.0 * DEG
+    assert _theta_error_rad(rec)[-1] < 5.0 * DEG
+    assert rec.true_distance_px[-1] < 5.0
 
 
 def test_trial_is_deterministic_and_records_every_frame():
