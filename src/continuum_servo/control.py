@@ -119,7 +119,9 @@ class ControlOutput:
         True if the set-points were left unchanged because the input was unusable.
     reason : str
         ``moving``, or why it held: ``no_target``, ``no_motion``, ``invalid_motion``,
-        ``non_finite``.
+        ``non_finite`` (:data:`HoldReason`); or, when the loop held before the controller
+        saw a frame, the reason of :mod:`continuum_servo.safety` (``no_frame``,
+        ``duplicate_frame``, ``watchdog``, ...).
     """
 
     q_setpoint_mm: NDArray[np.float64]
@@ -130,7 +132,7 @@ class ControlOutput:
     theta_hat_rad: float
     theta_meas_rad: float | None
     held: bool
-    reason: HoldReason
+    reason: str
 
 
 def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]:

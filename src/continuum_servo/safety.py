@@ -20,9 +20,9 @@ reason               rejected when
 
 The checks run in this order and the first that fails names the reason.
 
-On a rejected frame the loop holds: the set-points stay, the controller forgets its last
-command (:meth:`~continuum_servo.control.ServoController.reset`) so that no later flow is
-paired with it, and the estimator learns nothing. The :class:`Watchdog` adds the time
+On a rejected frame the loop holds (:func:`hold_without_frame`): the set-points stay, the
+controller forgets its last command so that no later flow is paired with it, and the
+estimator learns nothing. The :class:`Watchdog` adds the time
 rule: when no frame was accepted for ``frame_timeout_s`` the hold reason becomes
 ``watchdog``, and the first frame accepted after it is flagged ``resumed``: the loop
 resets its tracker too, since the previous frame is too old to measure motion against.
@@ -34,6 +34,7 @@ This module knows nothing of the simulator (docs/faults.md).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zlib
 from collections import Counter, deque
@@ -42,10 +43,11 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from continuum_servo.config import FrozenModel
+from continuum_servo.control import ControlOutput, ServoController
 
 __all__ = [
     "Admission",
@@ -54,6 +56,7 @@ __all__ = [
     "SafetyConfig",
     "SafetyMonitor",
     "Watchdog",
+    "hold_without_frame",
 ]
 
 GateReason = Literal[
@@ -241,7 +244,7 @@ class SafetyMonitor:
     >>> monitor = SafetyMonitor(SafetyConfig(frame_timeout_s=0.25))
     >>> verdict = monitor.admit(now_s, delivery)  # doctest: +SKIP
     >>> if not verdict.accepted:  # doctest: +SKIP
-    ...     controller.reset()  # hold: set-points stay, nothing is learnt
+    ...     out = hold_without_frame(controller, q_mm, verdict.reason)
     """
 
     def __init__(self, config: SafetyConfig | None = None) -> None:
@@ -282,3 +285,28 @@ class SafetyMonitor:
             reason = "watchdog"
         self.counts[reason] += 1
         return Admission(False, reason)
+
+
+def hold_without_frame(
+    controller: ServoController, q_setpoint_now_mm: ArrayLike, reason: GateReason
+) -> ControlOutput:
+    """The controller's hold for a period without an acceptable frame, labelled ``reason``.
+
+    The controller is stepped with neither target nor motion, so it holds as it does for
+    a lost target: the set-points stay, nothing is learnt, and the last command is
+    forgotten (the next flow pairs with no command).
+
+    Parameters
+    ----------
+    controller : ServoController
+    q_setpoint_now_mm : array_like, shape (n,)
+        Set-points currently applied.
+    reason : str
+        The :class:`SafetyMonitor`'s reason, recorded as the output's ``reason``.
+
+    Returns
+    -------
+    ControlOutput
+        ``held`` True, zero step and command.
+    """
+    return dataclasses.replace(controller.step(None, None, q_setpoint_now_mm), reason=reason)

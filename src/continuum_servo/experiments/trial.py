@@ -5,6 +5,13 @@ rendered frames (through :class:`~continuum_servo.vision.FeatureTracker` and a m
 detector) and sends only tendon set-points; the simulator's ground truth (true roll,
 true marker position, motor positions) is recorded for evaluation and never reaches the
 controller. Every frame's signals land in a :class:`TrialRecord`.
+
+Faults (docs/faults.md): the environment's ``faults`` are injected by
+:class:`~continuum_servo.sim.FaultyCatheter`, and every camera period passes the
+controller-side :class:`~continuum_servo.safety.SafetyMonitor` (frame gate and watchdog)
+first. A period without an acceptable frame (none arrived, frozen, out of order, blank,
+saturated, ...) still gives a record row: time advances, the controller holds, and the
+row's ``reason`` says why.
 """
 
 from __future__ import annotations
@@ -29,8 +36,10 @@ from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
-from continuum_servo.sim import Environment, SimulatedCatheter, load_environment
+from continuum_servo.safety import SafetyConfig, SafetyMonitor, hold_without_frame
+from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
+from continuum_servo.vision.motion import invalid_motion
 
 __all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
 
@@ -39,8 +48,10 @@ FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, di
 
 ``row`` holds the frame's signals under the per-frame log's column names
 (:func:`continuum_servo.experiments.logs.trial_csv_columns`, plus ``held``, ``reason``,
-``flow_valid``, ``flow_quality`` and the ground truth ``true_target_x_px``,
-``true_target_y_px``), in user units (degrees), None where there is no value.
+``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
+``true_target_y_px`` and ``faults``, the injected faults that struck the frame, joined
+by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
+arrived (also when the safety gate rejected it), or a black frame when nothing did.
 """
 
 
@@ -77,6 +88,8 @@ class TrialConfig(FrozenModel):
         roughly 0.3 ms more per frame.
     model_depth_mm : float, optional
         Nominal scene depth of the model Jacobian; default the fixture distance.
+    safety : SafetyConfig
+        Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`).
     """
 
     env: str | Environment = "one-bend"
@@ -90,6 +103,7 @@ class TrialConfig(FrozenModel):
     controller: ControllerConfig | None = None
     tracker: TrackerConfig = TrackerConfig(max_features=150, min_tracks=75)
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    safety: SafetyConfig = SafetyConfig()
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -148,6 +162,11 @@ class TrialRecord:
         ``-psi``).
     held : ndarray of bool, shape (T,)
     reason : tuple of str, length T
+        ``moving``, or why the frame held: the safety monitor's reason when no acceptable
+        frame arrived (``no_frame``, ``duplicate_frame``, ``watchdog``, ...), else the
+        controller's (``no_target``, ``invalid_motion``, ...).
+    faults : tuple of str, length T
+        Injected faults that struck each frame, joined by ``+`` ("" for none).
     wall_s : float
         Wall-clock time of the whole loop (rendering, tracking, detection, control).
     stage_s : dict of str to float
@@ -174,6 +193,7 @@ class TrialRecord:
     true_roll_rad: NDArray[np.float64]
     held: NDArray[np.bool_]
     reason: tuple[str, ...]
+    faults: tuple[str, ...]
     wall_s: float
     stage_s: dict[str, float]
 
@@ -289,7 +309,8 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     controller = ServoController(
         _controller_config(config, env), _jacobian(config, env), estimator, camera.centre_px
     )
-    sim = SimulatedCatheter(env, seed=config.seed)
+    sim = FaultyCatheter(SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed)
+    monitor = SafetyMonitor(config.safety)
     tracker = FeatureTracker(config.tracker)
     detector = make_marker_detector(env.scene.marker)
     n = env.section.n_tendons
@@ -309,21 +330,36 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     true_roll = np.empty(n_frames)
     held = np.empty(n_frames, dtype=bool)
     reason: list[str] = []
+    faults: list[str] = []
 
     q = np.zeros(n)
     last_seen: NDArray[np.float64] | None = None
     stage_s = dict.fromkeys(("render", "detect", "track", "control"), 0.0)
     clock = time.perf_counter
     start = clock()
-    frame = sim.reset(seed=config.seed)
+    delivery = sim.reset(seed=config.seed)
+    no_frame = np.zeros(sim.frame_shape, np.uint8)  # what on_frame sees when none arrived
     stage_s["render"] += clock() - start
     for k in range(n_frames):
+        verdict = monitor.admit(sim.t_s, delivery)
         t0 = clock()
-        detected = detector.detect(frame, roi_hint=last_seen)
-        t1 = clock()
-        motion = tracker.update(frame)
-        t2 = clock()
-        out = controller.step(detected, motion, q)
+        if verdict.accepted:
+            assert delivery is not None
+            frame = delivery[1]
+            if verdict.resumed:  # after the watchdog: the last frame is too old to track from
+                tracker.reset()
+            detected = detector.detect(frame, roi_hint=last_seen)
+            t1 = clock()
+            motion = tracker.update(frame)
+            t2 = clock()
+            out = controller.step(detected, motion, q)
+        else:
+            # Hold on this very frame; the tracker keeps its last accepted frame.
+            frame = no_frame if delivery is None else delivery[1]
+            detected = None
+            motion = invalid_motion(verdict.reason)
+            t1 = t2 = clock()
+            out = hold_without_frame(controller, q, verdict.reason)
         t3 = clock()
         stage_s["detect"] += t1 - t0
         stage_s["track"] += t2 - t1
@@ -347,27 +383,16 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
         true_roll[k] = sim.true_roll_rad
         held[k] = out.held
         reason.append(out.reason)
+        faults.append("+".join(sim.active))
         if on_frame is not None:
-            on_frame(
-                k,
-                frame,
-                motion,
-                out,
-                _row(
-                    k,
-                    t_s,
-                    target,
-                    true_target,
-                    theta_meas,
-                    out,
-                    motion,
-                    true_roll,
-                    camera.centre_px,
-                ),
+            row = _row(
+                k, t_s, target, true_target, theta_meas, out, motion, true_roll, camera.centre_px
             )
+            row["faults"] = faults[-1]
+            on_frame(k, frame, motion, out, row)
         if k + 1 < n_frames:
             t4 = clock()
-            frame = sim.step(q)
+            delivery = sim.step(q)
             stage_s["render"] += clock() - t4
     wall_s = clock() - start
 
@@ -391,6 +416,7 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
         true_roll_rad=true_roll,
         held=held,
         reason=tuple(reason),
+        faults=tuple(faults),
         wall_s=wall_s,
         stage_s=stage_s,
     )

@@ -355,7 +355,8 @@ class FaultyCatheter:
     Ground truth for logs (never for the controller) passes through: :attr:`t_s`,
     :attr:`q_motor_mm`, :attr:`true_roll_rad`, :meth:`marker_px`, and the whole
     simulator as :attr:`sim`. :attr:`active` names the faults that struck the last
-    frame; :attr:`counts` counts them per kind.
+    frame; :attr:`counts` counts them per kind; :attr:`frame_shape` is the shape of the
+    simulator's frames.
 
     Raises
     ------
@@ -406,6 +407,7 @@ class FaultyCatheter:
         self.q_applied_mm = np.zeros(n)
         self.counts = dict.fromkeys((*CAMERA_FAULTS, "slack", "delay"), 0)
         frame = self.sim.reset(seed=seed)
+        self.frame_shape: tuple[int, ...] = frame.shape
         return self._deliver(frame)
 
     def step(self, q_setpoint_mm: ArrayLike) -> Delivery | None:
