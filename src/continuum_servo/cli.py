@@ -272,6 +272,213 @@ def teleop(
     )
 
 
+_OPTION_OF_FIELD = {
+    "envs": "--env",
+    "alphas": "--alpha",
+    "estimators": "--estimator",
+    "first_seed": "--seed",
+    "seeds": "--seeds",
+}
+
+
+def _from_options(model: type, data: dict) -> object:
+    """Validate option values into ``model``; an error names the option, in one line."""
+    from pydantic import ValidationError
+
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = str(first["loc"][0]) if first.get("loc") else ""
+        option = _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+        raise fail(f"{option}: {first.get('msg', 'invalid value')}") from None
+
+
+def _default_out() -> Path:
+    """A new folder under ./results/ named by the local time."""
+    import time
+
+    base = Path("results") / time.strftime("%Y%m%d-%H%M%S")
+    out, i = base, 1
+    while out.exists():
+        out, i = Path(f"{base}-{i}"), i + 1
+    return out
+
+
+def _report_study(result: object, out: Path) -> None:
+    """Print the summary table and the files written; set the exit status."""
+    from continuum_servo.experiments.study import StudyResult
+
+    assert isinstance(result, StudyResult)
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{len(result.records)} trial(s) in {out}")
+    cols = {
+        "env": "env",
+        "estimator": "estimator",
+        "alpha": "alpha",
+        "seed": "seed",
+        "outcome": "outcome",
+        "time_to_converge_s": "t_conv (s)",
+        "final_distance_px": "final (px)",
+        "theta_hat_final_deg": "theta_hat (deg)",
+        "true_correction_deg": "-roll (deg)",
+    }
+    for title in cols.values():
+        table.add_column(title, no_wrap=True)
+    for r in result.records:
+        table.add_row(
+            *(
+                "-" if r.get(c) is None else f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c])
+                for c in cols
+            )
+        )
+    console = Console(width=max(110, Console().width))
+    console.print(table)
+    fps = result.frames / result.wall_s if result.wall_s > 0 else 0.0
+    typer.echo(
+        f"{result.frames} frames in {result.wall_s:.1f} s ({fps:.0f} frames/s); "
+        f"wrote {out}/summary.json, summary.md, trials/*.csv"
+        + "".join(f", {Path(f).name}" for f in result.figures)
+    )
+    for trial_id, err in result.errors.items():
+        typer.echo(f"error: trial {trial_id}: {err}", err=True)
+    if result.interrupted:
+        typer.echo(
+            f"interrupted: rows so far kept; resume with "
+            f"'continuum-servo reproduce --resume {out}'",
+            err=True,
+        )
+        raise typer.Exit(code=130)
+    if result.errors:
+        raise typer.Exit(code=1)
+
+
+@app.command()
+def reproduce(
+    out: Path | None = typer.Option(  # noqa: B008
+        None, "--out", help="Results folder (default: a new folder under ./results/)."
+    ),
+    seeds: int = typer.Option(1, "--seeds", min=1, help="Repeat each trial with N seeds."),
+    seed: int = typer.Option(0, "--seed", min=0, help="First seed."),
+    estimator: list[str] | None = typer.Option(  # noqa: B008
+        None,
+        "--estimator",
+        help="Add variants beside the paper's IIR: kalman, broyden (repeatable).",
+    ),
+    env: list[str] | None = typer.Option(  # noqa: B008
+        None, "--env", help="Environments (default: no-bend, one-bend, two-bend)."
+    ),
+    alpha: list[float] | None = typer.Option(  # noqa: B008
+        None, "--alpha", help="IIR alphas (default: 1, 0.95, 0.75, 0.5)."
+    ),
+    seconds: float = typer.Option(70.0, "--seconds", help="Length of each trial, s."),
+    jobs: int | None = typer.Option(
+        None, "--jobs", min=1, help="Parallel trial processes (default: all cores)."
+    ),
+    texture: Path | None = typer.Option(  # noqa: B008
+        None, "--texture", help="Image file for the fixture's texture."
+    ),
+    faults: str | None = typer.Option(
+        None, "--faults", help="Fault injection: a TOML file or an inline spec (docs/faults.md)."
+    ),
+    video: Path | None = typer.Option(  # noqa: B008
+        None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
+    ),
+    resume: Path | None = typer.Option(  # noqa: B008
+        None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
+    from continuum_servo.experiments.study import (
+        PAPER_ALPHAS,
+        PAPER_ENVS,
+        StudyConfig,
+        run_study,
+    )
+
+    extra = tuple(estimator or ())
+    bad = [e for e in extra if e not in ("kalman", "broyden")]
+    if bad:
+        raise fail(f"--estimator: '{bad[0]}' is not one of kalman, broyden")
+    if resume is not None:
+        cfg = StudyConfig()
+        out_dir = resume
+    else:
+        data = {
+            "envs": tuple(env or PAPER_ENVS),
+            "alphas": tuple(alpha or PAPER_ALPHAS),
+            "estimators": extra,
+            "seeds": seeds,
+            "first_seed": seed,
+            "seconds": seconds,
+            "texture": None if texture is None else str(texture),
+            "faults": faults,
+        }
+        cfg = _from_options(StudyConfig, data)
+        out_dir = out or _default_out()
+    result = run_study(
+        cfg, out_dir, jobs=jobs, resume=resume is not None, video=video, show_progress=progress
+    )
+    _report_study(result, out_dir)
+
+
+@app.command()
+def run(
+    env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha (1: no correction)."),
+    estimator: str = typer.Option("iir", "--estimator", help="iir, none, kalman or broyden."),
+    seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
+    texture: Path | None = typer.Option(  # noqa: B008
+        None, "--texture", help="Image file for the fixture's texture."
+    ),
+    faults: str | None = typer.Option(
+        None, "--faults", help="Fault injection: a TOML file or an inline spec (docs/faults.md)."
+    ),
+    out: Path | None = typer.Option(  # noqa: B008
+        None, "--out", help="Results folder (default: a new folder under ./results/)."
+    ),
+    video: Path | None = typer.Option(  # noqa: B008
+        None, "--video", help="Camera view with overlays (.mp4)."
+    ),
+    record: Path | None = typer.Option(  # noqa: B008
+        None, "--record", help="Record frames, commands and timestamps for 'replay'."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Run one closed-loop trial and write the same files as 'reproduce'."""
+    from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
+
+    if estimator not in ("iir", "none", "kalman", "broyden"):
+        raise fail(f"--estimator: '{estimator}' is not one of iir, none, kalman, broyden")
+    data = {
+        "env": env,
+        "estimator": estimator,
+        "alpha": alpha,
+        "seed": seed,
+        "seconds": seconds,
+        "texture": None if texture is None else str(texture),
+        "faults": faults,
+    }
+    spec = _from_options(TrialSpec, data)
+    cfg = StudyConfig(
+        envs=(env,),
+        alphas=(alpha,),
+        seconds=seconds,
+        first_seed=seed,
+        texture=spec.texture,
+        faults=faults,
+    )
+    out_dir = out or _default_out()
+    result = run_study(
+        cfg, out_dir, jobs=1, video=video, record=record, show_progress=progress, specs=[spec]
+    )
+    _report_study(result, out_dir)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point.
 

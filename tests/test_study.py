@@ -1,0 +1,207 @@
+"""The study runner and the `run` / `reproduce` commands: files, fields, interruption, resume."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from continuum_servo.cli import main
+from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study, trial_specs
+
+SUMMARY_FIELDS = {
+    "env",
+    "alpha",
+    "estimator",
+    "seed",
+    "seconds",
+    "converged",
+    "time_to_converge_s",
+    "outcome",
+    "final_distance_px",
+    "theta_hat_final_deg",
+    "true_correction_deg",
+    "theta_hat_std_last_10s_deg",
+}
+CSV_COLUMNS = [
+    "t_s",
+    "target_x_px",
+    "target_y_px",
+    "distance_px",
+    "theta_hat_deg",
+    "theta_meas_deg",
+    "flow_x_px",
+    "flow_y_px",
+    "cmd_x_px",
+    "cmd_y_px",
+    "q0_mm",
+    "q1_mm",
+    "q2_mm",
+    "q3_mm",
+    "true_roll_deg",
+]
+
+
+def _cli(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    captured = capsys.readouterr()
+    return exc.value.code, captured.out, captured.err
+
+
+def test_paper_grid_is_three_envs_by_four_alphas_plus_extras():
+    specs = trial_specs(StudyConfig())
+    assert len(specs) == 12
+    assert {(s.env, s.alpha) for s in specs} == {
+        (e, a) for e in ("no-bend", "one-bend", "two-bend") for a in (1.0, 0.95, 0.75, 0.5)
+    }
+    assert all(s.seconds == 70.0 and s.estimator == "iir" for s in specs)
+    more = trial_specs(StudyConfig(estimators=("kalman", "broyden"), seeds=2))
+    assert len(more) == 3 * 2 * (4 + 2)
+    assert len({s.trial_id for s in more}) == len(more)
+
+
+def test_run_writes_summary_csv_and_figures(tmp_path, capsys):
+    out = tmp_path / "r"
+    code, stdout, _ = _cli(
+        [
+            "run",
+            "--env",
+            "no-bend",
+            "--alpha",
+            "0.9",
+            "--seconds",
+            "6",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capsys,
+    )
+    assert code == 0
+    assert "1 trial(s)" in stdout and "180 frames" in stdout
+    summary = json.loads((out / "summary.json").read_text())
+    (rec,) = summary["trials"]
+    assert SUMMARY_FIELDS <= set(rec)
+    assert rec["env"] == "no-bend" and rec["alpha"] == 0.9 and rec["estimator"] == "iir"
+    assert rec["seconds"] == pytest.approx(6.0)
+    # The correction learnt in no-bend (-60 deg roll) is on the right side of zero.
+    assert rec["true_correction_deg"] == pytest.approx(-60.0, abs=1.0)
+    assert rec["theta_hat_final_deg"] < -30.0
+    rows = list(csv.reader((out / rec["csv"]).open()))
+    assert rows[0][: len(CSV_COLUMNS)] == CSV_COLUMNS
+    assert len(rows) == 1 + 180
+    text = (out / rec["csv"]).read_text().lower()
+    assert "nan" not in text and "inf" not in text
+    for name in ("fig_distance.png", "fig_theta_hat.png", "fig_target_path.png", "summary.md"):
+        assert (out / name).stat().st_size > 0
+    assert "no-bend" in (out / "summary.md").read_text()
+
+
+def test_reproduce_in_parallel_then_resume_skips_done_trials(tmp_path, capsys):
+    out = tmp_path / "s"
+    code, _, _ = _cli(
+        [
+            "reproduce",
+            "--env",
+            "no-bend",
+            "--alpha",
+            "1",
+            "--alpha",
+            "0.95",
+            "--seconds",
+            "2",
+            "--jobs",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capsys,
+    )
+    assert code == 0
+    recs = json.loads((out / "summary.json").read_text())["trials"]
+    assert sorted(r["alpha"] for r in recs) == [0.95, 1.0]
+    assert all(not r["interrupted"] for r in recs)
+    # A missing record is rerun on --resume, the complete one is not.
+    (out / "trials" / "no-bend_iir_a1_s0.json").unlink()
+    stamp = (out / "trials" / "no-bend_iir_a0.95_s0.csv").stat().st_mtime_ns
+    result = run_study(StudyConfig(), out, resume=True, jobs=1, show_progress=False)
+    assert result.ran == ["no-bend_iir_a1_s0"]
+    assert result.skipped == ["no-bend_iir_a0.95_s0"]
+    assert (out / "trials" / "no-bend_iir_a0.95_s0.csv").stat().st_mtime_ns == stamp
+    assert len(json.loads((out / "summary.json").read_text())["trials"]) == 2
+
+
+def test_sigterm_keeps_rows_and_marks_interrupted_then_resume_completes(tmp_path):
+    out = tmp_path / "i"
+    cmd = [
+        sys.executable,
+        "-m",
+        "continuum_servo.cli",
+        "run",
+        "--env",
+        "no-bend",
+        "--seconds",
+        "60",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    csv_path = out / "trials" / "no-bend_iir_a0.95_s0.csv"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if csv_path.exists() and len(csv_path.read_text().splitlines()) > 30:
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    rows = len(csv_path.read_text().splitlines()) - 1
+    rec = json.loads((out / "summary.json").read_text())["trials"][0]
+    assert rec["interrupted"] is True
+    assert 30 <= rec["frames"] == rows < 1800
+    # Resume reruns the interrupted trial, shortened here through the saved study.
+    study = json.loads((out / "study.json").read_text())
+    study["seconds"] = 2.0
+    (out / "study.json").write_text(json.dumps(study))
+    spec = TrialSpec(env="no-bend", alpha=0.95, seconds=2.0)
+    result = run_study(StudyConfig(), out, resume=True, jobs=1, show_progress=False, specs=[spec])
+    assert result.ran == [spec.trial_id]
+    rec = json.loads((out / "summary.json").read_text())["trials"][0]
+    assert rec["interrupted"] is False and rec["frames"] == 60
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["run", "--env", "no-bend", "--alpha", "1.5"], "--alpha"),
+        (["run", "--env", "no-such-env"], "no-such-env"),
+        (["run", "--env", "no-bend", "--estimator", "magic"], "--estimator"),
+        (["run", "--env", "no-bend", "--seconds", "-1"], "--seconds"),
+        (["run", "--env", "no-bend", "--texture", "/nonexistent/tex.png"], "tex.png"),
+        (["reproduce", "--resume", "/nonexistent/results"], "--resume"),
+        (["reproduce", "--estimator", "magic"], "--estimator"),
+        (["reproduce", "--seeds", "0"], "--seeds"),
+    ],
+)
+def test_bad_options_exit_2_with_one_line(tmp_path, capsys, argv, needle):
+    code, _, err = _cli([*argv, "--out", str(tmp_path / "x")] if argv[0] == "run" else argv, capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0]
+    assert "Traceback" not in err
+
+
+def test_env_file_error_names_file_and_field(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nroll_deg = "ninety"\n')
+    code, _, err = _cli(["run", "--env", str(bad), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "bad.toml" in err and "roll_deg" in err and len(err.strip().splitlines()) == 1
+    assert not os.path.exists(tmp_path / "o" / "summary.json")
