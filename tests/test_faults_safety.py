@@ -132,3 +132,12 @@ def test_monitor_holds_then_fires_the_watchdog_then_resumes():
     ]
     assert [v.resumed for v in verdicts[8:]] == [True, False, False, False]
     assert monitor.counts == {"duplicate_frame": 2, "no_frame": 1, "watchdog": 3}
+
+
+def test_a_long_gap_between_two_calls_counts_as_resumed():
+    monitor = SafetyMonitor(SafetyConfig(frame_timeout_s=0.2))
+    assert not monitor.admit(0.0, (0.0, capture())).resumed
+    assert not monitor.admit(0.1, (0.1, capture())).resumed
+    # the loop was blocked for 0.5 s in a read: no call saw the watchdog expire
+    assert monitor.admit(0.6, (0.6, capture())).resumed
+    assert not monitor.admit(0.633, (0.633, capture())).resumed

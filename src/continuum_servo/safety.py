@@ -277,8 +277,11 @@ class SafetyMonitor:
         """
         reason = "no_frame" if delivery is None else self.gate.check(delivery[1], delivery[0])
         if reason is None:
+            # Resumed: the watchdog fired on an earlier period, or this frame ends a gap
+            # longer than the timeout that no earlier call saw (a loop blocked in a read).
+            resumed = self._fired or self.watchdog.expired(now_s)
+            self._fired = False
             self.watchdog.feed(now_s)
-            resumed, self._fired = self._fired, False
             return Admission(True, "", resumed)
         if self.watchdog.expired(now_s):
             self._fired = True

@@ -5,6 +5,9 @@ detect the marker, track features, let :class:`~continuum_servo.control.ServoCon
 step, and send the set-points over the link. Safety, in order:
 
 - no frame within ``frame_timeout_s``: hold (nothing is sent but heartbeats);
+- a frame the safety gate rejects (frozen, out of order, blank, saturated, malformed;
+  :class:`~continuum_servo.safety.SafetyMonitor`): hold, the tracker keeps its last good
+  frame, and it restarts after a gap longer than ``frame_timeout_s``;
 - robot lost (no valid STATE within the link's timeout): hold, and forget the last
   command so that no stale command is paired with the next flow;
 - the robot reports HOLDING or ESTOP: continue from the positions it holds;
@@ -38,6 +41,7 @@ from continuum_servo.hardware.transport import open_transport, parse_endpoint
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.recording import Recorder
+from continuum_servo.safety import SafetyConfig, SafetyMonitor
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig
 from continuum_servo.vision.markers import make_marker_detector
 from continuum_servo.vision.sources import FrameSource, open_source
@@ -262,6 +266,7 @@ def run_servo(
     if aim is None:
         aim = marker_aim(rig.marker)
     controller: ServoController | None = None
+    monitor = SafetyMonitor(SafetyConfig(frame_timeout_s=frame_timeout_s))
     q_mm = np.zeros(rig.n_tendons)
     start = time.monotonic()
     k = 0
@@ -291,6 +296,18 @@ def run_servo(
                     k += 1
                 continue
             t_s, frame = got
+            verdict = monitor.admit(time.monotonic(), got)
+            if not verdict.accepted:
+                summary.holds[verdict.reason] += 1
+                summary.frames += 1
+                if controller is not None:
+                    controller.reset()
+                if on_step is not None:
+                    on_step(ServoStep(k, t_s, None, None, None, False, verdict.reason))
+                k += 1
+                continue
+            if verdict.resumed:
+                tracker.reset()  # the last accepted frame is too old to track from
             if controller is None:
                 h, w = frame.shape[:2]
                 camera = PinholeCamera(w, h, rig.hfov_deg)
