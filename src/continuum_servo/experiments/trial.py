@@ -170,8 +170,9 @@ class TrialRecord:
     wall_s : float
         Wall-clock time of the whole loop (rendering, tracking, detection, control).
     stage_s : dict of str to float
-        Wall-clock time spent in each stage: ``render`` (simulator step and rendering),
-        ``detect`` (marker), ``track`` (KLT and image motion), ``control``.
+        Wall-clock time spent in each stage: ``render`` (simulator step, rendering and
+        fault injection), ``safety`` (frame gate and watchdog), ``detect`` (marker),
+        ``track`` (KLT and image motion), ``control``.
     """
 
     config: TrialConfig
@@ -334,15 +335,17 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
 
     q = np.zeros(n)
     last_seen: NDArray[np.float64] | None = None
-    stage_s = dict.fromkeys(("render", "detect", "track", "control"), 0.0)
+    stage_s = dict.fromkeys(("render", "safety", "detect", "track", "control"), 0.0)
     clock = time.perf_counter
     start = clock()
     delivery = sim.reset(seed=config.seed)
     no_frame = np.zeros(sim.frame_shape, np.uint8)  # what on_frame sees when none arrived
     stage_s["render"] += clock() - start
     for k in range(n_frames):
+        t_gate = clock()
         verdict = monitor.admit(sim.t_s, delivery)
         t0 = clock()
+        stage_s["safety"] += t0 - t_gate
         if verdict.accepted:
             assert delivery is not None
             frame = delivery[1]

@@ -516,8 +516,9 @@ class FaultyCatheter:
         sigma = self.sim.effects.noise_std
         if sigma <= 0:
             return image.copy()
-        noise = self._rng_image.normal(0.0, sigma, image.shape)
-        return np.clip(np.rint(image + noise), 0, 255).astype(np.uint8)
+        noise = self._rng_image.standard_normal(image.shape, dtype=np.float32)
+        # float32 draws and cv2's rounding, saturating sum: far cheaper than float64 numpy
+        return cv2.add(image.astype(np.float32), noise * np.float32(sigma), dtype=cv2.CV_8U)
 
     def _marker_mask(self, shape: tuple[int, ...], scale: float) -> NDArray[np.bool_]:
         """Pixels of the marker square scaled by ``scale`` about its centre, shape (H, W)."""
