@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -71,21 +72,28 @@ class TendonSection:
         if self.n_tendons < 3:
             raise ValueError(f"n_tendons must be at least 3, got {self.n_tendons}")
 
-    @property
+    # Cached: the controller evaluates the Jacobian every frame. cached_property stores in
+    # the instance __dict__, which a frozen dataclass allows.
+    @cached_property
     def tendon_angles_rad(self) -> NDArray[np.float64]:
-        """Angles ``beta_i`` of the tendons around the backbone, shape (n,)."""
-        return 2.0 * math.pi * np.arange(self.n_tendons) / self.n_tendons
+        """Angles ``beta_i`` of the tendons around the backbone, shape (n,), read-only."""
+        return _read_only(2.0 * math.pi * np.arange(self.n_tendons) / self.n_tendons)
 
-    @property
+    @cached_property
     def tendon_matrix(self) -> NDArray[np.float64]:
         """``A`` (n x 2) with ``q = A b``: rows ``r (cos beta_i, sin beta_i)``."""
         beta = self.tendon_angles_rad
-        return self.tendon_radius_mm * np.stack([np.cos(beta), np.sin(beta)], axis=1)
+        return _read_only(self.tendon_radius_mm * np.stack([np.cos(beta), np.sin(beta)], axis=1))
 
-    @property
+    @cached_property
     def bending_matrix(self) -> NDArray[np.float64]:
         """Least-squares inverse ``A^+`` (2 x n): ``b = A^+ q``, equal to ``2 A^T / (n r^2)``."""
-        return 2.0 * self.tendon_matrix.T / (self.n_tendons * self.tendon_radius_mm**2)
+        return _read_only(2.0 * self.tendon_matrix.T / (self.n_tendons * self.tendon_radius_mm**2))
+
+
+def _read_only(arr: NDArray[np.float64]) -> NDArray[np.float64]:
+    arr.flags.writeable = False
+    return arr
 
 
 def tendons_from_bending(bending_rad: ArrayLike, section: TendonSection) -> NDArray[np.float64]:
