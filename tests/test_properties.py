@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 
 from continuum_servo.adaptation import make_estimator
@@ -73,10 +73,6 @@ def test_wrap_angle_non_finite_gives_nan(a):
         assert math.isnan(wrap_angle(a))
 
 
-def _nonzero(v) -> bool:
-    return max(abs(v[0]), abs(v[1])) > 0.0
-
-
 @SETTINGS
 @given(vectors, vectors)
 def test_signed_angle_antisymmetric_and_in_range(a, b):
@@ -88,21 +84,17 @@ def test_signed_angle_antisymmetric_and_in_range(a, b):
 @SETTINGS
 @given(vectors, angles)
 def test_signed_angle_recovers_a_rotation(v, theta):
-    assume(_nonzero(v))
-    rotated = rotate(v, theta)
-    assume(_nonzero(rotated))  # a subnormal vector may round to zero when rotated
-    # rounding of the rotated components limits the precision for tiny vectors
-    scale = max(abs(v[0]), abs(v[1]))
-    tol = 1e-9 if scale > 1e-290 else 1e-3
-    assert circular_distance(signed_angle(v, rotated), theta) <= tol
+    # Below 1e-300 the rotated components round to a few subnormal ulps and the rotated
+    # vector itself is wrong; above, any magnitude works.
+    assume(max(abs(v[0]), abs(v[1])) > 1e-300)
+    assert circular_distance(signed_angle(v, rotate(v, theta)), theta) <= 1e-9
 
 
 @SETTINGS
 @given(vectors, vectors, angles)
 def test_signed_angle_invariant_under_common_rotation(a, b, theta):
+    assume(min(max(map(abs, a)), max(map(abs, b))) > 1e-300)
     ra, rb = rotate(a, theta), rotate(b, theta)
-    scale_a, scale_b = max(map(abs, a)), max(map(abs, b))
-    assume(min(scale_a, scale_b) > 1e-290 and _nonzero(ra) and _nonzero(rb))
     assert circular_distance(signed_angle(ra, rb), signed_angle(a, b)) <= 1e-9
 
 
@@ -137,6 +129,8 @@ update_inputs = st.tuples(
 
 @SETTINGS
 @given(st.sampled_from(ESTIMATORS), st.lists(update_inputs, min_size=1, max_size=30))
+# found by hypothesis: a tiny flow made the adaptive variance overflow (OverflowError)
+@example(ESTIMATORS[-1], [((0.0, 1.0), (0.0, 3.930936064468232e-173), True, 0.0)])
 def test_estimates_stay_finite_and_wrapped(estimator, updates):
     name, params = estimator
     est = make_estimator(name, **params)

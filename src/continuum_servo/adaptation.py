@@ -362,7 +362,9 @@ class KalmanEstimator(OrientationEstimator):
         r = p.sigma_v_rad**2
         if not p.adaptive_variance:
             return r
-        return r * (p.ref_flow_px / flow_norm_px) ** 2 / max(quality, p.min_quality_weight)
+        ratio = p.ref_flow_px / flow_norm_px
+        # products, not ** 2: a vanishing flow gives R = inf (no weight), not OverflowError
+        return r * ratio * ratio / max(quality, p.min_quality_weight)
 
     def _fuse(self, z_rad: float, flow_norm_px: float, quality: float) -> float:
         m = self._variance_rad2 + self.params.sigma_w_rad**2
