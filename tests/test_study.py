@@ -205,3 +205,42 @@ def test_env_file_error_names_file_and_field(tmp_path, capsys):
     assert code == 2
     assert "bad.toml" in err and "roll_deg" in err and len(err.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "o" / "summary.json")
+
+
+def test_run_records_for_replay_and_writes_video(tmp_path, capsys):
+    import cv2
+
+    from continuum_servo.recording import load_recording
+
+    out, rec_dir, video = tmp_path / "r", tmp_path / "rec", tmp_path / "view.mp4"
+    code, _, err = _cli(
+        [
+            "run",
+            "--env",
+            "one-bend",
+            "--seconds",
+            "2",
+            "--out",
+            str(out),
+            "--record",
+            str(rec_dir),
+            "--video",
+            str(video),
+            "--no-progress",
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    recording = load_recording(rec_dir)
+    assert len(recording) == 60
+    # The recording's rows are the trial log's rows (same commands, same times).
+    log = list(csv.DictReader((out / "trials" / "one-bend_iir_a0.95_s0.csv").open()))
+    samples = list(csv.DictReader((rec_dir / "samples.csv").open()))
+    assert [r["cmd_x_px"] for r in samples] == [r["cmd_x_px"] for r in log]
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 60
+    code, _, err = _cli(
+        ["replay", str(rec_dir), "--alpha", "0.9", "--out", str(tmp_path / "rep")], capsys
+    )
+    assert code == 0, err
+    assert (tmp_path / "rep" / "replay.csv").is_file()

@@ -78,7 +78,7 @@ SUMMARY_COLUMNS = (
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
 )
-EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality")
+EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality", "faults")
 
 
 class TrialSpec(FrozenModel):
@@ -339,6 +339,19 @@ def run_one_trial(
                         t_s=row["t_s"],
                     )
                 )
+            if recorder is not None and frame is not None:
+                target = (
+                    None if row["target_x_px"] is None else (row["target_x_px"], row["target_y_px"])
+                )
+                roll = row["true_roll_deg"]
+                recorder.write_step(
+                    row["t_s"],
+                    frame,
+                    output,
+                    motion,
+                    target,
+                    true_roll_rad=None if roll is None else math.radians(roll),
+                )
             pending += 1
             if progress is not None and pending >= 30:
                 progress(pending)
@@ -572,7 +585,11 @@ def run_study(
             for spec in todo:
                 try:
                     rec = run_one_trial(
-                        spec, out, video=_video_path(video, spec, single), progress=advance
+                        spec,
+                        out,
+                        video=_video_path(video, spec, single),
+                        record=record,
+                        progress=advance,
                     )
                 except KeyboardInterrupt:
                     interrupted = True
