@@ -355,11 +355,20 @@ def _report_study(result: object, out: Path) -> None:
         raise typer.Exit(code=1)
 
 
+# Options shared by 'run' and 'reproduce' (one definition, the same help text).
+_TEXTURE_OPTION = typer.Option(None, "--texture", help="Image file for the fixture's texture.")
+_FAULTS_OPTION = typer.Option(
+    None, "--faults", help="Fault injection: a TOML file or an inline spec (docs/faults.md)."
+)
+_OUT_OPTION = typer.Option(
+    None, "--out", help="Results folder (default: a new folder under ./results/)."
+)
+_PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+
+
 @app.command()
 def reproduce(
-    out: Path | None = typer.Option(  # noqa: B008
-        None, "--out", help="Results folder (default: a new folder under ./results/)."
-    ),
+    out: Path | None = _OUT_OPTION,
     seeds: int = typer.Option(1, "--seeds", min=1, help="Repeat each trial with N seeds."),
     seed: int = typer.Option(0, "--seed", min=0, help="First seed."),
     estimator: list[str] | None = typer.Option(  # noqa: B008
@@ -377,19 +386,15 @@ def reproduce(
     jobs: int | None = typer.Option(
         None, "--jobs", min=1, help="Parallel trial processes (default: all cores)."
     ),
-    texture: Path | None = typer.Option(  # noqa: B008
-        None, "--texture", help="Image file for the fixture's texture."
-    ),
-    faults: str | None = typer.Option(
-        None, "--faults", help="Fault injection: a TOML file or an inline spec (docs/faults.md)."
-    ),
+    texture: Path | None = _TEXTURE_OPTION,
+    faults: str | None = _FAULTS_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
     resume: Path | None = typer.Option(  # noqa: B008
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = _PROGRESS_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -432,22 +437,16 @@ def run(
     estimator: str = typer.Option("iir", "--estimator", help="iir, none, kalman or broyden."),
     seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
-    texture: Path | None = typer.Option(  # noqa: B008
-        None, "--texture", help="Image file for the fixture's texture."
-    ),
-    faults: str | None = typer.Option(
-        None, "--faults", help="Fault injection: a TOML file or an inline spec (docs/faults.md)."
-    ),
-    out: Path | None = typer.Option(  # noqa: B008
-        None, "--out", help="Results folder (default: a new folder under ./results/)."
-    ),
+    texture: Path | None = _TEXTURE_OPTION,
+    faults: str | None = _FAULTS_OPTION,
+    out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
     ),
     record: Path | None = typer.Option(  # noqa: B008
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = _PROGRESS_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
