@@ -10,7 +10,9 @@ from continuum_servo.sim import (
     Environment,
     FaultConfig,
     FaultSchedule,
+    RobotConfig,
     SlackTendon,
+    environment_with_faults,
     faults_from_spec,
     load_environment,
 )
@@ -167,3 +169,14 @@ def test_environment_file_fault_errors_name_file_and_field(tmp_path, table, fiel
     msg = str(err.value)
     assert msg.startswith(f"{path}: field '{field}'"), msg
     assert "\n" not in msg
+
+
+def test_cli_faults_on_an_environment_are_checked_against_its_robot():
+    three = Environment(robot=RobotConfig(n_tendons=3))
+    ok = environment_with_faults(three, faults_from_spec("slack=2@1,drop=0.1", three.faults))
+    assert ok.faults.drop.rate == 0.1 and ok.faults.slack[0].tendon == 2
+    with pytest.raises(InputError) as err:
+        environment_with_faults(three, faults_from_spec("slack=3@1"))
+    assert str(err.value) == (
+        "--faults: field 'slack': tendon 3 does not exist (the robot has 3 tendons, 0 to 2)"
+    )

@@ -32,6 +32,7 @@ from continuum_servo.sim.faults import (
     FaultSchedule,
     FaultyCatheter,
     SlackTendon,
+    environment_with_faults,
     faults_from_spec,
 )
 
@@ -53,6 +54,7 @@ __all__ = [
     "SimulatedCatheter",
     "SlackTendon",
     "derive_effects",
+    "environment_with_faults",
     "faults_from_spec",
     "load_environment",
 ]

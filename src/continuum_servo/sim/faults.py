@@ -45,6 +45,7 @@ from continuum_servo.errors import InputError
 
 if TYPE_CHECKING:
     from continuum_servo.sim.catheter import SimulatedCatheter
+    from continuum_servo.sim.environment import Environment
 
 __all__ = [
     "CAMERA_FAULTS",
@@ -52,6 +53,7 @@ __all__ = [
     "FaultSchedule",
     "FaultyCatheter",
     "SlackTendon",
+    "environment_with_faults",
     "faults_from_spec",
 ]
 
@@ -319,6 +321,44 @@ def faults_from_spec(spec: str, base: FaultConfig | None = None) -> FaultConfig:
     return model_from_mapping(FaultConfig, merged, source)
 
 
+def _missing_slack_tendon(faults: FaultConfig, n_tendons: int) -> str | None:
+    """Why a slack tendon of ``faults`` is not one of ``n_tendons``, or None."""
+    for slack in faults.slack:
+        if slack.tendon >= n_tendons:
+            return (
+                f"tendon {slack.tendon} does not exist "
+                f"(the robot has {n_tendons} tendons, 0 to {n_tendons - 1})"
+            )
+    return None
+
+
+def environment_with_faults(
+    env: Environment, faults: FaultConfig, *, source: str = "--faults"
+) -> Environment:
+    """``env`` with its faults replaced by ``faults``, checked against its robot.
+
+    ``env.model_copy(update={"faults": ...})`` alone skips the check that a slack tendon
+    exists, which an environment file gets at load.
+
+    Parameters
+    ----------
+    env : Environment
+    faults : FaultConfig
+        E.g. ``faults_from_spec(spec, env.faults)``.
+    source : str
+        The input to name in an error.
+
+    Raises
+    ------
+    InputError
+        ``"--faults: field 'slack': tendon 5 does not exist (...)"``.
+    """
+    problem = _missing_slack_tendon(faults, env.robot.n_tendons)
+    if problem is not None:
+        raise InputError(f"{source}: field 'slack': {problem}")
+    return env.model_copy(update={"faults": faults})
+
+
 def _line_kernel(length_px: float, angle_rad: float) -> NDArray[np.float32]:
     """A normalized linear smear kernel of ``length_px`` along ``angle_rad``."""
     size = 2 * math.ceil(0.5 * length_px) + 1
@@ -365,13 +405,9 @@ class FaultyCatheter:
     """
 
     def __init__(self, sim: SimulatedCatheter, faults: FaultConfig, seed: int = 0) -> None:
-        n = sim.section.n_tendons
-        for slack in faults.slack:
-            if slack.tendon >= n:
-                raise InputError(
-                    f"faults: field 'slack': tendon {slack.tendon} does not exist "
-                    f"(the robot has {n} tendons, 0 to {n - 1})"
-                )
+        problem = _missing_slack_tendon(faults, sim.section.n_tendons)
+        if problem is not None:
+            raise InputError(f"faults: field 'slack': {problem}")
         self.sim = sim
         self.faults = faults
         self.camera = sim.camera
