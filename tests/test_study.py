@@ -244,3 +244,10 @@ def test_run_records_for_replay_and_writes_video(tmp_path, capsys):
     )
     assert code == 0, err
     assert (tmp_path / "rep" / "replay.csv").is_file()
+
+
+def test_fault_naming_a_missing_tendon_is_bad_input(tmp_path, capsys):
+    code, _, err = _cli(
+        ["run", "--env", "no-bend", "--faults", "slack=5@1", "--out", str(tmp_path / "o")], capsys
+    )
+    assert code == 2 and "--faults" in err and len(err.strip().splitlines()) == 1

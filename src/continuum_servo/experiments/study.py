@@ -165,9 +165,9 @@ def _trial_config(spec: TrialSpec) -> Any:
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
-        from continuum_servo.sim import faults_from_spec
+        from continuum_servo.sim import environment_with_faults, faults_from_spec
 
-        env = env.model_copy(update={"faults": faults_from_spec(spec.faults, env.faults)})
+        env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
     kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha)
