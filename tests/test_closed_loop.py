@@ -2,8 +2,8 @@
 
 Every trial renders the endoscope view, tracks features and detects the marker in the
 pixels; nothing hands the controller a vector shortcut. The ideal environment has no
-friction, backlash, hysteresis or roll creep and a given actuation roll ``psi`` (image
-noise stays on), so what is tested is the method, not friction.
+friction, backlash, hysteresis, roll creep or motor hunting and a given actuation roll
+``psi`` (image noise stays on), so what is tested is the method, not friction.
 
 Outcomes checked against the theory (docs/method.md):
 
@@ -32,12 +32,13 @@ DEG = math.pi / 180.0
 
 
 def ideal_environment(roll_deg: float) -> Environment:
-    """No friction, no roll creep, a given actuation roll (image noise kept)."""
+    """No friction, roll creep or motor hunting, a given actuation roll (image noise kept)."""
     return Environment(
         name=f"ideal-roll{roll_deg:g}",
         roll_deg=roll_deg,
         roll_drift_deg_per_s=0.0,
         friction=FrictionConfig(mu=0.0, backlash_mm=0.0, hysteresis_mm=0.0),
+        robot={"hunting_mm": 0.0},
     )
 
 

@@ -90,13 +90,19 @@ def test_run_servo_with_an_operator_commands_the_push_direction():
         assert abs(signed_angle(push, s.output.command_px)) < math.radians(1.0)
 
 
-def test_correction_makes_the_view_move_where_the_operator_pushes():
-    env = load_environment("no-bend")
+def test_correction_makes_the_view_move_where_the_operator_pushes(tmp_path):
+    # The no-bend preset without the motors' hunting: its zero-mean jitter of the view
+    # (docs/simulator.md) spreads the per-frame angles, which moves their median a few
+    # degrees off the roll; this test is about the rotation.
+    path = tmp_path / "no-bend-steady.toml"
+    path.write_text("[robot]\nhunting_mm = 0.0\n")
+    env = load_environment(str(path))
+    assert env.bends == load_environment("no-bend").bends
     roll_deg = math.degrees(env.effects.roll_rad)
     assert abs(roll_deg) > 30  # the preset rotates the actuation: there is something to fix
-    without = measure_teleop("no-bend", make_estimator("none"), label="none", seconds=6.0)
+    without = measure_teleop(str(path), make_estimator("none"), label="none", seconds=6.0)
     with_corr = measure_teleop(
-        "no-bend", make_estimator("iir", alpha=0.9), label="iir", seconds=6.0
+        str(path), make_estimator("iir", alpha=0.9), label="iir", seconds=6.0
     )
     a0 = np.degrees(np.abs(without.angle_rad))
     a1 = np.degrees(np.abs(with_corr.angle_rad))

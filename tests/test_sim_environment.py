@@ -47,10 +47,15 @@ def test_presets_derive_their_effects_from_the_bends(name, angles, radii):
 
 
 def test_presets_order_the_paper_observations():
-    """Roll just past 90 deg in one bend, further in two; more bends lose more gain."""
+    """Roll well below 90 deg without bends; in one bend short of 90 deg through a 70 s
+    trial (so backlash can hold an orbit, docs/simulator.md); past 90 deg in two bends.
+    More bends lose more gain."""
     fx = [load_environment(n).effects for n in ("no-bend", "one-bend", "two-bend")]
     rolls = [math.degrees(f.roll_rad) for f in fx]
-    assert 55 <= rolls[0] <= 70 and 90 < rolls[1] <= 110 and 130 <= rolls[2] <= 150
+    creep_70s = math.degrees(fx[1].roll_drift_rad_per_s) * 70.0
+    assert 55 <= rolls[0] <= 70
+    assert 70 <= rolls[1] and rolls[1] + creep_70s < 88
+    assert 95 <= rolls[2] <= 150
     assert fx[0].gain > fx[1].gain > fx[2].gain
     assert fx[0].backlash_mm < fx[1].backlash_mm < fx[2].backlash_mm
     assert fx[0].roll_drift_rad_per_s == 0 < fx[1].roll_drift_rad_per_s < fx[2].roll_drift_rad_per_s
@@ -90,10 +95,17 @@ marker_offset_px = [100, -20]
     assert env.scene.marker == "dot" and env.scene.marker_offset_px == (100.0, -20.0)
 
 
+def _bends_rolling_to(roll_deg: float) -> list[dict[str, float]]:
+    """Equal bends (each at most 360 deg) whose derived roll, unwrapped, is ``roll_deg``."""
+    total = (roll_deg - PHYSICS.base_roll_deg) / PHYSICS.roll_per_bend_deg_per_deg
+    n = math.ceil(total / 360.0)
+    return [{"angle_deg": total / n, "radius_mm": 30.0}] * n
+
+
 def test_derived_roll_wraps_into_half_open_interval():
-    env = Environment(bends=[{"angle_deg": 270, "radius_mm": 30}])  # 60 + 120 = 180 deg
+    env = Environment(bends=_bends_rolling_to(180.0))
     assert math.degrees(env.effects.roll_rad) == pytest.approx(180.0)
-    env = Environment(bends=[{"angle_deg": 360, "radius_mm": 30}])  # 60 + 160 = 220 deg
+    env = Environment(bends=_bends_rolling_to(220.0))
     assert math.degrees(env.effects.roll_rad) == pytest.approx(-140.0)
 
 
@@ -109,6 +121,10 @@ def test_derived_roll_wraps_into_half_open_interval():
         ("[[bends]]\nangle_deg = 0\nradius_mm = 10\n", "bends.0.angle_deg"),
         ("[scene]\nmarker = 'square'\n", "scene.marker"),
         ("[robot]\nn_tendons = 2.5\n", "robot.n_tendons"),
+        ("[friction]\nbacklash_spread = 0.95\n", "friction.backlash_spread"),
+        ("[robot]\nhunting_mm = -0.001\n", "robot.hunting_mm"),
+        ("[robot]\nhunting_tau_s = 0\n", "robot.hunting_tau_s"),
+        ("[camera]\nflicker_std = 0.5\n", "camera.flicker_std"),
     ],
 )
 def test_bad_files_name_the_file_and_the_field(tmp_path: Path, text: str, field: str):

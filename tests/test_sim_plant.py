@@ -9,11 +9,13 @@ from continuum_servo.kinematics import TendonSection, tendons_from_bending
 from continuum_servo.sim import Environment, SimulatedCatheter
 from continuum_servo.sim.plant import PlayHysteresis, motor_substep
 
-NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0}
+NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0, "backlash_spread": 0.0}
 
 
 def _sim(**keys) -> SimulatedCatheter:
+    """An ideal plant (no friction, roll, hunting or noise) but for the given keys."""
     keys.setdefault("friction", NO_FRICTION)
+    keys["robot"] = {"hunting_mm": 0.0, **keys.get("robot", {})}
     keys.setdefault("roll_deg", 0.0)
     keys.setdefault("roll_drift_deg_per_s", 0.0)
     keys.setdefault("noise_std", 0.0)
@@ -90,7 +92,7 @@ def test_hysteresis_loop_width_and_onset():
 
 def test_friction_delays_the_tip_after_a_reversal_in_the_sim():
     """A tendon pair reversed by less than the backlash does not move the tip."""
-    sim = _sim(friction={"mu": 0.0, "backlash_mm": 0.1, "hysteresis_mm": 0.0})
+    sim = _sim(friction={**NO_FRICTION, "backlash_mm": 0.1})
     for _ in range(60):
         sim.step([0.3, 0.0, -0.3, 0.0])
     b_before = sim.bending_rad

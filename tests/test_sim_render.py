@@ -62,7 +62,10 @@ def _hand_projection(bending: tuple[float, float], marker_mm: np.ndarray) -> np.
 
 
 def _ideal_env(**keys) -> Environment:
+    """Geometry only: no friction, creep, motor hunting or LED flicker."""
     keys.setdefault("friction", NO_FRICTION)
+    keys["robot"] = {"hunting_mm": 0.0, **keys.get("robot", {})}
+    keys["camera"] = {"flicker_std": 0.0, **keys.get("camera", {})}
     keys.setdefault("roll_drift_deg_per_s", 0.0)
     return Environment(**keys)
 

@@ -76,7 +76,10 @@ def test_aruco_centre_within_half_a_pixel_on_rendered_frames(preset: str, seed: 
 def test_aruco_corners_with_distortion_blur_and_noise(tmp_path: Path) -> None:
     """Radial distortion bends the square's sides, so its centre is no longer where the
     diagonals cross; the refined corners themselves stay within half a pixel."""
-    env = load_environment(env_file(tmp_path, "noise_std = 4.0\n[camera]\nk1 = -0.1\n"))
+    # The detector is under test, not the plant: no motor hunting or per-tendon backlash
+    # spread, so the random walk visits the poses it was written for.
+    text = "noise_std = 4.0\n[camera]\nk1 = -0.1\n[robot]\nhunting_mm = 0.0\n"
+    env = load_environment(env_file(tmp_path, text + "[friction]\nbacklash_spread = 0.0\n"))
     sim = SimulatedCatheter(env, seed=4)
     det = make_marker_detector("aruco", marker_id=env.scene.marker_id)
     n_checked = 0

@@ -28,7 +28,8 @@ class SimulatedCatheter:
         Path effects, scene, camera and robot (:func:`load_environment`).
     seed : int or None
         Seed of the generator behind every random draw (texture, marker placement,
-        sensor noise). The constructor resets with it.
+        sensor noise and LED flicker, per-tendon backlash factors and motor hunting).
+        The constructor resets with it.
 
     Notes
     -----
@@ -68,6 +69,9 @@ class SimulatedCatheter:
             q_limit_mm=self.q_limit_mm,
             rate_limit_mm_s=self.rate_limit_mm_s,
             motor_tau_s=env.robot.motor_tau_s,
+            backlash_spread=fx.backlash_spread,
+            hunting_mm=fx.hunting_mm,
+            hunting_tau_s=fx.hunting_tau_s,
         )
         self._seeds = np.random.default_rng(seed)
         self._fixture_cache: tuple[int, Fixture] | None = None
@@ -90,7 +94,8 @@ class SimulatedCatheter:
         """
         if seed is None:
             seed = int(self._seeds.integers(0, 2**63))
-        scene_seq, noise_seq = np.random.SeedSequence(seed).spawn(2)
+        # Children 0 and 1 are those of spawn(2): the later streams changed no scene or noise.
+        scene_seq, noise_seq, plant_seq, flicker_seq = np.random.SeedSequence(seed).spawn(4)
         if self._fixture_cache is None or self._fixture_cache[0] != seed:
             fixture = build_fixture(self.env.scene, self.camera, np.random.default_rng(scene_seq))
             self._fixture_cache = (seed, fixture)
@@ -105,8 +110,10 @@ class SimulatedCatheter:
             falloff_power=self.env.camera.falloff_power,
             border_level=self.env.camera.border_level,
             auto_exposure=self.env.camera.auto_exposure,
+            flicker_std=self.effects.flicker_std,
+            flicker_rng=np.random.default_rng(flicker_seq),
         )
-        self._plant.reset()
+        self._plant.reset(np.random.default_rng(plant_seq))
         self._frames = 0
         pose = self.tip2base
         self._poses = [pose]

@@ -13,7 +13,13 @@ explicit key:
 - backlash ``b_0 + 2 c W`` (a tendon crosses its lumen's clearance ``c`` on every reversal,
   which changes its path length by ``2 c`` per radian of wrap);
 - hysteresis ``h_per_loss * (1 - exp(-mu W))`` (the tension lost to friction, times the
-  tendon's compliance, is the stretch to reverse before the tip follows fully).
+  tendon's compliance, is the stretch to reverse before the tip follows fully);
+- per-tendon backlash spread: each tendon's backlash and hysteresis scaled by a seeded
+  factor in ``[1 - s, 1 + s]`` (lumens and terminations are never identical);
+- motor hunting: each motor's PD loop with Coulomb friction hunts about its set-point
+  (stationary std ``h_m``, correlation time ``tau_h``); the taut tendon passes it to the
+  tip elastically, times the capstan gain;
+- LED flicker: the light ring's output changes from frame to frame (relative std ``f``).
 
 All the coefficients sit in one table, :data:`PHYSICS`, so they are easy to tune.
 """
@@ -83,10 +89,22 @@ class PathPhysics:
         compliance of 1 m of 0.1 mm steel wire, about 2 N * 0.06 mm/N).
     noise_std : float
         Sensor noise of the endoscope, grey levels (of 255).
+    backlash_spread : float
+        Half-range ``s`` of the per-tendon factor ``U[1 - s, 1 + s]`` on backlash and
+        hysteresis: lumen clearances and crimped terminations vary from tendon to tendon.
+    hunting_mm : float
+        Stationary std of each motor's hunting about its set-point: a PD loop against
+        Coulomb friction in the gearbox cannot settle closer than the friction over the
+        proportional gain, and the asynchronous kHz loop looks random at 30 fps.
+    hunting_tau_s : float
+        Correlation time of the hunting (a few periods of the PD loop's limit cycle).
+    flicker_std : float
+        Relative std of the LED ring's light from frame to frame (PWM dimming beating
+        with the sensor's exposure, the auto-exposure's gain steps).
     """
 
     base_roll_deg: float = 60.0
-    roll_per_bend_deg_per_deg: float = 40.0 / 90.0
+    roll_per_bend_deg_per_deg: float = 20.0 / 90.0
     creep_deg_per_s: float = 1.0
     shaft_radius_mm: float = 1.1
     mu: float = 0.2
@@ -95,6 +113,10 @@ class PathPhysics:
     lumen_clearance_mm: float = 0.015
     hysteresis_per_loss_mm: float = 0.12
     noise_std: float = 3.0
+    backlash_spread: float = 0.3
+    hunting_mm: float = 0.002
+    hunting_tau_s: float = 0.01
+    flicker_std: float = 0.01
 
 
 PHYSICS = PathPhysics()
@@ -114,6 +136,7 @@ class FrictionConfig(FrozenModel):
     mu: float | None = Field(default=None, ge=0.0, le=2.0)
     backlash_mm: float | None = Field(default=None, ge=0.0, le=2.0)
     hysteresis_mm: float | None = Field(default=None, ge=0.0, le=2.0)
+    backlash_spread: float | None = Field(default=None, ge=0.0, le=0.9)
 
 
 class SceneConfig(FrozenModel):
@@ -150,6 +173,7 @@ class CameraConfig(FrozenModel):
     exposure_s: float = Field(default=0.0, ge=0.0, le=1.0)
     blur_samples: int = Field(default=4, ge=2, le=32)
     border_level: int = Field(default=25, ge=0, le=255)
+    flicker_std: float | None = Field(default=None, ge=0.0, le=0.2)
 
     @property
     def pinhole(self) -> PinholeCamera:
@@ -167,6 +191,8 @@ class RobotConfig(FrozenModel):
     rate_limit_mm_s: float = Field(default=4.0, gt=0.0, le=1000.0)
     motor_tau_s: float = Field(default=0.03, ge=0.0, le=5.0)
     substeps: int = Field(default=10, ge=1, le=1000)
+    hunting_mm: float | None = Field(default=None, ge=0.0, le=0.1)
+    hunting_tau_s: float | None = Field(default=None, gt=0.0, le=1.0)
 
     @property
     def section(self) -> TendonSection:
@@ -193,6 +219,12 @@ class Effects:
         Relative gain difference ``a`` between the antagonistic pairs.
     noise_std : float
         Image noise, grey levels.
+    backlash_spread : float
+        Half-range of the seeded per-tendon factor on backlash and hysteresis.
+    hunting_mm, hunting_tau_s : float
+        Motor hunting: stationary std (at the motor) and correlation time.
+    flicker_std : float
+        Relative frame-to-frame std of the LED light.
     """
 
     wrap_rad: float
@@ -204,6 +236,10 @@ class Effects:
     hysteresis_mm: float
     anisotropy: float
     noise_std: float
+    backlash_spread: float
+    hunting_mm: float
+    hunting_tau_s: float
+    flicker_std: float
 
     def summary(self) -> dict[str, str]:
         """The effects in user units (degrees), formatted for display."""
@@ -217,6 +253,9 @@ class Effects:
             "hysteresis": f"{self.hysteresis_mm:.3f} mm",
             "anisotropy": f"{self.anisotropy:.3f}",
             "noise": f"{self.noise_std:.1f} grey levels",
+            "spread": f"+-{100 * self.backlash_spread:.0f} % per tendon",
+            "hunting": f"{1000 * self.hunting_mm:.1f} um, {1000 * self.hunting_tau_s:.0f} ms",
+            "flicker": f"{100 * self.flicker_std:.1f} %",
         }
 
 
@@ -312,7 +351,8 @@ def derive_effects(env: Environment, physics: PathPhysics = PHYSICS) -> Effects:
         \psi = \psi_0 + k_\psi \sum_j |\theta_j|, \quad
         \dot\psi = k_c \sum_j |\theta_j| \frac{r_s}{R_j}
 
-    with backlash ``b_0 + 2 c W`` and hysteresis ``h (1 - g)``.
+    with backlash ``b_0 + 2 c W`` and hysteresis ``h (1 - g)``; backlash spread, motor
+    hunting and LED flicker are properties of the robot and camera (``physics``).
     """
     bend_sum_rad = sum(math.radians(b.angle_deg) for b in env.bends)
     strain_sum_rad = sum(
@@ -355,7 +395,16 @@ def derive_effects(env: Environment, physics: PathPhysics = PHYSICS) -> Effects:
         hysteresis_mm=hysteresis,
         anisotropy=env.anisotropy,
         noise_std=physics.noise_std if env.noise_std is None else env.noise_std,
+        backlash_spread=_given(fr.backlash_spread, physics.backlash_spread),
+        hunting_mm=_given(env.robot.hunting_mm, physics.hunting_mm),
+        hunting_tau_s=_given(env.robot.hunting_tau_s, physics.hunting_tau_s),
+        flicker_std=_given(env.camera.flicker_std, physics.flicker_std),
     )
+
+
+def _given(value: float | None, default: float) -> float:
+    """An explicit key's value, or the PHYSICS default when the key was left out."""
+    return default if value is None else value
 
 
 def read_texture(path: str | Path, *, source: str) -> NDArray[np.uint8]:

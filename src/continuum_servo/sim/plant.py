@@ -4,10 +4,11 @@ Chain per physics sub-step (docs/simulator.md, "Plant"):
 
 1. motors: ``q_m`` follows the clipped set-point through a first-order lag with a rate
    limit (:func:`motor_substep`);
-2. tendons: the distal displacement is ``q_d,i = g_i P_i(q_m,i)`` with ``P`` a
-   Prandtl-Ishlinskii play operator per tendon (backlash and hysteresis,
-   :class:`PlayHysteresis`) and ``g_i = exp(-mu W) (1 + a cos 2 beta_i)`` the capstan gain
-   with anisotropy ``a``;
+2. tendons: the distal displacement is ``q_d,i = g_i (P_i(q_m,i) + h_i)`` with ``P`` a
+   Prandtl-Ishlinskii play operator per tendon (backlash and hysteresis, each tendon's
+   widths scaled by its own seeded factor, :class:`PlayHysteresis`), ``h_i`` the motor's
+   hunting (:class:`MotorHunting`) and ``g_i = exp(-mu W) (1 + a cos 2 beta_i)`` the
+   capstan gain with anisotropy ``a``;
 3. bending: ``b_true = R(psi(t)) A^+ q_d`` with ``psi(t) = psi_0 + psi_dot t``.
 """
 
@@ -21,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from continuum_servo.geometry import rotation_matrix, wrap_angle
 from continuum_servo.kinematics import TendonSection, bending_from_tendons
 
-__all__ = ["PlayHysteresis", "TendonPlant", "motor_substep"]
+__all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "motor_substep"]
 
 
 def motor_substep(
@@ -71,7 +72,10 @@ class PlayHysteresis:
     follows with a slope growing linearly to 1 over a further ``hysteresis_mm``: the
     slip zone of a tendon in a sheath spreading from the motor to the tip (a parallel
     of Jenkins elements, the classical model of distributed Coulomb friction).
-    The operator starts centred (``y = x = 0``).
+    The operator starts centred (``y = x = 0``). Tendon ``i``'s widths are scaled by
+    ``tendon_scale[i]`` (:meth:`set_tendon_scale`): no two lumens and terminations are
+    alike, so the pairs re-engage at different points after a reversal and the motion
+    direction bends until both have.
 
     Parameters
     ----------
@@ -89,8 +93,16 @@ class PlayHysteresis:
             raise ValueError("backlash_mm and hysteresis_mm must be >= 0")
         k = n_elements if hysteresis_mm > 0 else 1
         ramp = np.linspace(0.0, 1.0, k) if k > 1 else np.zeros(1)
-        self.half_widths_mm = 0.5 * backlash_mm + 0.5 * hysteresis_mm * ramp
+        self._base_half_widths_mm = 0.5 * backlash_mm + 0.5 * hysteresis_mm * ramp
+        self.half_widths_mm = np.tile(self._base_half_widths_mm, (n_tendons, 1))
         self._state = np.zeros((n_tendons, k))
+
+    def set_tendon_scale(self, tendon_scale: ArrayLike) -> None:
+        """Scale each tendon's backlash and hysteresis widths by its factor, shape (n,)."""
+        scale = np.asarray(tendon_scale, dtype=np.float64)
+        if scale.shape != (self._state.shape[0],) or np.any(scale < 0):
+            raise ValueError(f"tendon_scale must be {self._state.shape[0]} factors >= 0")
+        self.half_widths_mm = scale[:, None] * self._base_half_widths_mm
 
     def reset(self) -> None:
         """Return every element to the centred state (input and output 0)."""
@@ -101,6 +113,61 @@ class PlayHysteresis:
         x = x_mm[:, None]
         np.clip(self._state, x - self.half_widths_mm, x + self.half_widths_mm, out=self._state)
         return self._state.mean(axis=1)
+
+
+class MotorHunting:
+    r"""Hunting of the motors' PD loops about their set-points, seen at the tendons.
+
+    A PD loop against Coulomb friction cannot hold its motor closer to the set-point than
+    the friction over the proportional gain; with the amplifier's dead band and encoder
+    quantization it hunts in a small limit cycle. The FPGA runs it at kHz, unsynchronized
+    with the camera, so at 30 fps its phase is random. It is modelled per tendon as an
+    Ornstein-Uhlenbeck process of stationary std ``sigma`` and correlation time ``tau``,
+    exactly discretized over a sub-step ``dt``:
+
+    .. math:: h \leftarrow a h + \sigma \sqrt{1 - a^2}\,\xi, \qquad
+              a = e^{-\Delta t/\tau}, \quad \xi \sim \mathcal{N}(0, 1)
+
+    so ``Var h = sigma^2`` and ``Corr(h(t), h(t + s)) = exp(-|s| / tau)`` at any sub-step.
+    It is independent of the commands (the controller cannot cancel it).
+
+    Parameters
+    ----------
+    n_tendons : int
+    sigma_mm, tau_s : float
+        Stationary std (mm) and correlation time (s, > 0).
+    rng : numpy.random.Generator
+        Draws the initial (stationary) state and every increment.
+    """
+
+    _BLOCK = 256  # sub-steps of normal draws fetched at once (one Generator call)
+
+    def __init__(
+        self, n_tendons: int, sigma_mm: float, tau_s: float, rng: np.random.Generator
+    ) -> None:
+        if sigma_mm < 0 or not tau_s > 0:
+            raise ValueError("sigma_mm must be >= 0 and tau_s > 0")
+        self.sigma_mm = sigma_mm
+        self.tau_s = tau_s
+        self._rng = rng
+        self._draws = np.empty((0, n_tendons))
+        self._next = 0
+        self._coeffs: tuple[float, float, float] | None = None
+        self.h_mm = sigma_mm * rng.standard_normal(n_tendons)
+
+    def advance(self, dt_s: float) -> NDArray[np.float64]:
+        """Advance ``dt_s`` and return the hunting offsets, shape (n,), mm."""
+        if self._coeffs is None or self._coeffs[0] != dt_s:
+            a = math.exp(-dt_s / self.tau_s)
+            b = self.sigma_mm * math.sqrt(-math.expm1(-2.0 * dt_s / self.tau_s))
+            self._coeffs = (dt_s, a, b)
+        _, a, b = self._coeffs
+        if self._next == len(self._draws):
+            self._draws = self._rng.standard_normal((self._BLOCK, self.h_mm.shape[0]))
+            self._next = 0
+        self.h_mm = a * self.h_mm + b * self._draws[self._next]
+        self._next += 1
+        return self.h_mm
 
 
 class TendonPlant:
@@ -119,6 +186,17 @@ class TendonPlant:
         See :class:`PlayHysteresis`.
     q_limit_mm, rate_limit_mm_s, motor_tau_s : float
         Motor position limit (symmetric), speed limit and lag time constant.
+    backlash_spread : float
+        Half-range ``s``: each reset draws tendon ``i``'s factor on backlash and
+        hysteresis from ``U[1 - s, 1 + s]``.
+    hunting_mm, hunting_tau_s : float
+        Motor hunting (:class:`MotorHunting`); ``hunting_mm = 0`` turns it off.
+
+    Notes
+    -----
+    :meth:`reset` takes the generator behind the per-tendon factors and the hunting;
+    without one (or with both effects off) the plant is deterministic and every tendon
+    has the nominal widths.
     """
 
     def __init__(
@@ -134,7 +212,12 @@ class TendonPlant:
         q_limit_mm: float,
         rate_limit_mm_s: float,
         motor_tau_s: float,
+        backlash_spread: float = 0.0,
+        hunting_mm: float = 0.0,
+        hunting_tau_s: float = 0.01,
     ) -> None:
+        if not 0.0 <= backlash_spread < 1.0:
+            raise ValueError("backlash_spread must be in [0, 1)")
         self.section = section
         self.roll_rad0 = roll_rad
         self.roll_drift_rad_per_s = roll_drift_rad_per_s
@@ -143,13 +226,32 @@ class TendonPlant:
         self.rate_limit_mm_s = rate_limit_mm_s
         self.motor_tau_s = motor_tau_s
         self._friction = PlayHysteresis(section.n_tendons, backlash_mm, hysteresis_mm)
+        self.backlash_spread = backlash_spread
+        self.hunting_mm = hunting_mm
+        self.hunting_tau_s = hunting_tau_s
+        self._hunting: MotorHunting | None = None
+        self.tendon_scale = np.ones(section.n_tendons)
         self.t_s = 0.0
         self.q_motor_mm = np.zeros(section.n_tendons)
         self.q_distal_mm = np.zeros(section.n_tendons)
         self.slack = np.zeros(section.n_tendons, dtype=bool)
 
-    def reset(self) -> None:
-        """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon."""
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon.
+
+        ``rng`` draws the per-tendon backlash factors, then seeds the hunting.
+        """
+        n = self.section.n_tendons
+        s = self.backlash_spread
+        if rng is not None and s > 0:
+            self.tendon_scale = rng.uniform(1.0 - s, 1.0 + s, n)
+        else:
+            self.tendon_scale = np.ones(n)
+        self._friction.set_tendon_scale(self.tendon_scale)
+        if rng is not None and self.hunting_mm > 0:
+            self._hunting = MotorHunting(n, self.hunting_mm, self.hunting_tau_s, rng)
+        else:
+            self._hunting = None
         self._friction.reset()
         self.t_s = 0.0
         self.q_motor_mm = np.zeros(self.section.n_tendons)
@@ -198,6 +300,11 @@ class TendonPlant:
         self.q_motor_mm = motor_substep(
             self.q_motor_mm, target_mm, dt_s, self.motor_tau_s, self.rate_limit_mm_s
         )
-        q_distal = self.tendon_gains * self._friction(self.q_motor_mm)
+        q_tendon = self._friction(self.q_motor_mm)
+        if self._hunting is not None:
+            # The hunting bypasses the play: it is far smaller than the tendon's elastic
+            # pre-sliding range, so the taut tendon passes it on as a spring would.
+            q_tendon = q_tendon + self._hunting.advance(dt_s)
+        q_distal = self.tendon_gains * q_tendon
         self.q_distal_mm = np.where(self.slack, self.q_distal_mm, q_distal)
         self.t_s += dt_s

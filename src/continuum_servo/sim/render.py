@@ -21,6 +21,9 @@ and ``cv2.warpPerspective`` renders it. Then, per frame and without float images
   arrays); each frame adds and subtracts (saturating) a window of the pools that starts
   at a random offset. A window is a shifted copy of the pool, but offsets jump by
   thousands of pixels from frame to frame, so the noise has no coherent motion;
+- LED flicker: the light ring's output is scaled by ``1 + f xi`` per frame
+  (``xi ~ N(0, 1)``, clipped at 0): PWM dimming beats with the exposure, and the
+  auto-exposure's gain moves in steps. It rides on the fall-off multiply's scale, free;
 - optional motion blur: the mean of warps at several poses over the exposure;
 - optional radial distortion ``x_d = x_u (1 + k1 |x_u|^2)`` (normalized coordinates):
   a precomputed undistortion of every output pixel, the homography applied to it, and
@@ -95,6 +98,11 @@ class EndoscopeRenderer:
         Grey level of what is not the fixture.
     auto_exposure : bool
         Hold the overall level (camera gain) instead of following the light on the axis.
+    flicker_std : float
+        Relative std ``f`` of the light from frame to frame (0: steady).
+    flicker_rng : numpy.random.Generator, optional
+        Draws the flicker (its own stream, so the noise does not depend on it); default
+        ``rng``.
     """
 
     def __init__(
@@ -109,6 +117,8 @@ class EndoscopeRenderer:
         falloff_power: float,
         border_level: int,
         auto_exposure: bool,
+        flicker_std: float = 0.0,
+        flicker_rng: np.random.Generator | None = None,
     ) -> None:
         self.camera = camera
         self.fixture = fixture
@@ -116,6 +126,8 @@ class EndoscopeRenderer:
         self.rest_distance_mm = rest_distance_mm
         self._rng = rng
         self.auto_exposure = auto_exposure
+        self.flicker_std = flicker_std
+        self._flicker_rng = rng if flicker_rng is None else flicker_rng
         self._k = camera.matrix
         self._k_inv = np.linalg.inv(self._k)
         self._plane_from_tex = fixture.plane_from_texture(plane_z_mm)
@@ -185,7 +197,10 @@ class EndoscopeRenderer:
             for pose in poses:
                 cv2.accumulate(self._view(pose, self._warped), acc)
             view = cv2.convertScaleAbs(acc, alpha=1.0 / len(poses))
-        frame = cv2.multiply(view, self._falloff, scale=self.light_gain(poses[-1]) / 255.0)
+        gain = self.light_gain(poses[-1])
+        if self.flicker_std > 0:
+            gain *= max(0.0, 1.0 + self.flicker_std * float(self._flicker_rng.standard_normal()))
+        frame = cv2.multiply(view, self._falloff, scale=gain / 255.0)
         if self._noise_pos is not None:
             start = int(self._rng.integers(0, (_NOISE_POOL_FRAMES - 1) * self._frame_len))
             window = slice(start, start + self._frame_len)
