@@ -81,11 +81,15 @@ class TrialConfig(FrozenModel):
         Default: the :class:`ControllerConfig` defaults with the robot's tendon limits
         and the camera's frame period.
     tracker : TrackerConfig
-        Default: up to 150 corners (re-detect below 75). The median flow's angle
-        noise falls with the number of tracks; over 24 ideal-environment trials (8 rolls,
-        3 seeds) the final ``theta_hat`` error was 0.91 deg rms (max 1.8) with 150
-        corners against 1.24 deg rms (max 3.3) with the tracker's default 100, for
-        roughly 0.3 ms more per frame.
+        Default: up to 150 corners (re-detect below 75), 15 px LK window, 2 pyramid
+        levels. The median flow's angle noise falls with the number of tracks (with the
+        tracker's default 100 corners the final ``theta_hat`` error over 24
+        ideal-environment trials, 8 rolls x 3 seeds, reached 3.3 deg at worst). The
+        smaller window and pyramid keep the full reproduction within its time budget:
+        over the same 24 trials, 1.12 deg rms (max 2.46) at 3.7 ms per frame, against
+        0.80 deg rms (max 2.16) at 4.7 ms with a 21 px window and 3 levels. Frame
+        motion stays below ~5 px (the controller's 4 px step plus jitter), well inside
+        what a 15 px window on 2 levels tracks.
     model_depth_mm : float, optional
         Nominal scene depth of the model Jacobian; default the fixture distance.
     safety : SafetyConfig
@@ -101,7 +105,9 @@ class TrialConfig(FrozenModel):
     seconds: float = Field(20.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     controller: ControllerConfig | None = None
-    tracker: TrackerConfig = TrackerConfig(max_features=150, min_tracks=75)
+    tracker: TrackerConfig = TrackerConfig(
+        max_features=150, min_tracks=75, window_px=15, pyramid_levels=2
+    )
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = SafetyConfig()
 
