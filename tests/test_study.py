@@ -251,3 +251,27 @@ def test_fault_naming_a_missing_tendon_is_bad_input(tmp_path, capsys):
         ["run", "--env", "no-bend", "--faults", "slack=5@1", "--out", str(tmp_path / "o")], capsys
     )
     assert code == 2 and "--faults" in err and len(err.strip().splitlines()) == 1
+
+
+def test_no_correction_trial_records_alpha_one(tmp_path, capsys):
+    out = tmp_path / "n"
+    code, _, err = _cli(
+        [
+            "run",
+            "--env",
+            "no-bend",
+            "--estimator",
+            "none",
+            "--seconds",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    (rec,) = json.loads((out / "summary.json").read_text())["trials"]
+    assert rec["estimator"] == "none" and rec["alpha"] == 1.0
+    assert rec["theta_hat_final_deg"] == 0.0
+    assert (out / "fig_target_path.png").is_file()

@@ -98,6 +98,11 @@ class TrialSpec(FrozenModel):
     faults: str | None = None
 
     @property
+    def effective_alpha(self) -> float | None:
+        """The IIR's alpha; 1 for ``none`` (the paper's no correction); None for the others."""
+        return {"iir": self.alpha, "none": 1.0}.get(self.estimator)
+
+    @property
     def trial_id(self) -> str:
         """File-name-safe identifier, e.g. ``one-bend_iir_a0.95_s0``."""
         env = Path(self.env).stem if self.env.endswith(".toml") else self.env
@@ -203,7 +208,7 @@ def read_trial_series(
     return TrialSeries(
         env=Path(spec.env).stem if spec.env.endswith(".toml") else spec.env,
         estimator=spec.estimator,
-        alpha=spec.alpha,
+        alpha=1.0 if spec.effective_alpha is None else spec.effective_alpha,
         seed=spec.seed,
         t_s=t,
         target_px=target,
@@ -225,7 +230,7 @@ def trial_summary(
     return {
         "id": spec.trial_id,
         "env": series.env,
-        "alpha": spec.alpha if spec.estimator == "iir" else None,
+        "alpha": spec.effective_alpha,
         "estimator": spec.estimator,
         "seed": spec.seed,
         "seconds": n / fps,
@@ -455,7 +460,8 @@ def make_figures(out_dir: str | Path, specs: Sequence[TrialSpec]) -> list[Path]:
     envs = {s.env for s in series}
     env = "one-bend" if "one-bend" in envs else series[0].env
     alphas = sorted(
-        {s.alpha for s in series if s.env == env and s.estimator == "iir"}, reverse=True
+        {s.alpha for s in series if s.env == env and s.estimator in ("iir", "none")},
+        reverse=True,
     )
     pair = (1.0, 0.95) if {1.0, 0.95} <= set(alphas) else tuple(alphas[:2])
     path = plot_target_path(series, out / "fig_target_path.png", env=env, alphas=pair)
