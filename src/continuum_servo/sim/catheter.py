@@ -6,13 +6,18 @@ The controller sees only frames and sends only tendon set-points; everything els
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.camera import PinholeCamera
-from continuum_servo.kinematics import TendonSection, tip_pose_from_bending
+from continuum_servo.kinematics import TendonSection
 from continuum_servo.sim.environment import Environment
 from continuum_servo.sim.plant import TendonPlant
+
+if TYPE_CHECKING:
+    from continuum_servo.sim.physics.plant import PhysicsPlant
 from continuum_servo.sim.render import EndoscopeRenderer, distort_normalized
 from continuum_servo.sim.scene import Fixture, build_fixture
 
@@ -58,7 +63,7 @@ class SimulatedCatheter:
         self.fixture_distance_mm: float = env.fixture_distance_mm
         self.plane_z_mm: float = env.robot.length_mm + env.fixture_distance_mm
         fx = self.effects
-        self._plant = TendonPlant(
+        self._plant: TendonPlant | PhysicsPlant = TendonPlant(
             self.section,
             roll_rad=fx.roll_rad,
             roll_drift_rad_per_s=fx.roll_drift_rad_per_s,
@@ -73,6 +78,10 @@ class SimulatedCatheter:
             hunting_mm=fx.hunting_mm,
             hunting_tau_s=fx.hunting_tau_s,
         )
+        if env.plant == "physics":  # the Cosserat rod in the tube (docs/physics.md)
+            from continuum_servo.sim.physics.plant import PhysicsPlant
+
+            self._plant = PhysicsPlant(env)
         self._seeds = np.random.default_rng(seed)
         self._fixture_cache: tuple[int, Fixture] | None = None
         self._frames = 0
@@ -194,7 +203,7 @@ class SimulatedCatheter:
     @property
     def tip2base(self) -> NDArray[np.float64]:
         """True tip (camera) pose in the base frame, shape (4, 4), mm."""
-        return tip_pose_from_bending(self._plant.bending_rad, self.section.length_mm)
+        return self._plant.tip2base
 
     @property
     def marker_base_mm(self) -> NDArray[np.float64]:

@@ -42,6 +42,7 @@ from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.sim.faults import FaultConfig
+from continuum_servo.sim.physics.config import PhysicsConfig
 
 __all__ = [
     "PHYSICS",
@@ -279,6 +280,8 @@ class Environment(FrozenModel):
     scene: SceneConfig = SceneConfig()
     robot: RobotConfig = RobotConfig()
     faults: FaultConfig = FaultConfig()
+    plant: Literal["effects", "physics"] = "effects"
+    physics: PhysicsConfig = PhysicsConfig()
 
     @field_validator("faults")
     @classmethod
@@ -335,6 +338,21 @@ class Environment(FrozenModel):
     def section(self) -> TendonSection:
         """The bending section the plant uses; also the controller's nominal model."""
         return self.robot.section
+
+    def with_plant(self, plant: str | None, *, source: str = "--plant") -> Environment:
+        """A copy simulated by ``plant`` (``effects`` or ``physics``; None: unchanged).
+
+        The physics plant's tube, bore and step are checked here, before any trial starts
+        (InputError naming ``source`` and the field).
+        """
+        if plant is None:
+            return self
+        if plant not in ("effects", "physics"):
+            raise InputError(f"{source}: '{plant}' is not one of effects, physics")
+        env = self.model_copy(update={"plant": plant})
+        if plant == "physics":
+            check_physics_input(env, source=source)
+        return env
 
     def with_texture(self, texture: str | Path, *, source: str = "--texture") -> Environment:
         """A copy that renders ``texture`` (an image file); unreadable: InputError naming it."""
@@ -407,6 +425,24 @@ def _given(value: float | None, default: float) -> float:
     return default if value is None else value
 
 
+def check_physics_input(env: Environment, *, source: str) -> None:
+    """Build the physics plant's rod and tube once; bad input: InputError naming ``source``.
+
+    Needs the ``physics`` extra (numba); without it the InputError says so.
+    """
+    try:
+        from continuum_servo.sim.physics.plant import build_rod_model
+    except ImportError as exc:
+        raise InputError(
+            f"{source}: plant 'physics' needs the physics extra "
+            f"(pip install 'continuum-servo[physics]'): {exc}"
+        ) from None
+    try:
+        build_rod_model(env)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+
+
 def read_texture(path: str | Path, *, source: str) -> NDArray[np.uint8]:
     """Read a texture image (BGR, uint8); unreadable: InputError naming ``source`` and it."""
     p = Path(path)
@@ -467,6 +503,8 @@ def load_environment(source: str | Path) -> Environment:
     data = load_toml(path)
     data.setdefault("name", path.stem)
     env = model_from_mapping(Environment, data, str(path))
+    if env.plant == "physics":
+        check_physics_input(env, source=str(path))
     texture = env.scene.texture
     if texture != "generated":
         tex_path = Path(texture)

@@ -20,9 +20,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.geometry import rotation_matrix, wrap_angle
-from continuum_servo.kinematics import TendonSection, bending_from_tendons
+from continuum_servo.kinematics import TendonSection, bending_from_tendons, tip_pose_from_bending
 
-__all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "motor_substep"]
+__all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "clip_setpoint", "motor_substep"]
+
+
+def clip_setpoint(q_setpoint_mm: ArrayLike, n_tendons: int, q_limit_mm: float) -> NDArray[np.float64]:
+    """Check the shape ``(n_tendons,)`` and finiteness, and clip to ``+-q_limit_mm``."""
+    q = np.asarray(q_setpoint_mm, dtype=np.float64)
+    if q.shape != (n_tendons,):
+        raise ValueError(f"q_setpoint_mm must have shape ({n_tendons},), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("q_setpoint_mm must be finite")
+    return np.clip(q, -q_limit_mm, q_limit_mm)
 
 
 def motor_substep(
@@ -268,14 +278,7 @@ class TendonPlant:
 
     def clip_setpoint(self, q_setpoint_mm: ArrayLike) -> NDArray[np.float64]:
         """Check the shape and clip to the position limits, shape (n,)."""
-        q = np.asarray(q_setpoint_mm, dtype=np.float64)
-        if q.shape != (self.section.n_tendons,):
-            raise ValueError(
-                f"q_setpoint_mm must have shape ({self.section.n_tendons},), got {q.shape}"
-            )
-        if not np.all(np.isfinite(q)):
-            raise ValueError("q_setpoint_mm must be finite")
-        return np.clip(q, -self.q_limit_mm, self.q_limit_mm)
+        return clip_setpoint(q_setpoint_mm, self.section.n_tendons, self.q_limit_mm)
 
     @property
     def roll_rad(self) -> float:
@@ -287,6 +290,11 @@ class TendonPlant:
         """True bending vector ``R(psi) A^+ q_d``, shape (2,)."""
         b_model = bending_from_tendons(self.q_distal_mm, self.section)
         return rotation_matrix(self.roll_rad) @ b_model
+
+    @property
+    def tip2base(self) -> NDArray[np.float64]:
+        """Tip (camera) pose of the constant-curvature section, shape (4, 4), mm."""
+        return tip_pose_from_bending(self.bending_rad, self.section.length_mm)
 
     def advance(self, q_setpoint_mm: ArrayLike, duration_s: float, substeps: int) -> None:
         """Integrate ``duration_s`` in ``substeps`` equal sub-steps toward the set-point."""

@@ -1,0 +1,418 @@
+"""The physics plant: motors, tendons and a Cosserat rod in the tube (docs/physics.md).
+
+:class:`PhysicsPlant` presents :class:`~continuum_servo.sim.plant.TendonPlant`'s interface
+to :class:`~continuum_servo.sim.catheter.SimulatedCatheter` (``reset``,
+``clip_setpoint``, ``substep``, ``set_slack``, ``q_motor_mm``, ``q_distal_mm``,
+``roll_rad``, ``bending_rad``, ``tip2base``), so everything downstream is unchanged. Each
+camera frame advances exactly ``1 / fps`` s of simulated time, whatever the wall time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from continuum_servo.errors import InputError
+from continuum_servo.geometry import rotation_matrix, wrap_angle
+from continuum_servo.sim.environment import PHYSICS, Environment
+from continuum_servo.sim.physics import mechanics as mech
+from continuum_servo.sim.physics.config import PhysicsConfig
+from continuum_servo.sim.physics.rod import RodArrays
+from continuum_servo.sim.physics.tube import Tube, build_tube, point_at
+from continuum_servo.sim.plant import MotorHunting, clip_setpoint, motor_substep
+
+__all__ = ["PhysicsPlant", "RodModel", "build_rod_model", "stable_step_s"]
+
+_MM = 1e-3
+_SETTLED: dict[str, tuple[NDArray[np.float64], ...]] = {}  # settled rest states, by model
+
+
+class RodModel:
+    """Everything the fused step needs, built from an environment (SI units)."""
+
+    def __init__(self, env: Environment) -> None:
+        cfg: PhysicsConfig = env.physics
+        self.cfg = cfg
+        check_physics(env)
+        radius = 0.5 * cfg.shaft_diameter_mm * _MM
+        section_m = env.robot.length_mm * _MM
+        self.section_m = section_m
+        self.exit_s_m = cfg.modelled_length_mm * _MM - section_m
+        self.tube: Tube = build_tube(
+            [(math.radians(b.angle_deg), b.radius_mm * _MM) for b in env.bends],
+            length_m=self.exit_s_m,
+            straight_m=cfg.straight_mm * _MM,
+            bore_m=cfg.bore_mm * _MM,
+        )
+        n_shaft = max(1, math.ceil(self.exit_s_m / (cfg.shaft_element_mm * _MM)))
+        n_sec = cfg.section_elements
+        self.n_shaft = n_shaft
+        lengths = np.r_[np.full(n_shaft, self.exit_s_m / n_shaft), np.full(n_sec, section_m / n_sec)]
+        in_section = np.r_[np.zeros(n_shaft, bool), np.ones(n_sec, bool)]
+        youngs = np.where(in_section, cfg.tip_modulus_mpa, cfg.shaft_modulus_mpa) * 1e6
+        shear = youngs / (2.0 * (1.0 + cfg.poisson))
+        self.rod = RodArrays(
+            lengths,
+            youngs,
+            shear,
+            radius_m=radius,
+            density_kg_m3=cfg.density_kg_m3,
+            inertia_scale=cfg.inertia_scale,
+            axial_scale=np.where(in_section, 1.0, cfg.shaft_axial_scale),
+            torsion_scale=np.where(in_section, 1.0, cfg.shaft_torsion_factor),
+        )
+        self.rod.mass[-1] += cfg.tip_mass_g * 1e-3  # the camera head at the tip
+        self.first = 0 if cfg.tendon_routing == "lumen" else n_shaft
+        self.betas = np.asarray(env.section.tendon_angles_rad, dtype=np.float64).copy()
+        self.mount_roll_rad = math.radians(
+            PHYSICS.base_roll_deg if cfg.mount_roll_deg is None else cfg.mount_roll_deg
+        )
+        self.params = self._params(env, radius)
+
+    def _params(self, env: Environment, radius: float) -> NDArray[np.float64]:
+        cfg = self.cfg
+        par = np.zeros(mech.N_PARAMS)
+        prox_m = (cfg.catheter_length_mm - cfg.modelled_length_mm) * _MM
+        g_shaft = cfg.shaft_modulus_mpa * 1e6 / (2.0 * (1.0 + cfg.poisson))
+        par[mech.P_DT] = cfg.dt_s
+        par[mech.P_DAMP_V] = math.exp(-cfg.damping_per_s * cfg.dt_s)
+        par[mech.P_DAMP_W] = math.exp(-cfg.rotational_damping_per_s * cfg.dt_s)
+        par[mech.P_GAP] = 0.5 * cfg.bore_mm * _MM - radius
+        par[mech.P_KN] = 2e6  # N/m per metre of rod: 40 um at 0.5 N on a 6 mm element
+        par[mech.P_CN] = 100.0
+        par[mech.P_KT] = 2e6
+        par[mech.P_MU_W] = cfg.wall_friction
+        par[mech.P_RADIUS] = radius
+        par[mech.P_TENDON_R] = env.robot.tendon_radius_mm * _MM
+        par[mech.P_MU_T] = env.effects.mu
+        par[mech.P_COMPLIANCE] = cfg.tendon_compliance_mm_per_n / cfg.catheter_length_mm
+        par[mech.P_LPROX] = prox_m
+        par[mech.P_W0] = math.radians(PHYSICS.residual_wrap_deg)
+        par[mech.P_K_AX] = cfg.shaft_modulus_mpa * 1e6 * math.pi * radius**2 / prox_m
+        par[mech.P_K_TW] = cfg.shaft_torsion_factor * g_shaft * math.pi * radius**4 / 2 / prox_m
+        par[mech.P_C_TENDON] = cfg.tendon_damping_n_s_per_m
+        par[mech.P_LUMEN] = 1.0 if cfg.tendon_routing == "lumen" else 0.0
+        par[mech.P_FIRST] = self.first
+        par[mech.P_N_IN_TUBE] = self.n_shaft
+        return par
+
+    def initial_state(self, pretension_n: float) -> tuple[NDArray[np.float64], ...]:
+        """The rod laid on the tube's centreline (then straight past the exit), at rest."""
+        s_nodes = np.r_[0.0, np.cumsum(self.rod.rest_lengths)]
+        x = np.empty((3, s_nodes.size))
+        for j, s in enumerate(s_nodes):
+            if s <= self.exit_s_m + 1e-12:
+                x[:, j] = point_at(self.tube.pieces, s)
+            else:
+                x[:, j] = [0.0, 0.0, s - self.exit_s_m]
+        n = self.rod.n_elements
+        q = np.empty((3, 3, n))
+        y = np.array([0.0, 1.0, 0.0])
+        for k in range(n):
+            t = x[:, k + 1] - x[:, k]
+            t /= np.linalg.norm(t)
+            d1 = np.cross(y, t)
+            q[:, :, k] = np.stack([d1 / np.linalg.norm(d1), y, t])
+        n_t = self.betas.size
+        m = n - self.first + (1 if self.cfg.tendon_routing == "lumen" else 0)
+        base = np.zeros(10)
+        base[0:3], base[3:6], base[6:9] = x[:, 0], q[2, :, 0], q[0, :, 0]
+        return (
+            x,
+            np.zeros_like(x),
+            q,
+            np.zeros((3, n)),
+            np.zeros((3, n)),
+            np.full(n_t, pretension_n),
+            np.full((n_t, self.first + 1), pretension_n),
+            np.full((n_t, m), pretension_n),
+            np.zeros(n),
+            np.zeros(n_t),
+            base,
+            np.zeros(n_t),
+        )
+
+    @property
+    def rod_tuple(self) -> tuple[NDArray[np.float64], ...]:
+        r = self.rod
+        return (r.rest_lengths, r.rest_voronoi, r.mass, r.shear, r.bend, r.inertia)
+
+    def run(
+        self,
+        state: tuple[NDArray[np.float64], ...],
+        q_start_m: NDArray[np.float64],
+        q_end_m: NDArray[np.float64],
+        n_steps: int,
+        free_len_m: NDArray[np.float64],
+        *,
+        tension_control: bool = False,
+    ) -> None:
+        """Advance ``state`` in place by ``n_steps`` fused steps (motors ramped, m)."""
+        self.params[mech.P_TENSION_CONTROL] = 1.0 if tension_control else 0.0
+        mech.advance(
+            state,
+            self.rod_tuple,
+            self.tube.pieces,
+            self.betas,
+            self.params,
+            q_start_m,
+            q_end_m,
+            n_steps,
+            free_len_m,
+        )
+
+    def settled(self) -> tuple[tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+        """The rod settled in the tube under the pretension, and the tendons' free lengths.
+
+        Computed once per model and process (the settle takes ``settle_s`` of simulated
+        time), then copied.
+        """
+        key = self.cfg.model_dump_json() + repr(self.tube.pieces.tobytes()) + repr(self.betas)
+        key += repr(self.params.tobytes())
+        if key not in _SETTLED:
+            state = self.initial_state(self.cfg.pretension_n)
+            zeros = np.zeros(self.betas.size)
+            steps = round(self.cfg.settle_s / self.cfg.dt_s / 4)
+            for _ in range(3):
+                self.run(state, zeros, zeros, steps, zeros, tension_control=True)
+                # Push the catheter in by what the pretension compressed it: the
+                # section's base sits at the exit, the fixture at its distance.
+                shortfall = self.section_m - state[0][2, -1]
+                state[10][0:3] += shortfall * state[10][3:6]
+            self.run(state, zeros, zeros, steps, zeros, tension_control=True)
+            free = self.free_lengths(state)
+            # The stretch at q = 0 (the damper's reference: no rate at the start).
+            shift = state[10][9] if self.cfg.tendon_routing == "lumen" else 0.0
+            state[11][:] = state[9] + self.params[mech.P_LPROX] - shift - free
+            _SETTLED[key] = (*state, free)
+        saved = _SETTLED[key]
+        return tuple(a.copy() for a in saved[:-1]), saved[-1].copy()
+
+    def free_lengths(self, state: tuple[NDArray[np.float64], ...]) -> NDArray[np.float64]:
+        """Unstretched tendon lengths ``L_u`` that make the current tensions the ones at ``q = 0``, (n,) m."""
+        x, q, seg_t, pre_t, paths, base = state[0], state[2], state[7], state[6], state[9], state[10]
+        par = self.params
+        comp = par[mech.P_COMPLIANCE]
+        seg_len = self.segment_lengths(x, q)
+        elong = comp * (
+            par[mech.P_LPROX] * 0.5 * (state[5] + pre_t[:, 0])
+            + (pre_t[:, 1:] * self.rod.rest_lengths[: self.first]).sum(axis=1)
+            + (seg_t * seg_len).sum(axis=1)
+        )
+        free = paths + par[mech.P_LPROX] - elong
+        if self.cfg.tendon_routing == "lumen":
+            free -= base[9]
+        return free
+
+    def segment_lengths(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Lengths of each tendon's segments along its route, shape (n, M), m."""
+        pts = self.tendon_points(x, q)
+        return np.linalg.norm(np.diff(pts, axis=2), axis=1)
+
+    def tendon_points(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each tendon's lumen points (entry, element centres of its route, tip), (n, 3, M+1)."""
+        r = self.params[mech.P_TENDON_R]
+        mids = 0.5 * (x[:, :-1] + x[:, 1:])[:, self.first :]
+        base = np.concatenate([mids, x[:, -1:]], axis=1)
+        d1 = np.concatenate([q[0, :, self.first :], q[0, :, -1:]], axis=1)
+        d2 = np.concatenate([q[1, :, self.first :], q[1, :, -1:]], axis=1)
+        if self.cfg.tendon_routing == "lumen":  # the entry at node 0
+            base = np.concatenate([x[:, :1], base], axis=1)
+            d1 = np.concatenate([q[0, :, :1], d1], axis=1)
+            d2 = np.concatenate([q[1, :, :1], d2], axis=1)
+        c, s = np.cos(self.betas), np.sin(self.betas)
+        return base[None] + r * (c[:, None, None] * d1[None] + s[:, None, None] * d2[None])
+
+
+def build_rod_model(env: Environment) -> RodModel:
+    """The :class:`RodModel` of an environment (bad physics input: InputError)."""
+    return RodModel(env)
+
+
+def stable_step_s(env: Environment) -> float:
+    r"""Largest stable step of the explicit integrator, estimated per element (s).
+
+    The fastest of: axial and shear waves across an element,
+    :math:`\ell \sqrt{\rho / (s_a E)}`; bending rotation of an element,
+    :math:`\ell \sqrt{\rho s_J / E}`; shear rotation, :math:`a \sqrt{\rho s_J / (\alpha G)}`
+    (``s_a`` the axial scale, ``s_J`` the inertia scale, ``a`` the radius); and the tip's
+    mass ``m`` on the ``n`` tendons' axial stiffness ``k``, :math:`2\sqrt{m / (n k)}`.
+    """
+    cfg = env.physics
+    rho = cfg.density_kg_m3
+    a = 0.5 * cfg.shaft_diameter_mm * _MM
+    out = math.inf
+    for e_mpa, ell_mm, s_ax in (
+        (cfg.shaft_modulus_mpa, cfg.shaft_element_mm, cfg.shaft_axial_scale),
+        (cfg.tip_modulus_mpa, env.robot.length_mm / cfg.section_elements, 1.0),
+    ):
+        e = e_mpa * 1e6
+        g = e / (2.0 * (1.0 + cfg.poisson))
+        ell = ell_mm * _MM
+        out = min(
+            out,
+            ell * math.sqrt(rho / (s_ax * e)),
+            ell * math.sqrt(rho * cfg.inertia_scale / e),
+            a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
+        )
+    # The tendons in parallel hold the tip's mass axially (camera head plus half an element).
+    tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho * math.pi * a**2 * ell
+    k_tendons = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
+    return min(out, 2.0 * math.sqrt(tip_m / k_tendons))
+
+
+def check_physics(env: Environment) -> None:
+    """Reject a rod that does not fit the bore or a step that cannot be stable (InputError).
+
+    The tube itself is checked when it is built (:func:`~.tube.build_tube`).
+    """
+    cfg = env.physics
+    if cfg.shaft_diameter_mm >= cfg.bore_mm:
+        raise InputError(
+            f"field 'physics.shaft_diameter_mm': the {cfg.shaft_diameter_mm:g} mm rod does not "
+            f"fit the {cfg.bore_mm:g} mm bore (physics.bore_mm)"
+        )
+    if env.robot.length_mm >= cfg.modelled_length_mm:
+        raise InputError(
+            f"field 'physics.modelled_length_mm': {cfg.modelled_length_mm:g} mm must exceed the "
+            f"{env.robot.length_mm:g} mm bending section"
+        )
+    if cfg.modelled_length_mm >= cfg.catheter_length_mm:
+        raise InputError(
+            "field 'physics.modelled_length_mm': must be shorter than physics.catheter_length_mm"
+        )
+    limit = stable_step_s(env)
+    if cfg.dt_s > limit:
+        raise InputError(
+            f"field 'physics.dt_s': {cfg.dt_s:.3g} s is above the stable step {limit:.3g} s of "
+            "this rod (lower dt_s, or raise inertia_scale)"
+        )
+
+
+class PhysicsPlant:
+    """Motors and a Cosserat rod in the tube: tendon set-points in, tip pose out.
+
+    Parameters
+    ----------
+    env : Environment
+        ``env.physics`` the rod and tube, ``env.bends`` the path, ``env.robot`` the
+        section and motors; motor hunting as in the effect model.
+    """
+
+    def __init__(self, env: Environment) -> None:
+        self.model = build_rod_model(env)
+        self.section = env.section
+        robot = env.robot
+        fx = env.effects
+        self.q_limit_mm = robot.q_limit_mm
+        self.rate_limit_mm_s = robot.rate_limit_mm_s
+        self.motor_tau_s = robot.motor_tau_s
+        self.hunting_mm, self.hunting_tau_s = fx.hunting_mm, fx.hunting_tau_s
+        self._hunting: MotorHunting | None = None
+        n = self.section.n_tendons
+        self.q_motor_mm = np.zeros(n)
+        self.slack = np.zeros(n, dtype=bool)
+        self.t_s = 0.0
+        self.reset()
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """The rod settled in the tube, motors at 0, ``t = 0``; ``rng`` seeds the hunting."""
+        self.state, self.free_len = self.model.settled()
+        n = self.section.n_tendons
+        self._hunting = (
+            MotorHunting(n, self.hunting_mm, self.hunting_tau_s, rng)
+            if rng is not None and self.hunting_mm > 0
+            else None
+        )
+        self.q_motor_mm = np.zeros(n)
+        self._q_rod_m = np.zeros(n)
+        self.slack[:] = False
+        self.t_s = 0.0
+        x, q = self.state[0], self.state[2]
+        self._rest_section_len = self._section_lengths(x, q)
+
+    def set_slack(self, tendon: int) -> None:
+        """Tendon ``tendon`` slips at the motor: its length in the rod stays where it is."""
+        self.slack[tendon] = True
+
+    def clip_setpoint(self, q_setpoint_mm: ArrayLike) -> NDArray[np.float64]:
+        """Check the shape and clip to the position limits, shape (n,)."""
+        return clip_setpoint(q_setpoint_mm, self.section.n_tendons, self.q_limit_mm)
+
+    def substep(self, target_mm: NDArray[np.float64], dt_s: float) -> None:
+        """Motors one lag sub-step toward ``target_mm``, the rod ``dt_s`` behind them."""
+        self.q_motor_mm = motor_substep(
+            self.q_motor_mm, target_mm, dt_s, self.motor_tau_s, self.rate_limit_mm_s
+        )
+        q = self.q_motor_mm
+        if self._hunting is not None:
+            q = q + self._hunting.advance(dt_s)
+        q_new = np.where(self.slack, self._q_rod_m, q * _MM)
+        n_steps = max(1, round(dt_s / self.model.cfg.dt_s))
+        self.model.run(self.state, self._q_rod_m, q_new, n_steps, self.free_len)
+        if not np.all(np.isfinite(self.state[0])):
+            raise FloatingPointError("the rod diverged (lower physics.dt_s)")
+        self._q_rod_m = q_new
+        self.t_s += dt_s
+
+    # -- outputs -----------------------------------------------------------------------
+    def _section_lengths(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+        seg = self.model.segment_lengths(x, q)
+        off = 1 if self.model.cfg.tendon_routing == "lumen" else 0
+        return seg[:, self.model.n_shaft - self.model.first + off :].sum(axis=1)
+
+    @property
+    def q_distal_mm(self) -> NDArray[np.float64]:
+        """Shortening of each tendon's path along the bending section since rest, (n,) mm."""
+        x, q = self.state[0], self.state[2]
+        return (self._rest_section_len - self._section_lengths(x, q)) / _MM
+
+    @property
+    def tension_n(self) -> NDArray[np.float64]:
+        """Each tendon's tension at the tip (its last segment), shape (n,), N."""
+        return self.state[7][:, -1].copy()
+
+    @property
+    def motor_tension_n(self) -> NDArray[np.float64]:
+        """Each tendon's tension at the motor, shape (n,), N."""
+        return self.state[5].copy()
+
+    @property
+    def shaft_roll_rad(self) -> float:
+        """Roll of the rod at the tube exit about the exit axis (first section element)."""
+        d1 = self.state[2][0, :, self.model.n_shaft]
+        return math.atan2(d1[1], d1[0])
+
+    @property
+    def roll_rad(self) -> float:
+        """Camera mount roll plus the rod's roll at the exit, wrapped to [-pi, pi)."""
+        return float(wrap_angle(self.model.mount_roll_rad + self.shaft_roll_rad))
+
+    @property
+    def bending_rad(self) -> NDArray[np.float64]:
+        """Tip tangent relative to the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+        q = self.state[2]
+        d = q[:, :, self.model.n_shaft] @ q[2, :, -1]
+        theta = math.acos(min(1.0, max(-1.0, d[2])))
+        phi = math.atan2(d[1], d[0])
+        b = theta * np.array([math.cos(phi), math.sin(phi)])
+        return rotation_matrix(self.model.mount_roll_rad) @ b
+
+    @property
+    def tip2base(self) -> NDArray[np.float64]:
+        """Camera pose in the base (tube exit) frame, shape (4, 4), mm.
+
+        The camera is the rod's tip frame turned by the mount roll ``psi_m`` about its
+        axis: tendon 0's side ``d1`` is at ``psi_m`` in the image, as in the effect model.
+        """
+        x, q = self.state[0], self.state[2]
+        d1, d2, d3 = q[0, :, -1], q[1, :, -1], q[2, :, -1]
+        c, s = math.cos(self.model.mount_roll_rad), math.sin(self.model.mount_roll_rad)
+        pose = np.eye(4)
+        pose[:3, 0] = c * d1 - s * d2
+        pose[:3, 1] = s * d1 + c * d2
+        pose[:3, 2] = d3
+        pose[:3, 3] = x[:, -1] / _MM
+        return pose
