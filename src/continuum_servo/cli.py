@@ -272,6 +272,29 @@ def teleop(
     )
 
 
+@app.command()
+def export(
+    directory: Path = typer.Argument(  # noqa: B008
+        ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
+    ),
+    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    out: Path = typer.Option(  # noqa: B008
+        ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
+    ),
+    trial: str | None = typer.Option(None, "--trial", help="Trial id, in a folder of several."),
+    start_time: str | None = typer.Option(
+        None, "--start-time", help="Wall clock of t = 0: ISO 8601 or Unix s (older recordings)."
+    ),
+) -> None:
+    """Export a run for Foxglove / ROS 2 (rosbag2, mcap) or Rerun (docs/integrations.md)."""
+    from continuum_servo.export import export_run
+
+    counts = export_run(directory, fmt, out, trial=trial, start_time=start_time)
+    typer.echo(f"wrote {out} ({sum(counts.values())} {'rows' if fmt == 'rerun' else 'messages'})")
+    for name, count in counts.items():
+        typer.echo(f"  {name}: {count}")
+
+
 _OPTION_OF_FIELD = {
     "envs": "--env",
     "alphas": "--alpha",

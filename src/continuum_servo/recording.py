@@ -2,12 +2,14 @@
 
 A recording is a folder::
 
-    meta.json       format, version, tendon count, frame size, and what the caller adds
-                    (source, estimator, alpha, controller config, ...)
+    meta.json       format, version, tendon count, frame size, ``start_unix_ns`` (the
+                    wall-clock time of ``t_s = 0``, ns since the Unix epoch), and what
+                    the caller adds (source, estimator, alpha, controller config, ...)
     samples.csv     one row per frame: the trial log columns of
                     :func:`~continuum_servo.experiments.logs.trial_csv_columns` plus
                     ``frame`` (file name), ``t_us`` (exact time, integer microseconds),
-                    ``held``, ``reason``, ``flow_valid``, ``flow_quality``
+                    ``held``, ``reason``, ``flow_valid``, ``flow_quality`` and the
+                    measured motor positions ``q0_motor_mm ..`` (empty when unknown)
     frames/         000000.png, 000001.png, ... (lossless, so a replay sees the same pixels)
 
 Row ``k`` holds frame ``k``, the flow measured over the interval ending at frame ``k``
@@ -32,7 +34,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import TrialCsvWriter, atomic_write_json, trial_csv_columns
+from continuum_servo.experiments.logs import (
+    TrialCsvWriter,
+    atomic_write_json,
+    motor_columns,
+    trial_csv_columns,
+)
 
 __all__ = ["RECORDING_FORMAT", "Recorder", "Recording", "load_recording"]
 
@@ -98,7 +105,8 @@ class Recorder:
             **(meta or {}),
         }
         self._csv = TrialCsvWriter(
-            self.directory / "samples.csv", trial_csv_columns(n_tendons, _EXTRA_COLUMNS)
+            self.directory / "samples.csv",
+            trial_csv_columns(n_tendons, (*_EXTRA_COLUMNS, *motor_columns(n_tendons))),
         )
         self._shape: tuple[int, ...] | None = None
         self.frames = 0
@@ -120,6 +128,7 @@ class Recorder:
         held: bool = False,
         reason: str = "",
         true_roll_rad: float | None = None,
+        q_motor_mm: ArrayLike | None = None,
     ) -> int:
         """Save one frame and its row; return the frame index.
 
@@ -144,6 +153,9 @@ class Recorder:
             Whether the controller held and why.
         true_roll_rad : float, optional
             Ground truth (simulation only).
+        q_motor_mm : array_like, shape (n,), optional
+            Measured motor positions at this frame, mm (the robot's STATE, or the
+            simulator's motors); None when unknown (a dry run without a robot).
         """
         img = np.asarray(frame)
         if img.dtype != np.uint8 or img.ndim not in (2, 3):
@@ -153,6 +165,8 @@ class Recorder:
         if self._shape is None:
             self._shape = img.shape
             self.meta["frame_shape"] = list(img.shape)
+            # The wall clock of t_s = 0, so that exports carry absolute times.
+            self.meta["start_unix_ns"] = time.time_ns() - round(float(t_s) * 1e9)
             atomic_write_json(self.directory / "meta.json", self.meta)
         elif img.shape != self._shape:
             raise ValueError(f"frame shape changed from {self._shape} to {img.shape}")
@@ -178,6 +192,9 @@ class Recorder:
             "flow_quality": flow_quality,
             **{f"q{i}_mm": float(v) for i, v in enumerate(q)},
         }
+        if q_motor_mm is not None:
+            qm = np.asarray(q_motor_mm, dtype=np.float64).reshape(self.n_tendons)
+            row.update(zip(motor_columns(self.n_tendons), (float(v) for v in qm), strict=True))
         if flow_px is not None:
             flow = np.asarray(flow_px, dtype=np.float64).reshape(2)
             row["flow_x_px"], row["flow_y_px"] = float(flow[0]), float(flow[1])
@@ -200,6 +217,7 @@ class Recorder:
         target_px: ArrayLike | None,
         *,
         true_roll_rad: float | None = None,
+        q_motor_mm: ArrayLike | None = None,
     ) -> int:
         """Record one controller step: :meth:`write` filled from its outputs.
 
@@ -216,6 +234,8 @@ class Recorder:
             The detected marker.
         true_roll_rad : float, optional
             Ground truth (simulation only).
+        q_motor_mm : array_like, shape (n,), optional
+            Measured motor positions at ``frame``, mm.
         """
         return self.write(
             t_s,
@@ -231,6 +251,7 @@ class Recorder:
             held=output.held,
             reason=output.reason,
             true_roll_rad=true_roll_rad,
+            q_motor_mm=q_motor_mm,
         )
 
     def close(self) -> None:
@@ -267,6 +288,13 @@ class Recording:
     target_px : ndarray, shape (K, 2)
         Recorded marker position (NaN where not seen).
     frame_paths : list of Path
+    theta_meas_rad : ndarray, shape (K,)
+        Measurement accepted on each frame (NaN where none).
+    true_roll_rad : ndarray, shape (K,)
+        Simulated roll ``psi`` (NaN off the simulator).
+    q_motor_mm : ndarray, shape (K, n)
+        Measured motor positions (NaN where unknown, and in recordings made before
+        they were recorded).
     """
 
     directory: Path
@@ -278,6 +306,9 @@ class Recording:
     theta_hat_rad: NDArray[np.float64]
     target_px: NDArray[np.float64]
     frame_paths: list[Path]
+    theta_meas_rad: NDArray[np.float64]
+    true_roll_rad: NDArray[np.float64]
+    q_motor_mm: NDArray[np.float64]
 
     def __len__(self) -> int:
         return len(self.frame_paths)
@@ -303,6 +334,17 @@ def _number(text: str, source: str, field: str, *, required: bool) -> float:
     if not math.isfinite(value):
         raise InputError(f"{source}: field '{field}': not finite")
     return value
+
+
+_OPTIONAL_NUMBERS = (
+    "flow_x_px",
+    "flow_y_px",
+    "theta_hat_deg",
+    "theta_meas_deg",
+    "true_roll_deg",
+    "target_x_px",
+    "target_y_px",
+)
 
 
 def load_recording(directory: str | Path) -> Recording:
@@ -347,8 +389,10 @@ def load_recording(directory: str | Path) -> Recording:
         src = f"{csv_path}: line {line}"
         for name in ("t_us", "cmd_x_px", "cmd_y_px", *(f"q{i}_mm" for i in range(n))):
             cols.setdefault(name, []).append(_number(row[name], src, name, required=True))
-        for name in ("flow_x_px", "flow_y_px", "theta_hat_deg", "target_x_px", "target_y_px"):
-            cols.setdefault(name, []).append(_number(row[name], src, name, required=False))
+        for name in (*_OPTIONAL_NUMBERS, *motor_columns(n)):
+            # Motor columns are absent in recordings made before they were recorded.
+            value = row.get(name) or ""
+            cols.setdefault(name, []).append(_number(value, src, name, required=False))
     paths = []
     for line, row in enumerate(rows, start=2):
         rel = Path(row["frame"])
@@ -366,4 +410,7 @@ def load_recording(directory: str | Path) -> Recording:
         theta_hat_rad=np.radians(arr["theta_hat_deg"]),
         target_px=np.stack([arr["target_x_px"], arr["target_y_px"]], axis=1),
         frame_paths=paths,
+        theta_meas_rad=np.radians(arr["theta_meas_deg"]),
+        true_roll_rad=np.radians(arr["true_roll_deg"]),
+        q_motor_mm=np.stack([arr[name] for name in motor_columns(n)], axis=1),
     )

@@ -27,6 +27,7 @@ __all__ = [
     "atomic_write_text",
     "finite_or_none",
     "markdown_table",
+    "motor_columns",
     "trial_csv_columns",
 ]
 
@@ -55,6 +56,11 @@ def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
         Further columns appended after ``true_roll_deg`` (e.g. ``held``, ``reason``).
     """
     return [*BASE_COLUMNS, *(f"q{i}_mm" for i in range(n_tendons)), "true_roll_deg", *extra]
+
+
+def motor_columns(n_tendons: int) -> list[str]:
+    """Measured motor position columns ``q0_motor_mm .. q{n-1}_motor_mm`` (mm)."""
+    return [f"q{i}_motor_mm" for i in range(n_tendons)]
 
 
 def finite_or_none(value: Any) -> Any:

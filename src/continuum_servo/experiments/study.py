@@ -5,7 +5,8 @@ Layout of an output folder (``continuum-servo reproduce`` or ``run``)::
     study.json            the study's configuration (to repeat or resume it)
     summary.json          {"trials": [...]} one record per trial (written atomically)
     summary.md            the same as a table
-    trials/<id>.csv       per-frame signals, written and flushed row by row
+    trials/<id>.csv       per-frame signals (the simulated motors' positions included),
+                          written and flushed row by row
     trials/<id>.json      the trial's record (atomically, at its end or interruption)
     fig_distance.png      pixel distance over time, one panel per env (paper's Fig. 5)
     fig_target_path.png   target path in the image, alpha 1 vs 0.95 in one-bend (Fig. 1)
@@ -41,6 +42,7 @@ from continuum_servo.experiments.logs import (
     atomic_write_json,
     atomic_write_text,
     markdown_table,
+    motor_columns,
     trial_csv_columns,
 )
 from continuum_servo.experiments.outcome import classify_trial
@@ -307,7 +309,8 @@ def run_one_trial(
     env = cfg.environment()
     cam = env.pinhole_camera
     csv_path = out / "trials" / f"{spec.trial_id}.csv"
-    columns = trial_csv_columns(env.section.n_tendons, EXTRA_CSV_COLUMNS)
+    motors = motor_columns(env.section.n_tendons)
+    columns = trial_csv_columns(env.section.n_tendons, (*EXTRA_CSV_COLUMNS, *motors))
     vw = (
         None
         if video is None
@@ -356,6 +359,7 @@ def run_one_trial(
                     motion,
                     target,
                     true_roll_rad=None if roll is None else math.radians(roll),
+                    q_motor_mm=[row[c] for c in motors],
                 )
             pending += 1
             if progress is not None and pending >= 30:

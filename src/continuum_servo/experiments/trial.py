@@ -34,6 +34,7 @@ from continuum_servo.adaptation import (
 )
 from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
+from continuum_servo.experiments.logs import motor_columns
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
 from continuum_servo.safety import SafetyConfig, SafetyMonitor, hold_without_frame
@@ -49,8 +50,8 @@ FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, di
 ``row`` holds the frame's signals under the per-frame log's column names
 (:func:`continuum_servo.experiments.logs.trial_csv_columns`, plus ``held``, ``reason``,
 ``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
-``true_target_y_px`` and ``faults``, the injected faults that struck the frame, joined
-by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
+``true_target_y_px``, the simulated motors' positions ``q0_motor_mm ..`` at the frame
+and ``faults``, the injected faults that struck the frame, joined by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
 arrived (also when the safety gate rejected it), or a black frame when nothing did.
 """
 
@@ -398,6 +399,7 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
                 k, t_s, target, true_target, theta_meas, out, motion, true_roll, camera.centre_px
             )
             row["faults"] = faults[-1]
+            row.update(zip(motor_columns(n), (float(v) for v in q_motor[k]), strict=True))
             on_frame(k, frame, motion, out, row)
         if k + 1 < n_frames:
             t4 = clock()

@@ -339,7 +339,8 @@ def run_servo(
             )
             summary.theta_hat_rad = out.theta_hat_rad
             if recorder is not None:
-                recorder.write_step(t_s, frame, out, motion, target)
+                measured = None if state is None else state.q_motor_mm  # the robot's STATE
+                recorder.write_step(t_s, frame, out, motion, target, q_motor_mm=measured)
             if on_step is not None:
                 on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason))
             k += 1

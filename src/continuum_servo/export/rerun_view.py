@@ -1,0 +1,242 @@
+"""The Rerun view of a run: live (``--rerun``, ``--rerun-save``) or from a log (``export``).
+
+One timeline, ``time`` (absolute, UTC), carries every entity (docs/integrations.md)::
+
+    camera/image              the frame (gray, or BGR for a dot marker)
+    camera/image/centre       the set-point, static
+    camera/image/points       tracked feature points (live only: they are not recorded)
+    camera/image/target       the detected marker
+    camera/image/flow         arrow from the centre: measured image motion, x ARROW_SCALE
+    camera/image/command      arrow from the centre: command c, x ARROW_SCALE
+    plots/distance_px         |target - centre|, px
+    plots/theta_hat_deg       the estimate used on the frame
+    plots/theta_meas_deg      the measurement accepted on the frame
+    plots/true_correction_deg -psi, what theta_hat should reach (simulation only)
+    tendons/setpoint/q<i>     set-points, mm
+    tendons/position/q<i>     measured motor positions, mm
+
+Angles are degrees and lengths mm here: the view is the user boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from continuum_servo.export import check_new_output
+from continuum_servo.export.source import RigLog
+from continuum_servo.geometry import wrap_angle
+
+__all__ = ["ARROW_SCALE", "TIMELINE", "RerunView", "ViewSample", "open_view", "write_rrd"]
+
+TIMELINE = "time"
+ARROW_SCALE = 10.0  # a 3 px/frame step drawn 30 px long, visible on a 400 px image
+APPLICATION_ID = "continuum-servo"
+
+
+@dataclass(frozen=True)
+class ViewSample:
+    """One frame's signals for the view (internal units; None where there is none).
+
+    Attributes
+    ----------
+    t_s : float
+        Frame time from the start, s.
+    frame : ndarray of uint8, shape (H, W) or (H, W, 3), optional
+    points_px : ndarray, shape (M, 2), optional
+        Tracked feature points on the frame.
+    target_px, flow_px, command_px : ndarray, shape (2,), optional
+        Marker, measured motion (px/frame), command (px/frame).
+    distance_px, theta_hat_rad, theta_meas_rad, true_roll_rad : float, optional
+    q_setpoint_mm, q_motor_mm : ndarray, shape (n,), optional
+    """
+
+    t_s: float
+    frame: NDArray[np.uint8] | None = None
+    points_px: NDArray[np.float64] | None = None
+    target_px: NDArray[np.float64] | None = None
+    flow_px: NDArray[np.float64] | None = None
+    command_px: NDArray[np.float64] | None = None
+    distance_px: float | None = None
+    theta_hat_rad: float | None = None
+    theta_meas_rad: float | None = None
+    true_roll_rad: float | None = None
+    q_setpoint_mm: NDArray[np.float64] | None = None
+    q_motor_mm: NDArray[np.float64] | None = None
+
+
+def _finite(value: ArrayLike | None) -> NDArray[np.float64] | None:
+    """The value as a float array, or None when absent or not all finite."""
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64)
+    return arr if arr.size and np.isfinite(arr).all() else None
+
+
+def _deg(angle_rad: float | None) -> float | None:
+    return None if angle_rad is None else math.degrees(angle_rad)
+
+
+class RerunView:
+    """Log frames to a Rerun viewer (spawned, or the one already listening) and/or a file.
+
+    Parameters
+    ----------
+    live : bool
+        Spawn a viewer on 127.0.0.1:9876, or connect to the one listening there.
+    save : Path, optional
+        Also stream everything to this new ``.rrd`` file.
+    start_unix_ns : int
+        Wall clock of ``t_s = 0``, ns since the Unix epoch.
+    name : str
+        Recording name shown in the viewer.
+    """
+
+    def __init__(
+        self,
+        *,
+        live: bool = False,
+        save: Path | None = None,
+        start_unix_ns: int,
+        name: str = APPLICATION_ID,
+    ) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{name}-{start_unix_ns}")
+        sinks: list[Any] = []
+        if live:
+            rr.spawn(connect=False)  # a viewer already on the port is reused
+            sinks.append(rr.GrpcSink())
+        if save is not None:
+            sinks.append(rr.FileSink(str(save)))
+        self.rec.set_sinks(*sinks)
+        self.rec.send_recording_name(name)
+        self.start_unix_ns = int(start_unix_ns)
+        self.rows: Counter[str] = Counter()
+        self._centre_logged = False
+
+    def _log(self, entity: str, archetype: Any, *, static: bool = False) -> None:
+        self.rec.log(entity, archetype, static=static)
+        if not static:
+            self.rows[entity] += 1
+
+    def _image(self, frame: NDArray[np.uint8]) -> None:
+        rr = self._rr
+        colour = frame.ndim == 3
+        self._log("camera/image", rr.Image(frame, color_model="BGR" if colour else "L"))
+        if not self._centre_logged:
+            h, w = frame.shape[:2]
+            centre = [[(w - 1) / 2.0, (h - 1) / 2.0]]  # PinholeCamera.centre_px
+            self._log("camera/image/centre", rr.Points2D(centre, radii=4.0), static=True)
+            self._centre = np.asarray(centre[0])
+            self._centre_logged = True
+
+    def _arrow(self, entity: str, vector: NDArray[np.float64] | None) -> None:
+        if vector is not None and self._centre_logged:
+            self._log(
+                entity,
+                self._rr.Arrows2D(origins=[self._centre], vectors=[ARROW_SCALE * vector]),
+            )
+
+    def _scalar(self, entity: str, value: float | None) -> None:
+        if value is not None and math.isfinite(value):
+            self._log(entity, self._rr.Scalars(float(value)))
+
+    def _tendons(self, entity: str, q_mm: NDArray[np.float64] | None) -> None:
+        if q_mm is not None:
+            for i, qi in enumerate(q_mm):
+                self._log(f"{entity}/q{i}", self._rr.Scalars(float(qi)))
+
+    def log(self, s: ViewSample) -> None:
+        """Log one frame's signals at ``start + t_s`` on the ``time`` timeline."""
+        rr = self._rr
+        stamp = np.datetime64(self.start_unix_ns + round(s.t_s * 1e9), "ns")
+        self.rec.set_time(TIMELINE, timestamp=stamp)
+        if s.frame is not None:
+            self._image(np.asarray(s.frame))
+        if (points := _finite(s.points_px)) is not None:
+            self._log("camera/image/points", rr.Points2D(points.reshape(-1, 2), radii=1.5))
+        if (target := _finite(s.target_px)) is not None:
+            self._log("camera/image/target", rr.Points2D([target], radii=5.0))
+        self._arrow("camera/image/flow", _finite(s.flow_px))
+        self._arrow("camera/image/command", _finite(s.command_px))
+        self._scalar("plots/distance_px", s.distance_px)
+        self._scalar("plots/theta_hat_deg", _deg(s.theta_hat_rad))
+        self._scalar("plots/theta_meas_deg", _deg(s.theta_meas_rad))
+        if s.true_roll_rad is not None and math.isfinite(s.true_roll_rad):
+            self._scalar("plots/true_correction_deg", _deg(float(wrap_angle(-s.true_roll_rad))))
+        self._tendons("tendons/setpoint", _finite(s.q_setpoint_mm))
+        self._tendons("tendons/position", _finite(s.q_motor_mm))
+
+    def scalar(self, t_s: float, entity: str, value: float) -> None:
+        """Log one more scalar (e.g. a replayed estimate) at ``start + t_s``."""
+        stamp = np.datetime64(self.start_unix_ns + round(t_s * 1e9), "ns")
+        self.rec.set_time(TIMELINE, timestamp=stamp)
+        self._scalar(entity, value)
+
+    def close(self) -> None:
+        """Flush and close the sinks (the file gets its footer)."""
+        self.rec.flush()
+        self.rec.disconnect()
+
+    def __enter__(self) -> RerunView:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_view(
+    live: bool, save: str | Path | None, *, start_unix_ns: int, name: str = APPLICATION_ID
+) -> RerunView | None:
+    """The view that ``--rerun`` / ``--rerun-save FILE.rrd`` ask for, or None for neither.
+
+    A ``save`` file that exists is refused (nothing is overwritten).
+    """
+    if not live and save is None:
+        return None
+    path = None if save is None else Path(save)
+    if path is not None:
+        check_new_output(path, ".rrd", option="--rerun-save")
+    return RerunView(live=live, save=path, start_unix_ns=start_unix_ns, name=name)
+
+
+def log_samples(log: RigLog) -> Iterator[ViewSample]:
+    """The view samples of every frame of a loaded log (its frames read one by one)."""
+    frames = log.frames()
+    for k in range(len(log)):
+        yield ViewSample(
+            t_s=float(log.t_ns[k]) * 1e-9,
+            frame=next(frames) if log.has_frames else None,
+            target_px=log.target_px[k],
+            flow_px=log.flow_px[k],
+            command_px=log.command_px[k],
+            distance_px=float(log.distance_px[k]),
+            theta_hat_rad=float(log.theta_hat_rad[k]),
+            theta_meas_rad=float(log.theta_meas_rad[k]),
+            true_roll_rad=float(log.true_roll_rad[k]),
+            q_setpoint_mm=log.q_setpoint_mm[k],
+            q_motor_mm=log.q_motor_mm[k],
+        )
+
+
+def log_to_view(view: RerunView, log: RigLog) -> None:
+    """Log every frame of ``log`` to ``view``."""
+    for sample in log_samples(log):
+        view.log(sample)
+
+
+def write_rrd(log: RigLog, out: Path) -> dict[str, int]:
+    """``export --format rerun``: the whole log as a new ``.rrd`` file; rows per entity."""
+    check_new_output(out, ".rrd")
+    with RerunView(save=out, start_unix_ns=log.start_unix_ns, name=log.source.name) as view:
+        log_to_view(view, log)
+    return dict(view.rows)
