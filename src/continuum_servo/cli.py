@@ -33,6 +33,20 @@ def fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+# Options shared by run, servo, replay and teleop (docs/integrations.md).
+_RERUN_OPTION = typer.Option(
+    False, "--rerun", help="Show the run in Rerun (spawn a viewer or connect to the open one)."
+)
+_RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
+
+
+def _rerun(live: bool, save: Path | None) -> object:
+    """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
+    from continuum_servo.export.rerun_view import rerun_options
+
+    return rerun_options(live, save)
+
+
 @app.callback()
 def _root() -> None:
     """Model-free visual control of continuum robots via orientation adaptation."""
@@ -157,6 +171,8 @@ def servo(
     max_age: float = typer.Option(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import make_estimator
@@ -179,6 +195,7 @@ def servo(
         allow_remote=allow_remote,
         max_age_s=None if max_age == 0 else max_age,
         verbose=verbose,
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
 
@@ -193,6 +210,8 @@ def replay(
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
@@ -200,10 +219,15 @@ def replay(
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
+    view_options = _rerun(rerun, rerun_save)
     recording = load_recording(directory)
     estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
+    if view_options is not None:
+        from continuum_servo.export.rerun_view import show_replay
+
+        show_replay(view_options, recording, result)
     typer.echo(f"replayed {len(recording)} frames from {directory}")
     for label, theta in result.theta_hat_rad.items():
         n_used = int(result.accepted[label].sum())
@@ -234,6 +258,8 @@ def teleop(
     record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
     from continuum_servo.adaptation import make_estimator
@@ -268,6 +294,7 @@ def teleop(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
 
@@ -469,6 +496,8 @@ def run(
     record: Path | None = typer.Option(  # noqa: B008
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
@@ -486,6 +515,7 @@ def run(
         "faults": faults,
     }
     spec = _from_options(TrialSpec, data)
+    view = _rerun(rerun, rerun_save)
     cfg = StudyConfig(
         envs=(env,),
         alphas=(alpha,),
@@ -496,7 +526,14 @@ def run(
     )
     out_dir = out or _default_out()
     result = run_study(
-        cfg, out_dir, jobs=1, video=video, record=record, show_progress=progress, specs=[spec]
+        cfg,
+        out_dir,
+        jobs=1,
+        video=video,
+        record=record,
+        rerun=view,
+        show_progress=progress,
+        specs=[spec],
     )
     _report_study(result, out_dir)
 

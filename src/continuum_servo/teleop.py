@@ -355,13 +355,15 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
+    rerun: Any = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo teleop`` does live: arrow keys drive the view.
 
     The servo session (:func:`~continuum_servo.hardware.servo.servo_session`: camera,
     link, holds, recording) runs with the keyboard operator's virtual target; ``q``
-    quits, space stops pushing (the controller then holds).
+    quits, space stops pushing (the controller then holds). ``rerun`` (RerunOptions)
+    shows every frame in Rerun.
     """
     if not speed_px > 0:
         raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
@@ -381,5 +383,6 @@ def teleop_session(
             allow_remote=allow_remote,
             aim=push_aim(operator.poll, rig.controller.gain_per_frame),
             stop=lambda: operator.quit,
+            rerun=rerun,
             emit=emit,
         )

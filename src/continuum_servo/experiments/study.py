@@ -275,6 +275,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
+    rerun: Any = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -294,6 +295,8 @@ def run_one_trial(
         (:class:`~continuum_servo.recording.Recorder`), for ``replay``.
     progress : callable, optional
         Called with the number of frames done since its last call.
+    rerun : RerunOptions, optional
+        Show every frame in Rerun (:mod:`continuum_servo.export.rerun_view`).
 
     Returns
     -------
@@ -325,6 +328,7 @@ def run_one_trial(
             n_tendons=env.section.n_tendons,
             meta={"source": "simulator", **spec.model_dump()},
         )
+    view = None if rerun is None else rerun.open(start_unix_ns=time.time_ns(), name=spec.trial_id)
     pending = 0
     started = time.perf_counter()
     interrupted = False
@@ -361,6 +365,11 @@ def run_one_trial(
                     true_roll_rad=None if roll is None else math.radians(roll),
                     q_motor_mm=[row[c] for c in motors],
                 )
+            if view is not None:
+                from continuum_servo.export.rerun_view import sample_from_row
+
+                n = env.section.n_tendons
+                view.log(sample_from_row(row, n, frame, motion.points_curr))
             pending += 1
             if progress is not None and pending >= 30:
                 progress(pending)
@@ -376,6 +385,8 @@ def run_one_trial(
                 vw.close()
             if recorder is not None:
                 recorder.close()
+            if view is not None:
+                view.close()
     with _signals_ignored(interrupted):
         if progress is not None and pending:
             progress(pending)
@@ -535,6 +546,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
+    rerun: Any = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:
@@ -554,6 +566,8 @@ def run_study(
         ``<stem>_<trial id>.mp4`` per trial beside it.
     record : path, optional
         Record the frames of a single trial into this folder (``run --record``).
+    rerun : RerunOptions, optional
+        Show the frames of a single trial in Rerun (``run --rerun``, ``--rerun-save``).
     show_progress : bool
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
@@ -579,8 +593,10 @@ def run_study(
     skipped = [s.trial_id for s in specs if s not in todo]
     if record is not None and len(specs) != 1:
         raise InputError("--record: recording needs a single trial (use the 'run' command)")
+    if rerun is not None and len(specs) != 1:
+        raise InputError("--rerun: the live view needs a single trial (use the 'run' command)")
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    if record is not None:
+    if record is not None or rerun is not None:
         jobs = 1
     fps = 30.0
     total_frames = sum(round(s.seconds * fps) for s in todo)
@@ -600,6 +616,7 @@ def run_study(
                         video=_video_path(video, spec, single),
                         record=record,
                         progress=advance,
+                        rerun=rerun,
                     )
                 except KeyboardInterrupt:
                     interrupted = True

@@ -51,8 +51,9 @@ FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, di
 (:func:`continuum_servo.experiments.logs.trial_csv_columns`, plus ``held``, ``reason``,
 ``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
 ``true_target_y_px``, the simulated motors' positions ``q0_motor_mm ..`` at the frame
-and ``faults``, the injected faults that struck the frame, joined by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
-arrived (also when the safety gate rejected it), or a black frame when nothing did.
+and ``faults``, the injected faults that struck the frame, joined by ``+``), in user
+units (degrees), None where there is no value. ``frame`` is what arrived (also when the
+safety gate rejected it), or a black frame when nothing did.
 """
 
 

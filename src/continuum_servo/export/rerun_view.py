@@ -21,6 +21,7 @@ Angles are degrees and lengths mm here: the view is the user boundary.
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -31,10 +32,22 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.export import check_new_output
-from continuum_servo.export.source import RigLog
+from continuum_servo.export.source import RigLog, log_of_recording
 from continuum_servo.geometry import wrap_angle
 
-__all__ = ["ARROW_SCALE", "TIMELINE", "RerunView", "ViewSample", "open_view", "write_rrd"]
+__all__ = [
+    "ARROW_SCALE",
+    "TIMELINE",
+    "RerunOptions",
+    "RerunView",
+    "ViewSample",
+    "log_to_view",
+    "rerun_options",
+    "sample_from_row",
+    "sample_from_step",
+    "show_replay",
+    "write_rrd",
+]
 
 TIMELINE = "time"
 ARROW_SCALE = 10.0  # a 3 px/frame step drawn 30 px long, visible on a 400 px image
@@ -194,19 +207,94 @@ class RerunView:
         self.close()
 
 
-def open_view(
-    live: bool, save: str | Path | None, *, start_unix_ns: int, name: str = APPLICATION_ID
-) -> RerunView | None:
-    """The view that ``--rerun`` / ``--rerun-save FILE.rrd`` ask for, or None for neither.
+@dataclass(frozen=True)
+class RerunOptions:
+    """What ``--rerun`` and ``--rerun-save FILE.rrd`` ask for (checked when made).
 
-    A ``save`` file that exists is refused (nothing is overwritten).
+    Parameters
+    ----------
+    live : bool
+        Spawn a viewer or connect to the one listening on 127.0.0.1:9876.
+    save : str or Path, optional
+        New ``.rrd`` file; one that exists is refused (nothing is overwritten).
     """
-    if not live and save is None:
-        return None
-    path = None if save is None else Path(save)
-    if path is not None:
-        check_new_output(path, ".rrd", option="--rerun-save")
-    return RerunView(live=live, save=path, start_unix_ns=start_unix_ns, name=name)
+
+    live: bool = False
+    save: str | Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.save is not None:
+            check_new_output(Path(self.save), ".rrd", option="--rerun-save")
+
+    def open(self, *, start_unix_ns: int, name: str = APPLICATION_ID) -> RerunView:
+        """Start the view; ``t_s = 0`` is at ``start_unix_ns``."""
+        save = None if self.save is None else Path(self.save)
+        return RerunView(live=self.live, save=save, start_unix_ns=start_unix_ns, name=name)
+
+
+def rerun_options(live: bool, save: str | Path | None) -> RerunOptions | None:
+    """The options of the command line, or None when neither is given."""
+    return None if not live and save is None else RerunOptions(live, save)
+
+
+def _opt(value: Any) -> NDArray[np.float64] | None:
+    return None if value is None else np.asarray(value, dtype=np.float64)
+
+
+def sample_from_row(
+    row: dict[str, Any],
+    n_tendons: int,
+    frame: NDArray[np.uint8] | None = None,
+    points_px: NDArray[np.float64] | None = None,
+) -> ViewSample:
+    """A view sample from a per-frame log row (degrees, None for missing: the trial's
+    :data:`~continuum_servo.experiments.trial.FrameCallback` row)."""
+
+    def rad(name: str) -> float | None:
+        return None if row.get(name) is None else math.radians(row[name])
+
+    def pair(prefix: str) -> NDArray[np.float64] | None:
+        x, y = row.get(f"{prefix}_x_px"), row.get(f"{prefix}_y_px")
+        return None if x is None or y is None else np.array([x, y], dtype=np.float64)
+
+    motors = [row.get(f"q{i}_motor_mm") for i in range(n_tendons)]
+    return ViewSample(
+        t_s=float(row["t_s"]),
+        frame=frame,
+        points_px=points_px,
+        target_px=pair("target"),
+        flow_px=pair("flow"),
+        command_px=pair("cmd"),
+        distance_px=row.get("distance_px"),
+        theta_hat_rad=rad("theta_hat_deg"),
+        theta_meas_rad=rad("theta_meas_deg"),
+        true_roll_rad=rad("true_roll_deg"),
+        q_setpoint_mm=np.array([row[f"q{i}_mm"] for i in range(n_tendons)], dtype=np.float64),
+        q_motor_mm=None if None in motors else np.array(motors, dtype=np.float64),
+    )
+
+
+def sample_from_step(step: Any) -> ViewSample:
+    """A view sample from a :class:`~continuum_servo.hardware.servo.ServoStep`."""
+    out, motion = step.output, step.motion
+    target = _opt(step.target_px)
+    distance = None
+    if target is not None and step.frame is not None:
+        h, w = step.frame.shape[:2]  # distance to PinholeCamera.centre_px
+        distance = float(np.hypot(target[0] - (w - 1) / 2.0, target[1] - (h - 1) / 2.0))
+    return ViewSample(
+        t_s=step.t_s,
+        frame=step.frame,
+        points_px=None if motion is None else _opt(motion.points_curr),
+        target_px=target,
+        flow_px=None if motion is None or not motion.valid else _opt(motion.flow),
+        command_px=None if out is None else _opt(out.command_px),
+        distance_px=distance,
+        theta_hat_rad=None if out is None else out.theta_hat_rad,
+        theta_meas_rad=None if out is None else out.theta_meas_rad,
+        q_setpoint_mm=None if out is None else _opt(out.q_setpoint_mm),
+        q_motor_mm=_opt(step.q_motor_mm),
+    )
 
 
 def log_samples(log: RigLog) -> Iterator[ViewSample]:
@@ -232,6 +320,26 @@ def log_to_view(view: RerunView, log: RigLog) -> None:
     """Log every frame of ``log`` to ``view``."""
     for sample in log_samples(log):
         view.log(sample)
+
+
+def show_replay(options: RerunOptions, recording: Any, result: Any) -> None:
+    """``replay --rerun``: the recording, plus each replayed estimate as
+    ``plots/replay_theta_hat_deg/<label>``.
+
+    Parameters
+    ----------
+    options : RerunOptions
+    recording : Recording
+    result : ReplayResult
+        :func:`~continuum_servo.replay.replay_recording` of ``recording``.
+    """
+    log = log_of_recording(recording)
+    with options.open(start_unix_ns=log.start_unix_ns, name=log.source.name) as view:
+        log_to_view(view, log)
+        for label, theta in result.theta_hat_rad.items():
+            entity = "plots/replay_theta_hat_deg/" + re.sub(r"[^A-Za-z0-9_.-]", "_", label)
+            for t_s, theta_rad in zip(result.t_s, theta, strict=True):
+                view.scalar(float(t_s), entity, math.degrees(theta_rad))
 
 
 def write_rrd(log: RigLog, out: Path) -> dict[str, int]:

@@ -28,7 +28,7 @@ from continuum_servo.errors import InputError
 from continuum_servo.experiments.logs import motor_columns
 from continuum_servo.recording import Recording, load_recording
 
-__all__ = ["RigLog", "load_rig_log", "parse_start_time", "start_time_ns"]
+__all__ = ["RigLog", "load_rig_log", "log_of_recording", "parse_start_time", "start_time_ns"]
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,8 @@ def start_time_ns(directory: Path, meta: dict | None, start_time: str | None) ->
     return (directory / "study.json").stat().st_mtime_ns
 
 
-def _from_recording(recording: Recording, start_time: str | None) -> RigLog:
+def log_of_recording(recording: Recording, start_time: str | None = None) -> RigLog:
+    """A loaded recording as a :class:`RigLog` (``start_time`` as in :func:`load_rig_log`)."""
     shape = recording.meta.get("frame_shape") or [0, 0]
     centre = np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0])  # PinholeCamera.centre_px
     return RigLog(
@@ -232,7 +233,7 @@ def load_rig_log(
     if not root.is_dir():
         raise InputError(f"{root}: folder not found")
     if (root / "meta.json").is_file():
-        return _from_recording(load_recording(root), start_time)
+        return log_of_recording(load_recording(root), start_time)
     if (root / "study.json").is_file():
         return _from_trial_folder(root, trial, start_time)
     raise InputError(f"{root}: not a recording (no meta.json) nor a trial folder (no study.json)")

@@ -110,6 +110,8 @@ class ServoStep:
     """What one frame did, for logs (and the dry-run printout).
 
     ``output`` is None when the step was skipped (robot lost); ``reason`` then says why.
+    ``frame`` is the controlled frame and ``q_motor_mm`` the motor positions of the
+    robot's last STATE (mm), for a live view; None on skipped steps.
     """
 
     k: int
@@ -119,6 +121,8 @@ class ServoStep:
     output: ControlOutput | None
     sent: bool
     reason: str
+    frame: NDArray[np.uint8] | None = None
+    q_motor_mm: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -338,11 +342,11 @@ def run_servo(
                 summary.max_abs_setpoint_mm, float(np.max(np.abs(q_mm)))
             )
             summary.theta_hat_rad = out.theta_hat_rad
+            measured = None if state is None else state.q_motor_mm  # the robot's STATE
             if recorder is not None:
-                measured = None if state is None else state.q_motor_mm  # the robot's STATE
                 recorder.write_step(t_s, frame, out, motion, target, q_motor_mm=measured)
             if on_step is not None:
-                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason))
+                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason, frame, measured))
             k += 1
     finally:
         summary.wall_s = time.monotonic() - start
@@ -368,6 +372,23 @@ def _step_event(step: ServoStep) -> dict[str, Any]:
     return event
 
 
+def _step_sink(
+    emit: Callable[[dict[str, Any]], None] | None, view: Any
+) -> Callable[[ServoStep], None] | None:
+    """The per-step callback: a ``step`` event and/or the live view's frame."""
+    if emit is None and view is None:
+        return None
+    from continuum_servo.export.rerun_view import sample_from_step
+
+    def on_step(step: ServoStep) -> None:
+        if emit is not None:
+            emit(_step_event(step))
+        if view is not None and step.output is not None:
+            view.log(sample_from_step(step))
+
+    return on_step
+
+
 def servo_session(
     *,
     camera: str,
@@ -385,6 +406,7 @@ def servo_session(
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
+    rerun: Any = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -408,6 +430,8 @@ def servo_session(
     aim, stop : callable, optional
         As in :func:`run_servo` (teleop passes the operator's); ``stop`` is checked
         besides SIGINT/SIGTERM.
+    rerun : RerunOptions, optional
+        Show every controlled frame in Rerun (:mod:`continuum_servo.export.rerun_view`).
     emit : callable
         Receives the events (``step``, ``summary``).
 
@@ -429,6 +453,7 @@ def servo_session(
     link: NetworkRobotLink | None = None
     source: FrameSource | None = None
     recorder: Recorder | None = None
+    view: Any = None
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
@@ -457,6 +482,8 @@ def servo_session(
                 },
             )
         log_steps = verbose or dry_run
+        if rerun is not None:
+            view = rerun.open(start_unix_ns=time.time_ns(), name=f"servo {camera}")
         with stop_on_signals() as stopped:
             summary = run_servo(
                 rig,
@@ -467,7 +494,7 @@ def servo_session(
                 seconds=seconds,
                 frame_timeout_s=frame_timeout_s,
                 recorder=recorder,
-                on_step=(lambda step: emit(_step_event(step))) if log_steps else None,
+                on_step=_step_sink(emit if log_steps else None, view),
                 stop=lambda: stopped() or (stop is not None and stop()),
                 aim=aim,
             )
@@ -476,6 +503,8 @@ def servo_session(
             link.close()  # sends HOLD
         if recorder is not None:
             recorder.close()
+        if view is not None:
+            view.close()
         if source is not None:
             source.close()
     emit(summary.as_dict())
