@@ -1,17 +1,32 @@
-"""Cost of one closed-loop frame: render + marker detection + KLT tracking + control.
+"""Cost of one closed-loop frame against the floor of the OpenCV calls it makes.
 
-Run: ``python benchmarks/bench_trial.py``. Runs short closed-loop trials (iir, alpha
-0.9) in an ideal environment and in the one-bend preset, and prints the best of three
-runs: total ms per frame, the share of each stage, and the ratio to the 4 ms target and
-to the 33.3 ms frame period of the 30 fps endoscope.
+Run: ``python benchmarks/bench_trial.py``. Runs short closed-loop trials (iir, alpha 0.9)
+in an ideal environment and in the one-bend preset and prints, per case:
+
+- the best of three runs: ms per frame and the share of each stage;
+- the floor: the same trial run once more with its cv2 calls recorded
+  (``benchmarks/floor.py``: the render's warp, the tracker's LK calls with its
+  configuration, the marker detection on the window it searches), replayed on the run's
+  own frames, best of 5;
+- the ratio frame / floor (target: at most 1.5), and the ratio to the 33.3 ms frame
+  period of the 30 fps endoscope.
+
+Both numbers come from the same process, one after the other, so the ratio holds on a
+loaded machine where the absolute times do not.
 """
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 from continuum_servo.experiments.trial import TrialConfig, run_trial
 from continuum_servo.sim import Environment, FrictionConfig
+from floor import capture_cv2_calls, replay_floor_s
 
-TARGET_MS = 4.0
+TARGET_RATIO = 1.5
 FRAME_MS = 1e3 / 30.0
 
 
@@ -24,19 +39,36 @@ def _ideal(roll_deg: float) -> Environment:
     )
 
 
+def measure(config: TrialConfig) -> dict[str, float]:
+    """Best-of-3 ms per frame, the floor's ms per frame per cv2 call, and the stages."""
+    best = min((run_trial(config) for _ in range(3)), key=lambda rec: rec.wall_s)
+    with capture_cv2_calls() as log:
+        run_trial(config)
+    floor = replay_floor_s(log, repeats=5)
+    n = best.n_frames
+    out = {f"floor_{k}": 1e3 * v / n for k, v in floor.items()}
+    out["floor"] = sum(out.values())
+    out["frame"] = best.ms_per_frame
+    out.update({f"stage_{k}": v for k, v in best.stage_ms_per_frame().items()})
+    return out
+
+
 def main() -> None:
     cases = {
         "ideal, roll 135 deg": TrialConfig(env=_ideal(135.0), alpha=0.9, seconds=10.0, seed=1),
         "one-bend preset": TrialConfig(env="one-bend", alpha=0.9, seconds=10.0, seed=1),
     }
     for label, config in cases.items():
-        best = min((run_trial(config) for _ in range(3)), key=lambda rec: rec.wall_s)
-        stages = best.stage_ms_per_frame()
-        parts = "  ".join(f"{k} {v:5.2f}" for k, v in stages.items())
+        m = measure(config)
+        stages = "  ".join(f"{k[6:]} {v:4.2f}" for k, v in m.items() if k.startswith("stage_"))
+        floors = "  ".join(f"{k[6:]} {v:4.2f}" for k, v in m.items() if k.startswith("floor_"))
+        ratio = m["frame"] / m["floor"]
         print(
-            f"{label:<22s} {best.n_frames} frames  {best.ms_per_frame:5.2f} ms/frame  "
-            f"({best.ms_per_frame / TARGET_MS:4.2f} x target {TARGET_MS:g} ms, "
-            f"{best.ms_per_frame / FRAME_MS:5.3f} x frame period)  [{parts} ms]"
+            f"{label:<20s} frame {m['frame']:5.2f} ms  floor {m['floor']:5.2f} ms  "
+            f"ratio {ratio:4.2f} (target <= {TARGET_RATIO:g}: "
+            f"{'met' if ratio <= TARGET_RATIO else 'NOT met'})  "
+            f"{m['frame'] / FRAME_MS:5.3f} x frame period\n"
+            f"    stages [{stages}] ms\n    floor  [{floors}] ms"
         )
 
 

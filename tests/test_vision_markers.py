@@ -13,6 +13,8 @@ from continuum_servo.vision import (
     make_marker_detector,
     quad_centre,
 )
+from continuum_servo.vision.markers import _aruco_parameters
+from continuum_servo.vision.markers import _roi as search_window
 from test_vision_motion import H, W, crop, photo
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
@@ -164,3 +166,33 @@ def test_dot_cut_by_the_search_window_falls_back_to_the_whole_frame() -> None:
         hint = centre + np.array(offset)
         found = det.detect(img, roi_hint=hint)
         assert found is not None and np.linalg.norm(found - centre) < 0.5
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_window_search_finds_the_same_corners_as_the_full_threshold_sweep(seed: int) -> None:
+    """The window's one threshold scale finds what the full sweep finds there (0.05 px)."""
+    rng = np.random.default_rng(seed)
+    det = ArucoMarkerDetector()
+    sweep = cv2.aruco.ArucoDetector(DICT, _aruco_parameters())  # windows 3, 13, 23 px
+    found = 0
+    for name in ("astronaut", "camera", "coffee"):
+        for _ in range(4):
+            image, centre = paste_aruco(crop(photo(name)), 0, random_quad(rng, 0.1))
+            x0, y0, x1, y1 = search_window(image.shape, centre, det.roi_half_px)
+            sub = np.ascontiguousarray(image[y0:y1, x0:x1])
+            reference = det.corners(sub, sweep)
+            single = det.corners(sub, det._roi_detector)
+            if reference is None:  # the marker sticks out of the window: both miss it
+                assert single is None
+                continue
+            found += 1
+            assert single is not None
+            np.testing.assert_allclose(single, reference, atol=0.05)
+            assert np.linalg.norm(det.detect(image, roi_hint=centre) - centre) < 0.5
+    assert found >= 8
+
+
+def test_roi_threshold_option_is_validated() -> None:
+    for bad in (2, 12, 1):
+        with pytest.raises(InputError, match="roi_threshold_px"):
+            ArucoMarkerDetector(roi_threshold_px=bad)

@@ -86,6 +86,16 @@ def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
     return c[0] + a * d0
 
 
+def _aruco_parameters(threshold_px: int | None = None) -> cv2.aruco.DetectorParameters:
+    """Sub-pixel corners; ``threshold_px`` fixes the adaptive-threshold window (odd px)."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    if threshold_px is not None:
+        params.adaptiveThreshWinSizeMin = threshold_px
+        params.adaptiveThreshWinSizeMax = threshold_px
+    return params
+
+
 class ArucoMarkerDetector:
     """ArUco marker centre with sub-pixel corner refinement.
 
@@ -98,6 +108,13 @@ class ArucoMarkerDetector:
     roi_half_px : int
         Half-side of the window searched around ``roi_hint`` first (default 60 px); it must
         hold the whole marker.
+    roi_threshold_px : int
+        Adaptive-threshold window (odd, px) of the search around ``roi_hint``. The
+        whole-frame search sweeps OpenCV's default windows 3, 13 and 23 px, which finds a
+        marker of any size; the window search uses this one size only (default 13 px,
+        about one bit cell of a 4x4 marker 60-80 px wide), 2-3 times cheaper with the same
+        corners (docs/vision.md). A marker it misses is still found by the whole-frame
+        search that follows.
 
     Raises
     ------
@@ -106,7 +123,11 @@ class ArucoMarkerDetector:
     """
 
     def __init__(
-        self, dictionary: str = "DICT_4X4_50", marker_id: int = 0, roi_half_px: int = 60
+        self,
+        dictionary: str = "DICT_4X4_50",
+        marker_id: int = 0,
+        roi_half_px: int = 60,
+        roi_threshold_px: int = 13,
     ) -> None:
         code = getattr(cv2.aruco, dictionary, None) if dictionary.startswith("DICT_") else None
         if not isinstance(code, int):
@@ -119,9 +140,17 @@ class ArucoMarkerDetector:
             )
         if roi_half_px < 8:
             raise InputError(f"marker option 'roi_half_px': must be >= 8, got {roi_half_px}")
-        params = cv2.aruco.DetectorParameters()
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+        if roi_threshold_px < 3 or roi_threshold_px % 2 == 0:
+            raise InputError(
+                f"marker option 'roi_threshold_px': must be odd and >= 3, got {roi_threshold_px}"
+            )
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, _aruco_parameters())
+        # The window search thresholds at one scale only (see roi_threshold_px): the
+        # default sweep's 3 px window turns the texture into hundreds of candidate
+        # contours, and filtering them, not the pixel count, is what a search costs.
+        self._roi_detector = cv2.aruco.ArucoDetector(
+            self.dictionary, _aruco_parameters(roi_threshold_px)
+        )
         self.marker_id = marker_id
         self.roi_half_px = roi_half_px
 
@@ -140,14 +169,20 @@ class ArucoMarkerDetector:
         window = _roi(gray.shape, roi_hint, self.roi_half_px)
         if window is not None:
             x0, y0, x1, y1 = window
-            found = self._find(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+            found = self._find(np.ascontiguousarray(gray[y0:y1, x0:x1]), self._roi_detector)
             if found is not None:
                 return found + np.array([x0, y0], dtype=np.float64)
-        return self._find(gray)
+        return self._find(gray, self._detector)
 
-    def corners(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
-        """The four refined corners of marker ``marker_id``, shape (4, 2) px, or None."""
-        corners, ids, _ = self._detector.detectMarkers(as_gray(frame))
+    def corners(
+        self, frame: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector | None = None
+    ) -> NDArray[np.float64] | None:
+        """The four refined corners of marker ``marker_id``, shape (4, 2) px, or None.
+
+        ``detector`` defaults to the whole-frame one (all threshold windows).
+        """
+        detector = self._detector if detector is None else detector
+        corners, ids, _ = detector.detectMarkers(as_gray(frame))
         if ids is None:
             return None
         hits = np.flatnonzero(ids.ravel() == self.marker_id)
@@ -155,8 +190,10 @@ class ArucoMarkerDetector:
             return None
         return np.asarray(corners[hits[0]], dtype=np.float64).reshape(4, 2)
 
-    def _find(self, gray: NDArray[np.uint8]) -> NDArray[np.float64] | None:
-        quad = self.corners(gray)
+    def _find(
+        self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector
+    ) -> NDArray[np.float64] | None:
+        quad = self.corners(gray, detector)
         return None if quad is None else quad_centre(quad)
 
 
