@@ -55,7 +55,8 @@ def motor_substep(
     """
     frac = 1.0 if tau_s == 0.0 else -math.expm1(-dt_s / tau_s)
     max_step = rate_limit_mm_s * dt_s
-    return q_mm + np.clip(frac * (target_mm - q_mm), -max_step, max_step)
+    # minimum(maximum()) is np.clip's own arithmetic without its per-call dispatch cost
+    return q_mm + np.minimum(np.maximum(frac * (target_mm - q_mm), -max_step), max_step)
 
 
 class PlayHysteresis:
@@ -111,8 +112,9 @@ class PlayHysteresis:
     def __call__(self, x_mm: NDArray[np.float64]) -> NDArray[np.float64]:
         """Advance with input ``x_mm`` (n,) and return the output (n,), mm."""
         x = x_mm[:, None]
-        np.clip(self._state, x - self.half_widths_mm, x + self.half_widths_mm, out=self._state)
-        return self._state.mean(axis=1)
+        np.maximum(self._state, x - self.half_widths_mm, out=self._state)
+        np.minimum(self._state, x + self.half_widths_mm, out=self._state)
+        return self._state.sum(axis=1) / self._state.shape[1]  # the mean, as np.mean does it
 
 
 class MotorHunting:
@@ -235,6 +237,7 @@ class TendonPlant:
         self.q_motor_mm = np.zeros(section.n_tendons)
         self.q_distal_mm = np.zeros(section.n_tendons)
         self.slack = np.zeros(section.n_tendons, dtype=bool)
+        self._any_slack = False
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon.
@@ -257,6 +260,7 @@ class TendonPlant:
         self.q_motor_mm = np.zeros(self.section.n_tendons)
         self.q_distal_mm = np.zeros(self.section.n_tendons)
         self.slack[:] = False
+        self._any_slack = False
 
     def set_slack(self, tendon: int) -> None:
         """Tendon ``tendon`` stops transmitting: its distal displacement stays where it is.
@@ -265,6 +269,7 @@ class TendonPlant:
         termination, so the motor turns on but the sheath's friction holds the distal end.
         """
         self.slack[tendon] = True
+        self._any_slack = True
 
     def clip_setpoint(self, q_setpoint_mm: ArrayLike) -> NDArray[np.float64]:
         """Check the shape and clip to the position limits, shape (n,)."""
@@ -306,5 +311,7 @@ class TendonPlant:
             # pre-sliding range, so the taut tendon passes it on as a spring would.
             q_tendon = q_tendon + self._hunting.advance(dt_s)
         q_distal = self.tendon_gains * q_tendon
-        self.q_distal_mm = np.where(self.slack, self.q_distal_mm, q_distal)
+        self.q_distal_mm = (
+            np.where(self.slack, self.q_distal_mm, q_distal) if self._any_slack else q_distal
+        )
         self.t_s += dt_s

@@ -154,6 +154,7 @@ class EndoscopeRenderer:
         else:
             self._noise_pos = self._noise_neg = None
         self._warped = np.empty(self._shape, np.uint8)
+        self._corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
 
     def homography(self, tip2base: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H`` (3 x 3) from texture pixels to undistorted image pixels (module docstring)."""
@@ -240,9 +241,8 @@ class EndoscopeRenderer:
 
     def _mask_beyond_horizon(self, tip2base: NDArray[np.float64], out: NDArray[np.uint8]) -> None:
         """Fill the image half-plane whose rays miss the fixture plane (none near rest)."""
-        w, h = self._size
         line = tip2base[2, :3] @ self._k_inv  # (a, b, c): a x + b y + c > 0 meets the plane
-        corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+        corners = self._corners
         side = corners @ line[:2] + line[2]
         if np.all(side > 0):
             return
