@@ -35,7 +35,7 @@ def _run_plant(est, psi_rad, n, rng, *, scale=0.7, noise_rad=0.0):
         u = rng.normal(size=2) * 5.0 + np.array([3.0, 0.0])
         c = rotate(u, est.theta_hat_rad)
         v = scale * rotate(c, psi_rad + noise_rad * rng.standard_normal())
-        est.update(c, v)
+        est.update(command_px=c, flow_px=v)
     return est
 
 
@@ -68,7 +68,7 @@ def test_angle_kind_checked():
 @pytest.mark.parametrize("name", ESTIMATOR_NAMES)
 def test_gates_reject_and_leave_state_unchanged(name, command, flow, kwargs):
     est = make_estimator(name, min_quality=0.5)
-    assert est.update(command, flow, **kwargs) is False
+    assert est.update(command_px=command, flow_px=flow, **kwargs) is False
     assert est.theta_hat_rad == 0.0
     assert est.last_measurement_rad is None
 
@@ -76,7 +76,7 @@ def test_gates_reject_and_leave_state_unchanged(name, command, flow, kwargs):
 @pytest.mark.parametrize("name", ESTIMATOR_NAMES)
 def test_accepted_measurement_is_recorded(name):
     est = make_estimator(name)
-    assert est.update([4.0, 0.0], [0.0, 2.0]) is True
+    assert est.update(command_px=[4.0, 0.0], flow_px=[0.0, 2.0]) is True
     # v = +y, c = +x: rotating v onto c is -90 degrees.
     assert est.last_measurement_rad == pytest.approx(-math.pi / 2)
 
@@ -96,7 +96,7 @@ def test_iir_constant_measurement_closed_form():
     c = np.array([3.0, 1.0])
     v = rotate(c, -z)
     for k in range(1, 40):
-        est.update(c, v)
+        est.update(command_px=c, flow_px=v)
         assert est.theta_hat_rad == pytest.approx(z * (1.0 - alpha**k), abs=1e-12)
 
 
@@ -107,8 +107,8 @@ def test_iir_paper_form_equals_circular_away_from_the_seam():
     for _ in range(200):
         c = rng.normal(size=2) * 3.0
         v = rotate(c, rng.uniform(-1.0, 1.0))  # |z| < 1 rad: never near +-pi
-        circ.update(c, v)
-        paper.update(c, v)
+        circ.update(command_px=c, flow_px=v)
+        paper.update(command_px=c, flow_px=v)
         assert circ.theta_hat_rad == pytest.approx(paper.theta_hat_rad, abs=1e-12)
 
 
@@ -119,8 +119,8 @@ def test_paper_form_jumps_across_the_seam_circular_does_not():
     v = rotate(c, -z)
     circ = IIREstimator(IIRParams(alpha=alpha, theta0_rad=179.0 * DEG))
     paper = IIREstimator(IIRParams(alpha=alpha, theta0_rad=179.0 * DEG, form="paper"))
-    circ.update(c, v)
-    paper.update(c, v)
+    circ.update(command_px=c, flow_px=v)
+    paper.update(command_px=c, flow_px=v)
     # Circular: 179 + 0.1 * wrap(-179 - 179) = 179 + 0.1 * 2 = 179.2 degrees.
     assert circ.theta_hat_rad / DEG == pytest.approx(179.2, abs=1e-9)
     # Paper: 0.9 * 179 + 0.1 * (-179) = 143.2 degrees, a 35.8 degree jump toward 0.
@@ -168,7 +168,7 @@ def test_kalman_first_update_uses_the_standard_gain():
     est = KalmanEstimator(p)
     z = 0.8
     c = np.array([3.0, 0.0])
-    est.update(c, rotate(c, -z))
+    est.update(command_px=c, flow_px=rotate(c, -z))
     k1 = (1.0 + 0.01) / (1.0 + 0.01 + 0.25)
     assert est.last_gain == pytest.approx(k1, rel=1e-12)
     assert est.theta_hat_rad == pytest.approx(k1 * z, rel=1e-12)  # gain on the innovation
@@ -190,8 +190,8 @@ def test_kalman_steady_state_gain_and_iir_equivalence(sigma_w, sigma_v):
     for _ in range(100):
         c = rng.normal(size=2) * 3.0 + 2.0
         v = rotate(c, -0.7 + sigma_v * rng.standard_normal())
-        kal.update(c, v)
-        iir.update(c, v)
+        kal.update(command_px=c, flow_px=v)
+        iir.update(command_px=c, flow_px=v)
         assert kal.theta_hat_rad == pytest.approx(iir.theta_hat_rad, abs=1e-9)
 
 
@@ -199,7 +199,7 @@ def test_kalman_innovation_is_wrapped():
     est = KalmanEstimator(KalmanParams(theta0_rad=179.0 * DEG, sigma_theta0_rad=0.1))
     c = np.array([4.0, 0.0])
     z = -179.0 * DEG
-    est.update(c, rotate(c, -z))
+    est.update(command_px=c, flow_px=rotate(c, -z))
     k = est.last_gain
     expected = wrap_angle(179.0 * DEG + k * 2.0 * DEG)
     assert est.theta_hat_rad == pytest.approx(expected, abs=1e-12)
@@ -215,8 +215,8 @@ def test_kalman_adaptive_variance_from_flow_and_quality():
     # A long flow vector is trusted more: larger gain on the same prior.
     short, long_ = KalmanEstimator(p), KalmanEstimator(p)
     c = np.array([5.0, 0.0])
-    assert short.update(c, rotate(c, 0.3) * 0.2)  # |v| = 1 px
-    assert long_.update(c, rotate(c, 0.3) * 1.0)  # |v| = 5 px
+    assert short.update(command_px=c, flow_px=rotate(c, 0.3) * 0.2)  # |v| = 1 px
+    assert long_.update(command_px=c, flow_px=rotate(c, 0.3) * 1.0)  # |v| = 5 px
     assert long_.last_gain > short.last_gain
 
 
@@ -233,7 +233,7 @@ def test_garbage_never_makes_nan(name):
         if rng.random() < 0.3:
             c[rng.integers(2)] = specials[rng.integers(len(specials))]
         quality = specials[rng.integers(len(specials))] if rng.random() < 0.2 else rng.random()
-        est.update(c, v, valid=bool(rng.random() < 0.9), quality=quality)
+        est.update(command_px=c, flow_px=v, valid=bool(rng.random() < 0.9), quality=quality)
         th = est.theta_hat_rad
         assert math.isfinite(th) and -math.pi <= th < math.pi
         meas = est.last_measurement_rad

@@ -24,8 +24,8 @@ from functools import cache
 import numpy as np
 import pytest
 
-from continuum_servo.experiments.logs import trial_csv_columns
 from continuum_servo.experiments.trial import TrialConfig, TrialRecord, run_trial
+from continuum_servo.logs import trial_csv_columns
 from continuum_servo.sim import Environment, FrictionConfig
 
 DEG = math.pi / 180.0

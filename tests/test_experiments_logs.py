@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from continuum_servo.experiments.logs import (
+from continuum_servo.experiments.outcome import OutcomeRules, classify_trial
+from continuum_servo.logs import (
     TrialCsvWriter,
     atomic_write_json,
     markdown_table,
     trial_csv_columns,
 )
-from continuum_servo.experiments.outcome import OutcomeRules, classify_trial
 
 FPS = 30.0
 CENTRE = np.array([199.5, 189.5])

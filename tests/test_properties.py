@@ -137,7 +137,7 @@ def test_estimates_stay_finite_and_wrapped(estimator, updates):
     n_accepted = 0
     for command, flow, valid, quality in updates:
         before = est.theta_hat_rad
-        accepted = est.update(command, flow, valid=valid, quality=quality)
+        accepted = est.update(command_px=command, flow_px=flow, valid=valid, quality=quality)
         theta = est.theta_hat_rad
         assert math.isfinite(theta) and -PI <= theta < PI
         usable = valid and all(math.isfinite(x) for x in (*command, *flow, quality))

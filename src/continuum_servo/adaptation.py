@@ -36,14 +36,15 @@ from abc import ABC, abstractmethod
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.geometry import signed_angle, unsigned_angle, wrap_angle
+from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
+    "DEFAULT_ALPHA",
     "ESTIMATOR_NAMES",
     "IIREstimator",
     "IIRParams",
@@ -58,6 +59,9 @@ __all__ = [
 ]
 
 AngleKind = Literal["signed", "acos"]
+
+DEFAULT_ALPHA = 0.95
+"""The IIR filter's default alpha, everywhere (library, trials, CLI): the paper's best."""
 
 
 def angle_from_flow(
@@ -155,7 +159,7 @@ class IIRParams(MeasurementParams):
         Initial estimate.
     """
 
-    alpha: float = Field(0.95, ge=0.0, le=1.0)
+    alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
     form: Literal["circular", "paper"] = "circular"
     theta0_rad: float = Field(0.0, allow_inf_nan=False)
 
@@ -217,13 +221,16 @@ class OrientationEstimator(ABC):
 
     def update(
         self,
+        *,
         command_px: ArrayLike,
         flow_px: ArrayLike,
-        *,
         valid: bool = True,
         quality: float = 1.0,
     ) -> bool:
         """Fuse one frame's measurement if it passes the gates.
+
+        Keyword-only: :func:`angle_from_flow` takes the flow first, this the command
+        first, and swapping the two silently measures ``+psi`` instead of ``-psi``.
 
         Parameters
         ----------
@@ -260,6 +267,23 @@ class OrientationEstimator(ABC):
         self._last_measurement_rad = z
         self._theta_hat_rad = float(wrap_angle(self._fuse(z, flow_norm, min(q, 1.0))))
         return True
+
+    def correct(self, u_px: ArrayLike) -> NDArray[np.float64]:
+        r"""The command handed to ``J^+`` for a wanted image motion ``u``.
+
+        .. math:: c = R(\hat\theta)\, u
+
+        Parameters
+        ----------
+        u_px : array_like, shape (2,)
+            Wanted image motion, px.
+
+        Returns
+        -------
+        ndarray, shape (2,)
+            Corrected command ``c``, px.
+        """
+        return rotate(u_px, self._theta_hat_rad)
 
     @abstractmethod
     def _fuse(self, z_rad: float, flow_norm_px: float, quality: float) -> float:

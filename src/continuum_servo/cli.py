@@ -237,7 +237,7 @@ def teleop(
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
     from continuum_servo.adaptation import make_estimator
-    from continuum_servo.experiments.logs import markdown_table
+    from continuum_servo.logs import markdown_table
 
     if measure:
         from continuum_servo.sim import PRESETS

@@ -8,7 +8,8 @@ Per camera frame ``k`` (:meth:`ServoController.step`):
    ``(dq_{k-1}, v_k)``;
 2. error ``e = centre - target`` (the image motion wanted for the target);
 3. ``u = sat(K_p e)``, the step clipped to ``max_step_px``;
-4. ``c = R(theta_hat) u`` and ``dq = J^+ c`` with the damped pseudo-inverse;
+4. ``c = R(theta_hat) u`` (the estimator's ``correct(u)``) and ``dq = J^+ c`` with the
+   damped pseudo-inverse;
 5. tendon rate limit (the whole ``dq`` scaled uniformly, so its direction is kept),
    then position limits; the command actually sent is recomputed as ``c = J dq``.
 
@@ -33,7 +34,6 @@ from pydantic import Field
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel
-from continuum_servo.geometry import rotate
 from continuum_servo.jacobians import JacobianProvider
 
 __all__ = [
@@ -182,7 +182,14 @@ class ServoController:
     estimator : OrientationEstimator
         From :func:`~continuum_servo.adaptation.make_estimator`.
     centre_px : array_like, shape (2,), optional
-        Set-point in the image; default the centre of the default 400 x 380 endoscope.
+        Set-point in the image, px (the image centre for the visual servo task).
+    camera : PinholeCamera, optional
+        Or the camera whose ``centre_px`` is the set-point. Exactly one of the two.
+
+    Raises
+    ------
+    ValueError
+        Neither or both of ``centre_px`` and ``camera``, or a non-finite centre.
     """
 
     def __init__(
@@ -191,8 +198,12 @@ class ServoController:
         jacobian: JacobianProvider,
         estimator: OrientationEstimator,
         centre_px: ArrayLike | None = None,
+        *,
+        camera: PinholeCamera | None = None,
     ) -> None:
-        centre = PinholeCamera().centre_px if centre_px is None else centre_px
+        if (centre_px is None) == (camera is None):
+            raise ValueError("ServoController needs centre_px or camera (exactly one)")
+        centre = camera.centre_px if camera is not None else centre_px
         self.centre_px = np.asarray(centre, dtype=np.float64).reshape(2)
         if not np.all(np.isfinite(self.centre_px)):
             raise ValueError(f"centre_px must be finite, got {self.centre_px}")
@@ -243,7 +254,10 @@ class ServoController:
 
         # 1. Learn from the interval that just ended.
         accepted = self.estimator.update(
-            self._prev_command_px, flow, valid=bool(motion.valid), quality=float(motion.quality)
+            command_px=self._prev_command_px,
+            flow_px=flow,
+            valid=bool(motion.valid),
+            quality=float(motion.quality),
         )
         theta_meas = self.estimator.last_measurement_rad if accepted else None
         if self._prev_dq_mm is not None and self._prev_dq_mm.shape == (n,):
@@ -258,7 +272,7 @@ class ServoController:
         jac = np.asarray(self.jacobian.matrix(q_now, target), dtype=np.float64)
         if jac.shape != (2, n) or not np.all(np.isfinite(jac)):
             return self._hold(q_now, theta, "non_finite", target)
-        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ rotate(u, theta)
+        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ self.estimator.correct(u)
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
         max_dq = cfg.rate_limit_mm_s * cfg.dt_s

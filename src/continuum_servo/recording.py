@@ -5,7 +5,7 @@ A recording is a folder::
     meta.json       format, version, tendon count, frame size, and what the caller adds
                     (source, estimator, alpha, controller config, ...)
     samples.csv     one row per frame: the trial log columns of
-                    :func:`~continuum_servo.experiments.logs.trial_csv_columns` plus
+                    :func:`~continuum_servo.logs.trial_csv_columns` plus
                     ``frame`` (file name), ``t_us`` (exact time, integer microseconds),
                     ``held``, ``reason``, ``flow_valid``, ``flow_quality``
     frames/         000000.png, 000001.png, ... (lossless, so a replay sees the same pixels)
@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import TrialCsvWriter, atomic_write_json, trial_csv_columns
+from continuum_servo.logs import TrialCsvWriter, atomic_write_json, trial_csv_columns
 
 __all__ = ["RECORDING_FORMAT", "Recorder", "Recording", "load_recording"]
 

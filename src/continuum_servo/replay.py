@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from continuum_servo.adaptation import IIRParams, OrientationEstimator, make_estimator
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import TrialCsvWriter
+from continuum_servo.logs import TrialCsvWriter
 from continuum_servo.recording import Recording
 from continuum_servo.vision.tracker import FeatureTracker, TrackerConfig
 
@@ -142,7 +142,7 @@ def replay_recording(
         command = recording.command_px[k - 1] if k > 0 else np.zeros(2)
         for label, est in estimators.items():
             accepted[label][k] = est.update(
-                command, motion.flow, valid=motion.valid, quality=motion.quality
+                command_px=command, flow_px=motion.flow, valid=motion.valid, quality=motion.quality
             )
             theta[label][k] = est.theta_hat_rad
     return ReplayResult(

@@ -291,7 +291,7 @@ class SafetyMonitor:
 
 
 def hold_without_frame(
-    controller: ServoController, q_setpoint_now_mm: ArrayLike, reason: GateReason
+    controller: ServoController, q_setpoint_now_mm: ArrayLike, reason: str
 ) -> ControlOutput:
     """The controller's hold for a period without an acceptable frame, labelled ``reason``.
 
@@ -305,7 +305,8 @@ def hold_without_frame(
     q_setpoint_now_mm : array_like, shape (n,)
         Set-points currently applied.
     reason : str
-        The :class:`SafetyMonitor`'s reason, recorded as the output's ``reason``.
+        The :class:`SafetyMonitor`'s reason (or the loop's, ``robot_lost``), recorded as
+        the output's ``reason``.
 
     Returns
     -------

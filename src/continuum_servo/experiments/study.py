@@ -36,13 +36,6 @@ from pydantic import Field, field_validator
 
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import (
-    TrialCsvWriter,
-    atomic_write_json,
-    atomic_write_text,
-    markdown_table,
-    trial_csv_columns,
-)
 from continuum_servo.experiments.outcome import classify_trial
 from continuum_servo.experiments.plots import (
     TrialSeries,
@@ -51,6 +44,13 @@ from continuum_servo.experiments.plots import (
     plot_theta_hat,
 )
 from continuum_servo.geometry import wrap_angle
+from continuum_servo.logs import (
+    TrialCsvWriter,
+    atomic_write_json,
+    atomic_write_text,
+    markdown_table,
+    trial_csv_columns,
+)
 
 __all__ = [
     "PAPER_ALPHAS",

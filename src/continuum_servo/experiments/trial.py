@@ -16,7 +16,6 @@ row's ``reason`` says why.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
 from continuum_servo.adaptation import (
+    DEFAULT_ALPHA,
     KalmanEstimator,
     OrientationEstimator,
     kalman_steady_state,
@@ -36,10 +36,11 @@ from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
-from continuum_servo.safety import SafetyConfig, SafetyMonitor, hold_without_frame
+from continuum_servo.logs import FrameTruth, step_row
+from continuum_servo.loop import LoopConfig, LoopStep, MarkerTarget, ServoLoop
+from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
-from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
-from continuum_servo.vision.motion import invalid_motion
+from continuum_servo.vision import ImageMotion, TrackerConfig
 
 __all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
 
@@ -47,7 +48,7 @@ FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, di
 """``on_frame(k, frame, motion, output, row)``, called after the controller's step on frame k.
 
 ``row`` holds the frame's signals under the per-frame log's column names
-(:func:`continuum_servo.experiments.logs.trial_csv_columns`, plus ``held``, ``reason``,
+(:func:`continuum_servo.logs.trial_csv_columns`, plus ``held``, ``reason``,
 ``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
 ``true_target_y_px`` and ``faults``, the injected faults that struck the frame, joined
 by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
@@ -64,7 +65,8 @@ class TrialConfig(FrozenModel):
         Preset name, path to an environment TOML file, or an :class:`Environment`.
     estimator : {"none", "iir", "kalman"}
     alpha : float, optional
-        The IIR filter's alpha (default 0.95); only for ``estimator="iir"``.
+        The IIR filter's alpha (default :data:`~continuum_servo.adaptation.DEFAULT_ALPHA`,
+        0.95); only for ``estimator="iir"``.
     estimator_params : dict
         Further estimator parameters (``form``, ``angle``, ``min_flow_px``, the Kalman
         sigmas, ...), see :mod:`continuum_servo.adaptation`.
@@ -81,19 +83,20 @@ class TrialConfig(FrozenModel):
         Default: the :class:`ControllerConfig` defaults with the robot's tendon limits
         and the camera's frame period.
     tracker : TrackerConfig
-        Default: up to 150 corners (re-detect below 75), 15 px LK window, 2 pyramid
-        levels. The median flow's angle noise falls with the number of tracks (with the
-        tracker's default 100 corners the final ``theta_hat`` error over 24
-        ideal-environment trials, 8 rolls x 3 seeds, reached 3.3 deg at worst). The
-        smaller window and pyramid keep the full reproduction within its time budget:
-        over the same 24 trials, 1.12 deg rms (max 2.46) at 3.7 ms per frame, against
-        0.80 deg rms (max 2.16) at 4.7 ms with a 21 px window and 3 levels. Frame
-        motion stays below ~5 px (the controller's 4 px step plus jitter), well inside
-        what a 15 px window on 2 levels tracks.
+        Default the :class:`~continuum_servo.loop.LoopConfig`'s: up to 150 corners
+        (re-detect below 75), 15 px LK window, 2 pyramid levels. The median flow's angle noise
+        falls with the number of tracks (with the tracker's default 100 corners the final
+        ``theta_hat`` error over 24 ideal-environment trials, 8 rolls x 3 seeds, reached 3.3
+        deg at worst). The smaller window and pyramid keep the full reproduction within its
+        time budget: over the same 24 trials, 1.12 deg rms (max 2.46) at 3.7 ms per frame,
+        against 0.80 deg rms (max 2.16) at 4.7 ms with a 21 px window and 3 levels. Frame
+        motion stays below ~5 px (the controller's 4 px step plus jitter), well inside what
+        a 15 px window on 2 levels tracks.
     model_depth_mm : float, optional
         Nominal scene depth of the model Jacobian; default the fixture distance.
     safety : SafetyConfig
-        Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`).
+        Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`); default the
+        :class:`~continuum_servo.loop.LoopConfig`'s (0.25 s watchdog on simulated time).
     """
 
     env: str | Environment = "one-bend"
@@ -105,11 +108,9 @@ class TrialConfig(FrozenModel):
     seconds: float = Field(20.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     controller: ControllerConfig | None = None
-    tracker: TrackerConfig = TrackerConfig(
-        max_features=150, min_tracks=75, window_px=15, pyramid_levels=2
-    )
+    tracker: TrackerConfig = LoopConfig().tracker
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
-    safety: SafetyConfig = SafetyConfig()
+    safety: SafetyConfig = LoopConfig().safety
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -127,8 +128,13 @@ class TrialConfig(FrozenModel):
         """The configured estimator (bad parameters: InputError naming the field)."""
         params = dict(self.estimator_params)
         if self.estimator == "iir":
-            params["alpha"] = 0.95 if self.alpha is None else self.alpha
+            params["alpha"] = DEFAULT_ALPHA if self.alpha is None else self.alpha
         return make_estimator(self.estimator, **params)
+
+    @property
+    def loop(self) -> LoopConfig:
+        """The :class:`~continuum_servo.loop.LoopConfig` (tracker and safety) of the trial."""
+        return LoopConfig(tracker=self.tracker, safety=self.safety)
 
 
 @dataclass(frozen=True)
@@ -250,47 +256,6 @@ def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
     )
 
 
-def _none_if_nan(value: float) -> float | None:
-    return value if np.isfinite(value) else None
-
-
-def _row(
-    k: int,
-    t_s: NDArray[np.float64],
-    target: NDArray[np.float64],
-    true_target: NDArray[np.float64],
-    theta_meas: NDArray[np.float64],
-    out: ControlOutput,
-    motion: ImageMotion,
-    true_roll: NDArray[np.float64],
-    centre_px: NDArray[np.float64],
-) -> dict[str, Any]:
-    """Frame k's signals under the log's column names (degrees, None for missing)."""
-    tx, ty = (float(v) for v in target[k])
-    row: dict[str, Any] = {
-        "t_s": float(t_s[k]),
-        "target_x_px": _none_if_nan(tx),
-        "target_y_px": _none_if_nan(ty),
-        "distance_px": _none_if_nan(float(np.hypot(tx - centre_px[0], ty - centre_px[1]))),
-        "theta_hat_deg": math.degrees(out.theta_hat_rad),
-        "theta_meas_deg": _none_if_nan(float(np.degrees(theta_meas[k]))),
-        "flow_x_px": float(motion.flow[0]),
-        "flow_y_px": float(motion.flow[1]),
-        "cmd_x_px": float(out.command_px[0]),
-        "cmd_y_px": float(out.command_px[1]),
-        "true_roll_deg": float(np.degrees(true_roll[k])),
-        "held": bool(out.held),
-        "reason": out.reason,
-        "flow_valid": bool(motion.valid),
-        "flow_quality": float(motion.quality),
-        "true_target_x_px": _none_if_nan(float(true_target[k, 0])),
-        "true_target_y_px": _none_if_nan(float(true_target[k, 1])),
-    }
-    for i, qi in enumerate(out.q_setpoint_mm):
-        row[f"q{i}_mm"] = float(qi)
-    return row
-
-
 def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:
     """Run one closed-loop trial on rendered frames and record every frame.
 
@@ -311,121 +276,87 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     TrialRecord
     """
     env = config.environment()
-    camera = env.pinhole_camera
     estimator = config.make_estimator()
     controller = ServoController(
-        _controller_config(config, env), _jacobian(config, env), estimator, camera.centre_px
+        _controller_config(config, env),
+        _jacobian(config, env),
+        estimator,
+        camera=env.pinhole_camera,
     )
+    loop = ServoLoop(controller, MarkerTarget(env.scene.marker), config.loop)
     sim = FaultyCatheter(SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed)
-    monitor = SafetyMonitor(config.safety)
-    tracker = FeatureTracker(config.tracker)
-    detector = make_marker_detector(env.scene.marker)
-    n = env.section.n_tendons
     n_frames = max(1, round(config.seconds * env.camera.fps))
-
-    t_s = np.empty(n_frames)
-    target = np.full((n_frames, 2), np.nan)
-    true_target = np.empty((n_frames, 2))
-    theta_hat = np.empty(n_frames)
-    theta_meas = np.full(n_frames, np.nan)
-    flow = np.empty((n_frames, 2))
-    flow_valid = np.empty(n_frames, dtype=bool)
-    flow_quality = np.empty(n_frames)
-    command = np.empty((n_frames, 2))
-    q_set = np.empty((n_frames, n))
-    q_motor = np.empty((n_frames, n))
-    true_roll = np.empty(n_frames)
-    held = np.empty(n_frames, dtype=bool)
-    reason: list[str] = []
-    faults: list[str] = []
-
-    q = np.zeros(n)
-    last_seen: NDArray[np.float64] | None = None
-    stage_s = dict.fromkeys(("render", "safety", "detect", "track", "control"), 0.0)
+    steps: list[LoopStep] = []
+    truths: list[FrameTruth] = []
+    q = np.zeros(env.section.n_tendons)
     clock = time.perf_counter
     start = clock()
     delivery = sim.reset(seed=config.seed)
     no_frame = np.zeros(sim.frame_shape, np.uint8)  # what on_frame sees when none arrived
-    stage_s["render"] += clock() - start
+    render_s = clock() - start
     for k in range(n_frames):
-        t_gate = clock()
-        verdict = monitor.admit(sim.t_s, delivery)
-        t0 = clock()
-        stage_s["safety"] += t0 - t_gate
-        if verdict.accepted:
-            assert delivery is not None
-            frame = delivery[1]
-            if verdict.resumed:  # after the watchdog: the last frame is too old to track from
-                tracker.reset()
-            detected = detector.detect(frame, roi_hint=last_seen)
-            t1 = clock()
-            motion = tracker.update(frame)
-            t2 = clock()
-            out = controller.step(detected, motion, q)
-        else:
-            # Hold on this very frame; the tracker keeps its last accepted frame.
-            frame = no_frame if delivery is None else delivery[1]
-            detected = None
-            motion = invalid_motion(verdict.reason)
-            t1 = t2 = clock()
-            out = hold_without_frame(controller, q, verdict.reason)
-        t3 = clock()
-        stage_s["detect"] += t1 - t0
-        stage_s["track"] += t2 - t1
-        stage_s["control"] += t3 - t2
-        q = out.q_setpoint_mm
-        if detected is not None:
-            last_seen = detected
-            target[k] = detected
-        t_s[k] = sim.t_s
-        truth = sim.marker_px()
-        true_target[k] = np.nan if truth is None else truth
-        theta_hat[k] = out.theta_hat_rad
-        if out.theta_meas_rad is not None:
-            theta_meas[k] = out.theta_meas_rad
-        flow[k] = motion.flow
-        flow_valid[k] = motion.valid
-        flow_quality[k] = motion.quality
-        command[k] = out.command_px
-        q_set[k] = q
-        q_motor[k] = sim.q_motor_mm
-        true_roll[k] = sim.true_roll_rad
-        held[k] = out.held
-        reason.append(out.reason)
-        faults.append("+".join(sim.active))
+        step = loop.step(sim.t_s, delivery, q)
+        q = step.q_setpoint_mm
+        truth = FrameTruth(
+            true_roll_rad=sim.true_roll_rad,
+            true_target_px=sim.marker_px(),
+            q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
+            faults="+".join(sim.active),
+        )
+        steps.append(step)
+        truths.append(truth)
         if on_frame is not None:
-            row = _row(
-                k, t_s, target, true_target, theta_meas, out, motion, true_roll, camera.centre_px
-            )
-            row["faults"] = faults[-1]
-            on_frame(k, frame, motion, out, row)
+            frame = no_frame if delivery is None else delivery[1]
+            on_frame(k, frame, step.motion, step.output, step_row(step, truth))
         if k + 1 < n_frames:
             t4 = clock()
             delivery = sim.step(q)
-            stage_s["render"] += clock() - t4
+            render_s += clock() - t4
     wall_s = clock() - start
+    return _record(
+        config, env, estimator, steps, truths, wall_s, {"render": render_s, **loop.stage_s}
+    )
 
+
+def _record(
+    config: TrialConfig,
+    env: Environment,
+    estimator: OrientationEstimator,
+    steps: list[LoopStep],
+    truths: list[FrameTruth],
+    wall_s: float,
+    stage_s: dict[str, float],
+) -> TrialRecord:
+    """The :class:`TrialRecord` of a trial's loop steps and ground truth."""
+
+    def nan_if_none(v: NDArray[np.float64] | float | None, shape: tuple[int, ...] = ()) -> Any:
+        return np.full(shape, np.nan) if v is None else v
+
+    target = np.array([nan_if_none(s.target_px, (2,)) for s in steps], dtype=np.float64)
+    centre = env.pinhole_camera.centre_px
     return TrialRecord(
         config=config,
         env_name=env.name,
         alpha=_effective_alpha(estimator),
-        centre_px=camera.centre_px,
-        t_s=t_s,
-        target_px=target,
-        distance_px=np.linalg.norm(target - camera.centre_px, axis=1),
-        true_target_px=true_target,
-        theta_hat_rad=theta_hat,
-        theta_meas_rad=theta_meas,
-        flow_px=flow,
-        flow_valid=flow_valid,
-        flow_quality=flow_quality,
-        command_px=command,
-        q_setpoint_mm=q_set,
-        q_motor_mm=q_motor,
-        true_roll_rad=true_roll,
-        held=held,
-        reason=tuple(reason),
-        faults=tuple(faults),
+        centre_px=centre,
+        t_s=np.array([s.t_s for s in steps]),
+        target_px=target.reshape(-1, 2),
+        distance_px=np.linalg.norm(target.reshape(-1, 2) - centre, axis=1),
+        true_target_px=np.array(
+            [nan_if_none(t.true_target_px, (2,)) for t in truths], dtype=np.float64
+        ).reshape(-1, 2),
+        theta_hat_rad=np.array([s.theta_hat_rad for s in steps]),
+        theta_meas_rad=np.array([nan_if_none(s.theta_meas_rad) for s in steps], dtype=np.float64),
+        flow_px=np.array([s.motion.flow for s in steps], dtype=np.float64).reshape(-1, 2),
+        flow_valid=np.array([s.motion.valid for s in steps], dtype=bool),
+        flow_quality=np.array([s.motion.quality for s in steps], dtype=np.float64),
+        command_px=np.array([s.command_px for s in steps], dtype=np.float64).reshape(-1, 2),
+        q_setpoint_mm=np.array([s.q_setpoint_mm for s in steps], dtype=np.float64),
+        q_motor_mm=np.array([t.q_motor_mm for t in truths], dtype=np.float64),
+        true_roll_rad=np.array([t.true_roll_rad for t in truths]),
+        held=np.array([s.held for s in steps], dtype=bool),
+        reason=tuple(s.reason for s in steps),
+        faults=tuple(t.faults for t in truths),
         wall_s=wall_s,
         stage_s=stage_s,
     )
