@@ -6,7 +6,7 @@ A recording is a folder::
                     wall-clock time of ``t_s = 0``, ns since the Unix epoch), and what
                     the caller adds (source, estimator, alpha, controller config, ...)
     samples.csv     one row per frame: the trial log columns of
-                    :func:`~continuum_servo.experiments.logs.trial_csv_columns` plus
+                    :func:`~continuum_servo.logs.trial_csv_columns` plus
                     ``frame`` (file name), ``t_us`` (exact time, integer microseconds),
                     ``held``, ``reason``, ``flow_valid``, ``flow_quality`` and the
                     measured motor positions ``q0_motor_mm ..`` (empty when unknown)
@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import (
+from continuum_servo.logs import (
     TrialCsvWriter,
     atomic_write_json,
     motor_columns,

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.logs import motor_columns
+from continuum_servo.logs import motor_columns
 from continuum_servo.recording import Recording, load_recording
 
 __all__ = ["RigLog", "load_rig_log", "log_of_recording", "parse_start_time", "start_time_ns"]
