@@ -132,6 +132,35 @@ def fake_robot(
     )
 
 
+@app.command("dynamixel-sim")
+def dynamixel_sim(
+    ids: str = typer.Option("1,2,3,4", "--ids", help="Servo ids on the bus, comma separated."),
+    mm_per_rev: float = typer.Option(6.0, "--mm-per-rev", help="Tendon travel per turn, mm."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="Rig TOML file: its [dynamixel] table maps motors to tendons."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+) -> None:
+    """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
+    from continuum_servo.hardware.dynamixel import parse_ids
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.servo import load_rig
+
+    if not mm_per_rev > 0:
+        raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
+    serve_dynamixel_sim(
+        ids=parse_ids(ids, "--ids"),
+        mm_per_rev=mm_per_rev,
+        rig=None if rig is None else load_rig(str(rig)).dynamixel,
+        env=env,
+        seed=seed,
+        seconds=seconds,
+        emit=_emit_json,
+    )
+
+
 @app.command()
 def servo(
     camera: str = typer.Option(

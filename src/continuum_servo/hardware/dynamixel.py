@@ -62,8 +62,10 @@ __all__ = [
     "DynamixelUrl",
     "MotorMap",
     "TendonMotor",
+    "default_rig",
     "open_dynamixel_link",
     "parse_dynamixel_url",
+    "parse_ids",
     "profile_velocity_units",
 ]
 
@@ -119,6 +121,17 @@ def _query_fields(text: str, query: str, option: str) -> dict[str, str]:
     return fields
 
 
+def parse_ids(text: str, source: str) -> tuple[int, ...]:
+    """``"1,2,3,4"`` -> ``(1, 2, 3, 4)``: distinct servo ids in [0, 252]; errors name ``source``."""
+    parts = text.split(",")
+    if not all(p.strip().isdigit() and int(p) <= 252 for p in parts):
+        raise InputError(f"{source} must be integers in [0, 252], got '{text}'")
+    ids = tuple(int(p) for p in parts)
+    if len(set(ids)) != len(ids):
+        raise InputError(f"{source} repeats an id: '{text}'")
+    return ids
+
+
 def parse_dynamixel_url(text: str, *, option: str = "--robot") -> DynamixelUrl:
     """Parse ``dynamixel://DEVICE?ids=1,2,3,4&baud=1000000&mm_per_rev=6.28``.
 
@@ -139,12 +152,7 @@ def parse_dynamixel_url(text: str, *, option: str = "--robot") -> DynamixelUrl:
     if "ids" not in fields or "mm_per_rev" not in fields:
         missing = "ids" if "ids" not in fields else "mm_per_rev"
         raise InputError(f"{option}: '{text}': field '{missing}' is required")
-    parts = fields["ids"].split(",")
-    if not all(p.isdigit() and int(p) <= 252 for p in parts):
-        raise InputError(f"{option}: '{text}': field 'ids' must be integers in [0, 252]")
-    ids = tuple(int(p) for p in parts)
-    if len(set(ids)) != len(ids):
-        raise InputError(f"{option}: '{text}': field 'ids' repeats an id")
+    ids = parse_ids(fields["ids"], f"{option}: '{text}': field 'ids'")
     baud_text = fields.get("baud", str(DEFAULT_BAUD))
     if not baud_text.isdigit() or int(baud_text) <= 0:
         raise InputError(f"{option}: '{text}': field 'baud' must be a positive integer")

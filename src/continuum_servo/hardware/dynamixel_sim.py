@@ -29,12 +29,14 @@ import threading
 import time
 import tty
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from continuum_servo.errors import InputError
 from continuum_servo.hardware.dynamixel import (
     ADDR_GOAL_POSITION,
     ADDR_OPERATING_MODE,
@@ -45,11 +47,21 @@ from continuum_servo.hardware.dynamixel import (
     MAX_EXTENDED_TICKS,
     PROFILE_VELOCITY_RPM,
     TICKS_PER_REV,
+    DynamixelRig,
+    DynamixelUrl,
     MotorMap,
+    default_rig,
 )
-from continuum_servo.sim import SimulatedCatheter
+from continuum_servo.hardware.signals import stop_on_signals
+from continuum_servo.sim import SimulatedCatheter, load_environment
 
-__all__ = ["SimulatedServo", "SimulatedServoBus", "crc16", "status_packet"]
+__all__ = [
+    "SimulatedServo",
+    "SimulatedServoBus",
+    "crc16",
+    "serve_dynamixel_sim",
+    "status_packet",
+]
 
 HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
@@ -416,3 +428,74 @@ class SimulatedServoBus:
             self.counts["reply_corrupted"] += 1
         self.counts["replies"] += 1
         os.write(self._master, packet)
+
+
+def serve_dynamixel_sim(
+    *,
+    ids: Sequence[int],
+    mm_per_rev: float,
+    rig: DynamixelRig | None = None,
+    env: str = "no-bend",
+    seed: int = 0,
+    baud: int = 1_000_000,
+    seconds: float | None = None,
+    emit: Callable[[dict[str, Any]], None],
+) -> dict[str, Any]:
+    """What ``continuum-servo dynamixel-sim`` does: serve a simulated bus until a signal.
+
+    The servos power on at seeded random positions within one turn of tendon zero (so
+    homing matters). A ``listening`` event gives the pty device and the ``--robot`` URL
+    for ``servo`` / ``teleop``; the ``summary`` gives the packet counts.
+
+    Parameters
+    ----------
+    ids : sequence of int
+        Servo ids on the bus.
+    mm_per_rev : float
+        Tendon travel per motor turn, mm.
+    rig : DynamixelRig, optional
+        Which motor drives which tendon (default: tendon ``i`` on ``ids[i]``).
+    env : str
+        Simulator environment behind the servos (preset or TOML file).
+    seed : int
+        Seed of the scene, the noise, the power-on positions and the fault draws.
+    baud : int
+        Baud rate written in the URL (a pty has no real line speed).
+    seconds : float, optional
+        Stop after this long.
+    emit : callable
+        Receives the events.
+    """
+    if seconds is not None and not seconds > 0:
+        raise InputError(f"--seconds: must be > 0, got {seconds}")
+    sim = SimulatedCatheter(load_environment(env), seed=seed)
+    rig = default_rig(ids, sim.section.n_tendons) if rig is None else rig
+    if {t.id for t in rig.tendons} != set(ids) or len(rig.tendons) != sim.section.n_tendons:
+        raise InputError(
+            f"--rig: the [dynamixel] table does not drive {sim.section.n_tendons} tendons "
+            f"with ids {sorted(ids)}"
+        )
+    order = tuple(dict.fromkeys(t.id for t in rig.tendons))
+    power_on = np.random.default_rng(seed).integers(-TICKS_PER_REV, TICKS_PER_REV, len(order))
+    motors = MotorMap.build(rig, mm_per_rev, dict(zip(order, power_on.tolist(), strict=True)))
+    with SimulatedServoBus(order, sim, motors, seed=seed) as bus:
+        emit(
+            {
+                "event": "listening",
+                "device": bus.device,
+                "robot": str(DynamixelUrl(bus.device, tuple(ids), baud, mm_per_rev)),
+            }
+        )
+        with stop_on_signals() as stopped:
+            start = time.monotonic()
+            while not stopped() and (seconds is None or time.monotonic() - start < seconds):
+                time.sleep(0.05)
+        summary = {
+            "event": "summary",
+            "sim_t_s": sim.t_s,
+            "present_ticks": bus.present_ticks().tolist(),
+            "q_motor_mm": sim.q_motor_mm.tolist(),
+            "counts": dict(bus.counts),
+        }
+    emit(summary)
+    return summary

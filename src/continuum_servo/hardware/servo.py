@@ -34,6 +34,7 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.errors import InputError
+from continuum_servo.hardware.dynamixel import DynamixelRig
 from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
 from continuum_servo.hardware.protocol import StateFlags
 from continuum_servo.hardware.signals import stop_on_signals
@@ -81,6 +82,9 @@ class RigConfig(FrozenModel):
     controller : ControllerConfig
         Gains and tendon limits (mm, mm/s) of the controller; ``dt_s`` is the frame period.
     tracker : TrackerConfig
+    dynamixel : DynamixelRig or None
+        Which Dynamixel motor drives which tendon (``--robot dynamixel://...``);
+        None: tendon ``i`` on the URL's ``ids[i]``.
     """
 
     length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
@@ -91,6 +95,7 @@ class RigConfig(FrozenModel):
     marker: Literal["aruco", "dot"] = "aruco"
     controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
     tracker: TrackerConfig = TrackerConfig()
+    dynamixel: DynamixelRig | None = None
 
     @property
     def section(self) -> TendonSection:
