@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -26,7 +30,7 @@ from continuum_servo.hardware.dynamixel import (
     profile_velocity_units,
 )
 from continuum_servo.hardware.dynamixel_sim import SimulatedServoBus, crc16
-from continuum_servo.hardware.servo import RigConfig, run_servo
+from continuum_servo.hardware.servo import RigConfig, load_rig, run_servo
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
 MM_PER_REV = 6.0
@@ -319,3 +323,61 @@ def test_closed_loop_servo_through_the_bus_and_hold_when_a_servo_stops(bus_facto
     assert lost.holds["robot_lost"] > 0
     # At most the frames before the watchdog expired sent goals (0.3 s at 30 fps).
     assert bus.counts["sync_writes"] - writes <= 0.3 * 30 + 2
+
+
+def test_rig_file_dynamixel_table(tmp_path):
+    path = tmp_path / "rig.toml"
+    rows = "\n".join(
+        f"  {{ id = {i}, sign = {s}, drive = 'pair' }},"
+        for i, s in ((1, 1), (2, 1), (1, -1), (2, -1))
+    )
+    path.write_text(f"[dynamixel]\non_exit = 'release'\ntendons = [\n{rows}\n]\n")
+    rig = load_rig(str(path))
+    assert rig.dynamixel == DynamixelRig(tendons=PAIRS.tendons, on_exit="release")
+    path.write_text("[dynamixel]\ntendons = [{ id = 1, sign = 2 }]\n")
+    with pytest.raises(InputError, match=r"rig.toml: field 'dynamixel.tendons.0.sign'"):
+        load_rig(str(path))
+
+
+def test_dynamixel_sim_process_serves_the_sdk(tmp_path):
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "continuum_servo.cli",
+            "dynamixel-sim",
+            "--seed",
+            "3",
+            "--seconds",
+            "30",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        listening = json.loads(proc.stdout.readline())
+        assert listening["event"] == "listening"
+        link = open_dynamixel_link(
+            listening["robot"], None, n_tendons=4, q_limit_mm=1.0, rate_limit_mm_s=4.0
+        )
+        # Homing at start: the zeros are the seeded power-on positions.
+        power_on = np.random.default_rng(3).integers(-4096, 4096, 4)
+        np.testing.assert_array_equal(link.motors.zero_ticks, power_on)
+        q = np.array([0.2, 0.0, -0.2, 0.0])
+
+        def arrived() -> bool:
+            link.send_setpoints(q)
+            link.poll()
+            return np.max(np.abs(link.state.q_motor_mm - q)) < 0.003
+
+        _wait_until(arrived, timeout_s=5.0)
+        link.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    summary = json.loads(out.splitlines()[-1])
+    assert summary["event"] == "summary"
+    np.testing.assert_allclose(summary["q_motor_mm"], q, atol=0.005)
+    assert summary["counts"]["sync_writes"] >= link.sent["SETPOINT"]

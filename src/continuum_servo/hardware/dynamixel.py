@@ -36,7 +36,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -311,7 +311,7 @@ def _le32(value: int) -> list[int]:
 class DynamixelBus:
     """The SDK objects of one bus: port, Protocol 2.0 handler, sync read and sync write.
 
-    Every method returns or raises plainly; :class:`DynamixelLink` decides what an
+    Every method returns its problem rather than raising; :class:`DynamixelLink` decides what an
     error means. ``reason(result)`` names an SDK communication result for counters.
 
     Raises
@@ -320,6 +320,8 @@ class DynamixelBus:
         ``dynamixel-sdk`` missing, the device cannot be opened, or the baud rate is not
         one the SDK supports.
     """
+
+    TRIES = 3
 
     def __init__(self, url: DynamixelUrl, *, option: str = "--robot") -> None:
         try:
@@ -362,26 +364,44 @@ class DynamixelBus:
         }
         return names.get(result, f"comm_{result}")
 
+    def _exchange(self, call: Callable[[], tuple[Any, ...]]) -> tuple[Any, int, int]:
+        """``call()`` -> ``(..., result, error)``, retried on a communication failure.
+
+        A lost or corrupt status packet is retried up to :attr:`TRIES` times in all (the
+        instructions used here are idempotent); an error the servo reports is not.
+        """
+        for _ in range(self.TRIES):
+            *value, result, error = call()
+            if result == self.sdk.COMM_SUCCESS:
+                break
+        return (value[0] if value else None), result, error
+
     def ping(self, motor_id: int) -> str | None:
         """None if the servo answers, else why not (the SDK's words, one line)."""
-        _, result, error = self.packet.ping(self.port, motor_id)
+        _, result, error = self._exchange(lambda: self.packet.ping(self.port, motor_id))
         return self._problem(result, error)
 
     def write(self, motor_id: int, address: int, size: Literal[1, 4], value: int) -> str | None:
         """Write and wait for the status packet; None on success, else the problem."""
         if size == 1:
-            result, error = self.packet.write1ByteTxRx(self.port, motor_id, address, value)
+            _, result, error = self._exchange(
+                lambda: self.packet.write1ByteTxRx(self.port, motor_id, address, value)
+            )
         else:
-            result, error = self.packet.write4ByteTxRx(
-                self.port, motor_id, address, int(value) & 0xFFFFFFFF
+            _, result, error = self._exchange(
+                lambda: self.packet.write4ByteTxRx(
+                    self.port, motor_id, address, int(value) & 0xFFFFFFFF
+                )
             )
         return self._problem(result, error)
 
     def read_byte(self, motor_id: int, address: int) -> int | str:
         """One byte of the control table, or the problem."""
-        value, result, error = self.packet.read1ByteTxRx(self.port, motor_id, address)
+        value, result, error = self._exchange(
+            lambda: self.packet.read1ByteTxRx(self.port, motor_id, address)
+        )
         problem = self._problem(result, error)
-        return value if problem is None else problem
+        return int(value) if problem is None else problem
 
     def _problem(self, result: int, error: int) -> str | None:
         if result != self.sdk.COMM_SUCCESS:
@@ -614,7 +634,10 @@ def _start(
     if problem is not None:
         raise RuntimeError(problem)
     bus.use(ids)
-    start = bus.read_positions()
+    for _ in range(bus.TRIES):
+        start = bus.read_positions()
+        if not isinstance(start, str):
+            break
     if isinstance(start, str):
         raise RuntimeError(f"reading the present positions: {start}")
     motors = MotorMap.build(rig, url.mm_per_rev, _resolve_zeros(rig, start, ids))
