@@ -11,11 +11,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotReceiver, Watchdog
+from continuum_servo.hardware.link import (
+    Channel,
+    NetworkRobotLink,
+    RobotReceiver,
+    Watchdog,
+)
 from continuum_servo.hardware.protocol import (
+    Busy,
     FrameEncoding,
     Setpoint,
     StateFlags,
+    decode_packet,
     encode_packet,
 )
 from continuum_servo.hardware.transport import (
@@ -153,6 +160,7 @@ def test_udp_garbage_replay_and_stale_are_counted_never_applied(udp_pair):
     _poll_until(lambda: robot.poll(0.05))
     np.testing.assert_array_equal(robot.target_mm(np.zeros(4)), np.full(4, 0.1))
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.bind(("127.0.0.1", 0))
     try:
         raw.sendto(b"not a packet at all, definitely", addr)
         good = encode_packet(Setpoint(np.full(4, 1.5)), session=77, seq=1, t_s=time.time())
@@ -162,18 +170,23 @@ def test_udp_garbage_replay_and_stale_are_counted_never_applied(udp_pair):
         old = encode_packet(Setpoint(np.full(4, 1.5)), session=77, seq=2, t_s=time.time() - 5)
         raw.sendto(old, addr)
         fresh = encode_packet(Setpoint(np.full(4, 1.5)), session=77, seq=3, t_s=time.time())
-        raw.sendto(fresh, addr)
+        raw.sendto(fresh, addr)  # valid, but another controller owns the link: busy
         raw.sendto(fresh, addr)  # replay of the same datagram
         cut = encode_packet(Setpoint(np.zeros(4)), session=77, seq=4, t_s=time.time())
         raw.sendto(cut[:-4], addr)  # truncated: shorter than its length field says
+        _poll_until(lambda: robot.poll(0.05) * 0 or robot.rejected_total >= 6)
+        raw.settimeout(2.0)
+        reply = decode_packet(raw.recv(2048))  # the refused sender hears why
     finally:
         raw.close()
-    _poll_until(lambda: robot.poll(0.05) * 0 or robot.channel.rejected_total >= 5)
     rejected = robot.counters()["rejected"]
-    assert rejected == {"magic": 1, "crc": 1, "stale": 1, "out_of_order": 1, "length": 1}
-    # Only the fresh packet (a new session) was applied.
-    np.testing.assert_array_equal(robot.target_mm(np.zeros(4)), np.full(4, 1.5))
-    assert robot.counters()["accepted"]["SETPOINT"] == 2
+    assert rejected == {
+        "magic": 1, "crc": 1, "stale": 1, "out_of_order": 1, "length": 1, "busy": 1
+    }  # fmt: skip
+    assert isinstance(reply.body, Busy) and reply.session == robot.channel.session
+    # Nothing from the other socket was applied: the owner's set-point stands.
+    np.testing.assert_array_equal(robot.target_mm(np.zeros(4)), np.full(4, 0.1))
+    assert robot.counters()["accepted"] == {"SETPOINT": 1}
 
 
 def test_robot_holds_on_heartbeat_loss_and_resumes_only_on_new_setpoint():
@@ -247,19 +260,21 @@ def test_hold_and_latched_estop(udp_pair):
     _poll_until(lambda: robot.poll(0.05))
     np.testing.assert_array_equal(robot.target_mm(np.full(4, 0.35)), np.full(4, 0.35))
     link.send_setpoints([1.0, 1.0, 1.0, 1.0])
-    _poll_until(lambda: robot.poll(0.05))
+    _poll_until(lambda: robot.poll(0.05) or robot.rejected["estopped"])
     np.testing.assert_array_equal(robot.target_mm(np.zeros(4)), np.full(4, 0.35))
     assert robot.flags() & StateFlags.ESTOP
     assert robot.counters()["holds"] == {"hold_message": 1, "estop": 1}
     assert robot.rejected["estopped"] == 1
 
 
-def test_wrong_tendon_count_rejected(udp_pair):
+def test_wrong_tendon_count_rejected_and_not_accepted(udp_pair):
     robot, link, _ = udp_pair
     link.send_setpoints([0.3, 0.0, 0.0])
-    _poll_until(lambda: robot.poll(0.05))
+    _poll_until(lambda: robot.poll(0.05) * 0 or robot.rejected_total)
     assert robot.holding()
-    assert robot.counters()["rejected"] == {"tendon_count": 1}
+    counters = robot.counters()
+    assert counters["rejected"] == {"tendon_count": 1}
+    assert counters["accepted"] == {} and counters["owners"] == 0  # it claimed nothing
 
 
 def test_serial_loop_round_trip_with_garbage_on_the_line():
@@ -271,10 +286,13 @@ def test_serial_loop_round_trip_with_garbage_on_the_line():
         port.write(cobs_encode(b"CSRV too short") + b"\x00")  # valid frame, bad packet
         channel.send(Setpoint(np.array([0.5, -0.5, 0.0, 0.25])))
         packets = _poll_until(lambda: channel.receive(0.05))
-        (packet,) = packets
+        ((packet, source),) = packets
+        assert source is None
         np.testing.assert_array_equal(packet.body.q_mm, [0.5, -0.5, 0.0, 0.25])
         assert transport.framing_errors == 1
-        assert channel.counters()["rejected"] == {"short": 1}
+        # Framing errors reach the channel's counters (and so STATE's rejected_total).
+        assert channel.counters()["rejected"] == {"short": 1, "framing": 1}
+        assert channel.rejected_total == 2
     finally:
         channel.close()
 

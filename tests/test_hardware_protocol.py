@@ -1,7 +1,12 @@
-"""Wire protocol: round trips, strict rejection of malformed packets, stale/out-of-order filter."""
+"""Wire protocol: reference packets byte for byte, round trips, authentication, strict
+rejection of malformed packets, stale/replay filter."""
 
+import hashlib
+import hmac
+import re
 import struct
 import zlib
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,7 +19,9 @@ from continuum_servo.hardware.protocol import (
     HEADER,
     MAGIC,
     MAX_PACKET_BYTES,
+    TAG_BYTES,
     VERSION,
+    Busy,
     Estop,
     FrameAssembler,
     FrameEncoding,
@@ -104,7 +111,8 @@ def test_every_single_byte_corruption_is_rejected():
     [
         (b"CSRV\x01", "short"),
         (_raw_packet(MessageType.HEARTBEAT, b"", magic=b"XXXX"), "magic"),
-        (_raw_packet(MessageType.HEARTBEAT, b"", version=2), "version"),
+        (_raw_packet(MessageType.HEARTBEAT, b"", version=1), "version"),  # the old protocol
+        (_raw_packet(MessageType.HEARTBEAT | 0x80, b""), "auth"),  # tagged, but no key here
         (_raw_packet(99, b""), "type"),
         (_raw_packet(MessageType.HEARTBEAT, b"", length=3), "length"),
         (_raw_packet(MessageType.HEARTBEAT, b"\x00"), "length"),
@@ -165,21 +173,31 @@ def test_filter_rejects_stale_future_out_of_order_and_counts():
     assert filt.check(_decoded(9, 1000.0)) == "out_of_order"  # late
     assert filt.check(_decoded(13, 999.6)) is None  # a gap is fine: UDP loses packets
     assert dict(filt.rejected) == {"stale": 1, "future": 1, "out_of_order": 2}
-    assert filt.accepted["HEARTBEAT"] == 2
 
 
-def test_filter_sequence_wraps_and_sessions_restart():
-    clock = _Clock(50.0)
-    filt = PacketFilter(max_age_s=None, clock=clock)
+def test_filter_sequence_wraps_and_replays_are_rejected_per_session_without_clock():
+    filt = PacketFilter(max_age_s=None, clock=_Clock(50.0))
     assert filt.check(_decoded(2**32 - 1, 0.0)) is None  # no age check without a clock
     assert filt.check(_decoded(0, 0.0)) is None  # wrapped
     assert filt.check(_decoded(2**32 - 1, 0.0)) == "out_of_order"
-    # The sender restarted: a new session starts a new sequence at 1.
+    # Another sender session starts its own sequence at 1.
     assert filt.check(_decoded(1, 0.0, session=2)) is None
-    assert filt.session_changes == 1
-    # A delayed packet of the replaced session must not switch back.
-    assert filt.check(_decoded(5, 0.0, session=1)) == "old_session"
     assert filt.check(_decoded(2, 0.0, session=2)) is None
+    # Session 1's packets recorded earlier and sent again are still replays, even though
+    # session 2 spoke since and no clock check runs (--max-age 0).
+    assert filt.check(_decoded(0, 0.0, session=1)) == "out_of_order"
+    assert filt.check(_decoded(2**32 - 1, 0.0, session=1)) == "out_of_order"
+    assert filt.check(_decoded(1, 0.0, session=2)) == "out_of_order"
+    assert filt.check(_decoded(1, 0.0, session=1)) is None  # newer in session 1: fresh
+    assert filt.rejected == {"out_of_order": 4}
+
+
+def test_filter_remembers_a_bounded_number_of_sessions():
+    filt = PacketFilter(max_age_s=None, max_sessions=3)
+    for session in (1, 2, 3, 4):  # session 1 is the least recently heard: forgotten
+        assert filt.check(_decoded(5, 0.0, session=session)) is None
+    assert [filt.check(_decoded(5, 0.0, session=s)) for s in (2, 3, 4)] == ["out_of_order"] * 3
+    assert filt.check(_decoded(5, 0.0, session=1)) is None
 
 
 @pytest.mark.parametrize("encoding", [FrameEncoding.RAW, FrameEncoding.PNG])
@@ -223,3 +241,120 @@ def test_lost_chunk_drops_the_frame_and_late_chunks_are_dropped():
     assert asm.add(first[2]) is None  # arrives after frame 2 completed
     assert asm.dropped["late"] == 1
     assert asm.completed == 1
+
+
+# Test vectors: docs/hardware.md lists reference packets for firmware authors; each one is
+# rebuilt here field by field with struct, zlib and hmac (not with the code's own header),
+# compared byte for byte with the document, then decoded by the code.
+_DOC = Path(__file__).resolve().parents[1] / "docs" / "hardware.md"
+_VECTOR_KEY = bytes(range(32))  # the key of the vectors: 00 01 02 ... 1f
+_Q_SET = (0.5, -0.25, 1.0, 0.0)
+_Q_MOTOR = (0.25, 0.0, -0.25, 0.0)
+
+
+def _reference(mtype: int, payload: bytes, session: int, seq: int, t_s: float, key=None):
+    type_byte = mtype | (0x80 if key is not None else 0)
+    head = b"CSRV" + bytes([2, type_byte]) + struct.pack("<H", len(payload))
+    head += struct.pack("<I", session) + struct.pack("<I", seq) + struct.pack("<d", t_s)
+    data = head + payload
+    data += struct.pack("<I", zlib.crc32(data))
+    if key is not None:
+        data += hmac.new(key, data, hashlib.sha256).digest()[:16]
+    return data
+
+
+_SETPOINT_PAYLOAD = struct.pack("<H", 4) + struct.pack("<4d", *_Q_SET)
+_STATE_PAYLOAD = struct.pack("<HHII", 4, 1 | 4, 2, 3) + struct.pack("<8d", *_Q_MOTOR, *_Q_SET)
+_VECTORS = {
+    "heartbeat, no key": (_reference(2, b"", 0x01020304, 1, 1700000000.0), Heartbeat(), None),
+    "setpoint, no key": (
+        _reference(1, _SETPOINT_PAYLOAD, 0x01020304, 2, 1700000000.03125),
+        Setpoint(np.array(_Q_SET)),
+        None,
+    ),
+    "setpoint, key": (
+        _reference(1, _SETPOINT_PAYLOAD, 0x01020304, 2, 1700000000.03125, _VECTOR_KEY),
+        Setpoint(np.array(_Q_SET)),
+        _VECTOR_KEY,
+    ),
+    "state, key": (
+        _reference(3, _STATE_PAYLOAD, 0xA0B0C0D0, 7, 1700000000.0625, _VECTOR_KEY),
+        State(np.array(_Q_MOTOR), np.array(_Q_SET), StateFlags.HOLDING | StateFlags.LIMITED, 2, 3),
+        _VECTOR_KEY,
+    ),
+    "busy, key": (
+        _reference(7, b"", 0xA0B0C0D0, 8, 1700000000.125, _VECTOR_KEY),
+        Busy(),
+        _VECTOR_KEY,
+    ),
+}
+
+
+def _document_vectors() -> dict[str, bytes]:
+    """The ``text`` block after "### Test vectors": a name line, then indented hex lines."""
+    text = _DOC.read_text(encoding="utf-8")
+    section = text[text.index("### Test vectors") :]
+    block = re.search(r"```text\n(.*?)```", section, re.S).group(1)
+    vectors: dict[str, str] = {}
+    name = ""
+    for line in block.splitlines():
+        if line.startswith("  "):
+            vectors[name] += line.replace(" ", "")
+        elif line.strip():
+            name = line.strip()
+            vectors[name] = ""
+    return {k: bytes.fromhex(v) for k, v in vectors.items()}
+
+
+def test_document_test_vectors_byte_for_byte():
+    documented = _document_vectors()
+    assert set(documented) == set(_VECTORS)
+    assert "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f" in (
+        _DOC.read_text(encoding="utf-8")
+    )
+    for name, (reference, body, key) in _VECTORS.items():
+        assert documented[name] == reference, name
+        packet = decode_packet(reference, key)
+        assert (
+            encode_packet(body, session=packet.session, seq=packet.seq, t_s=packet.t_s, key=key)
+            == reference
+        ), name
+        assert packet.type.name == type(body).__name__.upper()
+
+
+def test_reference_packets_decode_to_their_fields():
+    packet = decode_packet(_VECTORS["state, key"][0], _VECTOR_KEY)
+    assert (packet.session, packet.seq, packet.t_s) == (0xA0B0C0D0, 7, 1700000000.0625)
+    np.testing.assert_array_equal(packet.body.q_motor_mm, _Q_MOTOR)
+    np.testing.assert_array_equal(packet.body.q_applied_mm, _Q_SET)
+    assert packet.body.flags == StateFlags.HOLDING | StateFlags.LIMITED
+    assert (packet.body.last_setpoint_seq, packet.body.rejected_total) == (2, 3)
+    assert VERSION == 2 and TAG_BYTES == 16
+
+
+def test_keyed_link_rejects_every_forgery_before_parsing():
+    good, _, key = _VECTORS["setpoint, key"]
+    # Any single-byte change, anywhere (header included), fails the tag: "auth", not "crc".
+    for i in range(len(good)):
+        bad = bytearray(good)
+        bad[i] ^= 0x5A
+        with pytest.raises(ProtocolError) as info:
+            decode_packet(bytes(bad), key)
+        assert info.value.reason == "auth", i
+    untagged = _VECTORS["setpoint, no key"][0]
+    other_key = bytes(32)
+    for data, with_key in ((untagged, key), (good, other_key), (good, None), (good[:-1], key)):
+        with pytest.raises(ProtocolError) as info:
+            decode_packet(data, with_key)
+        assert info.value.reason == "auth"
+    # The tag is checked first: garbage with a valid tag gets past it to the header checks.
+    garbage = b"XXXX" + bytes([2, 0x82, 0, 0]) + bytes(20)
+    forged = garbage + hmac.new(key, garbage, hashlib.sha256).digest()[:16]
+    with pytest.raises(ProtocolError) as info:
+        decode_packet(forged, key)
+    assert info.value.reason == "magic"
+    # A tag without the tag bit is refused too (the bit is inside the authenticated bytes).
+    plain = _VECTORS["heartbeat, no key"][0]
+    with pytest.raises(ProtocolError) as info:
+        decode_packet(plain + hmac.new(key, plain, hashlib.sha256).digest()[:16], key)
+    assert info.value.reason == "auth"

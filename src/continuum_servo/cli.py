@@ -95,6 +95,11 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_KEY_OPTION = typer.Option(
+    None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
+)
+
+
 @app.command("fake-robot")
 def fake_robot(
     listen: str = typer.Option(
@@ -111,6 +116,7 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    key: Path | None = _KEY_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -128,8 +134,20 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
         emit=_emit_json,
     )
+
+
+@app.command()
+def keygen(
+    out: Path = typer.Option(..., "--out", help="Key file to create (never overwritten)."),  # noqa: B008
+) -> None:
+    """Write a new random key for an authenticated robot link (mode 0600; docs/hardware.md)."""
+    from continuum_servo.hardware.keys import write_new_key
+
+    path = write_new_key(out, field="--out")
+    typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
 @app.command()
@@ -157,6 +175,7 @@ def servo(
     max_age: float = typer.Option(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
+    key: Path | None = _KEY_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import make_estimator
@@ -164,8 +183,8 @@ def servo(
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
-    if max_age < 0:
-        raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
+    if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
+        raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
     servo_session(
         camera=camera,
@@ -178,6 +197,7 @@ def servo(
         record=None if record is None else str(record),
         allow_remote=allow_remote,
         max_age_s=None if max_age == 0 else max_age,
+        key_file=None if key is None else str(key),
         verbose=verbose,
         emit=_emit_json,
     )
@@ -234,6 +254,7 @@ def teleop(
     record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+    key: Path | None = _KEY_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
     from continuum_servo.adaptation import make_estimator
@@ -268,6 +289,7 @@ def teleop(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
         emit=_emit_json,
     )
 

@@ -355,6 +355,7 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
+    key_file: str | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo teleop`` does live: arrow keys drive the view.
@@ -379,6 +380,7 @@ def teleop_session(
             seconds=seconds,
             record=record,
             allow_remote=allow_remote,
+            key_file=key_file,
             aim=push_aim(operator.poll, rig.controller.gain_per_frame),
             stop=lambda: operator.quit,
             emit=emit,

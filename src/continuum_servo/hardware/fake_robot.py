@@ -20,15 +20,10 @@ from typing import Any
 import numpy as np
 
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, RobotReceiver
+from continuum_servo.hardware.link import RobotReceiver, open_channel
 from continuum_servo.hardware.protocol import FrameEncoding, StateFlags
 from continuum_servo.hardware.signals import stop_on_signals
-from continuum_servo.hardware.transport import (
-    Endpoint,
-    UdpTransport,
-    open_transport,
-    parse_endpoint,
-)
+from continuum_servo.hardware.transport import Endpoint, UdpTransport, parse_endpoint
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
 __all__ = ["FakeRobot", "open_fake_robot", "serve_fake_robot"]
@@ -148,15 +143,19 @@ def open_fake_robot(
     encoding: FrameEncoding = FrameEncoding.RAW,
     heartbeat_timeout_s: float = 0.3,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     on_event: EventSink | None = None,
 ) -> FakeRobot:
     """Bind ``listen`` (UDP or serial) and build the fake robot around ``sim``.
 
-    A ``listening`` event gives the bound address (useful with port 0).
+    A ``listening`` event gives the bound address (useful with port 0) and whether the
+    link is authenticated (``key_file``: see
+    :func:`~continuum_servo.hardware.link.open_channel`).
     """
-    transport = open_transport(listen, server=True)
+    channel = open_channel(listen, server=True, key_file=key_file, max_age_s=max_age_s)
+    transport = channel.transport
     receiver = RobotReceiver(
-        Channel(transport, max_age_s=max_age_s),
+        channel,
         n_tendons=sim.section.n_tendons,
         q_limit_mm=sim.q_limit_mm,
         heartbeat_timeout_s=heartbeat_timeout_s,
@@ -167,7 +166,14 @@ def open_fake_robot(
             address = str(Endpoint("udp", host=host, port=port))
         else:
             address = str(listen)
-        on_event({"event": "listening", "address": address, "frames": send_frames})
+        on_event(
+            {
+                "event": "listening",
+                "address": address,
+                "frames": send_frames,
+                "authenticated": channel.key is not None,
+            }
+        )
     return FakeRobot(receiver, sim, send_frames=send_frames, encoding=encoding, on_event=on_event)
 
 
@@ -181,6 +187,7 @@ def serve_fake_robot(
     seconds: float | None = None,
     heartbeat_timeout_s: float = 0.3,
     allow_remote: bool = False,
+    key_file: str | None = None,
     emit: EventSink,
 ) -> dict[str, Any]:
     """What ``continuum-servo fake-robot`` does: serve until ``seconds`` or a signal.
@@ -192,6 +199,8 @@ def serve_fake_robot(
         ``listening`` event) or ``serial://DEVICE``; loopback unless ``allow_remote``.
     env : str
         Simulator environment: preset name or TOML file.
+    key_file : str, optional
+        Pre-shared key file; required for a non-loopback ``listen``.
     emit : callable
         Receives the events (listening, hold, resume, summary).
 
@@ -214,6 +223,7 @@ def serve_fake_robot(
         send_frames=send_frames,
         encoding=encoding,
         heartbeat_timeout_s=heartbeat_timeout_s,
+        key_file=key_file,
         on_event=emit,
     )
     summary: dict[str, Any] = {}

@@ -1,32 +1,42 @@
 """Both ends of a robot link: the controller's :class:`RobotLink` and the robot's receiver.
 
-A :class:`Channel` puts the protocol on a transport: it numbers and stamps what it sends,
-and decodes, validates and filters what it receives (rejected packets are counted by
-reason and dropped). On top of it:
+A :class:`Channel` puts the protocol on a transport: it numbers, stamps and (with a key)
+authenticates what it sends, and decodes, authenticates, validates and filters what it
+receives (rejected packets are counted by reason and dropped). On top of it:
 
 - :class:`NetworkRobotLink` (controller side) sends set-points, heartbeats, HOLD and
-  ESTOP, and receives STATE and FRAME messages. Its watchdog says whether the robot is
-  alive: no valid STATE within ``state_timeout_s`` means the controller must hold.
-- :class:`RobotReceiver` (robot side, the reference a motor controller can port) applies
-  set-points within position limits and holds the motors where they are when no valid
-  heartbeat or set-point arrived within ``heartbeat_timeout_s``, after HOLD, or after
-  ESTOP (latched).
+  ESTOP, and receives STATE and FRAME messages from the robot it connected to only
+  (other sources are dropped by the transport; a replaced robot session is rejected, and
+  a new one, a restarted robot, resets the frame reassembler). Its watchdog says whether
+  the robot is alive: no valid STATE within ``state_timeout_s`` means the controller
+  must hold. A BUSY answer raises :class:`RobotBusy`.
+- :class:`RobotReceiver` (robot side, the reference a motor controller can port) obeys
+  one controller at a time: the first session to send a SETPOINT or HEARTBEAT owns the
+  link, bound to its source address, until it sends HOLD or its heartbeat is lost for
+  ``heartbeat_timeout_s``; any other session gets BUSY. HOLD and ESTOP are obeyed from
+  any peer that passed the channel's checks (stopping must always be possible). The
+  receiver applies the owner's set-points within position limits and holds the motors
+  where they are when no valid heartbeat or set-point arrived in time, after HOLD, or
+  after ESTOP (latched).
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from continuum_servo.errors import InputError
+from continuum_servo.hardware.keys import load_key
 from continuum_servo.hardware.protocol import (
     Body,
+    Busy,
     Estop,
     FrameAssembler,
     FrameChunk,
@@ -43,9 +53,24 @@ from continuum_servo.hardware.protocol import (
     encode_packet,
     frame_chunks,
 )
-from continuum_servo.hardware.transport import Transport
+from continuum_servo.hardware.transport import Endpoint, Transport, open_transport
 
-__all__ = ["Channel", "NetworkRobotLink", "RobotLink", "RobotReceiver", "Watchdog"]
+__all__ = [
+    "Channel",
+    "NetworkRobotLink",
+    "RobotBusy",
+    "RobotLink",
+    "RobotReceiver",
+    "Watchdog",
+    "open_channel",
+]
+
+Received = tuple[Packet, Any]
+"""A packet that passed the channel's checks, with its source address (None for serial)."""
+
+
+class RobotBusy(InputError):
+    """The robot answered BUSY: another controller owns the link (one line, exit 2)."""
 
 
 @dataclass
@@ -86,12 +111,21 @@ class Channel:
     transport : Transport
     max_age_s : float or None
         Receive age limit for :class:`~continuum_servo.hardware.protocol.PacketFilter`
-        (None: no clock check, for peers without a synchronized clock).
+        (None: no clock check, for peers without a synchronized clock; replays are
+        still rejected by session and sequence number).
     clock : callable
         Wall clock for timestamps and the age check, UNIX seconds.
     session : int or None
         Session id for sent packets; default derived from the clock and process id so a
         restarted sender starts a new sequence.
+    key : bytes, optional
+        Pre-shared key: every packet sent carries an HMAC-SHA256 tag, and every packet
+        received must carry a valid one (checked before anything else is parsed).
+
+    Notes
+    -----
+    What the layer above does with a packet is counted here too: :meth:`accept` and
+    :meth:`reject` (a set-point for the wrong tendon count is rejected, never accepted).
     """
 
     def __init__(
@@ -101,58 +135,109 @@ class Channel:
         max_age_s: float | None = 0.5,
         clock: Callable[[], float] = time.time,
         session: int | None = None,
+        key: bytes | None = None,
     ) -> None:
         self.transport = transport
         self.clock = clock
+        self.key = key
         self.session = (
             session if session is not None else (time.time_ns() ^ (os.getpid() << 16)) & 0xFFFFFFFF
         )
         self.seq = 0
         self.filter = PacketFilter(max_age_s=max_age_s, clock=clock)
         self.sent: Counter[str] = Counter()
+        self.accepted: Counter[str] = Counter()
 
-    def send(self, body: Body) -> int:
-        """Encode and send ``body``; return its sequence number."""
+    def send(self, body: Body, to: Any = None) -> int:
+        """Encode and send ``body`` to ``to`` (default: the transport's peer); return its
+        sequence number."""
         self.seq = (self.seq + 1) & 0xFFFFFFFF
-        data = encode_packet(body, session=self.session, seq=self.seq, t_s=self.clock())
-        self.transport.send(data)
-        self.sent[type(body).__name__.upper()] += 1
+        data = encode_packet(
+            body, session=self.session, seq=self.seq, t_s=self.clock(), key=self.key
+        )
+        if self.transport.send(data, to):
+            self.sent[type(body).__name__.upper()] += 1
         return self.seq
 
-    def receive(self, timeout_s: float = 0.0) -> list[Packet]:
-        """Packets that arrived and passed every check, in arrival order.
+    def receive(self, timeout_s: float = 0.0) -> list[Received]:
+        """Packets that arrived and passed every check, in arrival order, with sources.
 
-        Waits at most ``timeout_s`` for the first packet. The first valid packet's
-        source becomes the transport's peer (a robot learns where its controller is).
+        Waits at most ``timeout_s`` for the first packet; returns at most the
+        transport's bound per call.
         """
-        accepted = []
+        passed = []
         for data, source in self.transport.recv(timeout_s):
             try:
-                packet = decode_packet(data)
+                packet = decode_packet(data, self.key)
             except ProtocolError as exc:
                 self.filter.reject(exc.reason)
                 continue
             if self.filter.check(packet) is None:
-                self.transport.accept_peer(source)
-                accepted.append(packet)
-        return accepted
+                passed.append((packet, source))
+        return passed
+
+    def accept(self, packet: Packet) -> None:
+        """Count ``packet`` as accepted (applied by the layer above)."""
+        self.accepted[packet.type.name] += 1
+
+    def reject(self, reason: str) -> None:
+        """Count a packet the layer above refused, under ``reason``."""
+        self.filter.reject(reason)
+
+    @property
+    def rejected(self) -> Counter[str]:
+        """Packets rejected by the transport (framing, foreign source) and the checks."""
+        return self.transport.rejected + self.filter.rejected
 
     @property
     def rejected_total(self) -> int:
         """Packets rejected so far, all reasons."""
-        return sum(self.filter.rejected.values())
+        return sum(self.rejected.values())
 
     def counters(self) -> dict[str, dict[str, int]]:
-        """``{"sent": ..., "accepted": ..., "rejected": ...}`` by message type / reason."""
+        """``{"sent", "accepted", "rejected", "dropped"}`` by message type / reason.
+
+        ``dropped``: lost without being read (kernel buffer overflow, serial write
+        timeouts).
+        """
         return {
             "sent": dict(self.sent),
-            "accepted": dict(self.filter.accepted),
-            "rejected": dict(self.filter.rejected),
+            "accepted": dict(self.accepted),
+            "rejected": dict(self.rejected),
+            "dropped": dict(self.transport.dropped),
         }
 
     def close(self) -> None:
         """Close the transport."""
         self.transport.close()
+
+
+def open_channel(
+    endpoint: Endpoint,
+    *,
+    server: bool,
+    key_file: str | None = None,
+    max_age_s: float | None = 0.5,
+) -> Channel:
+    """Open the transport for ``endpoint`` with the key in ``key_file``, as a Channel.
+
+    A link that leaves the machine (``not endpoint.local``: a remote host, or a serial URL
+    to one) needs a key, since anyone on that network could otherwise command the
+    robot; the refusal comes before any socket or port is opened.
+
+    Raises
+    ------
+    InputError
+        Non-local link without ``key_file``; or a key file that
+        :func:`~continuum_servo.hardware.keys.load_key` refuses.
+    """
+    if not endpoint.local and key_file is None:
+        raise InputError(
+            f"key: the link to {endpoint} leaves this machine and needs a key "
+            "(--key FILE on both ends; make one with 'continuum-servo keygen --out FILE')"
+        )
+    key = None if key_file is None else load_key(key_file, field="--key")
+    return Channel(open_transport(endpoint, server=server), max_age_s=max_age_s, key=key)
 
 
 class RobotLink(Protocol):
@@ -195,12 +280,23 @@ class NetworkRobotLink:
     Parameters
     ----------
     channel : Channel
+        On a client transport that accepts datagrams from the robot's address only.
     heartbeat_period_s : float
         A heartbeat goes out when nothing was sent for this long (set-points count).
     state_timeout_s : float
         The robot is presumed lost when no valid STATE arrived for this long.
     clock : callable
         Monotonic clock for the timers.
+    name : str
+        The robot's address, for messages.
+
+    Notes
+    -----
+    The first robot session heard is the robot. A packet from another session of the
+    same address is a restarted robot: it replaces the session (counted in
+    ``robot_restarts``), and the frame reassembler starts afresh, since the new robot
+    numbers its frames from 1 again. Late packets of a replaced session are rejected
+    ("old_session").
     """
 
     def __init__(
@@ -210,13 +306,19 @@ class NetworkRobotLink:
         heartbeat_period_s: float = 0.05,
         state_timeout_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
+        name: str = "robot",
     ) -> None:
         self.channel = channel
         self.heartbeat_period_s = heartbeat_period_s
         self.clock = clock
+        self.name = name
         self.watchdog = Watchdog(state_timeout_s, clock)
         self.frames = FrameAssembler()
         self.state: State | None = None
+        self.robot_restarts = 0
+        self.refused = False
+        self._robot_session: int | None = None
+        self._replaced: deque[int] = deque(maxlen=16)
         self._last_sent_s = -float("inf")
 
     def _send(self, body: Body) -> int:
@@ -244,17 +346,51 @@ class NetworkRobotLink:
         """Send ESTOP: the robot holds and ignores set-points until it restarts."""
         self._send(Estop())
 
+    def _from_robot(self, packet: Packet) -> bool:
+        """Whether ``packet`` is from the current robot session (a new one replaces it)."""
+        if packet.session == self._robot_session:
+            return True
+        if packet.session in self._replaced:
+            self.channel.reject("old_session")
+            return False
+        if self._robot_session is not None:
+            self._replaced.append(self._robot_session)
+            self.robot_restarts += 1
+            self.frames.reset()
+        self._robot_session = packet.session
+        return True
+
     def poll(self, timeout_s: float = 0.0) -> list[tuple[NDArray[np.uint8], float]]:
-        """Receive STATE and FRAME messages; feed the watchdog on each valid STATE."""
+        """Receive STATE and FRAME messages; feed the watchdog on each valid STATE.
+
+        Raises
+        ------
+        RobotBusy
+            The robot refused this controller (another one owns the link).
+        """
         frames = []
-        for packet in self.channel.receive(timeout_s):
-            if isinstance(packet.body, State):
-                self.state = packet.body
+        for packet, _ in self.channel.receive(timeout_s):
+            if not self._from_robot(packet):
+                continue
+            body = packet.body
+            if isinstance(body, Busy):
+                self.channel.accept(packet)
+                self.refused = True
+                raise RobotBusy(
+                    f"{self.name}: the robot is in use by another controller "
+                    "(it answered busy); stop that one first"
+                )
+            if isinstance(body, State):
+                self.state = body
                 self.watchdog.feed()
-            elif isinstance(packet.body, FrameChunk):
-                done = self.frames.add(packet.body)
+            elif isinstance(body, FrameChunk):
+                done = self.frames.add(body)
                 if done is not None:
                     frames.append(done)
+            else:  # SETPOINT, HEARTBEAT, HOLD, ESTOP go to the robot, not from it
+                self.channel.reject("direction")
+                continue
+            self.channel.accept(packet)
         return frames
 
     def robot_alive(self) -> bool:
@@ -262,25 +398,28 @@ class NetworkRobotLink:
         return not self.watchdog.expired()
 
     def counters(self) -> dict[str, object]:
-        """Channel counts plus robot losses and frame reassembly counts."""
+        """Channel counts plus robot losses, restarts and frame reassembly counts."""
         return {
             **self.channel.counters(),
             "robot_lost": self.watchdog.expirations,
+            "robot_restarts": self.robot_restarts,
             "frames_completed": self.frames.completed,
             "frames_dropped": dict(self.frames.dropped),
         }
 
     def close(self) -> None:
-        """Send HOLD (best effort) and close the transport."""
+        """Send HOLD (best effort; not when the robot refused us) and close the transport."""
         try:
-            self.hold()
+            if not self.refused:
+                self.hold()
         finally:
             self.channel.close()
 
 
 @dataclass
 class RobotReceiver:
-    """Robot side: apply set-points within limits, hold on heartbeat loss, HOLD or ESTOP.
+    """Robot side: one controller at a time; set-points within limits; hold on heartbeat
+    loss, HOLD or ESTOP.
 
     Parameters
     ----------
@@ -290,12 +429,21 @@ class RobotReceiver:
     q_limit_mm : float
         Set-points are clipped to ``[-q_limit_mm, q_limit_mm]`` (flag LIMITED).
     heartbeat_timeout_s : float
-        Hold when no valid HEARTBEAT or SETPOINT arrived for this long.
+        Hold, and free the link for another controller, when no valid HEARTBEAT or
+        SETPOINT arrived from the owner for this long.
     clock : callable
         Monotonic clock for the watchdog.
 
     Notes
     -----
+    Ownership: the first session to send a SETPOINT or HEARTBEAT while the link is free
+    owns it, bound to the address it sent from; STATE and FRAME go to that address.
+    Another session (or the owner's session from another address) is refused: a BUSY
+    reply (at most one per source every ``busy_interval_s``) and a "busy" rejection.
+    The owner frees the link with HOLD or by going silent for ``heartbeat_timeout_s``.
+    HOLD and ESTOP from a non-owner are obeyed but leave the ownership as it is: only
+    the owner moves the robot again.
+
     Holding means commanding the motors to the positions they had when the hold began,
     and forgetting the last set-point: only a *new* SETPOINT resumes motion, so a
     controller that comes back after a loss never replays an old command.
@@ -306,57 +454,100 @@ class RobotReceiver:
     q_limit_mm: float
     heartbeat_timeout_s: float = 0.3
     clock: Callable[[], float] = time.monotonic
+    busy_interval_s: float = 0.1
     holds: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
     limited: int = 0
     estopped: bool = False
     last_setpoint_seq: int = 0
+    owners: int = 0
+    _owner: tuple[int, Any] | None = None
+    _busy_sent_s: dict[Any, float] = field(default_factory=dict)
     _setpoint_mm: NDArray[np.float64] | None = None
     _hold_mm: NDArray[np.float64] | None = None
     _hold_requested: bool = False
     _limited_last: bool = False
+    _output_stalled: bool = False
     _frame_id: int = 0
 
     def __post_init__(self) -> None:
         self.watchdog = Watchdog(self.heartbeat_timeout_s, self.clock)
 
     def poll(self, timeout_s: float = 0.0) -> int:
-        """Receive and apply messages; return how many were accepted."""
-        packets = self.channel.receive(timeout_s)
-        for packet in packets:
-            body = packet.body
-            if isinstance(body, Estop):
-                self.estopped = True
-            elif isinstance(body, Hold):
-                self._hold_requested = True
-                self._setpoint_mm = None
-            elif isinstance(body, Heartbeat):
-                self.watchdog.feed()
-            elif isinstance(body, Setpoint):
-                self._apply_setpoint(body.q_mm, packet.seq)
-            else:  # STATE or FRAME are robot-to-controller only
-                self.rejected["direction"] += 1
-        return len(packets)
+        """Receive and apply messages (boundedly many); return how many were accepted."""
+        return sum(self._handle(p, source) for p, source in self.channel.receive(timeout_s))
 
-    def _apply_setpoint(self, q_mm: NDArray[np.float64], seq: int) -> None:
-        if q_mm.size != self.n_tendons:
-            self.rejected["tendon_count"] += 1
+    def _handle(self, packet: Packet, source: Any) -> bool:
+        body = packet.body
+        if isinstance(body, State | FrameChunk | Busy):  # robot-to-controller only
+            return self._refuse("direction")
+        if isinstance(body, Estop):
+            self.estopped = True
+        elif isinstance(body, Hold):
+            self._hold_requested = True
+            self._setpoint_mm = None
+            if self._owner == (packet.session, source):
+                self._owner = None  # the owner's HOLD is its goodbye: the link is free
+        elif isinstance(body, Setpoint) and body.q_mm.size != self.n_tendons:
+            return self._refuse("tendon_count")
+        elif not self._claim(packet.session, source):
+            self._reply_busy(source)
+            return self._refuse("busy")
+        elif isinstance(body, Heartbeat):
+            self.watchdog.feed()
+        elif not self._apply_setpoint(body.q_mm, packet.seq):
+            return self._refuse("estopped")
+        self.channel.accept(packet)
+        return True
+
+    def _refuse(self, reason: str) -> bool:
+        self.rejected[reason] += 1
+        return False
+
+    def _claim(self, session: int, source: Any) -> bool:
+        """Whether ``(session, source)`` owns the link, taking it if it is free."""
+        if self._owner is not None and self.watchdog.age_s() > self.heartbeat_timeout_s:
+            self._owner = None  # the owner went silent: free
+        if self._owner is None:
+            self._owner = (session, source)
+            self.owners += 1
+            self.channel.transport.accept_peer(source)
+            return True
+        return self._owner == (session, source)
+
+    def _reply_busy(self, source: Any) -> None:
+        now = self.clock()
+        if now - self._busy_sent_s.get(source, -float("inf")) < self.busy_interval_s:
             return
+        if len(self._busy_sent_s) > 256:  # many refused peers: forget the oldest replies
+            self._busy_sent_s.clear()
+        self._busy_sent_s[source] = now
+        self.channel.send(Busy(), to=source)
+
+    def _apply_setpoint(self, q_mm: NDArray[np.float64], seq: int) -> bool:
         self.watchdog.feed()
         if self.estopped:
-            self.rejected["estopped"] += 1
-            return
+            return False
         clipped = np.clip(q_mm, -self.q_limit_mm, self.q_limit_mm)
         self._limited_last = bool(np.any(clipped != q_mm))
         self.limited += int(self._limited_last)
         self._setpoint_mm = clipped
         self._hold_requested = False
+        self._output_stalled = False
         self.last_setpoint_seq = seq
+        return True
 
     def holding(self) -> bool:
-        """Whether the motors must hold (no controller, heartbeat lost, HOLD, ESTOP)."""
+        """Whether the motors must hold (no controller, heartbeat lost, HOLD, ESTOP, or
+        the link to the controller blocked)."""
         lost = self.watchdog.expired()
-        return self.estopped or self._hold_requested or lost or self._setpoint_mm is None
+        return (
+            self.estopped
+            or self._hold_requested
+            or self._output_stalled
+            or lost
+            or self._setpoint_mm is None
+        )
 
     def target_mm(self, q_motor_mm: ArrayLike) -> NDArray[np.float64]:
         """Set-point for the motors now, shape (n,) mm.
@@ -381,6 +572,8 @@ class RobotReceiver:
     def _hold_reason(self) -> str:
         if self.estopped:
             return "estop"
+        if self._output_stalled:
+            return "write_timeout"
         if self._hold_requested:
             return "hold_message"
         if self.watchdog.age_s() == float("inf"):
@@ -399,7 +592,11 @@ class RobotReceiver:
         return f
 
     def send_state(self, q_motor_mm: ArrayLike, q_applied_mm: ArrayLike) -> None:
-        """Send STATE to the controller (nothing goes out before a controller spoke)."""
+        """Send STATE to the controller (nothing goes out before a controller spoke).
+
+        A STATE the transport could not write (a serial peer that stopped reading) makes
+        the robot hold (reason ``write_timeout``) until the next SETPOINT.
+        """
         self.channel.send(
             State(
                 np.asarray(q_motor_mm, dtype=np.float64),
@@ -409,6 +606,9 @@ class RobotReceiver:
                 min(self.rejected_total, 0xFFFFFFFF),
             )
         )
+        if self.channel.transport.stalled:
+            self._output_stalled = True
+            self._setpoint_mm = None
 
     def send_frame(
         self,
@@ -425,7 +625,7 @@ class RobotReceiver:
 
     @property
     def rejected_total(self) -> int:
-        """Packets rejected by the channel plus set-points rejected here."""
+        """Packets rejected by the transport and the channel plus those refused here."""
         return self.channel.rejected_total + sum(self.rejected.values())
 
     def counters(self) -> dict[str, object]:
@@ -438,4 +638,5 @@ class RobotReceiver:
             "holds": dict(self.holds),
             "limited": self.limited,
             "heartbeat_lost": self.watchdog.expirations,
+            "owners": self.owners,
         }

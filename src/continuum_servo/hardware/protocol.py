@@ -4,28 +4,33 @@ Every packet is one datagram (UDP) or one COBS frame (serial)::
 
     offset size  field
     0      4     magic b"CSRV"
-    4      1     version (1)
-    5      1     message type (MessageType)
+    4      1     version (2)
+    5      1     message type (MessageType); bit 0x80 set: the packet carries a tag
     6      2     payload length in bytes (uint16)
     8      4     session id (uint32, chosen by the sender when it starts)
     12     4     sequence number (uint32, +1 per packet sent, wraps at 2**32)
     16     8     timestamp: sender's wall clock, UNIX seconds (float64)
     24     n     payload (layout per message type, below)
     24+n   4     CRC-32 (zlib) of bytes [0, 24+n)
+    28+n   16    authenticated links only: HMAC-SHA256(key, bytes [0, 28+n)), first 16 bytes
 
-All fields are little-endian. :func:`decode_packet` checks layout, CRC and values and
-raises :class:`ProtocolError` with a ``reason`` (one of :data:`REJECT_REASONS`);
-:class:`PacketFilter` then rejects stale and out-of-order packets. A rejected packet is
-counted by reason and never applied.
+All fields are little-endian. :func:`decode_packet` checks the tag first (with a key,
+before any other byte is interpreted), then layout, CRC and values, and raises
+:class:`ProtocolError` with a ``reason`` (one of :data:`REJECT_REASONS`);
+:class:`PacketFilter` then rejects stale packets and replays (a sequence number not
+newer than the last one accepted from the same session). A rejected packet is counted
+by reason and never applied. docs/hardware.md has the byte layout and test vectors.
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import struct
 import time
 import zlib
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
@@ -40,7 +45,9 @@ __all__ = [
     "MAX_PACKET_BYTES",
     "MAX_TENDONS",
     "REJECT_REASONS",
+    "TAG_BYTES",
     "VERSION",
+    "Busy",
     "Estop",
     "FrameAssembler",
     "FrameChunk",
@@ -57,20 +64,25 @@ __all__ = [
     "decode_packet",
     "encode_packet",
     "frame_chunks",
+    "packet_tag",
     "sequence_newer",
 ]
 
 MAGIC = b"CSRV"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<4sBBHIId")
 _CRC = struct.Struct("<I")
+# HMAC-SHA256 truncated to 128 bits (RFC 2104 section 5: at least half the hash length).
+TAG_BYTES = 16
+_TAGGED = 0x80  # bit of the type byte: an HMAC tag follows the CRC
 MAX_TENDONS = 16
 # One UDP datagram carries at most 65507 bytes over IPv4; keep well under it.
 MAX_PACKET_BYTES = 60_000
 _SEQ_MOD = 1 << 32
 
 REJECT_REASONS = (
-    "short",  # fewer bytes than header + CRC
+    "auth",  # tag missing or wrong (keyed link), or a tag on a link without a key
+    "short",  # fewer bytes than header + CRC (+ tag)
     "magic",  # not our protocol
     "version",  # another protocol version
     "type",  # unknown message type
@@ -80,7 +92,7 @@ REJECT_REASONS = (
     "non_finite",  # NaN or inf in a float field
     "stale",  # timestamp older than the receiver's age limit
     "future",  # timestamp ahead of the receiver's clock beyond the tolerance
-    "out_of_order",  # sequence number not newer than the last accepted one (or repeated)
+    "out_of_order",  # sequence number not newer than the last accepted one of its session
     "old_session",  # from a sender session that has been replaced by a newer one
 )
 
@@ -94,6 +106,7 @@ class MessageType(IntEnum):
     FRAME = 4
     HOLD = 5
     ESTOP = 6
+    BUSY = 7
 
 
 class StateFlags(IntFlag):
@@ -144,6 +157,11 @@ class Estop:
 
 
 @dataclass(frozen=True)
+class Busy:
+    """Robot to a refused controller: another controller owns the link. Empty payload."""
+
+
+@dataclass(frozen=True)
 class State:
     """Robot state, sent by the robot after every control tick.
 
@@ -179,7 +197,7 @@ class FrameChunk:
     data: bytes
 
 
-Body = Setpoint | Heartbeat | Hold | Estop | State | FrameChunk
+Body = Setpoint | Heartbeat | Hold | Estop | Busy | State | FrameChunk
 
 _SETPOINT_HEAD = struct.Struct("<H")
 _STATE_HEAD = struct.Struct("<HHII")
@@ -189,10 +207,16 @@ _TYPE_OF = {
     Heartbeat: MessageType.HEARTBEAT,
     Hold: MessageType.HOLD,
     Estop: MessageType.ESTOP,
+    Busy: MessageType.BUSY,
     State: MessageType.STATE,
     FrameChunk: MessageType.FRAME,
 }
-_EMPTY = {MessageType.HEARTBEAT: Heartbeat, MessageType.HOLD: Hold, MessageType.ESTOP: Estop}
+_EMPTY = {
+    MessageType.HEARTBEAT: Heartbeat,
+    MessageType.HOLD: Hold,
+    MessageType.ESTOP: Estop,
+    MessageType.BUSY: Busy,
+}
 
 
 @dataclass(frozen=True)
@@ -245,18 +269,38 @@ def _encode_payload(body: Body) -> bytes:
     return b""
 
 
-def encode_packet(body: Body, *, session: int, seq: int, t_s: float) -> bytes:
+def packet_tag(key: bytes, data: bytes) -> bytes:
+    r"""The authentication tag of a packet: the first :data:`TAG_BYTES` of HMAC-SHA256.
+
+    .. math:: \mathrm{tag} = \mathrm{HMAC\text{-}SHA256}(K, \mathrm{bytes}[0, 28 + n))_{[0, 16)}
+
+    Parameters
+    ----------
+    key : bytes
+        The pre-shared key (:func:`continuum_servo.hardware.keys.load_key`).
+    data : bytes
+        Header, payload and CRC.
+    """
+    return hmac.new(key, data, hashlib.sha256).digest()[:TAG_BYTES]
+
+
+def encode_packet(
+    body: Body, *, session: int, seq: int, t_s: float, key: bytes | None = None
+) -> bytes:
     """Serialize one message into a packet (layout in the module docstring).
 
     Parameters
     ----------
-    body : Setpoint, Heartbeat, Hold, Estop, State or FrameChunk
+    body : Setpoint, Heartbeat, Hold, Estop, Busy, State or FrameChunk
     session : int
         Sender session id, uint32.
     seq : int
         Sequence number; taken modulo 2**32.
     t_s : float
         Sender's wall-clock time, UNIX seconds.
+    key : bytes, optional
+        Pre-shared key: set bit 0x80 of the type byte and append the tag
+        (:func:`packet_tag`) after the CRC.
 
     Returns
     -------
@@ -270,21 +314,23 @@ def encode_packet(body: Body, *, session: int, seq: int, t_s: float) -> bytes:
         would reject as malformed).
     """
     payload = _encode_payload(body)
-    if HEADER.size + len(payload) + _CRC.size > MAX_PACKET_BYTES:
+    tag_bytes = TAG_BYTES if key is not None else 0
+    if HEADER.size + len(payload) + _CRC.size + tag_bytes > MAX_PACKET_BYTES:
         raise ValueError(f"payload of {len(payload)} bytes exceeds MAX_PACKET_BYTES")
     if not math.isfinite(t_s):
         raise ValueError(f"timestamp must be finite, got {t_s}")
     head = HEADER.pack(
         MAGIC,
         VERSION,
-        int(_TYPE_OF[type(body)]),
+        int(_TYPE_OF[type(body)]) | (_TAGGED if key is not None else 0),
         len(payload),
         session % _SEQ_MOD,
         seq % _SEQ_MOD,
         t_s,
     )
     data = head + payload
-    return data + _CRC.pack(zlib.crc32(data))
+    data += _CRC.pack(zlib.crc32(data))
+    return data if key is None else data + packet_tag(key, data)
 
 
 def _decode_floats(payload: bytes, offset: int, n: int) -> NDArray[np.float64]:
@@ -336,13 +382,32 @@ def _decode_payload(mtype: MessageType, payload: bytes) -> Body:
     )
 
 
-def decode_packet(data: bytes) -> Packet:
-    """Parse and validate one packet (layout, CRC, values); no sequence/age checks.
+def _check_tag(data: bytes, key: bytes | None) -> bytes:
+    """``data`` without its tag; the tag is verified before anything else is read."""
+    if key is None:
+        if len(data) > 5 and data[5] & _TAGGED:
+            raise ProtocolError("auth", "packet carries a tag but this link has no key")
+        return data
+    if len(data) < HEADER.size + _CRC.size + TAG_BYTES:
+        raise ProtocolError("short", f"{len(data)} bytes")
+    body, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
+    # Constant time, so the comparison leaks nothing about a forged tag.
+    if not hmac.compare_digest(packet_tag(key, body), tag) or not body[5] & _TAGGED:
+        raise ProtocolError("auth", "tag missing or wrong")
+    return body
+
+
+def decode_packet(data: bytes, key: bytes | None = None) -> Packet:
+    """Parse and validate one packet (tag, layout, CRC, values); no sequence/age checks.
 
     Parameters
     ----------
     data : bytes
         One datagram or one de-framed serial packet.
+    key : bytes, optional
+        Pre-shared key of an authenticated link: the tag is checked first, and a packet
+        without a valid one is rejected ("auth") before its header is read. Without a
+        key, a tagged packet is rejected ("auth") too.
 
     Returns
     -------
@@ -351,9 +416,10 @@ def decode_packet(data: bytes) -> Packet:
     Raises
     ------
     ProtocolError
-        ``reason`` in {"short", "magic", "version", "type", "length", "crc", "payload",
-        "non_finite"}.
+        ``reason`` in {"auth", "short", "magic", "version", "type", "length", "crc",
+        "payload", "non_finite"}.
     """
+    data = _check_tag(data, key)
     if len(data) < HEADER.size + _CRC.size:
         raise ProtocolError("short", f"{len(data)} bytes")
     magic, version, mtype, length, session, seq, t_s = HEADER.unpack_from(data)
@@ -366,6 +432,7 @@ def decode_packet(data: bytes) -> Packet:
     (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
     if zlib.crc32(data[: -_CRC.size]) != crc:
         raise ProtocolError("crc", "checksum mismatch")
+    mtype &= ~_TAGGED
     if mtype not in MessageType._value2member_map_:
         raise ProtocolError("type", f"{mtype}")
     if not math.isfinite(t_s):
@@ -389,62 +456,57 @@ def sequence_newer(seq: int, last: int) -> bool:
 
 @dataclass
 class PacketFilter:
-    """Reject stale, future and out-of-order packets from decoded ones, counting reasons.
+    """Reject stale, future and replayed packets from decoded ones, counting reasons.
 
     Parameters
     ----------
     max_age_s : float or None
         Reject a packet whose timestamp is older than ``clock() - max_age_s``. The two
         clocks must agree (same machine, or NTP/PTP); ``None`` disables the check for a
-        peer without a synchronized clock (sequence checks remain).
+        peer without a synchronized clock (the replay check remains).
     max_future_s : float
         Tolerance for a timestamp ahead of ``clock()``.
     clock : callable
         Receiver wall clock, UNIX seconds (default :func:`time.time`).
+    max_sessions : int
+        How many sender sessions are remembered (least recently heard forgotten first).
 
     Notes
     -----
-    Sequence numbers are tracked per sender session. A packet from a new session (the
-    sender restarted) starts a new sequence; packets from a replaced session are rejected
-    as "old_session".
+    The newest accepted sequence number is kept per sender session, for every session
+    heard (not only the current one), so a packet recorded and sent again later is
+    rejected as "out_of_order" whichever session it came from, with or without the clock
+    check. Which sessions may drive a link is decided above the filter
+    (:class:`~continuum_servo.hardware.link.RobotReceiver`, and
+    :class:`~continuum_servo.hardware.link.NetworkRobotLink`).
     """
 
     max_age_s: float | None = 0.5
     max_future_s: float = 0.05
     clock: Callable[[], float] = time.time
+    max_sessions: int = 64
     rejected: Counter[str] = field(default_factory=Counter)
-    accepted: Counter[str] = field(default_factory=Counter)
-    session_changes: int = 0
-    _session: int | None = None
-    _last_seq: int = 0
-    _old_sessions: set[int] = field(default_factory=set)
+    _last_seq: OrderedDict[int, int] = field(default_factory=OrderedDict)
 
     def check(self, packet: Packet) -> str | None:
-        """Return the rejection reason for ``packet``, or ``None`` (and record it) if accepted."""
-        if packet.session in self._old_sessions:
-            return self._reject("old_session")
+        """Return the rejection reason for ``packet`` (counted), or ``None`` if it is fresh."""
         if self.max_age_s is not None:
             now = self.clock()
             if packet.t_s < now - self.max_age_s:
-                return self._reject("stale")
+                return self.reject("stale")
             if packet.t_s > now + self.max_future_s:
-                return self._reject("future")
-        if packet.session != self._session:
-            if self._session is not None:
-                self._old_sessions.add(self._session)
-                self.session_changes += 1
-            self._session = packet.session
-        elif not sequence_newer(packet.seq, self._last_seq):
-            return self._reject("out_of_order")
-        self._last_seq = packet.seq
-        self.accepted[packet.type.name] += 1
+                return self.reject("future")
+        last = self._last_seq.get(packet.session)
+        if last is not None and not sequence_newer(packet.seq, last):
+            return self.reject("out_of_order")
+        self._last_seq[packet.session] = packet.seq
+        self._last_seq.move_to_end(packet.session)
+        while len(self._last_seq) > self.max_sessions:
+            self._last_seq.popitem(last=False)
         return None
 
-    def reject(self, reason: str) -> None:
-        """Count a packet that failed :func:`decode_packet` with ``reason``."""
-        self._reject(reason)
-
-    def _reject(self, reason: str) -> str:
+    def reject(self, reason: str) -> str:
+        """Count a rejected packet under ``reason`` and return the reason."""
         self.rejected[reason] += 1
         return reason
 
@@ -519,6 +581,12 @@ class FrameAssembler:
     dropped: Counter[str] = field(default_factory=Counter)
     _pending: dict[int, dict[int, FrameChunk]] = field(default_factory=dict)
     _last_done: int | None = None
+
+    def reset(self) -> None:
+        """Forget pending chunks and the last frame id (a new sender session numbers its
+        frames from 1 again); the counts are kept."""
+        self._pending.clear()
+        self._last_done = None
 
     def add(self, chunk: FrameChunk) -> tuple[NDArray[np.uint8], float] | None:
         """Add a chunk; return ``(image, capture_t_s)`` when it completes a frame."""

@@ -34,10 +34,10 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
+from continuum_servo.hardware.link import NetworkRobotLink, RobotLink, open_channel
 from continuum_servo.hardware.protocol import StateFlags
 from continuum_servo.hardware.signals import stop_on_signals
-from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.hardware.transport import parse_endpoint
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.recording import Recorder
@@ -381,6 +381,7 @@ def servo_session(
     state_timeout_s: float = 0.5,
     frame_timeout_s: float = 0.5,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
@@ -401,6 +402,9 @@ def servo_session(
     max_age_s : float or None
         Reject robot packets older than this (clocks must agree); None: no clock
         check, for a motor controller without a synchronized clock.
+    key_file : str, optional
+        Pre-shared key file (authenticated link); required for a link that leaves the
+        machine.
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
@@ -431,8 +435,9 @@ def servo_session(
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
                 state_timeout_s=state_timeout_s,
+                name=f"--robot {robot}",
             )
         if camera == "robot":
             assert link is not None
