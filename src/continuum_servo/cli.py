@@ -109,6 +109,11 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_KEY_OPTION = typer.Option(
+    None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
+)
+
+
 @app.command("fake-robot")
 def fake_robot(
     listen: str = typer.Option(
@@ -125,6 +130,7 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    key: Path | None = _KEY_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -142,8 +148,49 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
         emit=_emit_json,
     )
+
+
+@app.command("dynamixel-sim")
+def dynamixel_sim(
+    ids: str = typer.Option("1,2,3,4", "--ids", help="Servo ids on the bus, comma separated."),
+    mm_per_rev: float = typer.Option(6.0, "--mm-per-rev", help="Tendon travel per turn, mm."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="Rig TOML file: its [dynamixel] table maps motors to tendons."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+) -> None:
+    """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
+    from continuum_servo.hardware.dynamixel import parse_ids
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.servo import load_rig
+
+    if not mm_per_rev > 0:
+        raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
+    serve_dynamixel_sim(
+        ids=parse_ids(ids, "--ids"),
+        mm_per_rev=mm_per_rev,
+        rig=None if rig is None else load_rig(str(rig)).dynamixel,
+        env=env,
+        seed=seed,
+        seconds=seconds,
+        emit=_emit_json,
+    )
+
+
+@app.command()
+def keygen(
+    out: Path = typer.Option(..., "--out", help="Key file to create (never overwritten)."),  # noqa: B008
+) -> None:
+    """Write a new random key for an authenticated robot link (mode 0600; docs/hardware.md)."""
+    from continuum_servo.hardware.keys import write_new_key
+
+    path = write_new_key(out, field="--out")
+    typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
 @app.command()
@@ -171,6 +218,7 @@ def servo(
     max_age: float = typer.Option(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
+    key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
@@ -180,8 +228,8 @@ def servo(
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
-    if max_age < 0:
-        raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
+    if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
+        raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
     servo_session(
         camera=camera,
@@ -194,6 +242,7 @@ def servo(
         record=None if record is None else str(record),
         allow_remote=allow_remote,
         max_age_s=None if max_age == 0 else max_age,
+        key_file=None if key is None else str(key),
         verbose=verbose,
         rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
@@ -258,6 +307,7 @@ def teleop(
     record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+    key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
@@ -294,6 +344,7 @@ def teleop(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
         rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )

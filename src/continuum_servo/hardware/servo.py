@@ -34,10 +34,11 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
+from continuum_servo.hardware.dynamixel import DynamixelRig
+from continuum_servo.hardware.link import NetworkRobotLink, RobotLink, open_channel
 from continuum_servo.hardware.protocol import StateFlags
 from continuum_servo.hardware.signals import stop_on_signals
-from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.hardware.transport import parse_endpoint
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.recording import Recorder
@@ -81,6 +82,9 @@ class RigConfig(FrozenModel):
     controller : ControllerConfig
         Gains and tendon limits (mm, mm/s) of the controller; ``dt_s`` is the frame period.
     tracker : TrackerConfig
+    dynamixel : DynamixelRig or None
+        Which Dynamixel motor drives which tendon (``--robot dynamixel://...``);
+        None: tendon ``i`` on the URL's ``ids[i]``.
     """
 
     length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
@@ -91,6 +95,7 @@ class RigConfig(FrozenModel):
     marker: Literal["aruco", "dot"] = "aruco"
     controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
     tracker: TrackerConfig = TrackerConfig()
+    dynamixel: DynamixelRig | None = None
 
     @property
     def section(self) -> TendonSection:
@@ -403,6 +408,7 @@ def servo_session(
     state_timeout_s: float = 0.5,
     frame_timeout_s: float = 0.5,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
@@ -424,6 +430,9 @@ def servo_session(
     max_age_s : float or None
         Reject robot packets older than this (clocks must agree); None: no clock
         check, for a motor controller without a synchronized clock.
+    key_file : str, optional
+        Pre-shared key file (authenticated link); required for a link that leaves the
+        machine.
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
@@ -457,8 +466,9 @@ def servo_session(
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
                 state_timeout_s=state_timeout_s,
+                name=f"--robot {robot}",
             )
         if camera == "robot":
             assert link is not None
