@@ -75,6 +75,11 @@ def envs(
             typer.echo(f"  {key + ':':<12s}{value}")
 
 
+_PLANT_OPTION = typer.Option(
+    None, "--plant", help="Simulator plant: effects (default) or physics (docs/physics.md)."
+)
+
+
 @app.command()
 def snapshot(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
@@ -83,6 +88,7 @@ def snapshot(
     texture: Path | None = typer.Option(  # noqa: B008
         None, "--texture", help="Image file to use as the fixture texture."
     ),
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Write the simulated camera view at rest, as the controller sees it."""
     import cv2
@@ -93,7 +99,7 @@ def snapshot(
         raise InputError(f"--out: '{out}' must end in .png")
     if not out.parent.is_dir():
         raise InputError(f"--out: directory '{out.parent}' does not exist")
-    environment = load_environment(env)
+    environment = load_environment(env).with_plant(plant)
     if texture is not None:
         environment = environment.with_texture(texture)
     frame = SimulatedCatheter(environment, seed=seed).reset(seed=seed)
@@ -131,6 +137,7 @@ def fake_robot(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
     key: Path | None = _KEY_OPTION,
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -150,6 +157,7 @@ def fake_robot(
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
         emit=_emit_json,
+        plant=plant,
     )
 
 
@@ -489,6 +497,7 @@ def reproduce(
     ),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
@@ -522,6 +531,7 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "plant": plant,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -540,6 +550,7 @@ def run(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
@@ -564,6 +575,7 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "plant": plant,
     }
     spec = _from_options(TrialSpec, data)
     view = _rerun(rerun, rerun_save)
@@ -574,6 +586,7 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        plant=spec.plant,
     )
     out_dir = out or _default_out()
     result = run_study(

@@ -98,6 +98,7 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
 
     @property
     def effective_alpha(self) -> float | None:
@@ -123,6 +124,7 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
 
     @field_validator("alphas")
     @classmethod
@@ -136,6 +138,7 @@ class StudyConfig(FrozenModel):
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
     common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    common["plant"] = cfg.plant
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
@@ -168,7 +171,7 @@ def _trial_config(spec: TrialSpec) -> Any:
     from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
-    env = load_environment(spec.env)
+    env = load_environment(spec.env).with_plant(spec.plant)
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
@@ -521,7 +524,7 @@ def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: b
 
 def validate_specs(specs: Sequence[TrialSpec]) -> None:
     """Load every environment, texture and fault spec once, so bad input fails before any run."""
-    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+    for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         _trial_config(spec)
 
 

@@ -189,6 +189,7 @@ def serve_fake_robot(
     allow_remote: bool = False,
     key_file: str | None = None,
     emit: EventSink,
+    plant: str | None = None,
 ) -> dict[str, Any]:
     """What ``continuum-servo fake-robot`` does: serve until ``seconds`` or a signal.
 
@@ -203,6 +204,8 @@ def serve_fake_robot(
         Pre-shared key file; required for a non-loopback ``listen``.
     emit : callable
         Receives the events (listening, hold, resume, summary).
+    plant : {"effects", "physics"}, optional
+        Overrides the environment's plant (``--plant``; docs/physics.md).
 
     Returns
     -------
@@ -216,7 +219,7 @@ def serve_fake_robot(
     endpoint = parse_endpoint(
         listen, option="--listen", allow_remote=allow_remote, allow_port_zero=True
     )
-    sim = SimulatedCatheter(load_environment(env), seed=seed)
+    sim = SimulatedCatheter(load_environment(env).with_plant(plant), seed=seed)
     robot = open_fake_robot(
         endpoint,
         sim,

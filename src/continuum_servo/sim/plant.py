@@ -25,7 +25,9 @@ from continuum_servo.kinematics import TendonSection, bending_from_tendons, tip_
 __all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "clip_setpoint", "motor_substep"]
 
 
-def clip_setpoint(q_setpoint_mm: ArrayLike, n_tendons: int, q_limit_mm: float) -> NDArray[np.float64]:
+def clip_setpoint(
+    q_setpoint_mm: ArrayLike, n_tendons: int, q_limit_mm: float
+) -> NDArray[np.float64]:
     """Check the shape ``(n_tendons,)`` and finiteness, and clip to ``+-q_limit_mm``."""
     q = np.asarray(q_setpoint_mm, dtype=np.float64)
     if q.shape != (n_tendons,):

@@ -15,8 +15,8 @@ and stick/slip friction on the rod's surface point ``X + a n``, whose slip veloc
 Tendons (tendon ``i`` at angle ``beta_i`` in the material frame, radius ``r``): it runs
 through the points ``p_j = X_k + r(\cos\beta_i d_1 + \sin\beta_i d_2)`` at the element
 centres of its route (entering at node 0 in lumen routing) and ends at the tip node, so
-its loads are the gradient of its elastic energy in the rod's coordinates. Its segment tensions obey the capstan law with
-memory: with ``phi_j`` the turning angle at point ``j``,
+its loads are the gradient of its elastic energy in the rod's coordinates. Its segment
+tensions obey the capstan law with memory: with ``phi_j`` the turning angle at point ``j``,
 
 .. math::
     T_j \leftarrow \operatorname{clip}\big(T_j,\ T_{j-1} e^{-\mu \varphi_j},\
@@ -33,7 +33,9 @@ compliance ``c'`` per metre,
     c' \Big(L_p \bar T_p + \sum_j \ell_j T_j\Big)
     = \sum_j \ell_j + (L_p - \delta_{ax}) + q_m - L_u
 
-(``L_u`` the unstretched length between tip and motor at ``q_m = 0``) solved for the motor-side tension by Newton's method on the piecewise-linear left side.
+(``L_u`` the unstretched length between tip and motor at ``q_m = 0``), solved for the
+motor-side tension by Newton's method on the piecewise-linear left side; a viscous part
+``c_t d(stretch)/dt`` (the tendon's internal damping) loads the rod but not the memory.
 ``coil`` routing runs the tendon in a sheath to the base of the bending section (no load
 on the shaft; the sheath's wrap still costs tension), ``lumen`` routing along the whole
 shaft. The straight proximal shaft outside the model is a spring at the first node:
@@ -46,7 +48,6 @@ import math
 
 import numba
 import numpy as np
-from numpy.typing import NDArray
 
 from continuum_servo.sim.physics.rod import dynamic_update, internal_loads, kinematic_half_step
 from continuum_servo.sim.physics.tube import closest_on_tube
@@ -139,8 +140,17 @@ def wall_contact(x, v, q, w, rest_l, pieces, stick, par, forces, torques, contac
             z0, z1, z2 = z0 * sc, z1 * sc, z2 * sc
         stick[0, k], stick[1, k], stick[2, k] = z0, z1, z2
         _add_at_element(
-            forces, torques, x, q, k, xc[0] + a * n0, xc[1] + a * n1, xc[2] + a * n2,
-            -fn * n0 - kt * z0, -fn * n1 - kt * z1, -fn * n2 - kt * z2,
+            forces,
+            torques,
+            x,
+            q,
+            k,
+            xc[0] + a * n0,
+            xc[1] + a * n1,
+            xc[2] + a * n2,
+            -fn * n0 - kt * z0,
+            -fn * n1 - kt * z1,
+            -fn * n2 - kt * z2,
         )
 
 
@@ -211,7 +221,23 @@ def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_motor, axial_shift, par, forces, torques, paths, stretch):  # type: ignore[no-untyped-def]
+def tendon_loads(
+    x,
+    q,
+    rest_l,
+    betas,
+    t_motor,
+    pre_t,
+    seg_t,
+    free_len,
+    q_motor,
+    axial_shift,
+    par,
+    forces,
+    torques,
+    paths,
+    stretch,
+):  # type: ignore[no-untyped-def]
     """Solve each tendon's tensions for its motor position and load the rod; ``paths`` out."""
     first = int(par[P_FIRST])
     n = q.shape[2]
@@ -224,7 +250,9 @@ def tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_motor, 
     pre_len = np.zeros(n_pre)
     pre_g[0] = math.exp(mu * par[P_W0])
     for j in range(1, n_pre):  # sheath: the shaft's turning between elements (coil only)
-        ang = _turn(q[2, 0, j - 1], q[2, 1, j - 1], q[2, 2, j - 1], q[2, 0, j], q[2, 1, j], q[2, 2, j])
+        ang = _turn(
+            q[2, 0, j - 1], q[2, 1, j - 1], q[2, 2, j - 1], q[2, 0, j], q[2, 1, j], q[2, 2, j]
+        )
         pre_g[j] = math.exp(mu * ang)
         pre_len[j] = rest_l[j - 1]
     pts = np.empty((3, m + 1))
@@ -245,7 +273,9 @@ def tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_motor, 
             path += ln
             u[0, j], u[1, j], u[2, j] = d0 / ln, d1 / ln, d2 / ln
             if j == 0:
-                ang = _turn(q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0])
+                ang = _turn(
+                    q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0]
+                )
             else:
                 ang = _turn(u[0, j - 1], u[1, j - 1], u[2, j - 1], u[0, j], u[1, j], u[2, j])
             seg_g[j] = math.exp(mu * ang)
@@ -261,7 +291,9 @@ def tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_motor, 
             t_visc = 0.0
         else:
             for _ in range(3):
-                e, de = _profile(tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg)
+                e, de = _profile(
+                    tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg
+                )
                 tm = max(0.0, tm + (need - e) / de)
         _profile(tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg)
         t_motor[i] = tm
@@ -286,9 +318,13 @@ def tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_motor, 
                 f1 -= t_in * q[2, 1, first]
                 f2 -= t_in * q[2, 2, first]
             if k < 0:  # the entry, on node 0: the proximal lumen pulls it back
-                _add_at_node(forces, torques, x, q, 0, 0, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2)
+                _add_at_node(
+                    forces, torques, x, q, 0, 0, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+                )
             else:
-                _add_at_element(forces, torques, x, q, k, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2)
+                _add_at_element(
+                    forces, torques, x, q, k, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+                )
         # The termination: at the tip node, its moment on the last element.
         f0 = -new_seg[m - 1] * u[0, m - 1]
         f1 = -new_seg[m - 1] * u[1, m - 1]
@@ -302,7 +338,9 @@ def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # typ
 
     Returns the axial shift ``delta_ax`` (m, toward the handle positive).
     """
-    shift = -((x[0, 0] - x0[0]) * axis[0] + (x[1, 0] - x0[1]) * axis[1] + (x[2, 0] - x0[2]) * axis[2])
+    shift = -(
+        (x[0, 0] - x0[0]) * axis[0] + (x[1, 0] - x0[1]) * axis[1] + (x[2, 0] - x0[2]) * axis[2]
+    )
     for i in range(3):
         forces[i, 0] += par[P_K_AX] * shift * axis[i]
     # Twist of element 0 about the axis: angle of d1 from its rest direction.
@@ -355,7 +393,23 @@ def advance(state, rod, tube_pieces, betas, par, q_start, q_end, n_steps, free_l
         wall_contact(x, v, q, w, rest_l, tube_pieces, stick, par, forces, torques, contact)
         shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
         base[9] = shift
-        tendon_loads(x, q, rest_l, betas, t_motor, pre_t, seg_t, free_len, q_now, shift, par, forces, torques, paths, stretch)
+        tendon_loads(
+            x,
+            q,
+            rest_l,
+            betas,
+            t_motor,
+            pre_t,
+            seg_t,
+            free_len,
+            q_now,
+            shift,
+            par,
+            forces,
+            torques,
+            paths,
+            stretch,
+        )
         dynamic_update(v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W])
         _constrain_base(x, v, q, w, x0, axis)
         kinematic_half_step(x, v, q, w, 0.5 * dt)

@@ -49,7 +49,9 @@ class RodModel:
         n_shaft = max(1, math.ceil(self.exit_s_m / (cfg.shaft_element_mm * _MM)))
         n_sec = cfg.section_elements
         self.n_shaft = n_shaft
-        lengths = np.r_[np.full(n_shaft, self.exit_s_m / n_shaft), np.full(n_sec, section_m / n_sec)]
+        lengths = np.r_[
+            np.full(n_shaft, self.exit_s_m / n_shaft), np.full(n_sec, section_m / n_sec)
+        ]
         in_section = np.r_[np.zeros(n_shaft, bool), np.ones(n_sec, bool)]
         youngs = np.where(in_section, cfg.tip_modulus_mpa, cfg.shaft_modulus_mpa) * 1e6
         shear = youngs / (2.0 * (1.0 + cfg.poisson))
@@ -191,8 +193,15 @@ class RodModel:
         return tuple(a.copy() for a in saved[:-1]), saved[-1].copy()
 
     def free_lengths(self, state: tuple[NDArray[np.float64], ...]) -> NDArray[np.float64]:
-        """Unstretched tendon lengths ``L_u`` that make the current tensions the ones at ``q = 0``, (n,) m."""
-        x, q, seg_t, pre_t, paths, base = state[0], state[2], state[7], state[6], state[9], state[10]
+        """Unstretched lengths ``L_u`` that make the current tensions those at ``q = 0``, (n,) m."""
+        x, q, seg_t, pre_t, paths, base = (
+            state[0],
+            state[2],
+            state[7],
+            state[6],
+            state[9],
+            state[10],
+        )
         par = self.params
         comp = par[mech.P_COMPLIANCE]
         seg_len = self.segment_lengths(x, q)
@@ -206,7 +215,9 @@ class RodModel:
             free -= base[9]
         return free
 
-    def segment_lengths(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+    def segment_lengths(
+        self, x: NDArray[np.float64], q: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Lengths of each tendon's segments along its route, shape (n, M), m."""
         pts = self.tendon_points(x, q)
         return np.linalg.norm(np.diff(pts, axis=2), axis=1)
@@ -358,7 +369,9 @@ class PhysicsPlant:
         self.t_s += dt_s
 
     # -- outputs -----------------------------------------------------------------------
-    def _section_lengths(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _section_lengths(
+        self, x: NDArray[np.float64], q: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         seg = self.model.segment_lengths(x, q)
         off = 1 if self.model.cfg.tendon_routing == "lumen" else 0
         return seg[:, self.model.n_shaft - self.model.first + off :].sum(axis=1)
@@ -392,7 +405,7 @@ class PhysicsPlant:
 
     @property
     def bending_rad(self) -> NDArray[np.float64]:
-        """Tip tangent relative to the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+        """Tip tangent from the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
         q = self.state[2]
         d = q[:, :, self.model.n_shaft] @ q[2, :, -1]
         theta = math.acos(min(1.0, max(-1.0, d[2])))

@@ -1,0 +1,240 @@
+"""The physics plant: closed forms, PyElastica's step, bore containment, determinism, input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from continuum_servo.errors import InputError
+from continuum_servo.sim import SimulatedCatheter, load_environment
+
+pytest.importorskip("numba", reason="the physics plant needs the physics extra (numba)")
+
+from continuum_servo.sim.physics import mechanics as mech  # noqa: E402
+from continuum_servo.sim.physics.plant import PhysicsPlant  # noqa: E402
+from continuum_servo.sim.physics.rod import (  # noqa: E402
+    RodArrays,
+    dynamic_update,
+    internal_loads,
+    kinematic_half_step,
+)
+from continuum_servo.sim.physics.tube import closest_on_tube  # noqa: E402
+
+
+def _physics(env_name: str, **physics: object):
+    env = load_environment(env_name).with_plant("physics")
+    if physics:
+        env = env.model_copy(update={"physics": env.physics.model_copy(update=physics)})
+    return env
+
+
+@pytest.fixture(scope="module")
+def one_bend_plant() -> PhysicsPlant:
+    return PhysicsPlant(_physics("one-bend"))
+
+
+def _clamped_rod_run(rod: RodArrays, tip_torque: np.ndarray, steps: int, dt: float, damp: float):
+    """A straight rod along z, node 0 and element 0 clamped, a material torque on the tip."""
+    n = rod.n_elements
+    x = np.zeros((3, n + 1))
+    x[2] = np.r_[0.0, np.cumsum(rod.rest_lengths)]
+    v = np.zeros_like(x)
+    q = np.tile(np.eye(3)[:, :, None], (1, 1, n))
+    w = np.zeros((3, n))
+    dil = np.empty(n)
+    x0, q0 = x[:, 0].copy(), q[:, :, 0].copy()
+    for _ in range(steps):
+        kinematic_half_step(x, v, q, w, 0.5 * dt)
+        x[:, 0], q[:, :, 0] = x0, q0
+        forces = np.zeros((3, n + 1))
+        torques = np.zeros((3, n))
+        internal_loads(
+            x, v, q, w, rod.rest_lengths, rod.rest_voronoi, rod.shear, rod.bend, rod.inertia,
+            forces, torques, dil,
+        )  # fmt: skip
+        torques[:, -1] += tip_torque
+        dynamic_update(v, w, forces, torques, rod.mass, rod.inertia, dil, dt, damp, damp)
+        v[:, 0], w[:, 0] = 0.0, 0.0
+        kinematic_half_step(x, v, q, w, 0.5 * dt)
+        x[:, 0], q[:, :, 0] = x0, q0
+    return x, q
+
+
+def _graded_rod(inertia_scale: float = 1.0) -> RodArrays:
+    lengths = np.r_[np.full(6, 6e-3), np.full(12, 20e-3 / 12)]
+    youngs = np.r_[np.full(6, 200e6), np.full(12, 15e6)]
+    ones = np.ones(18)
+    return RodArrays(
+        lengths, youngs, youngs / 2.9, radius_m=1.1e-3, density_kg_m3=1200.0,
+        inertia_scale=inertia_scale, axial_scale=ones, torsion_scale=ones,
+    )  # fmt: skip
+
+
+def test_cantilever_under_a_tip_moment_bends_at_m_over_ei():
+    # A 20 mm section (E 15 MPa, 2.2 mm) under a moment that bends it by 40 deg.
+    lengths = np.full(12, 20e-3 / 12)
+    youngs = np.full(12, 15e6)
+    rod = RodArrays(
+        lengths, youngs, youngs / 2.9, radius_m=1.1e-3, density_kg_m3=1200.0,
+        inertia_scale=100.0, axial_scale=np.ones(12), torsion_scale=np.ones(12),
+    )  # fmt: skip
+    ei = 15e6 * math.pi * 1.1e-3**4 / 4
+    moment = ei * math.radians(40.0) / 20e-3
+    x, q = _clamped_rod_run(rod, np.array([0.0, moment, 0.0]), 8000, 1e-5, math.exp(-400 * 1e-5))
+    # Element 0 is clamped: the rest, L - l_0 long, bends by M (L - l_0) / EI.
+    bent_m = 20e-3 - lengths[0]
+    tip_angle = math.atan2(q[2, 0, -1], q[2, 2, -1])
+    assert tip_angle / bent_m == pytest.approx(moment / ei, rel=1e-3)
+    # Discretely the curvature lives between element centres: half an element straight,
+    # an arc of curvature M / EI over L - l_0, half an element along the tip tangent.
+    kappa, half, theta = moment / ei, 0.5 * lengths[0], tip_angle
+    arc_tip = np.array(
+        [
+            (1 - math.cos(theta)) / kappa + half * math.sin(theta),
+            0.0,
+            half + math.sin(theta) / kappa + half * math.cos(theta),
+        ]
+    )
+    np.testing.assert_allclose(x[:, -1], arc_tip, atol=2e-3 * bent_m)
+
+
+def test_fused_step_matches_pyelastica_on_the_same_graded_rod():
+    elastica = pytest.importorskip("elastica", reason="PyElastica is the reference (physics)")
+    rod = _graded_rod()
+    n = rod.n_elements
+    position = np.zeros((3, n + 1))
+    position[2] = np.r_[0.0, np.cumsum(rod.rest_lengths)]
+
+    class Sim(elastica.BaseSystemCollection, elastica.Constraints, elastica.Forcing):
+        pass
+
+    class TipTorque(elastica.NoForces):
+        def apply_torques(self, system, time=0.0):  # type: ignore[no-untyped-def]
+            system.external_torques[:, -1] += torque
+
+    torque = np.array([2e-5, 1e-4, 3e-6])
+    ref = elastica.CosseratRod.straight_rod(
+        n, np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
+        float(position[2, -1]), 1.1e-3, 1200.0, youngs_modulus=200e6, shear_modulus=200e6 / 2.9,
+        position=position,
+    )  # fmt: skip
+    # Same material as ours, element by element (PyElastica's constructor is uniform).
+    for k in range(n):
+        ref.shear_matrix[:, :, k] = np.diag(rod.shear[:, k])
+        ref.mass_second_moment_of_inertia[:, :, k] = np.diag(rod.inertia[:, k])
+        ref.inv_mass_second_moment_of_inertia[:, :, k] = np.diag(1.0 / rod.inertia[:, k])
+    for k in range(n - 1):
+        ref.bend_matrix[:, :, k] = np.diag(rod.bend[:, k])
+    np.testing.assert_allclose(ref.mass, rod.mass, rtol=1e-12)
+    sim = Sim()
+    sim.append(ref)
+    sim.constrain(ref).using(
+        elastica.OneEndFixedBC, constrained_position_idx=(0,), constrained_director_idx=(0,)
+    )
+    sim.add_forcing_to(ref).using(TipTorque)
+    sim.finalize()
+    stepper = elastica.PositionVerlet()
+    dt, steps = 2e-6, 400
+    t = 0.0
+    for _ in range(steps):
+        t = stepper.step(sim, t, dt)
+    x, q = _clamped_rod_run(rod, torque, steps, dt, 1.0)
+    scale = np.abs(ref.position_collection[:2]).max()
+    assert scale > 1e-6  # it moved
+    np.testing.assert_allclose(x, ref.position_collection, atol=1e-9 * scale + 1e-15)
+    np.testing.assert_allclose(q, ref.director_collection, atol=1e-9)
+
+
+def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
+    # The rod settled in one bend; every tendon loaded from slack to 1 N at the motor.
+    plant = one_bend_plant
+    plant.reset()
+    model = plant.model
+    x, q = plant.state[0], plant.state[2]
+    n_t = model.betas.size
+    t_motor = np.ones(n_t)
+    pre_t = np.zeros_like(plant.state[6])
+    seg_t = np.zeros_like(plant.state[7])
+    par = model.params.copy()
+    par[mech.P_TENSION_CONTROL] = 1.0
+    forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
+    mech.tendon_loads(
+        x, q, model.rod.rest_lengths, model.betas, t_motor, pre_t, seg_t, plant.free_len,
+        np.zeros(n_t), 0.0, par, forces, torques, np.zeros(n_t), np.zeros(n_t),
+    )  # fmt: skip
+    # Independently: the turning angles of each tendon's polyline, T_tip = exp(-mu W).
+    pts = model.tendon_points(x, q)  # (n, 3, M + 1)
+    for i in range(n_t):
+        u = np.diff(pts[i], axis=1)
+        u /= np.linalg.norm(u, axis=0)
+        incoming = np.concatenate([q[2, :, :1], u[:, :-1]], axis=1)
+        turns = np.arccos(np.clip((incoming * u).sum(axis=0), -1, 1))
+        wrap = par[mech.P_W0] + turns.sum()
+        assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-5)
+    # The bend costs the tendons on its inside and outside alike: 110 deg of wrap or more.
+    assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))
+    # The loads on the rod are internal to it but for the motor's pull on the entry.
+    np.testing.assert_allclose(forces.sum(axis=1), -n_t * pre_t[0, 0] * q[2, :, 0], atol=1e-9)
+
+
+def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
+    plant = one_bend_plant
+    plant.reset()
+    target = np.array([1.0, 0.6, -1.0, -0.6])
+    for _ in range(10 * 12):  # 0.4 s: the motors reach the limit at 4 mm/s
+        plant.substep(plant.clip_setpoint(target), 1 / 300)
+    x = plant.state[0]
+    model = plant.model
+    gap = model.params[mech.P_GAP]
+    worst = 0.0
+    for k in range(model.n_shaft):
+        centre = 0.5 * (x[:, k] + x[:, k + 1])
+        c = np.array(closest_on_tube(model.tube.pieces, centre))
+        d = centre - c[:3]
+        d -= (d @ c[3:]) * c[3:]
+        worst = max(worst, np.linalg.norm(d) - gap)
+    assert worst < 0.1 * gap  # at most 40 um into the 3.0 mm bore's wall
+    assert plant.bending_rad @ plant.bending_rad > 0.3**2  # and it did bend
+    plant.reset()
+
+
+def test_same_seed_same_frames():
+    env = _physics("one-bend")
+    frames = []
+    for _ in range(2):
+        sim = SimulatedCatheter(env, seed=3)
+        sim.reset(seed=3)
+        for _ in range(3):
+            frame = sim.step(np.array([0.4, -0.2, -0.4, 0.2]))
+        frames.append((frame, sim.tip2base))
+    np.testing.assert_array_equal(frames[0][0], frames[1][0])
+    np.testing.assert_array_equal(frames[0][1], frames[1][1])
+
+
+@pytest.mark.parametrize(
+    ("update", "field"),
+    [
+        ({"shaft_diameter_mm": 3.0}, "physics.shaft_diameter_mm"),
+        ({"dt_s": 1e-3}, "physics.dt_s"),
+        ({"modelled_length_mm": 100.0}, "bends"),
+    ],
+)
+def test_bad_physics_input_names_the_field(update: dict, field: str):
+    env = load_environment("two-bend")
+    env = env.model_copy(update={"physics": env.physics.model_copy(update=update)})
+    with pytest.raises(InputError, match=f"field '{field}"):
+        env.with_plant("physics")
+
+
+def test_cli_rejects_a_tube_tighter_than_the_bore(tmp_path, capsys):
+    from continuum_servo.cli import main
+
+    toml = tmp_path / "tight.toml"
+    toml.write_text('plant = "physics"\n[[bends]]\nangle_deg = 90\nradius_mm = 2\n')
+    with pytest.raises(SystemExit) as exc:
+        main(["snapshot", "--env", str(toml), "--out", str(tmp_path / "x.png")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bends.0.radius_mm" in err[0]
