@@ -16,6 +16,7 @@ pytest.importorskip("dynamixel_sdk")
 from dynamixel_sdk import Protocol2PacketHandler
 
 from continuum_servo.adaptation import make_estimator
+from continuum_servo.cli import main
 from continuum_servo.errors import InputError
 from continuum_servo.hardware.dynamixel import (
     ADDR_GOAL_POSITION,
@@ -381,3 +382,18 @@ def test_dynamixel_sim_process_serves_the_sdk(tmp_path):
     assert summary["event"] == "summary"
     np.testing.assert_allclose(summary["q_motor_mm"], q, atol=0.005)
     assert summary["counts"]["sync_writes"] >= link.sent["SETPOINT"]
+
+
+def test_dynamixel_sim_servo_closes_the_loop_in_one_command(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["dynamixel-sim", "--servo", "--env", "one-bend", "--seconds", "3", "--seed", "1"])
+    assert info.value.code == 0
+    events = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [e["event"] for e in events] == ["listening", "servo", "summary"]
+    servo, bus = events[1], events[2]
+    assert servo["last_distance_px"] < 0.5 * servo["first_distance_px"]
+    assert servo["link"]["robot_lost"] == 0
+    # Every goal the servo sent was one SYNC_WRITE on the bus (plus one at start-up and
+    # the hold at exit); no tendon left the limits.
+    assert bus["counts"]["sync_writes"] == servo["link"]["sent"]["SETPOINT"] + 2
+    assert max(abs(q) for q in bus["q_motor_mm"]) <= 1.0 + MM_PER_TICK

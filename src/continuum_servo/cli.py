@@ -149,6 +149,10 @@ def dynamixel_sim(
     env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
     seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    servo: bool = typer.Option(
+        False, "--servo", help="Also run the visual servo here, on the catheter's camera."
+    ),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
 ) -> None:
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
@@ -160,10 +164,11 @@ def dynamixel_sim(
     serve_dynamixel_sim(
         ids=parse_ids(ids, "--ids"),
         mm_per_rev=mm_per_rev,
-        rig=None if rig is None else load_rig(str(rig)).dynamixel,
+        rig=load_rig(None if rig is None else str(rig)),
         env=env,
         seed=seed,
         seconds=seconds,
+        servo_alpha=alpha if servo else None,
         emit=_emit_json,
     )
 

@@ -32,6 +32,7 @@ least-squares motor angle of the two tendon set-points.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -336,7 +337,9 @@ class DynamixelBus:
         try:
             self.port.openPort()
         except OSError as exc:  # pyserial's SerialException is an OSError
-            detail = getattr(exc, "strerror", None) or "cannot open"
+            # pyserial nests the OS error in its message; its errno is the useful part.
+            errno = exc.errno if isinstance(exc.errno, int) else None
+            detail = os.strerror(errno) if errno else "not a serial port"
             raise InputError(f"{option}: cannot open '{url.device}': {detail}") from None
         if not self.port.setBaudRate(url.baud):
             self.port.closePort()

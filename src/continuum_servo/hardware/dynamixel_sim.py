@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from continuum_servo.adaptation import make_estimator
 from continuum_servo.errors import InputError
 from continuum_servo.hardware.dynamixel import (
     ADDR_GOAL_POSITION,
@@ -47,11 +48,12 @@ from continuum_servo.hardware.dynamixel import (
     MAX_EXTENDED_TICKS,
     PROFILE_VELOCITY_RPM,
     TICKS_PER_REV,
-    DynamixelRig,
     DynamixelUrl,
     MotorMap,
     default_rig,
+    open_dynamixel_link,
 )
+from continuum_servo.hardware.servo import RigConfig, ServoSummary, run_servo
 from continuum_servo.hardware.signals import stop_on_signals
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
@@ -434,18 +436,22 @@ def serve_dynamixel_sim(
     *,
     ids: Sequence[int],
     mm_per_rev: float,
-    rig: DynamixelRig | None = None,
+    rig: RigConfig,
     env: str = "no-bend",
     seed: int = 0,
     baud: int = 1_000_000,
     seconds: float | None = None,
+    servo_alpha: float | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> dict[str, Any]:
     """What ``continuum-servo dynamixel-sim`` does: serve a simulated bus until a signal.
 
     The servos power on at seeded random positions within one turn of tendon zero (so
     homing matters). A ``listening`` event gives the pty device and the ``--robot`` URL
-    for ``servo`` / ``teleop``; the ``summary`` gives the packet counts.
+    for ``servo`` / ``teleop``; the ``summary`` gives the packet counts. With
+    ``servo_alpha`` the visual servo (IIR estimator of that alpha) also runs here, on
+    the catheter's camera, through a :class:`DynamixelLink` on the pty: the whole loop
+    through the real SDK in one command; its summary is the ``servo`` event.
 
     Parameters
     ----------
@@ -453,8 +459,9 @@ def serve_dynamixel_sim(
         Servo ids on the bus.
     mm_per_rev : float
         Tendon travel per motor turn, mm.
-    rig : DynamixelRig, optional
-        Which motor drives which tendon (default: tendon ``i`` on ``ids[i]``).
+    rig : RigConfig
+        Its ``dynamixel`` table maps motors to tendons (default: tendon ``i`` on
+        ``ids[i]``); the rest is the servo's nominal model.
     env : str
         Simulator environment behind the servos (preset or TOML file).
     seed : int
@@ -463,33 +470,34 @@ def serve_dynamixel_sim(
         Baud rate written in the URL (a pty has no real line speed).
     seconds : float, optional
         Stop after this long.
+    servo_alpha : float, optional
+        Run the servo too, with this IIR alpha.
     emit : callable
         Receives the events.
     """
     if seconds is not None and not seconds > 0:
         raise InputError(f"--seconds: must be > 0, got {seconds}")
     sim = SimulatedCatheter(load_environment(env), seed=seed)
-    rig = default_rig(ids, sim.section.n_tendons) if rig is None else rig
-    if {t.id for t in rig.tendons} != set(ids) or len(rig.tendons) != sim.section.n_tendons:
+    table = rig.dynamixel or default_rig(ids, sim.section.n_tendons)
+    if {t.id for t in table.tendons} != set(ids) or len(table.tendons) != sim.section.n_tendons:
         raise InputError(
             f"--rig: the [dynamixel] table does not drive {sim.section.n_tendons} tendons "
             f"with ids {sorted(ids)}"
         )
-    order = tuple(dict.fromkeys(t.id for t in rig.tendons))
+    order = tuple(dict.fromkeys(t.id for t in table.tendons))
     power_on = np.random.default_rng(seed).integers(-TICKS_PER_REV, TICKS_PER_REV, len(order))
-    motors = MotorMap.build(rig, mm_per_rev, dict(zip(order, power_on.tolist(), strict=True)))
+    motors = MotorMap.build(table, mm_per_rev, dict(zip(order, power_on.tolist(), strict=True)))
     with SimulatedServoBus(order, sim, motors, seed=seed) as bus:
-        emit(
-            {
-                "event": "listening",
-                "device": bus.device,
-                "robot": str(DynamixelUrl(bus.device, tuple(ids), baud, mm_per_rev)),
-            }
-        )
+        url = DynamixelUrl(bus.device, tuple(ids), baud, mm_per_rev)
+        emit({"event": "listening", "device": bus.device, "robot": str(url)})
         with stop_on_signals() as stopped:
-            start = time.monotonic()
-            while not stopped() and (seconds is None or time.monotonic() - start < seconds):
-                time.sleep(0.05)
+            if servo_alpha is not None:
+                done = _servo_on_bus(bus, url, rig, servo_alpha, seconds, stopped)
+                emit({**done.as_dict(), "event": "servo"})
+            else:
+                start = time.monotonic()
+                while not stopped() and (seconds is None or time.monotonic() - start < seconds):
+                    time.sleep(0.05)
         summary = {
             "event": "summary",
             "sim_t_s": sim.t_s,
@@ -499,3 +507,26 @@ def serve_dynamixel_sim(
         }
     emit(summary)
     return summary
+
+
+def _servo_on_bus(
+    bus: SimulatedServoBus,
+    url: DynamixelUrl,
+    rig: RigConfig,
+    alpha: float,
+    seconds: float | None,
+    stop: Callable[[], bool],
+) -> ServoSummary:
+    """The visual servo on the bus's camera through a Dynamixel link; the link is closed."""
+    link = open_dynamixel_link(
+        url,
+        rig.dynamixel,
+        n_tendons=rig.n_tendons,
+        q_limit_mm=rig.controller.q_limit_mm,
+        rate_limit_mm_s=rig.controller.rate_limit_mm_s,
+    )
+    try:
+        estimator = make_estimator("iir", alpha=alpha)
+        return run_servo(rig, estimator, bus.next_frame, link, seconds=seconds, stop=stop)
+    finally:
+        link.close()
