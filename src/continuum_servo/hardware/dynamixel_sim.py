@@ -334,14 +334,24 @@ class SimulatedServoBus:
             if now >= next_tick:
                 self._tick()
                 next_tick = max(next_tick + self.sim.dt_s, now)  # skip missed periods
-            ready, _, _ = select.select([self._master], [], [], min(next_tick - now, 0.01))
-            if ready:
-                try:
-                    self._buffer += os.read(self._master, 4096)
-                except OSError:  # no client has the slave open right now
-                    time.sleep(0.005)
-                    continue
-                self._handle_buffer()
+            self._receive(min(next_tick - now, 0.01))
+        # What was written before stop() is still handled: the pty hands bytes to the
+        # master end asynchronously, so wait until the line stays quiet for 50 ms.
+        while self._receive(0.05):
+            pass
+
+    def _receive(self, timeout_s: float) -> bool:
+        """Read and handle what arrives within ``timeout_s``; whether anything did."""
+        ready, _, _ = select.select([self._master], [], [], timeout_s)
+        if not ready:
+            return False
+        try:
+            self._buffer += os.read(self._master, 4096)
+        except OSError:  # no client has the slave open right now
+            time.sleep(0.005)
+            return False
+        self._handle_buffer()
+        return True
 
     def _handle_buffer(self) -> None:
         """Take every complete packet out of the buffer (resynchronizing on the header)."""
@@ -498,13 +508,13 @@ def serve_dynamixel_sim(
                 start = time.monotonic()
                 while not stopped() and (seconds is None or time.monotonic() - start < seconds):
                     time.sleep(0.05)
-        summary = {
-            "event": "summary",
-            "sim_t_s": sim.t_s,
-            "present_ticks": bus.present_ticks().tolist(),
-            "q_motor_mm": sim.q_motor_mm.tolist(),
-            "counts": dict(bus.counts),
-        }
+    summary = {  # after stop(): the bus has handled everything it was sent
+        "event": "summary",
+        "sim_t_s": sim.t_s,
+        "present_ticks": bus.present_ticks().tolist(),
+        "q_motor_mm": sim.q_motor_mm.tolist(),
+        "counts": dict(bus.counts),
+    }
     emit(summary)
     return summary
 
