@@ -4,10 +4,14 @@ and Rerun files read back by Rerun's own reader, message by message against the 
 import csv
 import json
 import math
+import os
+import socket
 import subprocess
 import sys
+import time
 from collections import Counter
 from datetime import UTC, datetime
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -399,3 +403,74 @@ def test_rerun_save_refuses_an_existing_file_before_running(tmp_path, capsys):
     code, _, err = _cli([*argv, "--rerun-save", keep, "--no-progress"], capsys)
     assert code == 2 and "--rerun-save" in err and len(err.strip().splitlines()) == 1
     assert keep.read_bytes() == b"user data" and not (tmp_path / "res").exists()
+
+
+@pytest.fixture(scope="module")
+def image_folder(tmp_path_factory):
+    """Twelve rendered frames of the simulator as a folder source (no robot needed)."""
+    from continuum_servo.sim import SimulatedCatheter, load_environment
+
+    sim = SimulatedCatheter(load_environment("no-bend"), seed=3)
+    folder = tmp_path_factory.mktemp("frames")
+    frame = sim.reset(seed=3)
+    for k in range(12):
+        assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
+        frame = sim.step(np.full(4, 0.02 * k))
+    return folder
+
+
+def test_teleop_rerun_save_on_a_terminal(image_folder, tmp_path):
+    rrd = tmp_path / "teleop.rrd"
+    primary, secondary = os.openpty()  # teleop reads arrow keys from a terminal
+    try:
+        argv = ["teleop", "--camera", image_folder, "--dry-run", "--rerun-save", rrd]
+        proc = subprocess.run(
+            [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
+            stdin=secondary,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    finally:
+        os.close(secondary)
+        os.close(primary)
+    assert proc.returncode == 0, proc.stderr
+    rows, _ = _rrd_rows(rrd)
+    assert rows["/camera/image"] == rows["/plots/theta_hat_deg"] == 12  # the folder's frames
+    assert rows["/tendons/setpoint/q0"] == 12
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, tmp_path):
+    """``--rerun`` connects to the viewer already listening on 127.0.0.1:9876 (here
+    Rerun's own headless server, saving what it receives)."""
+    import rerun_cli
+
+    viewer = Path(rerun_cli.__file__).parent / "rerun"  # the binary itself, no wrapper
+    with socket.socket() as probe:
+        if probe.connect_ex(("127.0.0.1", 9876)) == 0:
+            pytest.skip("port 9876 is taken")
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen(
+        [str(viewer), "--bind", "127.0.0.1", "--port", "9876", "--save", str(received)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while socket.socket().connect_ex(("127.0.0.1", 9876)) != 0:
+            assert time.monotonic() < deadline and server.poll() is None, "no rerun server"
+            time.sleep(0.1)
+        argv = ["servo", "--camera", image_folder, "--dry-run", "--rerun"]
+        proc = subprocess.run(
+            [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 0, proc.stderr
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    rows, _ = _rrd_rows(received)  # a file without its footer: read up to its last message
+    assert rows["/camera/image"] == rows["/camera/image/command"] == 12

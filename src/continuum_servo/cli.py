@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -17,6 +18,9 @@ except ImportError:  # pragma: no cover - depends on the installed typer
 
 from continuum_servo import __version__
 from continuum_servo.errors import InputError
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 app = typer.Typer(
     name="continuum-servo",
@@ -40,7 +44,7 @@ _RERUN_OPTION = typer.Option(
 _RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
 
 
-def _rerun(live: bool, save: Path | None) -> object:
+def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
     """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
     from continuum_servo.export.rerun_view import rerun_options
 

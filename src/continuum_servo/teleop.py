@@ -31,7 +31,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -44,6 +44,9 @@ from continuum_servo.hardware.servo import Aim, RigConfig, ServoSummary, servo_s
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.sim import SimulatedCatheter, load_environment
 from continuum_servo.vision import FeatureTracker
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "KEY_DIRECTIONS",
@@ -355,7 +358,7 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     key_file: str | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:

@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -53,6 +53,9 @@ from continuum_servo.logs import (
     motor_columns,
     trial_csv_columns,
 )
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "PAPER_ALPHAS",
@@ -275,7 +278,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -546,7 +549,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:

@@ -20,8 +20,10 @@ Angles are degrees and lengths mm here: the view is the user boundary.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
+import socket
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -31,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from continuum_servo.errors import InputError
 from continuum_servo.export import check_new_output
 from continuum_servo.export.source import RigLog, log_of_recording
 from continuum_servo.geometry import wrap_angle
@@ -50,8 +53,39 @@ __all__ = [
 ]
 
 TIMELINE = "time"
+VIEWER_PORT = 9876  # Rerun's default viewer port, on loopback
 ARROW_SCALE = 10.0  # a 3 px/frame step drawn 30 px long, visible on a 400 px image
 APPLICATION_ID = "continuum-servo"
+_log = logging.getLogger(__name__)
+
+
+def _viewer_listening(timeout_s: float = 0.5) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:VIEWER_PORT."""
+    try:
+        with socket.create_connection(("127.0.0.1", VIEWER_PORT), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def ensure_viewer() -> None:
+    """Spawn a Rerun viewer on 127.0.0.1:VIEWER_PORT unless one listens there already.
+
+    Raises
+    ------
+    InputError
+        None listens and none could be started (no display, no ``rerun`` executable).
+    """
+    if _viewer_listening():
+        return
+    import rerun as rr
+
+    rr.spawn(port=VIEWER_PORT, connect=False, recording=rr.RecordingStream(APPLICATION_ID))
+    if not _viewer_listening():
+        raise InputError(
+            f"--rerun: no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
+            "started (no display?); use --rerun-save FILE.rrd"
+        )
 
 
 @dataclass(frozen=True)
@@ -103,9 +137,14 @@ class RerunView:
     Parameters
     ----------
     live : bool
-        Spawn a viewer on 127.0.0.1:9876, or connect to the one listening there.
+        Connect to the viewer listening on 127.0.0.1:9876, or spawn one there first.
     save : Path, optional
         Also stream everything to this new ``.rrd`` file.
+
+    Raises
+    ------
+    InputError
+        ``live`` but no viewer listens and none could be started.
     start_unix_ns : int
         Wall clock of ``t_s = 0``, ns since the Unix epoch.
     name : str
@@ -126,8 +165,8 @@ class RerunView:
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{name}-{start_unix_ns}")
         sinks: list[Any] = []
         if live:
-            rr.spawn(connect=False)  # a viewer already on the port is reused
-            sinks.append(rr.GrpcSink())
+            ensure_viewer()
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy"))
         if save is not None:
             sinks.append(rr.FileSink(str(save)))
         self.rec.set_sinks(*sinks)
@@ -196,8 +235,12 @@ class RerunView:
         self._scalar(entity, value)
 
     def close(self) -> None:
-        """Flush and close the sinks (the file gets its footer)."""
-        self.rec.flush()
+        """Flush and close the sinks (the file gets its footer); never raises, so that
+        a viewer closed mid-run cannot cost the run's own files."""
+        try:
+            self.rec.flush()
+        except RuntimeError as exc:  # the viewer went away: the view is lost, not the run
+            _log.warning("--rerun: the view was not delivered: %s", exc)
         self.rec.disconnect()
 
     def __enter__(self) -> RerunView:
@@ -225,6 +268,8 @@ class RerunOptions:
     def __post_init__(self) -> None:
         if self.save is not None:
             check_new_output(Path(self.save), ".rrd", option="--rerun-save")
+        if self.live:
+            ensure_viewer()  # before the run starts: a missing viewer is a bad option
 
     def open(self, *, start_unix_ns: int, name: str = APPLICATION_ID) -> RerunView:
         """Start the view; ``t_s = 0`` is at ``start_unix_ns``."""

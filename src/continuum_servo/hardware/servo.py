@@ -23,7 +23,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +46,9 @@ from continuum_servo.safety import SafetyConfig, SafetyMonitor
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig
 from continuum_servo.vision.markers import make_marker_detector
 from continuum_servo.vision.sources import FrameSource, open_source
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions, RerunView
 
 __all__ = [
     "Aim",
@@ -378,7 +381,7 @@ def _step_event(step: ServoStep) -> dict[str, Any]:
 
 
 def _step_sink(
-    emit: Callable[[dict[str, Any]], None] | None, view: Any
+    emit: Callable[[dict[str, Any]], None] | None, view: RerunView | None
 ) -> Callable[[ServoStep], None] | None:
     """The per-step callback: a ``step`` event and/or the live view's frame."""
     if emit is None and view is None:
@@ -412,7 +415,7 @@ def servo_session(
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -462,7 +465,7 @@ def servo_session(
     link: NetworkRobotLink | None = None
     source: FrameSource | None = None
     recorder: Recorder | None = None
-    view: Any = None
+    view: RerunView | None = None
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
