@@ -2,15 +2,22 @@
 
 The rules (docs/results.md repeats them for readers of ``summary.json``):
 
-1. **converged**: the distance to the image centre is at most ``tol_px`` (10 px) from
-   some time to the end of the trial, and that final stretch lasts at least
-   ``hold_s`` (3 s). ``time_to_converge_s`` is the start of that stretch.
+1. **converged**: every observed distance to the image centre is at most ``tol_px``
+   (10 px) from some time to the end of the trial, the target is never unseen for
+   longer than ``hold_s`` in that stretch (nor at its end), and the stretch lasts at
+   least ``hold_s`` (3 s). Frames without an observation (dropped, blank, frozen,
+   marker not found) neither confirm nor break convergence; only a target unseen for
+   longer than ``hold_s`` does. ``time_to_converge_s`` is the first observation of the
+   stretch.
 2. **diverged**: not converged, and the marker is lost (out of view) over the last
    ``hold_s``, or the final distance exceeds the initial one by more than ``tol_px``
    (the loop pushed the target away).
 3. **orbiting**: not converged nor diverged, and over the last ``window_s`` (10 s) the
    target's bearing about the centre turned by at least ``orbit_sweep_deg`` (90 deg)
-   net: the mismatch turns the motion around the target instead of toward it.
+   net, on an orbit whose radius (the median observed distance in the window) is above
+   ``tol_px``: the mismatch turns the motion around the target instead of toward it.
+   The bearing of a target within the tolerance of the centre sweeps with pixel noise
+   and is no orbit.
 4. **stalled**: anything else: the target stays off centre and the loop no longer
    closes in on it (friction ate the command, or convergence is too slow to finish).
 """
@@ -21,7 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["OUTCOMES", "OutcomeRules", "TrialOutcome", "classify_trial"]
 
@@ -94,13 +101,11 @@ def classify_trial(
     final = float(dist[seen][-1])
     end = t[-1]
 
-    # 1. Converged: the last frame outside tolerance (or unseen) ends before end - hold_s.
-    bad = ~seen | (dist > rules.tol_px)
-    if not bad[-1]:
-        last_bad = np.flatnonzero(bad)
-        start_idx = int(last_bad[-1]) + 1 if last_bad.size else 0
-        if end - t[start_idx] >= rules.hold_s - 1e-9:
-            return TrialOutcome("converged", True, float(t[start_idx]), final)
+    # 1. Converged: a final stretch of observations within tolerance, with no gap longer
+    #    than hold_s, lasting hold_s.
+    start = _converged_since(t[seen], dist[seen], end, rules)
+    if start is not None:
+        return TrialOutcome("converged", True, start, final)
 
     # 2. Diverged: lost at the end, or pushed away.
     tail = t >= end - rules.hold_s
@@ -108,12 +113,38 @@ def classify_trial(
     if not seen[tail].any() or final > initial + rules.tol_px:
         return TrialOutcome("diverged", False, None, final)
 
-    # 3. Orbiting: total bearing swept in the last window while moving.
+    # 3. Orbiting: bearing swept in the last window, around an orbit wider than the
+    #    tolerance.
     window = (t >= end - rules.window_s) & seen
-    if np.count_nonzero(window) >= 3:
+    if np.count_nonzero(window) >= 3 and float(np.median(dist[window])) > rules.tol_px:
         # Net (signed) sweep, so detection jitter around a stalled target adds nothing.
         bearing = np.unwrap(np.arctan2(rel[window, 1], rel[window, 0]))
         sweep = abs(float(bearing[-1] - bearing[0]))
         if sweep >= math.radians(rules.orbit_sweep_deg):
             return TrialOutcome("orbiting", False, None, final)
     return TrialOutcome("stalled", False, None, final)
+
+
+def _converged_since(
+    t_seen: NDArray[np.float64], dist_seen: NDArray[np.float64], end_s: float, rules: OutcomeRules
+) -> float | None:
+    """Start of the final converged stretch (rule 1), or None.
+
+    Parameters
+    ----------
+    t_seen, dist_seen : ndarray, shape (S,)
+        Times (s) and distances (px) of the frames where the target was observed.
+    end_s : float
+        Time of the trial's last frame (observed or not).
+    """
+    eps = 1e-9
+    if end_s - t_seen[-1] > rules.hold_s + eps:
+        return None  # unseen for longer than hold_s at the end
+    # The stretch begins after the last observation outside the tolerance and after the
+    # last gap between observations longer than hold_s.
+    breaks = np.flatnonzero(dist_seen > rules.tol_px)
+    gaps = np.flatnonzero(np.diff(t_seen) > rules.hold_s + eps) + 1
+    first = max(int(breaks[-1]) + 1 if breaks.size else 0, int(gaps[-1]) if gaps.size else 0)
+    if first >= t_seen.size or end_s - t_seen[first] < rules.hold_s - eps:
+        return None
+    return float(t_seen[first])
