@@ -5,7 +5,8 @@ Layout of an output folder (``continuum-servo reproduce`` or ``run``)::
     study.json            the study's configuration (to repeat or resume it)
     summary.json          {"trials": [...]} one record per trial (written atomically)
     summary.md            the same as a table
-    trials/<id>.csv       per-frame signals, written and flushed row by row
+    trials/<id>.csv       per-frame signals (the simulated motors' positions included),
+                          written and flushed row by row
     trials/<id>.json      the trial's record (atomically, at its end or interruption)
     fig_distance.png      pixel distance over time, one panel per env (paper's Fig. 5)
     fig_target_path.png   target path in the image, alpha 1 vs 0.95 in one-bend (Fig. 1)
@@ -49,6 +50,7 @@ from continuum_servo.logs import (
     atomic_write_json,
     atomic_write_text,
     markdown_table,
+    motor_columns,
     trial_csv_columns,
 )
 
@@ -273,6 +275,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
+    rerun: Any = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -292,6 +295,8 @@ def run_one_trial(
         (:class:`~continuum_servo.recording.Recorder`), for ``replay``.
     progress : callable, optional
         Called with the number of frames done since its last call.
+    rerun : RerunOptions, optional
+        Show every frame in Rerun (:mod:`continuum_servo.export.rerun_view`).
 
     Returns
     -------
@@ -307,7 +312,8 @@ def run_one_trial(
     env = cfg.environment()
     cam = env.pinhole_camera
     csv_path = out / "trials" / f"{spec.trial_id}.csv"
-    columns = trial_csv_columns(env.section.n_tendons, EXTRA_CSV_COLUMNS)
+    motors = motor_columns(env.section.n_tendons)
+    columns = trial_csv_columns(env.section.n_tendons, (*EXTRA_CSV_COLUMNS, *motors))
     vw = (
         None
         if video is None
@@ -322,6 +328,7 @@ def run_one_trial(
             n_tendons=env.section.n_tendons,
             meta={"source": "simulator", **spec.model_dump()},
         )
+    view = None if rerun is None else rerun.open(start_unix_ns=time.time_ns(), name=spec.trial_id)
     pending = 0
     started = time.perf_counter()
     interrupted = False
@@ -356,7 +363,13 @@ def run_one_trial(
                     motion,
                     target,
                     true_roll_rad=None if roll is None else math.radians(roll),
+                    q_motor_mm=[row[c] for c in motors],
                 )
+            if view is not None:
+                from continuum_servo.export.rerun_view import sample_from_row
+
+                n = env.section.n_tendons
+                view.log(sample_from_row(row, n, frame, motion.points_curr))
             pending += 1
             if progress is not None and pending >= 30:
                 progress(pending)
@@ -372,6 +385,8 @@ def run_one_trial(
                 vw.close()
             if recorder is not None:
                 recorder.close()
+            if view is not None:
+                view.close()
     with _signals_ignored(interrupted):
         if progress is not None and pending:
             progress(pending)
@@ -531,6 +546,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
+    rerun: Any = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:
@@ -550,6 +566,8 @@ def run_study(
         ``<stem>_<trial id>.mp4`` per trial beside it.
     record : path, optional
         Record the frames of a single trial into this folder (``run --record``).
+    rerun : RerunOptions, optional
+        Show the frames of a single trial in Rerun (``run --rerun``, ``--rerun-save``).
     show_progress : bool
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
@@ -575,8 +593,10 @@ def run_study(
     skipped = [s.trial_id for s in specs if s not in todo]
     if record is not None and len(specs) != 1:
         raise InputError("--record: recording needs a single trial (use the 'run' command)")
+    if rerun is not None and len(specs) != 1:
+        raise InputError("--rerun: the live view needs a single trial (use the 'run' command)")
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    if record is not None:
+    if record is not None or rerun is not None:
         jobs = 1
     fps = 30.0
     total_frames = sum(round(s.seconds * fps) for s in todo)
@@ -596,6 +616,7 @@ def run_study(
                         video=_video_path(video, spec, single),
                         record=record,
                         progress=advance,
+                        rerun=rerun,
                     )
                 except KeyboardInterrupt:
                     interrupted = True
