@@ -220,3 +220,93 @@ def test_bad_addresses_exit_2_with_one_line(processes):
         assert p.proc.wait(timeout=30) == 2
         err = p.proc.stderr.read().strip()
         assert err.startswith("error: ") and "\n" not in err, err
+
+
+def test_second_controller_exits_2_and_the_first_runs_undisturbed(processes):
+    """Issue 12's repro: a second servo on the same robot used to take the link over."""
+    robot, address = _fake_robot(processes)
+    first = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "6")
+    robot.wait_event("resume", timeout_s=30)  # the first servo is commanding
+    time.sleep(1.0)
+    second = processes(
+        "servo", "--camera", "robot", "--robot", address, "--dry-run", "--seconds", "1.5"
+    )
+    assert second.proc.wait(timeout=60) == 2
+    err = second.proc.stderr.read().strip()
+    assert err.startswith("error: --robot") and "in use by another controller" in err, err
+    assert "\n" not in err
+    assert first.finish() == 0, first.stderr_tail()
+    s = first.wait_event("summary")
+    r = _stop(robot)
+    assert s["holds"].get("robot_lost", 0) == 0 and s["link"]["robot_lost"] == 0
+    assert s["last_distance_px"] < 0.5 * s["first_distance_px"]
+    assert r["rejected"]["busy"] >= 1 and r["sent"]["BUSY"] >= 1
+    assert r["owners"] == 1  # nobody but the first servo ever owned the link
+    # The refused servo sent no HOLD on its way out: only the first one's final HOLD.
+    assert r["holds"] == {"no_controller": 1, "hold_message": 1}
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_robot_restart_resumes_control_without_late_frames(processes):
+    port = _free_udp_port()
+    first = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
+    first.wait_event("listening")
+    servo = processes(
+        "servo", "--camera", "robot", "--robot", f"udp://127.0.0.1:{port}", "--seconds", "9"
+    )
+    first.wait_event("resume", timeout_s=30)
+    time.sleep(1.5)  # the old robot numbered ~45 frames: the new one's must not be "late"
+    first.proc.kill()
+    first.proc.wait(timeout=5)
+    time.sleep(1.0)  # a 1 s outage
+    second = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
+    second.wait_event("listening")
+    resume = second.wait_event("resume", timeout_s=20)
+    assert servo.finish() == 0, servo.stderr_tail()
+    s = servo.wait_event("summary")
+    _stop(second)
+    # The new robot was commanded again within 0.5 s of simulated time after it started
+    # (its clock starts at its first tick; a loaded machine adds wall time, not ticks).
+    assert resume["t_s"] <= 0.5 + 1e-9, resume
+    assert s["link"]["robot_restarts"] == 1
+    assert s["link"]["frames_dropped"].get("late", 0) == 0
+    assert s["holds"]["robot_lost"] >= 1
+
+
+def test_authenticated_link_end_to_end_and_unkeyed_servo_rejected(processes, tmp_path):
+    key = tmp_path / "robot.key"
+    with pytest.raises(SystemExit) as info:
+        main(["keygen", "--out", str(key)])
+    assert info.value.code == 0
+    robot, address = _fake_robot(processes, "--state-only", "--key", str(key))
+    assert robot.wait_event("listening")["authenticated"] is True
+    unkeyed = processes(
+        "servo", "--camera", "robot", "--robot", address, "--dry-run", "--seconds", "1"
+    )
+    assert unkeyed.finish() == 0, unkeyed.stderr_tail()
+    u = unkeyed.wait_event("summary")
+    assert u["link"]["accepted"] == {} and u["link"]["rejected"] == {}  # robot never answered
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    import cv2
+
+    from continuum_servo.sim import SimulatedCatheter, load_environment
+
+    frame = SimulatedCatheter(load_environment("no-bend"), seed=1).reset(seed=1)
+    for k in range(5):
+        assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
+    keyed = processes(
+        "servo", "--camera", str(folder), "--robot", address, "--key", str(key),
+        "--dry-run", "--seconds", "20",
+    )  # fmt: skip
+    assert keyed.finish() == 0, keyed.stderr_tail()
+    k = keyed.wait_event("summary")
+    r = _stop(robot)
+    assert k["link"]["accepted"].get("STATE", 0) >= 1 and k["link"]["rejected"] == {}
+    assert r["rejected"]["auth"] >= 1  # every packet of the unkeyed servo
+    assert r["accepted"].get("HEARTBEAT", 0) >= 1  # the keyed one's

@@ -81,8 +81,8 @@ MAX_PACKET_BYTES = 60_000
 _SEQ_MOD = 1 << 32
 
 REJECT_REASONS = (
-    "auth",  # tag missing or wrong (keyed link), or a tag on a link without a key
-    "short",  # fewer bytes than header + CRC (+ tag)
+    "auth",  # keyed link: no valid tag (whatever else is wrong); unkeyed: a tagged packet
+    "short",  # fewer bytes than header + CRC
     "magic",  # not our protocol
     "version",  # another protocol version
     "type",  # unknown message type
@@ -389,7 +389,8 @@ def _check_tag(data: bytes, key: bytes | None) -> bytes:
             raise ProtocolError("auth", "packet carries a tag but this link has no key")
         return data
     if len(data) < HEADER.size + _CRC.size + TAG_BYTES:
-        raise ProtocolError("short", f"{len(data)} bytes")
+        # With a key nothing is read before the tag: too short to carry one is "auth".
+        raise ProtocolError("auth", f"{len(data)} bytes: too short to carry a tag")
     body, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
     # Constant time, so the comparison leaks nothing about a forged tag.
     if not hmac.compare_digest(packet_tag(key, body), tag) or not body[5] & _TAGGED:
