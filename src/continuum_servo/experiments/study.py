@@ -51,6 +51,7 @@ from continuum_servo.experiments.plots import (
     plot_theta_hat,
 )
 from continuum_servo.geometry import wrap_angle
+from continuum_servo.vision.patch import checked_target
 
 __all__ = [
     "PAPER_ALPHAS",
@@ -78,7 +79,15 @@ SUMMARY_COLUMNS = (
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
 )
-EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality", "faults")
+EXTRA_CSV_COLUMNS = (
+    "held",
+    "reason",
+    "flow_valid",
+    "flow_quality",
+    "faults",
+    "true_target_x_px",
+    "true_target_y_px",
+)
 
 
 class TrialSpec(FrozenModel):
@@ -96,6 +105,12 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -121,6 +136,12 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @field_validator("alphas")
     @classmethod
@@ -133,7 +154,12 @@ class StudyConfig(FrozenModel):
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
-    common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    common = {
+        "seconds": cfg.seconds,
+        "texture": cfg.texture,
+        "faults": cfg.faults,
+        "target": cfg.target,
+    }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
@@ -173,7 +199,12 @@ def _trial_config(spec: TrialSpec) -> Any:
         from continuum_servo.sim import environment_with_faults, faults_from_spec
 
         env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
-    kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
+    kw: dict[str, Any] = {
+        "env": env,
+        "seconds": spec.seconds,
+        "seed": spec.seed,
+        "target": spec.target,
+    }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha)
     elif spec.estimator in ("none", "kalman"):
@@ -202,7 +233,12 @@ def read_trial_series(
     with Path(csv_path).open(newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
     t = _column(rows, "t_s")
-    target = np.stack([_column(rows, "target_x_px"), _column(rows, "target_y_px")], axis=1)
+    # Verdicts and metrics from the true target (marker or patch point); logs written
+    # before the true position was logged fall back to the detected one.
+    prefix = "true_" if rows and "true_target_x_px" in rows[0] else ""
+    target = np.stack(
+        [_column(rows, f"{prefix}target_x_px"), _column(rows, f"{prefix}target_y_px")], axis=1
+    )
     target = target.reshape(-1, 2)
     centre = np.asarray(centre_px, dtype=np.float64)
     return TrialSeries(

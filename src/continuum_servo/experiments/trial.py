@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from continuum_servo.adaptation import (
     KalmanEstimator,
@@ -40,6 +40,7 @@ from continuum_servo.safety import SafetyConfig, SafetyMonitor, hold_without_fra
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
 from continuum_servo.vision.motion import invalid_motion
+from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
 __all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
 
@@ -94,6 +95,11 @@ class TrialConfig(FrozenModel):
         Nominal scene depth of the model Jacobian; default the fixture distance.
     safety : SafetyConfig
         Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`).
+    target : str
+        ``marker`` (the scene's marker) or a patch target ``patch:X,Y[,SIZE]`` /
+        ``patch:auto[,SIZE]`` (:mod:`continuum_servo.vision.patch`): the scene is then
+        rendered without its marker, and the true target is the fixture point under the
+        patch's centre in the first frame.
     """
 
     env: str | Environment = "one-bend"
@@ -110,6 +116,12 @@ class TrialConfig(FrozenModel):
     )
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = SafetyConfig()
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -120,8 +132,14 @@ class TrialConfig(FrozenModel):
         return self
 
     def environment(self) -> Environment:
-        """The :class:`Environment` (loading a preset or file; bad input: InputError)."""
-        return self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        """The :class:`Environment` (loading a preset or file; bad input: InputError).
+
+        With a patch target the scene has no marker (``scene.marker = "none"``).
+        """
+        env = self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        if parse_target(self.target).is_patch:
+            env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
+        return env
 
     def make_estimator(self) -> OrientationEstimator:
         """The configured estimator (bad parameters: InputError naming the field)."""
@@ -291,6 +309,26 @@ def _row(
     return row
 
 
+def _locate(
+    patch: PatchTracker | None,
+    detector: Any,
+    sim: FaultyCatheter,
+    frame: NDArray[np.uint8],
+    last_seen: NDArray[np.float64] | None,
+) -> NDArray[np.float64] | None:
+    """The target in ``frame``: the patch tracker's fix, or the marker detector's.
+
+    The patch's first fix makes the fixture point under it the simulator's true target.
+    """
+    if patch is None:
+        return detector.detect(frame, roi_hint=last_seen)
+    first = patch.affine is None
+    fix = patch.locate(frame, sim.t_s)
+    if first and fix.px is not None:
+        sim.sim.set_target_point(fix.px, patch.spec.size_px)
+    return fix.px
+
+
 def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:
     """Run one closed-loop trial on rendered frames and record every frame.
 
@@ -319,7 +357,9 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     sim = FaultyCatheter(SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed)
     monitor = SafetyMonitor(config.safety)
     tracker = FeatureTracker(config.tracker)
-    detector = make_marker_detector(env.scene.marker)
+    target_spec = parse_target(config.target)
+    patch = PatchTracker(target_spec, seed=config.seed) if target_spec.is_patch else None
+    detector = None if patch is not None else make_marker_detector(env.scene.marker)
     n = env.section.n_tendons
     n_frames = max(1, round(config.seconds * env.camera.fps))
 
@@ -357,7 +397,9 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
             frame = delivery[1]
             if verdict.resumed:  # after the watchdog: the last frame is too old to track from
                 tracker.reset()
-            detected = detector.detect(frame, roi_hint=last_seen)
+                if patch is not None:
+                    patch.reset()
+            detected = _locate(patch, detector, sim, frame, last_seen)
             t1 = clock()
             motion = tracker.update(frame)
             t2 = clock()
@@ -378,7 +420,7 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
             last_seen = detected
             target[k] = detected
         t_s[k] = sim.t_s
-        truth = sim.marker_px()
+        truth = sim.target_px()
         true_target[k] = np.nan if truth is None else truth
         theta_hat[k] = out.theta_hat_rad
         if out.theta_meas_rad is not None:

@@ -13,7 +13,11 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.kinematics import TendonSection, tip_pose_from_bending
 from continuum_servo.sim.environment import Environment
 from continuum_servo.sim.plant import TendonPlant
-from continuum_servo.sim.render import EndoscopeRenderer, distort_normalized
+from continuum_servo.sim.render import (
+    EndoscopeRenderer,
+    distort_normalized,
+    undistort_normalized,
+)
 from continuum_servo.sim.scene import Fixture, build_fixture
 
 __all__ = ["SimulatedCatheter"]
@@ -114,6 +118,7 @@ class SimulatedCatheter:
             flicker_rng=np.random.default_rng(flicker_seq),
         )
         self._plant.reset(np.random.default_rng(plant_seq))
+        self._target: tuple[NDArray[np.float64], float] | None = None  # None: the marker
         self._frames = 0
         pose = self.tip2base
         self._poses = [pose]
@@ -226,7 +231,64 @@ class SimulatedCatheter:
 
     def marker_px(self) -> NDArray[np.float64] | None:
         """Marker centre in the image, shape (2,), or None when it is out of view."""
-        px = self.project_px(self.marker_base_mm)
+        return self._in_view(self.project_px(self.marker_base_mm))
+
+    # -- the target: the marker, or a point of the fixture (a patch target) -----------
+    def fixture_point_mm(self, px: ArrayLike) -> NDArray[np.float64]:
+        r"""The fixture point seen at image pixel ``px`` in the current view, base frame.
+
+        The ray :math:`R\,(x, y, 1)^\top` through the undistorted normalized pixel, from
+        the tip position ``t``, meets the plane ``z = plane_z_mm`` at
+        :math:`t + s R (x, y, 1)^\top`, :math:`s = (z_p - t_z) / (R (x, y, 1)^\top)_z`.
+
+        Parameters
+        ----------
+        px : array_like, shape (2,)
+
+        Returns
+        -------
+        ndarray, shape (3,), mm
+
+        Raises
+        ------
+        ValueError
+            The ray misses the plane.
+        """
+        xy = (np.asarray(px, dtype=np.float64) - self.camera.centre_px) / self.camera.focal_px
+        if self.camera.k1 != 0.0:
+            xy = undistort_normalized(xy, self.camera.k1)
+        pose = self.tip2base
+        ray = pose[:3, :3] @ np.array([xy[0], xy[1], 1.0])
+        depth = (self.plane_z_mm - pose[2, 3]) / ray[2] if ray[2] > 1e-9 else np.nan
+        if not np.isfinite(depth) or depth <= 0:
+            raise ValueError(f"pixel {px} does not see the fixture")
+        return pose[:3, 3] + depth * ray
+
+    def set_target_point(self, px: ArrayLike, size_px: float) -> None:
+        """Make the fixture point now seen at ``px`` the target (until the next reset).
+
+        ``size_px`` (the patch's side in this view) sets :attr:`target_size_mm`, which
+        the occlusion fault covers.
+        """
+        point = self.fixture_point_mm(px)
+        mm_per_px = (self.plane_z_mm - self.tip2base[2, 3]) / self.camera.focal_px
+        self._target = (point, float(size_px) * mm_per_px)
+
+    @property
+    def target_base_mm(self) -> NDArray[np.float64]:
+        """The target in the base frame, shape (3,), mm: the marker unless a point was set."""
+        return self.marker_base_mm if self._target is None else self._target[0].copy()
+
+    @property
+    def target_size_mm(self) -> float:
+        """Side of the target on the fixture, mm (the marker's, or the patch's)."""
+        return self.fixture.marker_size_mm if self._target is None else self._target[1]
+
+    def target_px(self) -> NDArray[np.float64] | None:
+        """The target in the image, shape (2,), or None when it is out of view."""
+        return self._in_view(self.project_px(self.target_base_mm))
+
+    def _in_view(self, px: NDArray[np.float64]) -> NDArray[np.float64] | None:
         if not np.all(np.isfinite(px)):
             return None
         w, h = self.camera.width_px, self.camera.height_px

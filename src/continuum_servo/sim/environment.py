@@ -146,7 +146,7 @@ class SceneConfig(FrozenModel):
     texture: str = Field(default="generated", min_length=1)
     extent_mm: float = Field(default=120.0, gt=10.0, le=1000.0)
     px_per_mm: float = Field(default=12.0, gt=1.0, le=50.0)
-    marker: Literal["aruco", "dot"] = "aruco"
+    marker: Literal["aruco", "dot", "none"] = "aruco"  # none: markerless (patch targets)
     marker_id: int = Field(default=0, ge=0, le=49)
     marker_size_mm: float = Field(default=6.0, gt=0.5, le=50.0)
     marker_offset_px: tuple[float, float] | None = None

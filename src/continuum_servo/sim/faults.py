@@ -176,9 +176,10 @@ class FaultConfig(FrozenModel):
         The frame is dark (LED off, lens covered; sensor noise remains) or saturated
         (glare: 255 everywhere, the full well clips the noise).
     occlude : FaultSchedule
-        The marker and its quiet zone are covered by a dark occluder.
+        The active target (the marker and its quiet zone, or a patch target's square) is
+        covered by a dark occluder.
     featureless : FaultSchedule
-        The scene's texture is flattened (Gaussian blur, sigma 8 px) except the marker.
+        The scene's texture is flattened (Gaussian blur, sigma 8 px) except the target.
     blur : FaultSchedule
         The frame is smeared over ``blur_px`` px in a random direction (camera shake).
     jitter_s : float
@@ -494,6 +495,10 @@ class FaultyCatheter:
         """True marker centre in the image (2,) or None (occluded or not, it is there)."""
         return self.sim.marker_px()
 
+    def target_px(self) -> NDArray[np.float64] | None:
+        """True target (marker or patch point) in the image (2,) or None when out of view."""
+        return self.sim.target_px()
+
     # -- faults -----------------------------------------------------------------------
     def _strikes(self, kind: str, t_s: float) -> bool:
         schedule: FaultSchedule = getattr(self.faults, kind)
@@ -557,10 +562,10 @@ class FaultyCatheter:
         return cv2.add(image.astype(np.float32), noise * np.float32(sigma), dtype=cv2.CV_8U)
 
     def _marker_mask(self, shape: tuple[int, ...], scale: float) -> NDArray[np.bool_]:
-        """Pixels of the marker square scaled by ``scale`` about its centre, shape (H, W)."""
+        """Pixels of the target's square (the marker, or the patch) scaled by ``scale``, (H, W)."""
         mask = np.zeros(shape[:2], np.uint8)
-        half = 0.5 * scale * self.sim.fixture.marker_size_mm
-        centre = self.sim.marker_base_mm
+        half = 0.5 * scale * self.sim.target_size_mm
+        centre = self.sim.target_base_mm
         corners = centre + np.array(
             [[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]
         )

@@ -30,7 +30,7 @@ _FEATURES_PER_MM2 = 0.03
 
 @dataclass(frozen=True)
 class Fixture:
-    """A rendered fixture texture and where its marker sits.
+    """A rendered fixture texture and where its marker sits (would sit, for marker "none").
 
     Attributes
     ----------
@@ -188,7 +188,9 @@ def build_fixture(scene: SceneConfig, camera: PinholeCamera, rng: np.random.Gene
         or centre_tex[1] + half > h - 1
     ):
         raise ValueError("the marker falls off the fixture (Environment validates this)")
-    if colour:
+    if scene.marker == "none":  # markerless: the placement is drawn, nothing is pasted
+        size_px = scene.marker_size_mm * s
+    elif colour:
         centre_tex, size_px = _draw_dot(tex, centre_tex, 0.5 * scene.marker_size_mm * s)
     else:
         centre_tex, size_px = _draw_aruco(
