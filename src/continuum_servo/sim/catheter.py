@@ -275,6 +275,11 @@ class SimulatedCatheter:
         self._target = (point, float(size_px) * mm_per_px)
 
     @property
+    def has_target_point(self) -> bool:
+        """Whether :meth:`set_target_point` chose the target (else it is the marker)."""
+        return self._target is not None
+
+    @property
     def target_base_mm(self) -> NDArray[np.float64]:
         """The target in the base frame, shape (3,), mm: the marker unless a point was set."""
         return self.marker_base_mm if self._target is None else self._target[0].copy()

@@ -41,11 +41,11 @@ from pydantic import Field
 from continuum_servo.config import FrozenModel
 from continuum_servo.errors import InputError
 from continuum_servo.vision.image import as_gray
+from continuum_servo.vision.target import TargetFix
 
 __all__ = [
     "PatchConfig",
     "PatchTracker",
-    "TargetFix",
     "TargetSpec",
     "checked_target",
     "parse_target",
@@ -56,25 +56,6 @@ __all__ = [
 _OPTION = "--target"
 _NUMBER = r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)"
 _PATCH = re.compile(rf"^patch:({_NUMBER}),({_NUMBER})(?:,([0-9]+))?$")
-
-
-@dataclass(frozen=True)
-class TargetFix:
-    """Where the target is in one frame.
-
-    Attributes
-    ----------
-    px : ndarray, shape (2,), or None
-        Target in image px; None when not seen (lost).
-    index : int
-        Which target of a task is active.
-    confidence : float
-        In [0, 1]; 0 when lost.
-    """
-
-    px: NDArray[np.float64] | None
-    index: int = 0
-    confidence: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -366,7 +347,7 @@ class PatchTracker:
         if not self._align(gray, guess, self.cfg.lost_ncc):
             self.lost = True
             self._velocity[:] = 0.0
-            return TargetFix(None, 0, 0.0)
+            return TargetFix.lost()
         centre = self._centre()
         self._velocity = centre - prev
         confidence = max(0.0, self.ncc)
@@ -536,4 +517,4 @@ class PatchTracker:
                 self._lost_frames = 0
                 self._velocity[:] = 0.0
                 return TargetFix(self._centre(), 0, max(0.0, self.ncc))
-        return TargetFix(None, 0, 0.0)
+        return TargetFix.lost()
