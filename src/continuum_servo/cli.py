@@ -291,7 +291,8 @@ def _from_options(model: type, data: dict) -> object:
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else ""
         option = _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-        raise fail(f"{option}: {first.get('msg', 'invalid value')}") from None
+        message = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
+        raise fail(f"{option}: {message}") from None
 
 
 def _default_out() -> Path:
@@ -364,6 +365,9 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 
 
 @app.command()
@@ -395,6 +399,7 @@ def reproduce(
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -421,6 +426,7 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "target": target,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -447,6 +453,7 @@ def run(
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
@@ -461,6 +468,7 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "target": target,
     }
     spec = _from_options(TrialSpec, data)
     cfg = StudyConfig(
@@ -470,6 +478,7 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        target=spec.target,
     )
     out_dir = out or _default_out()
     result = run_study(

@@ -541,9 +541,18 @@ def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: b
 
 
 def validate_specs(specs: Sequence[TrialSpec]) -> None:
-    """Load every environment, texture and fault spec once, so bad input fails before any run."""
+    """Load every environment, texture and fault spec once, so bad input fails before any run.
+
+    A patch target is also taken from each scene's first frame (a featureless patch or
+    one outside the image fails here, naming ``--target``).
+    """
+    from continuum_servo.experiments.trial import check_target
+
     for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
         _trial_config(spec)
+    patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
+    for spec in patches.values():
+        check_target(_trial_config(spec))
 
 
 class StudyResult(FrozenModel):

@@ -43,7 +43,7 @@ from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, 
 from continuum_servo.vision import ImageMotion, TrackerConfig
 from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
-__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
+__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "check_target", "run_trial"]
 
 FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, dict[str, Any]], None]
 """``on_frame(k, frame, motion, output, row)``, called after the controller's step on frame k.
@@ -272,6 +272,21 @@ def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
         rate_limit_mm_s=env.robot.rate_limit_mm_s,
         dt_s=1.0 / env.camera.fps,
     )
+
+
+def check_target(config: TrialConfig) -> None:
+    """Take a patch target's template from the trial's first frame, so a bad one fails early.
+
+    Raises
+    ------
+    InputError
+        The patch leaves the image, is too small or featureless (naming ``--target``).
+    """
+    if not parse_target(config.target).is_patch:
+        return
+    env = config.environment()
+    frame = SimulatedCatheter(env, seed=config.seed).reset(seed=config.seed)
+    make_target(config.target, env.scene.marker, seed=config.seed).locate(frame, 0.0)
 
 
 def _patch_truth(target: object, sim: FaultyCatheter) -> None:

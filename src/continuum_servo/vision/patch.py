@@ -134,7 +134,9 @@ class PatchConfig(FrozenModel):
     max_points : int
         Most template corners aligned per frame.
     min_points : int
-        Fewest corners (and inliers) a trackable patch needs.
+        Fewest template corners a trackable patch needs (else featureless).
+    min_inliers : int
+        Fewest corners that must agree with the affine fit in a frame (else lost).
     min_texture : float
         Least :func:`patch_texture_eigenvalue` of a trackable patch, grey levels^2 / px^2
         (the presets' sensor noise alone gives about 1); below it the patch is featureless.
@@ -142,6 +144,9 @@ class PatchConfig(FrozenModel):
         Lucas-Kanade window and pyramid levels of the alignment.
     margin_px : int
         Context kept around the patch in the template (for the LK windows).
+    refine_px : float
+        When the alignment moved the centre this far from the prediction, it runs once
+        more from its result.
     lost_ncc : float
         Below this correlation with the template the patch is lost.
     anchor_ncc : float
@@ -163,10 +168,12 @@ class PatchConfig(FrozenModel):
 
     max_points: int = Field(24, ge=4, le=200)
     min_points: int = Field(6, ge=3, le=100)
+    min_inliers: int = Field(4, ge=3, le=100)
     min_texture: float = Field(5.0, gt=0.0)
     window_px: int = Field(15, ge=5, le=41)
     pyramid_levels: int = Field(1, ge=0, le=4)
     margin_px: int = Field(10, ge=2, le=64)
+    refine_px: float = Field(0.5, gt=0.0)
     lost_ncc: float = Field(0.45, gt=-1.0, lt=1.0)
     anchor_ncc: float = Field(0.85, gt=-1.0, lt=1.0)
     reacquire_ncc: float = Field(0.75, gt=-1.0, lt=1.0)
@@ -263,28 +270,63 @@ def _context_corners(ctx: NDArray[np.uint8], cfg: PatchConfig) -> NDArray[np.flo
     inset = cfg.margin_px + 2  # keep corners well inside the patch
     mask[inset : side - inset, inset : side - inset] = 255
     pts = cv2.goodFeaturesToTrack(
-        ctx, cfg.max_points, qualityLevel=0.05, minDistance=4, mask=mask, blockSize=5
+        ctx, cfg.max_points, qualityLevel=0.01, minDistance=4, mask=mask, blockSize=5
     )
     return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
 
 
-def _fit_affine(
-    x: NDArray[np.float64], dst: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], int]:
-    r"""Least-squares affine ``dst = A [src; 1]``, refit without the outliers.
+def _relight(
+    warped: NDArray[np.uint8], roi: NDArray[np.uint8], box: tuple[int, int, int, int]
+) -> NDArray[np.uint8]:
+    r"""``warped`` times the gain plane that matches its light to ``roi``'s in ``box``.
 
-    Normal equations :math:`A^\top = (X^\top X)^{-1} X^\top Y` with ``X = [src, 1]``
-    (K, 3); outliers: residual above ``max(3 median, 0.5 px)`` of the first fit. Returns
-    ``A`` (2, 3) and the number of inliers.
+    The gain ``g_q = mean(roi) / mean(warped)`` of each quadrant of ``box = (x0, y0, x1,
+    y1)`` (the patch) sits at the quadrant's centre; the plane through them,
+    :math:`g(x, y) = \bar g + g_x (x - x_c) + g_y (y - y_c)` (least squares: the mean
+    and the right-minus-left, bottom-minus-top differences over the quadrant spacing),
+    is applied over the whole image. It models a ``cos^3`` fall-off across the patch to
+    first order: at 100 px from the centre of the presets' view the light changes by
+    ~40 % across a 48 px patch, which a single gain leaves as an LK bias of pixels.
     """
-    a = np.linalg.solve(x.T @ x, x.T @ dst)
-    res = np.hypot(*(x @ a - dst).T)
-    keep = res <= max(3.0 * float(np.median(res)), 0.5)
-    n = int(keep.sum())
-    if 3 <= n < len(x):
+    x0, y0, x1, y1 = box
+    xm, ym = (x0 + x1) // 2, (y0 + y1) // 2
+    g = np.empty((2, 2))
+    for i, (ya, yb) in enumerate(((y0, ym), (ym, y1))):
+        for j, (xa, xb) in enumerate(((x0, xm), (xm, x1))):
+            g[i, j] = cv2.mean(roi[ya:yb, xa:xb])[0] / max(cv2.mean(warped[ya:yb, xa:xb])[0], 1.0)
+    gx = 0.5 * (g[0, 1] + g[1, 1] - g[0, 0] - g[1, 0]) / max(0.5 * (x1 - x0), 1.0)
+    gy = 0.5 * (g[1, 0] + g[1, 1] - g[0, 0] - g[0, 1]) / max(0.5 * (y1 - y0), 1.0)
+    h, w = warped.shape
+    xs = (np.arange(w, dtype=np.float32) - 0.5 * (x0 + x1 - 1)) * np.float32(gx)
+    ys = (np.arange(h, dtype=np.float32) - 0.5 * (y0 + y1 - 1)) * np.float32(gy)
+    gain = np.float32(g.mean()) + ys[:, None] + xs[None, :]
+    return cv2.convertScaleAbs(cv2.multiply(warped, gain, dtype=cv2.CV_32F))
+
+
+def _fit_affine(
+    x: NDArray[np.float64], start: NDArray[np.float64], dst: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], int]:
+    r"""Robust least-squares affine ``dst = A [src; 1]`` of the LK corners.
+
+    The template was warped by the prediction, so every corner's correction
+    ``d = dst - start`` is nearly the same small shift: corners whose ``d`` is more than
+    ``max(1 px, 3 MAD)`` from the median ``d`` are dropped (robust to up to half of
+    them wrong); the normal equations :math:`A^\top = (X^\top X)^{-1} X^\top Y`
+    (``X = [src, 1]``, (K, 3)) are solved on the rest, and once more without the corners
+    whose residual exceeds ``max(3 median, 0.5 px)``. Returns ``A`` (2, 3) and the
+    number of inliers (below 3: no fit, ``A`` is NaN).
+    """
+    d = dst - start
+    dev = np.hypot(*(d - np.median(d, axis=0)).T)
+    keep = dev <= max(1.0, 3.0 * float(np.median(dev)))
+    for _ in range(2):
+        if keep.sum() < 3:
+            return np.full((2, 3), np.nan), int(keep.sum())
         xk = x[keep]
         a = np.linalg.solve(xk.T @ xk, xk.T @ dst[keep])
-    return a.T, n
+        res = np.hypot(*(x @ a - dst).T)
+        keep &= res <= max(3.0 * float(np.median(res[keep])), 0.5)
+    return a.T, int(keep.sum())
 
 
 class PatchTracker:
@@ -349,6 +391,12 @@ class PatchTracker:
             self._velocity[:] = 0.0
             return TargetFix.lost()
         centre = self._centre()
+        if np.hypot(*(centre - prev - self._velocity)) > self.cfg.refine_px:
+            # A poor prediction also misplaced the light's quadrants: align once more.
+            first = (self.affine.copy(), self.ncc, self.n_inliers)
+            if not self._align(gray, self.affine.copy(), self.cfg.lost_ncc):
+                self.affine, self.ncc, self.n_inliers = first
+            centre = self._centre()
         self._velocity = centre - prev
         confidence = max(0.0, self.ncc)
         if self.ncc < self.cfg.anchor_ncc:
@@ -439,13 +487,12 @@ class PatchTracker:
         local[1, 2] -= y0
         warped = cv2.warpAffine(self._ctx, local, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
-        # A gain: LED fall-off and flicker change the level between template and frame;
-        # measured over the predicted patch (the ROI's surroundings are not the template's).
+        # LED fall-off and flicker change the light between template and frame: a gain
+        # plane over the predicted patch (the ROI's surroundings are not the template's).
         m = cfg.margin_px
-        inner = (slice(max(int(lo[1]) + m - y0, 0), max(int(hi[1]) - m - y0, 1)),
-                 slice(max(int(lo[0]) + m - x0, 0), max(int(hi[0]) - m - x0, 1)))  # fmt: skip
-        gain = cv2.mean(roi[inner])[0] / max(cv2.mean(warped[inner])[0], 1.0)
-        warped = cv2.convertScaleAbs(warped, alpha=gain)
+        box = (max(int(lo[0]) + m - x0, 0), max(int(lo[1]) + m - y0, 0),
+               max(int(hi[0]) - m - x0, 2), max(int(hi[1]) - m - y0, 2))  # fmt: skip
+        warped = _relight(warped, roi, box)
         start = cv2.transform(self._pts32, local)
         found, status, _ = cv2.calcOpticalFlowPyrLK(
             warped, np.ascontiguousarray(roi), start, start.copy(),
@@ -453,13 +500,13 @@ class PatchTracker:
             criteria=_LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )  # fmt: skip
         ok = status.ravel() == 1
-        if int(ok.sum()) < cfg.min_points:
+        if int(ok.sum()) < cfg.min_inliers:
             return False
-        dst = found.reshape(-1, 2)[ok].astype(np.float64)
-        dst[:, 0] += x0
-        dst[:, 1] += y0
-        affine, self.n_inliers = _fit_affine(self._x[ok], dst)
-        if self.n_inliers < cfg.min_points or not self._plausible(affine, w, h):
+        shift = np.array([x0, y0], dtype=np.float64)
+        dst = found.reshape(-1, 2)[ok].astype(np.float64) + shift
+        begin = start.reshape(-1, 2)[ok].astype(np.float64) + shift
+        affine, self.n_inliers = _fit_affine(self._x[ok], begin, dst)
+        if self.n_inliers < cfg.min_inliers or not self._plausible(affine, w, h):
             return False
         self.ncc = self._check(gray, affine)
         if self.ncc < accept:
