@@ -42,6 +42,7 @@ __all__ = [
     "atomic_write_text",
     "finite_or_none",
     "markdown_table",
+    "motor_columns",
     "step_row",
     "trial_csv_columns",
 ]
@@ -71,6 +72,11 @@ def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
         Further columns appended after ``true_roll_deg`` (e.g. ``held``, ``reason``).
     """
     return [*BASE_COLUMNS, *(f"q{i}_mm" for i in range(n_tendons)), "true_roll_deg", *extra]
+
+
+def motor_columns(n_tendons: int) -> list[str]:
+    """Measured motor position columns ``q0_motor_mm .. q{n-1}_motor_mm`` (mm)."""
+    return [f"q{i}_motor_mm" for i in range(n_tendons)]
 
 
 @dataclass(frozen=True)
@@ -119,7 +125,8 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         ``t_s``, ``target_x_px``, ``target_y_px``, ``distance_px``, ``theta_hat_deg``,
         ``theta_meas_deg``, ``flow_x_px``, ``flow_y_px``, ``cmd_x_px``, ``cmd_y_px``,
         ``q{i}_mm``, ``true_roll_deg``, ``held``, ``reason``, ``flow_valid``,
-        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``.
+        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``,
+        and the simulated motors' positions ``q{i}_motor_mm`` (:func:`motor_columns`).
     """
     target = step.target_px
     out, motion = step.output, step.motion
@@ -145,6 +152,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         "true_target_y_px": None if true_target is None else float(true_target[1]),
         "faults": None if truth is None else truth.faults,
     }
+    if truth is not None:
+        motors = (float(q) for q in truth.q_motor_mm)
+        row.update(zip(motor_columns(len(truth.q_motor_mm)), motors, strict=True))
     return row
 
 
