@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -54,6 +54,9 @@ from continuum_servo.logs import (
     trial_csv_columns,
 )
 from continuum_servo.vision.patch import checked_target
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "PAPER_ALPHAS",
@@ -311,7 +314,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -591,7 +594,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:
