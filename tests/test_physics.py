@@ -12,15 +12,15 @@ from continuum_servo.sim import SimulatedCatheter, load_environment
 
 pytest.importorskip("numba", reason="the physics plant needs the physics extra (numba)")
 
-from continuum_servo.sim.physics import mechanics as mech  # noqa: E402
-from continuum_servo.sim.physics.plant import PhysicsPlant  # noqa: E402
-from continuum_servo.sim.physics.rod import (  # noqa: E402
+from continuum_servo.sim.physics import mechanics as mech
+from continuum_servo.sim.physics.plant import PhysicsPlant
+from continuum_servo.sim.physics.rod import (
     RodArrays,
     dynamic_update,
     internal_loads,
     kinematic_half_step,
 )
-from continuum_servo.sim.physics.tube import closest_on_tube  # noqa: E402
+from continuum_servo.sim.physics.tube import closest_on_tube
 
 
 def _physics(env_name: str, **physics: object):
