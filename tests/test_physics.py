@@ -163,6 +163,7 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     mech.tendon_loads(
         x, q, model.rod.rest_lengths, model.betas, t_motor, pre_t, seg_t, plant.free_len,
         np.zeros(n_t), 0.0, par, forces, torques, np.zeros(n_t), np.zeros(n_t),
+        mech.tendon_workspace(q.shape[2], model.first, True, pre_t.shape[1]),
     )  # fmt: skip
     # Independently: the turning angles of each tendon's polyline, T_tip = exp(-mu W).
     pts = model.tendon_points(x, q)  # (n, 3, M + 1)
@@ -170,9 +171,11 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
         u = np.diff(pts[i], axis=1)
         u /= np.linalg.norm(u, axis=0)
         incoming = np.concatenate([q[2, :, :1], u[:, :-1]], axis=1)
-        turns = np.arccos(np.clip((incoming * u).sum(axis=0), -1, 1))
+        turns = 2 * np.arctan2(
+            np.linalg.norm(incoming - u, axis=0), np.linalg.norm(incoming + u, axis=0)
+        )
         wrap = par[mech.P_W0] + turns.sum()
-        assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-5)
+        assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-9)
     # The bend costs the tendons on its inside and outside alike: 110 deg of wrap or more.
     assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))
     # The loads on the rod are internal to it but for the motor's pull on the entry.

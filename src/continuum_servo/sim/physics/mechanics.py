@@ -62,12 +62,12 @@ P_C_TENDON = 20
 N_PARAMS = 21
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _cross(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` (world) at point ``p`` on element ``k``: halves to its nodes, its torque."""
     forces[0, k] += 0.5 * f0
@@ -84,7 +84,7 @@ def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: 
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` at point ``p`` carried by node ``node``, its torque on element ``k``."""
     forces[0, node] += f0
@@ -95,8 +95,8 @@ def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # typ
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True)
-def wall_contact(x, v, q, w, rest_l, pieces, stick, par, forces, torques, contact):  # type: ignore[no-untyped-def]
+@numba.njit(cache=True, fastmath=True)
+def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques, contact):  # type: ignore[no-untyped-def]
     """Inner-wall contact with stick/slip friction for the elements inside the tube."""
     dt = par[P_DT]
     a = par[P_RADIUS]
@@ -104,7 +104,7 @@ def wall_contact(x, v, q, w, rest_l, pieces, stick, par, forces, torques, contac
     for k in range(int(par[P_N_IN_TUBE])):
         for i in range(3):
             xc[i] = 0.5 * (x[i, k] + x[i, k + 1])
-        c0, c1, c2, t0, t1, t2 = closest_on_tube(pieces, xc)
+        c0, c1, c2, t0, t1, t2 = closest_on_tube(pieces, xc, hints[k] - 1, hints[k] + 2)
         d0, d1, d2 = xc[0] - c0, xc[1] - c1, xc[2] - c2
         along = d0 * t0 + d1 * t1 + d2 * t2
         d0, d1, d2 = d0 - along * t0, d1 - along * t1, d2 - along * t2
@@ -154,7 +154,7 @@ def wall_contact(x, v, q, w, rest_l, pieces, stick, par, forces, torques, contac
         )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped-def]
     """A tendon's lumen points, ``pts`` (3, M + 1): its entry at node 0 (lumen routing),
     the element centres from ``first`` on, and the termination at the tip node."""
@@ -177,12 +177,12 @@ def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped
             pts[i, j] = base + cb * q[0, i, k] + sb * q[1, i, k]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _clip(val, lo, hi):  # type: ignore[no-untyped-def]
     return min(max(val, lo), hi)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _profile(t_m, old_pre, old_seg, pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg):  # type: ignore[no-untyped-def]
     """Tensions for a motor-side tension ``t_m`` (memory ``old_*``); elongation and its slope.
 
@@ -215,12 +215,31 @@ def _profile(t_m, old_pre, old_seg, pre_g, pre_len, seg_g, seg_len, par, new_pre
     return par[P_COMPLIANCE] * elong, par[P_COMPLIANCE] * d_elong
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
-    return math.acos(_clip(a0 * b0 + a1 * b1 + a2 * b2, -1.0, 1.0))
+    """Angle between unit vectors, ``2 atan2(|a - b|, |a + b|)`` (exact near 0 and pi)."""
+    d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2)
+    s = math.sqrt((a0 + b0) ** 2 + (a1 + b1) ** 2 + (a2 + b2) ** 2)
+    return 2.0 * math.atan2(d, s)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
+def tendon_workspace(n_elements, first, lumen, n_pre):  # type: ignore[no-untyped-def]
+    """Scratch arrays of :func:`tendon_loads` (allocated once per call of :func:`advance`)."""
+    m = n_elements - first + (1 if lumen else 0)
+    return (
+        np.empty((3, m + 1)),
+        np.empty((3, m)),
+        np.empty(m),
+        np.empty(m),
+        np.empty(n_pre),
+        np.empty(m),
+        np.empty(n_pre),
+        np.zeros(n_pre),
+    )
+
+
+@numba.njit(cache=True, fastmath=True)
 def tendon_loads(
     x,
     q,
@@ -237,6 +256,7 @@ def tendon_loads(
     torques,
     paths,
     stretch,
+    work,
 ):  # type: ignore[no-untyped-def]
     """Solve each tendon's tensions for its motor position and load the rod; ``paths`` out."""
     first = int(par[P_FIRST])
@@ -246,8 +266,7 @@ def tendon_loads(
     m = n - first + off
     mu = par[P_MU_T]
     n_pre = pre_t.shape[1]
-    pre_g = np.empty(n_pre)
-    pre_len = np.zeros(n_pre)
+    pts, u, seg_len, seg_g, new_pre, new_seg, pre_g, pre_len = work
     pre_g[0] = math.exp(mu * par[P_W0])
     for j in range(1, n_pre):  # sheath: the shaft's turning between elements (coil only)
         ang = _turn(
@@ -255,12 +274,6 @@ def tendon_loads(
         )
         pre_g[j] = math.exp(mu * ang)
         pre_len[j] = rest_l[j - 1]
-    pts = np.empty((3, m + 1))
-    u = np.empty((3, m))
-    seg_len = np.empty(m)
-    seg_g = np.empty(m)
-    new_pre = np.empty(n_pre)
-    new_seg = np.empty(m)
     for i in range(betas.shape[0]):
         _tendon_points(x, q, betas[i], par[P_TENDON_R], first, lumen, pts)
         path = 0.0
@@ -290,7 +303,7 @@ def tendon_loads(
         if par[P_TENSION_CONTROL] > 0.5:
             t_visc = 0.0
         else:
-            for _ in range(3):
+            for _ in range(2):
                 e, de = _profile(
                     tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg
                 )
@@ -332,7 +345,7 @@ def tendon_loads(
         _add_at_node(forces, torques, x, q, n, n - 1, pts[0, m], pts[1, m], pts[2, m], f0, f1, f2)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # type: ignore[no-untyped-def]
     """The straight shaft outside the model: axial and torsional springs at node 0.
 
@@ -352,7 +365,7 @@ def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # typ
     return shift
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
     """Node 0 moves along the axis only; element 0 turns about its axis only."""
     along = (x[0, 0] - x0[0]) * axis[0] + (x[1, 0] - x0[1]) * axis[1] + (x[2, 0] - x0[2]) * axis[2]
@@ -364,8 +377,8 @@ def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
     w[1, 0] = 0.0
 
 
-@numba.njit(cache=True)
-def advance(state, rod, tube_pieces, betas, par, q_start, q_end, n_steps, free_len):  # type: ignore[no-untyped-def]
+@numba.njit(cache=True, fastmath=True)
+def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps, free_len):  # type: ignore[no-untyped-def]
     """``n_steps`` fused steps, the motors ramped linearly from ``q_start`` to ``q_end`` (m).
 
     ``state`` = (x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch);
@@ -381,6 +394,7 @@ def advance(state, rod, tube_pieces, betas, par, q_start, q_end, n_steps, free_l
     dil = np.empty(n)
     x0, axis, d1_rest = base[0:3], base[3:6], base[6:9]
     q_now = np.empty_like(q_start)
+    work = tendon_workspace(n, int(par[P_FIRST]), par[P_LUMEN] > 0.5, pre_t.shape[1])
     for s in range(n_steps):
         frac = (s + 1.0) / n_steps
         for i in range(q_now.shape[0]):
@@ -390,7 +404,7 @@ def advance(state, rod, tube_pieces, betas, par, q_start, q_end, n_steps, free_l
         forces[:] = 0.0
         torques[:] = 0.0
         internal_loads(x, v, q, w, rest_l, rest_vl, shear, bend, inertia, forces, torques, dil)
-        wall_contact(x, v, q, w, rest_l, tube_pieces, stick, par, forces, torques, contact)
+        wall_contact(x, v, q, w, rest_l, tube_pieces, hints, stick, par, forces, torques, contact)
         shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
         base[9] = shift
         tendon_loads(
@@ -409,6 +423,7 @@ def advance(state, rod, tube_pieces, betas, par, q_start, q_end, n_steps, free_l
             torques,
             paths,
             stretch,
+            work,
         )
         dynamic_update(v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W])
         _constrain_base(x, v, q, w, x0, axis)

@@ -20,7 +20,7 @@ from continuum_servo.sim.environment import PHYSICS, Environment
 from continuum_servo.sim.physics import mechanics as mech
 from continuum_servo.sim.physics.config import PhysicsConfig
 from continuum_servo.sim.physics.rod import RodArrays
-from continuum_servo.sim.physics.tube import Tube, build_tube, point_at
+from continuum_servo.sim.physics.tube import Tube, build_tube, piece_at, point_at
 from continuum_servo.sim.plant import MotorHunting, clip_setpoint, motor_substep
 
 __all__ = ["PhysicsPlant", "RodModel", "build_rod_model", "stable_step_s"]
@@ -72,6 +72,8 @@ class RodModel:
             PHYSICS.base_roll_deg if cfg.mount_roll_deg is None else cfg.mount_roll_deg
         )
         self.params = self._params(env, radius)
+        centres = np.cumsum(lengths) - 0.5 * lengths
+        self.hints = np.array([piece_at(self.tube.pieces, s) for s in centres[:n_shaft]])
 
     def _params(self, env: Environment, radius: float) -> NDArray[np.float64]:
         cfg = self.cfg
@@ -157,6 +159,7 @@ class RodModel:
             state,
             self.rod_tuple,
             self.tube.pieces,
+            self.hints,
             self.betas,
             self.params,
             q_start_m,

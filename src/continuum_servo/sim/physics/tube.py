@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from continuum_servo.errors import InputError
 
-__all__ = ["Tube", "build_tube", "closest_on_tube"]
+__all__ = ["Tube", "build_tube", "closest_on_tube", "piece_at", "point_at"]
 
 # Piece row layout: kind, P(3), T(3), C(3), U0(3), radius, extent (length or angle).
 _KIND, _P, _T, _C, _U, _R, _EXT = 0, 1, 4, 7, 10, 13, 14
@@ -134,6 +134,16 @@ def _arc_row(
     return row, end, tangent
 
 
+def piece_at(pieces: NDArray[np.float64], s: float) -> int:
+    """Index of the piece holding arc length ``s`` from the start."""
+    for k, row in enumerate(pieces):
+        length = row[_EXT] * (row[_R] if row[_KIND] == 1.0 else 1.0)
+        if s <= length:
+            return k
+        s -= length
+    return len(pieces) - 1
+
+
 def point_at(pieces: NDArray[np.float64], s: float) -> NDArray[np.float64]:
     """The centreline point at arc length ``s`` from the start, (3,) m."""
     for row in pieces:
@@ -151,12 +161,16 @@ def point_at(pieces: NDArray[np.float64], s: float) -> NDArray[np.float64]:
 
 @numba.njit(cache=True)
 def closest_on_tube(
-    pieces: NDArray[np.float64], x: NDArray[np.float64]
+    pieces: NDArray[np.float64], x: NDArray[np.float64], first: int = 0, last: int = 1 << 30
 ) -> tuple[float, float, float, float, float, float]:
-    """Closest centreline point ``c`` to ``x`` (3,) and the tangent ``t`` there: ``(c, t)``."""
+    """Closest centreline point ``c`` to ``x`` (3,) and the tangent ``t`` there: ``(c, t)``.
+
+    Only pieces ``first`` to ``last - 1`` (clipped to the tube) are searched: a point's
+    neighbourhood along the tube, since the rod slides along it by millimetres only.
+    """
     best = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     best_d2 = 1e300
-    for k in range(pieces.shape[0]):
+    for k in range(max(first, 0), min(last, pieces.shape[0])):
         row = pieces[k]
         px, py, pz = row[1], row[2], row[3]
         tx, ty, tz = row[4], row[5], row[6]
