@@ -299,6 +299,11 @@ class TendonPlant:
         return rotation_matrix(self.roll_rad) @ b_model
 
     @property
+    def bending_tendon_rad(self) -> NDArray[np.float64]:
+        """Bending vector in the tendons' frame (before the roll), ``A^+ q_d``, shape (2,)."""
+        return bending_from_tendons(self.q_distal_mm, self.section)
+
+    @property
     def tip2base(self) -> NDArray[np.float64]:
         """Tip (camera) pose of the constant-curvature section, shape (4, 4), mm."""
         return tip_pose_from_bending(self.bending_rad, self.section.length_mm)

@@ -407,14 +407,18 @@ class PhysicsPlant:
         return float(wrap_angle(self.model.mount_roll_rad + self.shaft_roll_rad))
 
     @property
-    def bending_rad(self) -> NDArray[np.float64]:
-        """Tip tangent from the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+    def bending_tendon_rad(self) -> NDArray[np.float64]:
+        """Tip tangent from the section's base in the tendons' frame (d1, d2), shape (2,)."""
         q = self.state[2]
         d = q[:, :, self.model.n_shaft] @ q[2, :, -1]
         theta = math.acos(min(1.0, max(-1.0, d[2])))
         phi = math.atan2(d[1], d[0])
-        b = theta * np.array([math.cos(phi), math.sin(phi)])
-        return rotation_matrix(self.model.mount_roll_rad) @ b
+        return theta * np.array([math.cos(phi), math.sin(phi)])
+
+    @property
+    def bending_rad(self) -> NDArray[np.float64]:
+        """Tip tangent from the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+        return rotation_matrix(self.model.mount_roll_rad) @ self.bending_tendon_rad
 
     @property
     def tip2base(self) -> NDArray[np.float64]:

@@ -212,8 +212,10 @@ def internal_loads(
         k2 = _dot_rows(b, 1, a, 0) - _dot_rows(b, 0, a, 1)
         trace = _dot_rows(b, 0, a, 0) + _dot_rows(b, 1, a, 1) + _dot_rows(b, 2, a, 2)
         trace = min(max(trace, -1.0), 3.0)
-        theta = math.acos(0.5 * trace - 0.5) + 1e-14
-        mag = -0.5 * theta / math.sin(theta) / rest_vl[k]
+        theta = math.acos(0.5 * trace - 0.5)
+        # theta / sin(theta), by its series near 0 (PyElastica adds 1e-14 instead).
+        ratio = 1.0 + theta * theta / 6.0 if theta < 1e-4 else theta / math.sin(theta)
+        mag = -0.5 * ratio / rest_vl[k]
         kap0, kap1, kap2 = k0 * mag, k1 * mag, k2 * mag
         c0, c1, c2 = bend[0, k] * kap0, bend[1, k] * kap1, bend[2, k] * kap2
         ve = 0.5 * (lengths[k] + lengths[k + 1]) / rest_vl[k]

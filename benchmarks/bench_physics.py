@@ -1,0 +1,83 @@
+"""Real-time factor of the physics plant (docs/physics.md), on one core.
+
+Prints, for the three fixtures and both tendon routings: the simulated seconds per
+second of CPU time of this process (``process_time``: on a shared machine it counts only
+the time this process ran) and of wall time, and the cost of one fused step. Then one
+step of PyElastica's own ``CosseratRod`` + ``PositionVerlet`` on a rod of the same size
+(no contact, no tendons), to show what the fused step saves.
+
+    PYTHONPATH=src python benchmarks/bench_physics.py [--seconds 1.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from continuum_servo.sim import load_environment
+from continuum_servo.sim.physics.plant import PhysicsPlant
+
+
+def plant_rate(env_name: str, routing: str, seconds: float) -> tuple[float, float, float, int]:
+    """(sim s per CPU s, sim s per wall s, us per fused step, elements) over a pull."""
+    env = load_environment(env_name).with_plant("physics")
+    env = env.model_copy(
+        update={"physics": env.physics.model_copy(update={"tendon_routing": routing})}
+    )
+    plant = PhysicsPlant(env)
+    frames = round(seconds * 30)
+    sub = env.robot.substeps
+    target = plant.clip_setpoint(np.array([0.6, 0.3, -0.6, -0.3]))
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    for _ in range(frames * sub):
+        plant.substep(target, 1.0 / 30 / sub)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    steps = frames * sub * round(1.0 / 30 / sub / env.physics.dt_s)
+    return seconds / cpu, seconds / wall, 1e6 * cpu / steps, plant.model.rod.n_elements
+
+
+def pyelastica_step_us(n_elements: int, steps: int = 300) -> float:
+    """CPU time of one PyElastica PositionVerlet step on a free rod of ``n_elements``."""
+    import elastica
+
+    class Sim(elastica.BaseSystemCollection, elastica.Constraints):
+        pass
+
+    rod = elastica.CosseratRod.straight_rod(
+        n_elements, np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
+        0.3, 1.1e-3, 1200.0, youngs_modulus=200e6, shear_modulus=69e6,
+    )  # fmt: skip
+    sim = Sim()
+    sim.append(rod)
+    sim.constrain(rod).using(
+        elastica.OneEndFixedBC, constrained_position_idx=(0,), constrained_director_idx=(0,)
+    )
+    sim.finalize()
+    stepper = elastica.PositionVerlet()
+    t = stepper.step(sim, 0.0, 1e-6)  # compile
+    cpu0 = time.process_time()
+    for _ in range(steps):
+        t = stepper.step(sim, t, 1e-6)
+    return 1e6 * (time.process_time() - cpu0) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=1.0, help="simulated time per case")
+    args = parser.parse_args()
+    print("env        routing  elements  RTF(cpu)  RTF(wall)  us/step")
+    n_el = 0
+    for env_name in ("no-bend", "one-bend", "two-bend"):
+        for routing in ("coil", "lumen"):
+            cpu_rate, wall_rate, us, n_el = plant_rate(env_name, routing, args.seconds)
+            row = f"{env_name:<10} {routing:<8} {n_el:>8}  {cpu_rate:8.2f}  {wall_rate:9.2f}"
+            print(f"{row}  {us:7.1f}")
+    print("(RTF: simulated seconds per second; 1.0 is real time, 0.25 is 4 x slower)")
+    ref = pyelastica_step_us(n_el)
+    print(f"PyElastica 1.0 step, {n_el} elements, no contact or tendons: {ref:.1f} us (CPU)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""The physics plant's measured behaviour (docs/physics.md, "Validation").
+
+For the three fixtures and both tendon routings, and beside them the effect model:
+
+- the small-signal ``M`` (rotation, scale, anisotropy) at rest and under a 0.5 mm pull of
+  each pair, for positive and negative probe steps (:mod:`continuum_servo.sim.physics.probe`);
+- the roll of the shaft at the exit and the tension reaching the tip when each tendon is
+  pulled alone by 0.8 mm (lumen routing, and a braided shaft);
+- the hysteresis loop of pair 0 under a 0.8 mm triangle at 1 mm/s: its width (tip angle
+  at the zero crossings) and the dead band after the reversal (motor travel, % of 2 A,
+  before the tip has moved 2 % of the loop's height back);
+- with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight.
+
+    PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+from continuum_servo.sim import SimulatedCatheter, load_environment
+from continuum_servo.sim.physics.probe import hysteresis_sweep, small_signal_map, step_frames
+
+ENVS = ("no-bend", "one-bend", "two-bend")
+
+
+def _env(name: str, plant: str, **physics: object):  # type: ignore[no-untyped-def]
+    env = load_environment(name).with_plant(plant)
+    if physics:
+        env = env.model_copy(update={"physics": env.physics.model_copy(update=physics)})
+    return env
+
+
+def _m_rows(sim: SimulatedCatheter) -> dict[str, dict[str, float]]:
+    rows = {}
+    n = sim.section.n_tendons
+    for label, bias in (("rest", None), ("pair0 +0.5", 0), ("pair1 +0.5", 1)):
+        probe_sim = sim
+        if bias is not None:
+            from continuum_servo.sim.physics.probe import quiet_copy
+
+            probe_sim = quiet_copy(sim)
+            q = np.zeros(n)
+            q[bias], q[(bias + n // 2) % n] = 0.5, -0.5
+            step_frames(probe_sim, q, 20)
+        for sign, m in small_signal_map(probe_sim).items():
+            rows[f"{label} {sign}"] = {
+                "rotation_deg": round(m.rotation_deg, 1),
+                "scale": round(m.scale, 3),
+                "anisotropy": round(m.anisotropy, 2),
+            }
+    return rows
+
+
+def _roll_rows(sim: SimulatedCatheter) -> list[dict[str, float]]:
+    from continuum_servo.sim.physics.probe import quiet_copy
+
+    rows = []
+    for i in range(sim.section.n_tendons):
+        twin = quiet_copy(sim)
+        q = np.zeros(sim.section.n_tendons)
+        q[i] = 0.8
+        step_frames(twin, q, 25)
+        plant = twin._plant
+        rows.append(
+            {
+                "tendon": i,
+                "roll_deg": round(math.degrees(plant.shaft_roll_rad), 1),
+                "motor_tension_n": round(float(plant.motor_tension_n[i]), 3),
+                "tip_fraction": round(float(plant.tension_n[i] / plant.motor_tension_n[i]), 3),
+            }
+        )
+    return rows
+
+
+def _loop(sim: SimulatedCatheter) -> dict[str, float]:
+    amp = 0.8
+    q, bend = hysteresis_sweep(sim, amplitude_mm=amp, rate_mm_s=1.0)
+    n_up = round(amp / (1.0 / 30))
+    down = slice(n_up, n_up + 2 * n_up)
+    up = slice(n_up + 2 * n_up, None)
+
+    def at_zero(seg: slice) -> float:
+        qq, bb = q[seg], bend[seg]
+        k = int(np.argmin(np.abs(qq)))
+        return float(bb[k])
+
+    width = at_zero(down) - at_zero(up)
+    height = float(bend.max() - bend.min())
+    # Dead band after the reversal at +A: motor travel until the tip has come back 2 %.
+    qd, bd = q[down], bend[down]
+    moved = np.nonzero(bd[0] - bd > 0.02 * height)[0]
+    dead = float(q[n_up - 1] - qd[moved[0]]) if moved.size else float("nan")
+    return {
+        "width_deg": round(abs(width), 1),
+        "height_deg": round(height, 1),
+        "dead_band_pct": round(100 * dead / (2 * amp), 0),
+    }
+
+
+def _stability() -> dict[str, float]:
+    env = _env("one-bend", "physics")
+    sim = SimulatedCatheter(env, seed=0)
+    plant = sim._plant
+    worst_speed, t0 = 0.0, time.process_time()
+    for k in range(70 * 30):
+        t = k / 30
+        q = 0.7 * np.array([math.sin(0.5 * t), math.sin(t), -math.sin(0.5 * t), -math.sin(t)])
+        step_frames(sim, q, 1)
+        worst_speed = max(worst_speed, float(np.abs(plant.state[1]).max()))
+    gap = plant.model.params[3]
+    return {
+        "finite": bool(np.all(np.isfinite(plant.state[0]))),
+        "max_node_speed_m_s": round(worst_speed, 4),
+        "max_wall_penetration_um": round(1e6 * float(plant.state[8].max()), 1),
+        "bore_gap_um": round(1e6 * gap, 1),
+        "cpu_s": round(time.process_time() - t0, 1),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=None, help="write the results as JSON here")
+    parser.add_argument("--stability", action="store_true", help="also the 70 s run")
+    args = parser.parse_args()
+    results: dict[str, object] = {}
+    for name in ENVS:
+        effects = SimulatedCatheter(_env(name, "effects"), seed=0)
+        results[f"{name} effects"] = {"M": _m_rows(effects), "loop": _loop(effects)}
+        print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
+        for routing in ("coil", "lumen"):
+            sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
+            entry = {"M": _m_rows(sim), "roll": _roll_rows(sim), "loop": _loop(sim)}
+            results[f"{name} {routing}"] = entry
+            print(name, routing, json.dumps(entry), flush=True)
+        if name != "no-bend":
+            braided = SimulatedCatheter(_env(name, "physics", shaft="braided"), seed=0)
+            results[f"{name} lumen braided"] = {"roll": _roll_rows(braided)}
+            print(name, "braided", json.dumps(results[f"{name} lumen braided"]), flush=True)
+    if args.stability:
+        results["stability one-bend lumen 70 s"] = _stability()
+        print(json.dumps(results["stability one-bend lumen 70 s"]), flush=True)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
