@@ -44,7 +44,7 @@ class PhysicsConfig(FrozenModel):
     tip_mass_g: float = Field(default=0.05, ge=0.0, le=100.0)
     wall_friction: float = Field(default=0.2, ge=0.0, le=2.0)
     tendon_compliance_mm_per_n: float = Field(default=0.06, gt=0.0, le=10.0)
-    tendon_damping_n_s_per_m: float = Field(default=0.6, ge=0.0, le=1e3)
+    tendon_damping_n_s_per_m: float = Field(default=0.25, ge=0.0, le=1e3)
     pretension_n: float = Field(default=0.5, ge=0.0, le=50.0)
     mount_roll_deg: float | None = Field(default=None, gt=-180.0, le=180.0)
     dt_s: float = Field(default=1.4e-5, gt=1e-8, le=1e-2)

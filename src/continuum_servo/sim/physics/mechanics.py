@@ -62,12 +62,12 @@ P_C_TENDON = 20
 N_PARAMS = 21
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _cross(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` (world) at point ``p`` on element ``k``: halves to its nodes, its torque."""
     forces[0, k] += 0.5 * f0
@@ -84,7 +84,7 @@ def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: 
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` at point ``p`` carried by node ``node``, its torque on element ``k``."""
     forces[0, node] += f0
@@ -95,7 +95,7 @@ def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # typ
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques, contact):  # type: ignore[no-untyped-def]
     """Inner-wall contact with stick/slip friction for the elements inside the tube."""
     dt = par[P_DT]
@@ -154,7 +154,7 @@ def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques,
         )
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped-def]
     """A tendon's lumen points, ``pts`` (3, M + 1): its entry at node 0 (lumen routing),
     the element centres from ``first`` on, and the termination at the tip node."""
@@ -177,12 +177,12 @@ def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped
             pts[i, j] = base + cb * q[0, i, k] + sb * q[1, i, k]
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _clip(val, lo, hi):  # type: ignore[no-untyped-def]
     return min(max(val, lo), hi)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _profile(t_m, old_pre, old_seg, pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg):  # type: ignore[no-untyped-def]
     """Tensions for a motor-side tension ``t_m`` (memory ``old_*``); elongation and its slope.
 
@@ -215,7 +215,7 @@ def _profile(t_m, old_pre, old_seg, pre_g, pre_len, seg_g, seg_len, par, new_pre
     return par[P_COMPLIANCE] * elong, par[P_COMPLIANCE] * d_elong
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     """Angle between unit vectors, ``2 atan2(|a - b|, |a + b|)`` (exact near 0 and pi)."""
     d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2)
@@ -223,7 +223,7 @@ def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return 2.0 * math.atan2(d, s)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def tendon_workspace(n_elements, first, lumen, n_pre):  # type: ignore[no-untyped-def]
     """Scratch arrays of :func:`tendon_loads` (allocated once per call of :func:`advance`)."""
     m = n_elements - first + (1 if lumen else 0)
@@ -239,7 +239,7 @@ def tendon_workspace(n_elements, first, lumen, n_pre):  # type: ignore[no-untype
     )
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def tendon_loads(
     x,
     q,
@@ -345,7 +345,7 @@ def tendon_loads(
         _add_at_node(forces, torques, x, q, n, n - 1, pts[0, m], pts[1, m], pts[2, m], f0, f1, f2)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # type: ignore[no-untyped-def]
     """The straight shaft outside the model: axial and torsional springs at node 0.
 
@@ -365,7 +365,7 @@ def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # typ
     return shift
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
     """Node 0 moves along the axis only; element 0 turns about its axis only."""
     along = (x[0, 0] - x0[0]) * axis[0] + (x[1, 0] - x0[1]) * axis[1] + (x[2, 0] - x0[2]) * axis[2]
@@ -377,7 +377,7 @@ def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
     w[1, 0] = 0.0
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps, free_len):  # type: ignore[no-untyped-def]
     """``n_steps`` fused steps, the motors ramped linearly from ``q_start`` to ``q_end`` (m).
 

@@ -252,7 +252,7 @@ def stable_step_s(env: Environment) -> float:
     :math:`\ell \sqrt{\rho / (s_a E)}`; bending rotation of an element,
     :math:`\ell \sqrt{\rho s_J / E}`; shear rotation, :math:`a \sqrt{\rho s_J / (\alpha G)}`
     (``s_a`` the axial scale, ``s_J`` the inertia scale, ``a`` the radius); and the tip's
-    mass ``m`` on the ``n`` tendons' axial stiffness ``k``, :math:`2\sqrt{m / (n k)}`.
+    mass (and the section's base) on the tendons' axial stiffness and damping.
     """
     cfg = env.physics
     rho = cfg.density_kg_m3
@@ -271,10 +271,19 @@ def stable_step_s(env: Environment) -> float:
             ell * math.sqrt(rho * cfg.inertia_scale / e),
             a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
         )
-    # The tendons in parallel hold the tip's mass axially (camera head plus half an element).
-    tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho * math.pi * a**2 * ell
-    k_tendons = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
-    return min(out, 2.0 * math.sqrt(tip_m / k_tendons))
+    # The tendons in parallel (stiffness k, damping c) hold the tip's mass axially, and in
+    # coil routing the section's base (its two nodes in series); a damped explicit
+    # oscillator is stable for dt < (2 / w) (sqrt(1 + z^2) - z).
+    rho_a = rho * math.pi * a**2
+    tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho_a * ell
+    base_m = 4.0 / (1.0 / (0.5 * rho_a * (ell + cfg.shaft_element_mm * _MM)) + 1.0 / (rho_a * ell))
+    k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
+    c = env.robot.n_tendons * cfg.tendon_damping_n_s_per_m
+    for m in (tip_m, base_m):
+        w = math.sqrt(k / m)
+        z = c / (2.0 * m * w)
+        out = min(out, 2.0 / w * (math.sqrt(1.0 + z * z) - z))
+    return out
 
 
 def check_physics(env: Environment) -> None:

@@ -99,7 +99,7 @@ def rod_arrays(**kwargs: object) -> RodArrays:
     return RodArrays(**kwargs)  # type: ignore[arg-type]
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def kinematic_half_step(
     x: NDArray[np.float64],
     v: NDArray[np.float64],
@@ -136,7 +136,7 @@ def kinematic_half_step(
             q[2, b, k] = r20 * o0 + r21 * o1 + r22 * o2
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def internal_loads(
     x: NDArray[np.float64],
     v: NDArray[np.float64],
@@ -238,12 +238,12 @@ def internal_loads(
         torques[2, k + 1] += x2
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _dot_rows(a: NDArray[np.float64], i: int, b: NDArray[np.float64], j: int) -> float:
     return a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def dynamic_update(
     v: NDArray[np.float64],
     w: NDArray[np.float64],
