@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -53,6 +53,10 @@ from continuum_servo.logs import (
     motor_columns,
     trial_csv_columns,
 )
+from continuum_servo.vision.patch import checked_target
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "PAPER_ALPHAS",
@@ -80,7 +84,15 @@ SUMMARY_COLUMNS = (
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
 )
-EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality", "faults")
+EXTRA_CSV_COLUMNS = (
+    "held",
+    "reason",
+    "flow_valid",
+    "flow_quality",
+    "faults",
+    "true_target_x_px",
+    "true_target_y_px",
+)
 
 
 class TrialSpec(FrozenModel):
@@ -98,6 +110,12 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -123,6 +141,12 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @field_validator("alphas")
     @classmethod
@@ -135,7 +159,12 @@ class StudyConfig(FrozenModel):
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
-    common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    common = {
+        "seconds": cfg.seconds,
+        "texture": cfg.texture,
+        "faults": cfg.faults,
+        "target": cfg.target,
+    }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
@@ -175,7 +204,12 @@ def _trial_config(spec: TrialSpec) -> Any:
         from continuum_servo.sim import environment_with_faults, faults_from_spec
 
         env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
-    kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
+    kw: dict[str, Any] = {
+        "env": env,
+        "seconds": spec.seconds,
+        "seed": spec.seed,
+        "target": spec.target,
+    }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha)
     elif spec.estimator in ("none", "kalman"):
@@ -204,7 +238,12 @@ def read_trial_series(
     with Path(csv_path).open(newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
     t = _column(rows, "t_s")
-    target = np.stack([_column(rows, "target_x_px"), _column(rows, "target_y_px")], axis=1)
+    # Verdicts and metrics from the true target (marker or patch point); logs written
+    # before the true position was logged fall back to the detected one.
+    prefix = "true_" if rows and "true_target_x_px" in rows[0] else ""
+    target = np.stack(
+        [_column(rows, f"{prefix}target_x_px"), _column(rows, f"{prefix}target_y_px")], axis=1
+    )
     target = target.reshape(-1, 2)
     centre = np.asarray(centre_px, dtype=np.float64)
     return TrialSeries(
@@ -275,7 +314,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -520,9 +559,18 @@ def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: b
 
 
 def validate_specs(specs: Sequence[TrialSpec]) -> None:
-    """Load every environment, texture and fault spec once, so bad input fails before any run."""
+    """Load every environment, texture and fault spec once, so bad input fails before any run.
+
+    A patch target is also taken from each scene's first frame (a featureless patch or
+    one outside the image fails here, naming ``--target``).
+    """
+    from continuum_servo.experiments.trial import check_target
+
     for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
         _trial_config(spec)
+    patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
+    for spec in patches.values():
+        check_target(_trial_config(spec))
 
 
 class StudyResult(FrozenModel):
@@ -546,7 +594,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:
