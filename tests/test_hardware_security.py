@@ -468,3 +468,26 @@ def test_serial_port_that_disappears_is_one_line():
         assert "\n" not in str(info.value)
     finally:
         port.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["servo", "--camera", "robot", "--robot", "udp://127.0.0.1:9", "--max-age", "nan"],
+         "--max-age"),
+        (["servo", "--camera", "robot", "--robot", "udp://127.0.0.1:9", "--alpha", "2"],
+         "--alpha"),
+        (["teleop", "--measure", "--seconds", "-1"], "--seconds"),
+        (["teleop", "--measure", "--alpha", "-0.5"], "--alpha"),
+        (["servo", "--camera", "", "--dry-run", "--seconds", "1"], "''"),
+        (["servo", "--camera", "robot", "--robot", "udp://127.0.0.1:9", "--key", "/nonexistent/k"],
+         "--key"),
+    ],
+)  # fmt: skip
+def test_small_input_errors_exit_2_naming_the_input(monkeypatch, capsys, args, needle):
+    _no_network(monkeypatch)  # each is refused before anything opens
+    with pytest.raises(SystemExit) as info:
+        main(args)
+    err = capsys.readouterr().err.strip()
+    assert info.value.code == 2 and err.startswith("error: ") and "\n" not in err
+    assert needle in err, err

@@ -232,7 +232,6 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
     from continuum_servo.hardware.servo import load_rig, servo_session
 
     if alpha is not None and estimator != "iir":
@@ -244,7 +243,7 @@ def servo(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         dry_run=dry_run,
         seconds=seconds,
@@ -256,6 +255,21 @@ def servo(
         rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+def _estimator(name: str, params: dict) -> object:
+    """``make_estimator(name, **params)``; an error in a field names its option (--alpha)."""
+    from continuum_servo.adaptation import make_estimator
+
+    try:
+        return make_estimator(name, **params)
+    except InputError as exc:
+        message = str(exc)
+        for key in params:
+            _, found, rest = message.partition(f"field '{key}': ")
+            if found:
+                raise InputError(f"--{key}: {rest}") from None
+        raise
 
 
 @app.command()
@@ -321,11 +335,14 @@ def teleop(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
-    from continuum_servo.adaptation import make_estimator
     from continuum_servo.logs import markdown_table
 
     if measure:
         from continuum_servo.sim import PRESETS
+
+        if seconds is not None and not seconds > 3.0:  # the first 3 s are left out
+            raise InputError(f"--seconds: must be > 3 s with --measure, got {seconds}")
+        _estimator("iir", {"alpha": alpha})  # a bad --alpha is named before the runs
         from continuum_servo.teleop import measure_teleop_table
 
         rows = measure_teleop_table(
@@ -345,7 +362,7 @@ def teleop(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         speed_px=speed,
         look=look,

@@ -302,7 +302,8 @@ def open_source(spec: int | str | Path | SimulatorLike, **options: Any) -> Frame
     """
     if isinstance(spec, SimulatorLike):
         return SimulatorSource(spec, **options)
-    if isinstance(spec, bool):
+    if isinstance(spec, bool) or (isinstance(spec, str) and not spec.strip()):
+        # An empty string would otherwise open the current folder as an image folder.
         raise InputError(f"source: expected a camera index, URL, path or simulator, got {spec!r}")
     if isinstance(spec, int) or (isinstance(spec, str) and spec.strip().isdigit()):
         return CameraSource(int(spec), **options)
