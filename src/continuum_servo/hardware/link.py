@@ -606,9 +606,11 @@ class RobotReceiver:
                 min(self.rejected_total, 0xFFFFFFFF),
             )
         )
-        if self.channel.transport.stalled:
+        if self.channel.transport.stalled and not self._output_stalled:
             self._output_stalled = True
             self._setpoint_mm = None
+            if self._hold_mm is not None:  # already holding: count the reason all the same
+                self.holds["write_timeout"] += 1
 
     def send_frame(
         self,
