@@ -110,6 +110,7 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
     @field_validator("target")
@@ -141,6 +142,7 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
     @field_validator("target")
@@ -164,6 +166,7 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "texture": cfg.texture,
         "faults": cfg.faults,
         "target": cfg.target,
+        "plant": cfg.plant,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
@@ -197,7 +200,7 @@ def _trial_config(spec: TrialSpec) -> Any:
     from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
-    env = load_environment(spec.env)
+    env = load_environment(spec.env).with_plant(spec.plant)
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
@@ -566,7 +569,7 @@ def validate_specs(specs: Sequence[TrialSpec]) -> None:
     """
     from continuum_servo.experiments.trial import check_target
 
-    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+    for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         _trial_config(spec)
     patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
     for spec in patches.values():
