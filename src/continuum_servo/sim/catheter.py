@@ -112,6 +112,7 @@ class SimulatedCatheter:
             auto_exposure=self.env.camera.auto_exposure,
             flicker_std=self.effects.flicker_std,
             flicker_rng=np.random.default_rng(flicker_seq),
+            jpeg_quality=self.env.camera.jpeg_quality,
         )
         self._plant.reset(np.random.default_rng(plant_seq))
         self._frames = 0

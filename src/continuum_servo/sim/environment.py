@@ -174,6 +174,7 @@ class CameraConfig(FrozenModel):
     blur_samples: int = Field(default=4, ge=2, le=32)
     border_level: int = Field(default=25, ge=0, le=255)
     flicker_std: float | None = Field(default=None, ge=0.0, le=0.2)
+    jpeg_quality: int | None = Field(default=None, ge=1, le=100)
 
     @property
     def pinhole(self) -> PinholeCamera:

@@ -25,6 +25,9 @@ and ``cv2.warpPerspective`` renders it. Then, per frame and without float images
   (``xi ~ N(0, 1)``, clipped at 0): PWM dimming beats with the exposure, and the
   auto-exposure's gain moves in steps. It rides on the fall-off multiply's scale, free;
 - optional motion blur: the mean of warps at several poses over the exposure;
+- optional MJPEG compression (USB endoscopes stream MJPEG): the finished frame goes
+  through a JPEG encode and decode at ``jpeg_quality`` (1 to 100), blocking and ringing
+  included;
 - optional radial distortion ``x_d = x_u (1 + k1 |x_u|^2)`` (normalized coordinates):
   a precomputed undistortion of every output pixel, the homography applied to it, and
   ``cv2.remap``.
@@ -103,6 +106,8 @@ class EndoscopeRenderer:
     flicker_rng : numpy.random.Generator, optional
         Draws the flicker (its own stream, so the noise does not depend on it); default
         ``rng``.
+    jpeg_quality : int, optional
+        JPEG quality of the camera stream (1 to 100); None: uncompressed frames.
     """
 
     def __init__(
@@ -119,6 +124,7 @@ class EndoscopeRenderer:
         auto_exposure: bool,
         flicker_std: float = 0.0,
         flicker_rng: np.random.Generator | None = None,
+        jpeg_quality: int | None = None,
     ) -> None:
         self.camera = camera
         self.fixture = fixture
@@ -128,6 +134,7 @@ class EndoscopeRenderer:
         self.auto_exposure = auto_exposure
         self.flicker_std = flicker_std
         self._flicker_rng = rng if flicker_rng is None else flicker_rng
+        self._jpeg = None if jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
         self._k = camera.matrix
         self._k_inv = np.linalg.inv(self._k)
         self._plane_from_tex = fixture.plane_from_texture(plane_z_mm)
@@ -206,6 +213,8 @@ class EndoscopeRenderer:
             window = slice(start, start + self._frame_len)
             cv2.add(frame, self._noise_pos[window].reshape(self._shape), dst=frame)
             cv2.subtract(frame, self._noise_neg[window].reshape(self._shape), dst=frame)
+        if self._jpeg is not None:  # the stream's compression, after the sensor's noise
+            frame = cv2.imdecode(cv2.imencode(".jpg", frame, self._jpeg)[1], cv2.IMREAD_UNCHANGED)
         return frame
 
     def _view(self, tip2base: NDArray[np.float64], out: NDArray[np.uint8]) -> NDArray[np.uint8]:
