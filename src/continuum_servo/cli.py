@@ -478,6 +478,97 @@ def run(
     _report_study(result, out_dir)
 
 
+_ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
+_ADDRESS_OPTION = typer.Option(
+    None, "--address", help="With --engine ray: 'auto' or ray://HOST:PORT (default: a local Ray)."
+)
+
+
+@app.command()
+def sweep(
+    sweep_file: Path | None = typer.Argument(  # noqa: B008
+        None, help="TOML sweep file (docs/robustness.md); options override its keys."
+    ),
+    param: list[str] | None = typer.Option(  # noqa: B008
+        None, "--param", help="NAME=LO:HI:STEP (grid), NAME=LO:HI (range), NAME=A,B (repeatable)."
+    ),
+    samples: int | None = typer.Option(None, "--samples", help="Latin-hypercube points."),
+    design_seed: int | None = typer.Option(None, "--design-seed", help="Seed of the hypercube."),
+    env: str | None = typer.Option(None, "--env", help="Base environment (default one-bend)."),
+    estimator: list[str] | None = typer.Option(  # noqa: B008
+        None, "--estimator", help="Estimators (repeatable; default iir)."
+    ),
+    alpha: list[float] | None = typer.Option(  # noqa: B008
+        None, "--alpha", help="IIR alphas (repeatable; default 0.95)."
+    ),
+    task: list[str] | None = typer.Option(  # noqa: B008
+        None, "--task", help="Tasks (repeatable; default target)."
+    ),
+    seconds: float | None = typer.Option(None, "--seconds", help="Length of each trial, s."),
+    seeds: int | None = typer.Option(None, "--seeds", help="Repeat each point with N seeds."),
+    seed: int | None = typer.Option(None, "--seed", help="First seed."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel trials."),
+    out: Path | None = _OUT_OPTION,
+    resume: bool = typer.Option(False, "--resume", help="Continue the sweep in --out."),
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
+    progress: bool = _PROGRESS_OPTION,
+) -> None:
+    """Sweep environment parameters x estimators: one table, success maps (docs/robustness.md)."""
+    from continuum_servo.experiments.executor import make_executor
+    from continuum_servo.experiments.sweep import (
+        design_from_file,
+        design_from_options,
+        load_design,
+        parse_param,
+        run_sweep,
+    )
+
+    if resume and out is None:
+        raise InputError("--resume: give the sweep's folder with --out")
+    data = design_from_file(sweep_file) if sweep_file is not None else {}
+    data["params"] = {**data.get("params", {}), **dict(parse_param(p) for p in param or [])}
+    given = {
+        "samples": samples,
+        "design_seed": design_seed,
+        "env": env,
+        "estimators": tuple(estimator) if estimator else None,
+        "alphas": tuple(alpha) if alpha else None,
+        "tasks": tuple(task) if task else None,
+        "seconds": seconds,
+        "seeds": seeds,
+        "first_seed": seed,
+    }
+    data.update({k: v for k, v in given.items() if v is not None})
+    nothing_given = sweep_file is None and not param and all(v is None for v in given.values())
+    if resume and nothing_given:
+        design = load_design(out)
+    else:
+        design = design_from_options(data, "" if sweep_file is None else str(sweep_file))
+    out_dir = out or _default_out()
+    with make_executor(engine, jobs=jobs, address=address) as executor:
+        result = run_sweep(design, out_dir, executor, resume=resume, show_progress=progress)
+    n = len(result.rows)
+    conv = sum(bool(r["converged"]) for r in result.rows)
+    per = result.wall_s / result.ran if result.ran else 0.0
+    typer.echo(
+        f"{n} row(s) ({result.ran} run now, {result.skipped} kept, {result.retried} retried), "
+        f"{conv} converged; {result.wall_s:.1f} s wall ({per:.2f} s per trial run, "
+        f"{executor.jobs} worker(s), engine {engine}); wrote "
+        + ", ".join(Path(f).name for f in result.files)
+        + f" in {out_dir}"
+    )
+    for trial_id, err in result.errors.items():
+        typer.echo(f"error: trial {trial_id}: {err}", err=True)
+    if result.interrupted:
+        typer.echo(
+            f"interrupted: rows so far kept; continue with --out {out_dir} --resume", err=True
+        )
+        raise typer.Exit(code=130)
+    if result.errors:
+        raise typer.Exit(code=1)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point.
 
