@@ -43,6 +43,7 @@ __all__ = [
     "ImageMotionLike",
     "ServoController",
     "damped_pseudo_inverse",
+    "limit_step",
     "saturate",
 ]
 
@@ -163,6 +164,24 @@ def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]
     return (vt.T * inv) @ u.T
 
 
+def limit_step(
+    q_now_mm: NDArray[np.float64], dq_mm: NDArray[np.float64], config: ControllerConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The rig's limits on a tendon step: ``(q_new, dq)``, both shape (n,), mm.
+
+    The rate limit ``|dq_i| <= rate_limit_mm_s * dt_s`` scales the whole step (its
+    direction is kept), then the set-points are clipped to ``+-q_limit_mm``; ``dq`` is
+    the step actually taken.
+    """
+    dq = np.asarray(dq_mm, dtype=np.float64).copy()
+    max_dq = config.rate_limit_mm_s * config.dt_s
+    peak = float(np.max(np.abs(dq))) if dq.size else 0.0
+    if peak > max_dq:
+        dq *= max_dq / peak
+    q_new = np.clip(q_now_mm + dq, -config.q_limit_mm, config.q_limit_mm)
+    return q_new, q_new - q_now_mm
+
+
 def saturate(vec: ArrayLike, max_norm: float) -> NDArray[np.float64]:
     """Scale ``vec`` down to norm ``max_norm`` if it is longer; direction kept."""
     v = np.asarray(vec, dtype=np.float64)
@@ -261,12 +280,7 @@ class ServoController:
         dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ rotate(u, theta)
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
-        max_dq = cfg.rate_limit_mm_s * cfg.dt_s
-        peak = float(np.max(np.abs(dq))) if n else 0.0
-        if peak > max_dq:
-            dq *= max_dq / peak
-        q_new = np.clip(q_now + dq, -cfg.q_limit_mm, cfg.q_limit_mm)
-        dq = q_new - q_now
+        q_new, dq = limit_step(q_now, dq, cfg)
         command = jac @ dq
         if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(command))):
             return self._hold(q_now, theta, "non_finite", target)
