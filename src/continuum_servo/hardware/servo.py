@@ -34,10 +34,11 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
+from continuum_servo.hardware.dynamixel import DynamixelRig
+from continuum_servo.hardware.link import NetworkRobotLink, RobotLink, open_channel
 from continuum_servo.hardware.protocol import StateFlags
 from continuum_servo.hardware.signals import stop_on_signals
-from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.hardware.transport import parse_endpoint
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.recording import Recorder
@@ -81,6 +82,9 @@ class RigConfig(FrozenModel):
     controller : ControllerConfig
         Gains and tendon limits (mm, mm/s) of the controller; ``dt_s`` is the frame period.
     tracker : TrackerConfig
+    dynamixel : DynamixelRig or None
+        Which Dynamixel motor drives which tendon (``--robot dynamixel://...``);
+        None: tendon ``i`` on the URL's ``ids[i]``.
     """
 
     length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
@@ -91,6 +95,7 @@ class RigConfig(FrozenModel):
     marker: Literal["aruco", "dot"] = "aruco"
     controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
     tracker: TrackerConfig = TrackerConfig()
+    dynamixel: DynamixelRig | None = None
 
     @property
     def section(self) -> TendonSection:
@@ -110,6 +115,8 @@ class ServoStep:
     """What one frame did, for logs (and the dry-run printout).
 
     ``output`` is None when the step was skipped (robot lost); ``reason`` then says why.
+    ``frame`` is the controlled frame and ``q_motor_mm`` the motor positions of the
+    robot's last STATE (mm), for a live view; None on skipped steps.
     """
 
     k: int
@@ -119,6 +126,8 @@ class ServoStep:
     output: ControlOutput | None
     sent: bool
     reason: str
+    frame: NDArray[np.uint8] | None = None
+    q_motor_mm: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -338,10 +347,11 @@ def run_servo(
                 summary.max_abs_setpoint_mm, float(np.max(np.abs(q_mm)))
             )
             summary.theta_hat_rad = out.theta_hat_rad
+            measured = None if state is None else state.q_motor_mm  # the robot's STATE
             if recorder is not None:
-                recorder.write_step(t_s, frame, out, motion, target)
+                recorder.write_step(t_s, frame, out, motion, target, q_motor_mm=measured)
             if on_step is not None:
-                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason))
+                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason, frame, measured))
             k += 1
     finally:
         summary.wall_s = time.monotonic() - start
@@ -367,6 +377,23 @@ def _step_event(step: ServoStep) -> dict[str, Any]:
     return event
 
 
+def _step_sink(
+    emit: Callable[[dict[str, Any]], None] | None, view: Any
+) -> Callable[[ServoStep], None] | None:
+    """The per-step callback: a ``step`` event and/or the live view's frame."""
+    if emit is None and view is None:
+        return None
+    from continuum_servo.export.rerun_view import sample_from_step
+
+    def on_step(step: ServoStep) -> None:
+        if emit is not None:
+            emit(_step_event(step))
+        if view is not None and step.output is not None:
+            view.log(sample_from_step(step))
+
+    return on_step
+
+
 def servo_session(
     *,
     camera: str,
@@ -381,9 +408,11 @@ def servo_session(
     state_timeout_s: float = 0.5,
     frame_timeout_s: float = 0.5,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     verbose: bool = False,
     aim: Aim | None = None,
     stop: Callable[[], bool] | None = None,
+    rerun: Any = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -401,12 +430,17 @@ def servo_session(
     max_age_s : float or None
         Reject robot packets older than this (clocks must agree); None: no clock
         check, for a motor controller without a synchronized clock.
+    key_file : str, optional
+        Pre-shared key file (authenticated link); required for a link that leaves the
+        machine.
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
     aim, stop : callable, optional
         As in :func:`run_servo` (teleop passes the operator's); ``stop`` is checked
         besides SIGINT/SIGTERM.
+    rerun : RerunOptions, optional
+        Show every controlled frame in Rerun (:mod:`continuum_servo.export.rerun_view`).
     emit : callable
         Receives the events (``step``, ``summary``).
 
@@ -428,11 +462,13 @@ def servo_session(
     link: NetworkRobotLink | None = None
     source: FrameSource | None = None
     recorder: Recorder | None = None
+    view: Any = None
     try:
         if endpoint is not None:
             link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
                 state_timeout_s=state_timeout_s,
+                name=f"--robot {robot}",
             )
         if camera == "robot":
             assert link is not None
@@ -456,6 +492,8 @@ def servo_session(
                 },
             )
         log_steps = verbose or dry_run
+        if rerun is not None:
+            view = rerun.open(start_unix_ns=time.time_ns(), name=f"servo {camera}")
         with stop_on_signals() as stopped:
             summary = run_servo(
                 rig,
@@ -466,7 +504,7 @@ def servo_session(
                 seconds=seconds,
                 frame_timeout_s=frame_timeout_s,
                 recorder=recorder,
-                on_step=(lambda step: emit(_step_event(step))) if log_steps else None,
+                on_step=_step_sink(emit if log_steps else None, view),
                 stop=lambda: stopped() or (stop is not None and stop()),
                 aim=aim,
             )
@@ -475,6 +513,8 @@ def servo_session(
             link.close()  # sends HOLD
         if recorder is not None:
             recorder.close()
+        if view is not None:
+            view.close()
         if source is not None:
             source.close()
     emit(summary.as_dict())
