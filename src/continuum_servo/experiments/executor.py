@@ -37,7 +37,16 @@ from urllib.parse import urlsplit
 
 from continuum_servo.errors import InputError
 
-__all__ = ["ENGINES", "Completed", "Executor", "LocalExecutor", "RayExecutor", "make_executor"]
+__all__ = [
+    "ENGINES",
+    "Completed",
+    "Executor",
+    "LocalExecutor",
+    "RayExecutor",
+    "check_ray_address",
+    "loopback_ray",
+    "make_executor",
+]
 
 ENGINES = ("local", "ray")
 Engine = Literal["local", "ray"]
@@ -115,7 +124,8 @@ class LocalExecutor(Executor):
         self.jobs = max(1, jobs or os.cpu_count() or 1)
         self.max_retries = max_retries
         self._ctx = mp.get_context("spawn")  # no fork: OpenCV's threads do not survive it
-        self.worker_pids: list[int] = []  # every worker started (tests kill one)
+        self.worker_pids: list[int] = []  # every worker started
+        self.busy_pids: tuple[int, ...] = ()  # workers running an item now (replaced whole)
 
     def _start(self, fn: Callable[[Any], Any]) -> tuple[Connection, Any]:
         parent, child = self._ctx.Pipe()
@@ -133,6 +143,9 @@ class LocalExecutor(Executor):
         workers: dict[Connection, Any] = {}
         busy: dict[Connection, int] = {}
 
+        def mark() -> None:
+            self.busy_pids = tuple(workers[c].pid for c in busy if c in workers)
+
         def feed(conn: Connection) -> None:
             if todo:
                 i = todo.popleft()
@@ -142,6 +155,7 @@ class LocalExecutor(Executor):
                     conn.send((i, items[i]))
                 except OSError:  # died since its last answer: recv sees EOF, i is retried
                     pass
+            mark()
 
         try:
             for _ in range(min(self.jobs, len(items))):
@@ -152,6 +166,7 @@ class LocalExecutor(Executor):
                 for conn in wait(list(busy)):
                     assert isinstance(conn, Connection)
                     i = busy.pop(conn)
+                    mark()
                     try:
                         index, value, error = conn.recv()
                     except (EOFError, OSError):  # the worker died under item i
@@ -169,6 +184,7 @@ class LocalExecutor(Executor):
                     yield Completed(index, value, error, attempts[index])
                     feed(conn)
         finally:
+            self.busy_pids = ()
             self._stop(workers)
 
     @staticmethod
@@ -189,7 +205,7 @@ class LocalExecutor(Executor):
 # --------------------------------------------------------------------------- Ray
 
 
-def _loopback_only_ray() -> Any:
+def loopback_ray() -> Any:
     """Import Ray so that a local Ray started from here uses 127.0.0.1 as its node IP.
 
     Ray resolves the node IP to this machine's routable address unless multi-node
@@ -248,6 +264,7 @@ class RayExecutor(Executor):
         self, jobs: int | None = None, *, address: str | None = None, max_retries: int = 3
     ) -> None:
         self.max_retries = max_retries
+        self.dashboard_url: str | None = None
         if address is not None:
             check_ray_address(address)
             import ray
@@ -258,17 +275,18 @@ class RayExecutor(Executor):
                 raise InputError(f"--address: cannot join Ray at {address}: {exc}") from None
             self._owned = False
         else:
-            ray = _loopback_only_ray()
+            ray = loopback_ray()
             if ray.is_initialized():  # someone (a test's cluster) already connected us
                 self._owned = False
             else:
-                ray.init(
+                context = ray.init(
                     num_cpus=max(1, jobs or os.cpu_count() or 1),
                     include_dashboard=False,
                     log_to_driver=False,
                     configure_logging=False,
                 )
                 self._owned = True
+                self.dashboard_url = context.dashboard_url  # "" without a dashboard
             ip = ray.util.get_node_ip_address()
             if not ip.startswith("127."):
                 self.close()

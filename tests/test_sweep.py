@@ -1,0 +1,226 @@
+"""The sweep: designs, parameters, the table, the report, the CLI and its bad input."""
+
+import json
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from continuum_servo.cli import main
+from continuum_servo.errors import InputError
+from continuum_servo.experiments.sweep import (
+    ESTIMATOR_CHOICES,
+    PARAMETERS,
+    RESULT_COLUMNS,
+    SweepDesign,
+    design_from_file,
+    environment_for,
+    latin_hypercube,
+    parse_param,
+    sweep_points,
+    sweep_trials,
+)
+from continuum_servo.experiments.sweep_report import (
+    region_of_convergence,
+    roll_bins,
+    wilson_interval,
+)
+
+
+def test_grids_are_half_open_for_angles_and_closed_otherwise():
+    _, roll = parse_param("roll_deg=-180:180:15")
+    assert roll.values == tuple(float(v) for v in range(-180, 180, 15))
+    assert len(roll.values) == 24
+    _, mu = parse_param("mu=0.1:0.4:0.1")
+    assert mu.values == pytest.approx((0.1, 0.2, 0.3, 0.4))
+    _, listed = parse_param("noise_std=1,4")
+    assert listed.values == (1.0, 4.0)
+    _, rng = parse_param("mu=0.1:0.4")
+    assert rng.is_range and (rng.low, rng.high) == (0.1, 0.4)
+    _, tex = parse_param("texture=generated,a.png")
+    assert tex.values == ("generated", "a.png")
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("friction=0.1:0.2", "unknown parameter 'friction'"),
+        ("mu=", "no values"),
+        ("mu", "no values"),
+        ("mu=0.4:0.1", "holds no values"),
+        ("roll_deg=10:10:5", "holds no values"),
+        ("mu=0.1:0.4:0", "step must be > 0"),
+        ("mu=a:b", "not a number"),
+        ("mu=1:2:3:4", "expected LO:HI"),
+    ],
+)
+def test_bad_param_specs_name_the_option(text, fragment):
+    with pytest.raises(InputError, match="--param") as err:
+        parse_param(text)
+    assert fragment in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_latin_hypercube_has_one_point_per_stratum_and_is_seeded():
+    n, d = 17, 3
+    pts = latin_hypercube(n, d, np.random.default_rng(5))
+    assert pts.shape == (n, d)
+    assert np.all((pts >= 0) & (pts < 1))
+    for j in range(d):
+        assert sorted(np.floor(pts[:, j] * n).astype(int)) == list(range(n))
+    assert np.array_equal(pts, latin_hypercube(n, d, np.random.default_rng(5)))
+    assert not np.array_equal(pts, latin_hypercube(n, d, np.random.default_rng(6)))
+
+
+def test_design_crosses_grid_samples_estimators_and_seeds():
+    design = SweepDesign(
+        params={
+            "roll_deg": parse_param("roll_deg=-90:90:90")[1],
+            "mu": parse_param("mu=0.1:0.3")[1],
+        },
+        samples=4,
+        estimators=("iir", "kalman"),
+        alphas=(0.95, 0.5),
+        seeds=2,
+    )
+    points = sweep_points(design)
+    assert len(points) == 2 * 4
+    assert sorted({p["roll_deg"] for p in points}) == [-90.0, 0.0]
+    mus = sorted(p["mu"] for p in points if p["roll_deg"] == 0.0)
+    assert [math.floor((m - 0.1) / 0.05) for m in mus] == [0, 1, 2, 3]  # one per stratum
+    trials = sweep_trials(design)
+    assert len(trials) == 8 * 3 * 2  # (iir 0.95, iir 0.5, kalman) x 2 seeds
+    assert len({t.trial_id for t in trials}) == len(trials)
+    assert sweep_trials(design) == trials  # stable
+    assert set(ESTIMATOR_CHOICES) >= {"iir", "none", "kalman", "broyden"}
+
+
+def test_parameters_reach_the_environment():
+    point = {
+        "roll_deg": -180.0,
+        "roll_drift_deg_per_s": 0.25,
+        "mu": 0.3,
+        "backlash_mm": 0.05,
+        "hysteresis_mm": 0.02,
+        "anisotropy": -0.2,
+        "hunting_mm": 0.004,
+        "noise_std": 6.0,
+        "jpeg_quality": 40,
+    }
+    env = environment_for("one-bend", point)
+    for name, value in point.items():
+        assert PARAMETERS[name].effective(env) == pytest.approx(value), name
+    assert PARAMETERS["texture"].effective(env) == "generated"
+    with pytest.raises(InputError, match=r"^--param mu: field 'friction.mu'"):
+        environment_for("one-bend", {"mu": 5.0})
+    with pytest.raises(InputError, match="--param texture"):
+        environment_for("one-bend", {"texture": "no-such-file.png"})
+
+
+def test_wilson_interval_closed_form():
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    z2 = 1.959963984540054**2
+    assert wilson_interval(0, 20) == pytest.approx((0.0, z2 / (20 + z2)))
+    assert wilson_interval(20, 20) == pytest.approx((20 / (20 + z2), 1.0))
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def _rows(rates_by_bin):
+    """20 trials per bin at the given success counts."""
+    rows = []
+    for b, k in rates_by_bin.items():
+        for i in range(20):
+            rows.append({"roll_deg": -180.0 + 15.0 * b + 7.5, "converged": i < k})
+    return rows
+
+
+def test_region_of_convergence_is_the_longest_run_of_good_measured_bins():
+    # Bins 10..14 good (-30 to 45 deg), bin 15 bad, bins 16..17 good: longest is 10..14.
+    counts = {b: 20 for b in range(10, 15)} | {15: 10, 16: 19, 17: 18}
+    bins = roll_bins(_rows(counts))
+    assert region_of_convergence(bins) == (-30.0, 45.0)
+    # Across the cut at +-180 deg: bins 22, 23, 0, 1 good.
+    bins = roll_bins(_rows({22: 20, 23: 19, 0: 20, 1: 18, 2: 17}))
+    assert region_of_convergence(bins) == (150.0, 210.0)
+    # A bin with too few trials does not count even at 100 %.
+    few = [r for r in _rows({5: 20}) if r["converged"]][:19]
+    assert region_of_convergence(roll_bins(few)) is None
+    assert region_of_convergence(roll_bins(_rows(dict.fromkeys(range(24), 20)))) == (
+        -180.0,
+        180.0,
+    )
+
+
+def test_sweep_file_and_bad_file(tmp_path):
+    good = tmp_path / "s.toml"
+    good.write_text(
+        'env = "no-bend"\nsamples = 3\nestimators = ["iir", "none"]\n'
+        '[params]\nroll_deg = "-180:180:90"\nmu = "0.1:0.2"\nnoise_std = [1, 2]\n'
+    )
+    data = design_from_file(good)
+    design = SweepDesign.model_validate(data)
+    assert len(sweep_points(design)) == 4 * 2 * 3
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[params]\nfriction = "0:1"\n')
+    with pytest.raises(InputError, match=r"bad.toml: field 'params.friction': unknown"):
+        design_from_file(bad)
+
+
+def _sweep(tmp_path, *extra):
+    args = ["sweep", "--env", "no-bend", "--param", "roll_deg=-60:60:60", "--seconds", "1.5"]
+    args += ["--jobs", "1", "--no-progress", *extra]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    return exc.value.code
+
+
+def test_sweep_cli_writes_the_table_and_resumes_without_rerunning(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert _sweep(tmp_path, "--out", str(out)) == 0
+    table = pq.read_table(out / "sweep.parquet").to_pylist()
+    assert list(table[0]) == list(RESULT_COLUMNS)
+    assert [r["roll_deg"] for r in table] == [-60.0, 0.0]
+    assert all(r["estimator"] == "iir" and r["alpha"] == 0.95 for r in table)
+    csv_lines = (out / "sweep.csv").read_text().splitlines()
+    assert csv_lines[0].split(",") == list(RESULT_COLUMNS) and len(csv_lines) == 3
+    for name in ("summary.md", "fig_success_vs_roll.png"):
+        assert (out / name).is_file()
+    before = (out / "rows.jsonl").read_text()
+    capsys.readouterr()
+    # Resume with the same design: nothing runs, nothing changes.
+    assert _sweep(tmp_path, "--out", str(out), "--resume") == 0
+    assert "0 run now, 2 kept" in capsys.readouterr().out
+    assert (out / "rows.jsonl").read_text() == before
+    # Another design, or the same folder without --resume: exit 2, one line, nothing lost.
+    assert _sweep(tmp_path, "--out", str(out), "--resume", "--seconds", "2") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --resume:") and "another design" in err and "\n" not in err
+    assert _sweep(tmp_path, "--out", str(out)) == 2
+    assert capsys.readouterr().err.startswith("error: --out:")
+    assert (out / "rows.jsonl").read_text() == before
+    assert json.loads((out / "sweep.json").read_text())["trials"] == 2
+
+
+@pytest.mark.parametrize(
+    ("extra", "option"),
+    [
+        (["--param", "bogus=1:2"], "--param"),
+        (["--param", "mu="], "--param mu="),
+        (["--param", "mu=0.1:0.3"], "--samples"),
+        (["--estimator", "magic"], "--estimator"),
+        (["--alpha", "1.5"], "--alpha"),
+        (["--task", "dance"], "--task"),
+        (["--engine", "spark"], "--engine"),
+        (["--address", "auto"], "--address"),
+        (["--engine", "ray", "--address", "ray://127.0.0.1:1"], "--address"),
+        (["--engine", "ray", "--address", "http://127.0.0.1:1"], "--address"),
+    ],
+)
+def test_sweep_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, option):
+    out = tmp_path / "bad"
+    assert _sweep(tmp_path, "--out", str(out), *extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {option}") and "\n" not in err
+    assert not (out / "rows.jsonl").exists()
