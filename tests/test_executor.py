@@ -113,9 +113,7 @@ def test_local_ray_listens_on_loopback_only_without_dashboard(local_ray):
     ]
     assert listening and all(_loopback(ip) for ip in listening), listening
     assert local_ray.dashboard_url == ""  # no web UI: nothing on the dashboard's port
-    assert 8265 not in {
-        c.laddr.port for c in psutil.net_connections(kind="inet") if c.pid in pids
-    }
+    assert 8265 not in {c.laddr.port for c in psutil.net_connections(kind="inet") if c.pid in pids}
     done = sorted(local_ray.imap_unordered(abs, range(-3, 3)), key=lambda c: c.index)
     assert [(c.value, c.error) for c in done] == [(v, None) for v in (3, 2, 1, 0, 1, 2)]
 

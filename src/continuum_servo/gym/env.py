@@ -151,7 +151,8 @@ class ContinuumServoEnv(gymnasium.Env):
         super().reset(seed=seed)
         sim_seed = int(self.np_random.integers(0, 2**31 - 1))
         env = self.environment
-        self._sim = FaultyCatheter(SimulatedCatheter(env, seed=sim_seed), env.faults, sim_seed)
+        if self._sim is None:  # one simulator: it keeps the last seed's scene
+            self._sim = FaultyCatheter(SimulatedCatheter(env, seed=sim_seed), env.faults, sim_seed)
         self._monitor = SafetyMonitor(SafetyConfig())
         self._tracker = FeatureTracker(_tracker_config())
         self._detector = make_marker_detector(env.scene.marker)
