@@ -123,3 +123,17 @@ def test_ray_worker_killed_mid_sweep_same_table_as_local(local_ray, local_killed
     assert not result.errors
     assert sorted(r["trial_id"] for r in result.rows) == [f"{i:06d}" for i in range(4)]
     assert _table(result) == _table(local_killed)
+
+
+def test_reproduce_on_ray_gives_the_records_of_the_process_pool(local_ray, tmp_path):
+    from continuum_servo.experiments.study import StudyConfig, run_study
+
+    cfg = StudyConfig(envs=("no-bend",), alphas=(0.95, 1.0), seconds=1.0)
+    pool = run_study(cfg, tmp_path / "pool", jobs=1, show_progress=False)
+    remote = run_study(cfg, tmp_path / "ray", executor=local_ray, show_progress=False)
+    strip = ("wall_s",)
+    assert [{k: v for k, v in r.items() if k not in strip} for r in remote.records] == [
+        {k: v for k, v in r.items() if k not in strip} for r in pool.records
+    ]
+    assert sorted(remote.ran) == sorted(pool.ran) and len(remote.records) == 2
+    assert (tmp_path / "ray" / "trials" / "no-bend_iir_a0.95_s0.csv").is_file()

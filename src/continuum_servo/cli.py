@@ -471,6 +471,11 @@ _OUT_OPTION = typer.Option(
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
 
+_ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
+_ADDRESS_OPTION = typer.Option(
+    None, "--address", help="With --engine ray: 'auto' or ray://HOST:PORT (default: a local Ray)."
+)
+
 
 @app.command()
 def reproduce(
@@ -501,6 +506,8 @@ def reproduce(
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
     progress: bool = _PROGRESS_OPTION,
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -530,9 +537,14 @@ def reproduce(
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
-    result = run_study(
-        cfg, out_dir, jobs=jobs, resume=resume is not None, video=video, show_progress=progress
-    )
+    from continuum_servo.experiments.executor import make_executor
+
+    kw = {"jobs": jobs, "resume": resume is not None, "video": video, "show_progress": progress}
+    if engine == "local" and address is None:  # today's process pool
+        result = run_study(cfg, out_dir, **kw)
+    else:
+        with make_executor(engine, jobs=jobs, address=address) as executor:
+            result = run_study(cfg, out_dir, executor=executor, **kw)
     _report_study(result, out_dir)
 
 
@@ -592,12 +604,6 @@ def run(
         specs=[spec],
     )
     _report_study(result, out_dir)
-
-
-_ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
-_ADDRESS_OPTION = typer.Option(
-    None, "--address", help="With --engine ray: 'auto' or ray://HOST:PORT (default: a local Ray)."
-)
 
 
 @app.command()

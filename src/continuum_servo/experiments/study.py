@@ -493,6 +493,10 @@ def _video_path(video: str | Path | None, spec: TrialSpec, single: bool) -> Path
     return v if single else v.with_name(f"{v.stem}_{spec.trial_id}{v.suffix}")
 
 
+def _path_text(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
 def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: bool) -> None:
     """Worker process: run trials from ``tasks`` until None arrives or a trial is interrupted."""
     import cv2
@@ -549,6 +553,7 @@ def run_study(
     rerun: Any = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
+    executor: Any = None,
 ) -> StudyResult:
     """Run a study (or one trial) into ``out_dir``: logs, summary and figures.
 
@@ -572,6 +577,9 @@ def run_study(
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
         Run these instead of :func:`trial_specs` of ``cfg`` (the ``run`` command).
+    executor : Executor, optional
+        Run the trials there (``reproduce --engine ray``,
+        :mod:`continuum_servo.experiments.study_remote`) instead of the process pool.
 
     Returns
     -------
@@ -606,7 +614,18 @@ def run_study(
     interrupted = False
     frames = 0
     with _progress(show_progress, total_frames, len(todo)) as advance:
-        if jobs == 1:
+        if executor is not None:
+            from continuum_servo.experiments.study_remote import run_trials_on
+
+            def on_record(rec: dict[str, Any]) -> None:
+                nonlocal frames
+                ran.append(str(rec["id"]))
+                frames += int(rec["frames"])
+                write_summary(out, specs)
+
+            videos = [_path_text(_video_path(video, s, len(specs) == 1)) for s in todo]
+            interrupted = run_trials_on(executor, todo, out, videos, advance, on_record, errors)
+        elif jobs == 1:
             single = len(specs) == 1
             for spec in todo:
                 try:

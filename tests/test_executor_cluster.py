@@ -1,0 +1,54 @@
+"""A local multi-node Ray (head and a second node, both on 127.0.0.1) runs a sweep."""
+
+import sys
+import time
+
+import pytest
+
+from continuum_servo.experiments.executor import RayExecutor, loopback_ray
+from continuum_servo.experiments.sweep import SweepDesign, parse_param, run_sweep
+
+ray = loopback_ray()
+
+
+def _node_of(x: int) -> tuple[int, str]:
+    time.sleep(1.0)  # overlap, so both 1-CPU nodes take tasks
+    return x, ray.get_runtime_context().get_node_id()
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    c.add_node(num_cpus=1)
+    ray.init(address=c.address, log_to_driver=False)
+    c.wait_for_nodes()
+    # tests/ is not on the nodes' path: send this module by value
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield c
+    ray.shutdown()
+    c.shutdown()
+
+
+def test_two_local_nodes_share_the_trials(cluster, tmp_path):
+    nodes = [n for n in ray.nodes() if n["Alive"]]
+    assert len(nodes) == 2
+    assert {n["NodeManagerAddress"] for n in nodes} == {"127.0.0.1"}
+    ex = RayExecutor()  # joins the connected cluster
+    assert ex.jobs == 2
+    done = list(ex.imap_unordered(_node_of, range(4)))
+    assert sorted(c.value[0] for c in done) == [0, 1, 2, 3]
+    assert len({c.value[1] for c in done}) == 2  # both nodes ran tasks
+    design = SweepDesign(
+        env="no-bend",
+        params={"roll_deg": parse_param("roll_deg=-90:90:90")[1]},
+        seconds=1.0,
+    )
+    result = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+    assert not result.errors and sorted(r["trial_id"] for r in result.rows) == [
+        "000000",
+        "000001",
+    ]
+    ex.close()  # not ours: the cluster stays up
+    assert ray.is_initialized()
