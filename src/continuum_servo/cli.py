@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -17,6 +18,9 @@ except ImportError:  # pragma: no cover - depends on the installed typer
 
 from continuum_servo import __version__
 from continuum_servo.errors import InputError
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 app = typer.Typer(
     name="continuum-servo",
@@ -40,7 +44,7 @@ _RERUN_OPTION = typer.Option(
 _RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
 
 
-def _rerun(live: bool, save: Path | None) -> object:
+def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
     """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
     from continuum_servo.export.rerun_view import rerun_options
 
@@ -75,6 +79,11 @@ def envs(
             typer.echo(f"  {key + ':':<12s}{value}")
 
 
+_PLANT_OPTION = typer.Option(
+    None, "--plant", help="Simulator plant: effects (default) or physics (docs/physics.md)."
+)
+
+
 @app.command()
 def snapshot(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
@@ -83,6 +92,7 @@ def snapshot(
     texture: Path | None = typer.Option(  # noqa: B008
         None, "--texture", help="Image file to use as the fixture texture."
     ),
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Write the simulated camera view at rest, as the controller sees it."""
     import cv2
@@ -93,7 +103,7 @@ def snapshot(
         raise InputError(f"--out: '{out}' must end in .png")
     if not out.parent.is_dir():
         raise InputError(f"--out: directory '{out.parent}' does not exist")
-    environment = load_environment(env)
+    environment = load_environment(env).with_plant(plant)
     if texture is not None:
         environment = environment.with_texture(texture)
     frame = SimulatedCatheter(environment, seed=seed).reset(seed=seed)
@@ -131,6 +141,7 @@ def fake_robot(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
     key: Path | None = _KEY_OPTION,
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -150,6 +161,7 @@ def fake_robot(
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
         emit=_emit_json,
+        plant=plant,
     )
 
 
@@ -397,7 +409,8 @@ def _from_options(model: type, data: dict) -> object:
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else ""
         option = _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-        raise fail(f"{option}: {first.get('msg', 'invalid value')}") from None
+        message = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
+        raise fail(f"{option}: {message}") from None
 
 
 def _default_out() -> Path:
@@ -470,6 +483,9 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 
 _ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
 _ADDRESS_OPTION = typer.Option(
@@ -499,6 +515,7 @@ def reproduce(
     ),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
@@ -506,6 +523,7 @@ def reproduce(
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
 ) -> None:
@@ -534,6 +552,8 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "plant": plant,
+            "target": target,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -557,6 +577,7 @@ def run(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
@@ -567,6 +588,7 @@ def run(
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
@@ -581,6 +603,8 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "plant": plant,
+        "target": target,
     }
     spec = _from_options(TrialSpec, data)
     view = _rerun(rerun, rerun_save)
@@ -591,6 +615,8 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        plant=spec.plant,
+        target=spec.target,
     )
     out_dir = out or _default_out()
     result = run_study(
