@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from continuum_servo.experiments.trial import TrialConfig, TrialRecord, run_trial
-from continuum_servo.logs import trial_csv_columns
+from continuum_servo.logs import step_row, trial_csv_columns
 from continuum_servo.sim import Environment, FrictionConfig
 
 DEG = math.pi / 180.0
@@ -190,7 +190,7 @@ def test_kalman_converges_in_a_few_frames(adaptive):
 def test_trial_is_deterministic_and_records_every_frame():
     a = _trial(30.0)
     rows = []
-    b = run_trial(a.config, on_frame=lambda k, frame, motion, out, row: rows.append(row))
+    b = run_trial(a.config, on_frame=lambda step, truth: rows.append(step_row(step, truth)))
     np.testing.assert_array_equal(a.theta_hat_rad, b.theta_hat_rad)
     np.testing.assert_array_equal(a.q_setpoint_mm, b.q_setpoint_mm)
     # The callback's rows carry the log's columns, in degrees, None where nothing was seen.

@@ -103,19 +103,45 @@ def test_markdown_table():
 
 
 def _series(env, alpha, estimator="iir", seed=0):
-    from continuum_servo.experiments.plots import TrialSeries
+    from continuum_servo.experiments.trial import TrialConfig, TrialRecord
 
     t = _times(5)
     ang = t
+    n = t.size
     target = CENTRE + (80 * np.exp(-t))[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    d = np.hypot(*(target - CENTRE).T)
-    return TrialSeries(
-        env, estimator, alpha, seed, t, target, d, -30 * (1 - np.exp(-t)), np.full_like(t, -30.0)
+    nan2, zeros = np.full((n, 2), np.nan), np.zeros(n)
+    return TrialRecord(
+        config=TrialConfig(env=env, estimator=estimator, seed=seed),
+        env_name=env,
+        alpha=alpha,
+        centre_px=CENTRE,
+        t_s=t,
+        target_px=target,
+        distance_px=np.hypot(*(target - CENTRE).T),
+        true_target_px=nan2,
+        theta_hat_rad=np.radians(-30 * (1 - np.exp(-t))),
+        theta_meas_rad=zeros,
+        flow_px=nan2,
+        flow_valid=zeros > 0,
+        flow_quality=zeros,
+        command_px=nan2,
+        q_setpoint_mm=np.zeros((n, 4)),
+        q_motor_mm=np.zeros((n, 4)),
+        true_roll_rad=np.full(n, np.radians(30.0)),
+        held=zeros > 0,
+        reason=("moving",) * n,
+        faults=("",) * n,
+        wall_s=0.0,
+        stage_s={},
     )
 
 
 def test_figures_are_written_as_png(tmp_path):
+    import matplotlib
+
     from continuum_servo.experiments.plots import plot_distance, plot_target_path, plot_theta_hat
+
+    backend = matplotlib.get_backend()
 
     series = [_series(e, a) for e in ("no-bend", "one-bend") for a in (1.0, 0.95)]
     for fn, name in (
@@ -125,6 +151,7 @@ def test_figures_are_written_as_png(tmp_path):
     ):
         out = fn(series, tmp_path / name)
         assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert matplotlib.get_backend() == backend  # the caller's backend is left alone
     assert plot_target_path(series, tmp_path / "x.png", env="two-bend") is None
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from continuum_servo.experiments.trial import TrialConfig, TrialRecord, run_trial
+from continuum_servo.logs import step_row
 from continuum_servo.safety import SafetyConfig, SafetyMonitor
 from continuum_servo.sim import (
     FaultyCatheter,
@@ -55,7 +56,7 @@ def _trial(spec: str) -> tuple[TrialRecord, tuple[dict, ...]]:
     rows: list[dict] = []
     rec = run_trial(
         TrialConfig(env=env, alpha=0.9, seconds=SECONDS, seed=SEED),
-        on_frame=lambda k, frame, motion, out, row: rows.append(row),
+        on_frame=lambda step, truth: rows.append(step_row(step, truth)),
     )
     return rec, tuple(rows)
 

@@ -8,7 +8,8 @@ those frames, with the gate's reason, and keep the rest under control.
 import numpy as np
 
 from continuum_servo.adaptation import make_estimator
-from continuum_servo.hardware.servo import RigConfig, run_servo
+from continuum_servo.hardware.rig import RigConfig
+from continuum_servo.hardware.servo import run_servo
 from continuum_servo.sim import (
     FaultyCatheter,
     SimulatedCatheter,
@@ -57,5 +58,6 @@ def test_servo_loop_holds_on_rejected_frames():
     assert {"duplicate_frame", "out_of_order", "blank_frame"} <= set(summary.holds)
     for s in steps:
         if s.reason in gate:
-            assert s.output is None and not s.sent  # nothing computed, nothing sent
+            assert s.output.held and not s.sent  # held, nothing sent
+            assert not s.motion.valid and s.target_px is None  # nothing measured
     assert summary.holds["duplicate_frame"] == expected.count("duplicate_frame")

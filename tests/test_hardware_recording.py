@@ -42,16 +42,21 @@ def _synthetic_run():
 def _record(directory, frames, commands, flows):
     with Recorder(directory, n_tendons=4, meta={"alpha": 0.9, "source": "synthetic"}) as rec:
         for k, frame in enumerate(frames):
-            rec.write(
-                k / 30.0,
-                frame,
-                command_px=commands[k],
-                q_setpoint_mm=np.full(4, 0.01 * k),
-                flow_px=flows[k],
-                flow_valid=k > 0,
-                target_px=(250.0, 100.0) if k % 2 else None,
-                theta_hat_rad=-0.01 * k,
-            )
+            target = (250.0, 100.0) if k % 2 else (None, None)
+            row = {
+                "t_s": k / 30.0,
+                "cmd_x_px": commands[k][0],
+                "cmd_y_px": commands[k][1],
+                **{f"q{i}_mm": 0.01 * k for i in range(4)},
+                "flow_x_px": flows[k][0],
+                "flow_y_px": flows[k][1],
+                "flow_valid": k > 0,
+                "target_x_px": target[0],
+                "target_y_px": target[1],
+                "distance_px": None if k % 2 == 0 else math.hypot(250 - 199.5, 100 - 189.5),
+                "theta_hat_deg": math.degrees(-0.01 * k),
+            }
+            rec.write_row(frame, row)
 
 
 def test_recording_round_trip(tmp_path):
@@ -135,26 +140,42 @@ def test_replay_estimator_choice_and_alpha_checks():
         estimators_for_replay("iir", [1.5])
 
 
-def test_write_step_records_controller_output(tmp_path):
-    from continuum_servo.control import ControlOutput
-    from continuum_servo.vision.motion import invalid_motion
+def test_write_step_records_the_loop_step(tmp_path):
+    from continuum_servo.adaptation import make_estimator
+    from continuum_servo.camera import PinholeCamera
+    from continuum_servo.control import ControllerConfig, ServoController
+    from continuum_servo.jacobians import ConstantJacobian
+    from continuum_servo.loop import ServoLoop, TargetFix
 
-    out = ControlOutput(
-        q_setpoint_mm=np.array([0.1, 0.2, 0.3, 0.4]),
-        dq_mm=np.zeros(4),
-        command_px=np.array([1.5, -2.5]),
-        u_px=np.zeros(2),
-        error_px=np.zeros(2),
-        theta_hat_rad=math.radians(12.0),
-        theta_meas_rad=None,
-        held=True,
-        reason="invalid_motion",
+    class FixedTarget:  # the photograph has no marker: a fixed target pixel
+        def locate(self, frame, t_s):
+            return TargetFix(np.array([10.0, 20.0]))
+
+        def reset(self):
+            pass
+
+    jac = ConstantJacobian(np.array([[200.0, 0.0, -200.0, 0.0], [0.0, 200.0, 0.0, -200.0]]))
+    ctrl = ServoController(
+        ControllerConfig(), jac, make_estimator("iir"), camera=PinholeCamera(400, 380)
     )
+    loop = ServoLoop(ctrl, FixedTarget())
     frames, _, _ = _synthetic_run()
+    q = np.zeros(4)
     with Recorder(tmp_path / "r", n_tendons=4) as rec:
-        rec.write_step(0.5, frames[0], out, invalid_motion("first frame"), (10.0, 20.0))
+        steps = []
+        for k, delivery in enumerate([frames[0], None, frames[1]]):
+            step = loop.step(0.5 + k / 30, None if delivery is None else (k / 30, delivery), q)
+            q = step.q_setpoint_mm
+            rec.write_step(step)
+            steps.append(step)
     with (tmp_path / "r" / "samples.csv").open() as fh:
-        row = next(csv.DictReader(fh))
-    assert (row["cmd_x_px"], row["cmd_y_px"], row["q3_mm"]) == ("1.5", "-2.5", "0.4")
-    assert (row["held"], row["reason"], row["flow_valid"]) == ("1", "invalid_motion", "0")
-    assert float(row["theta_hat_deg"]) == pytest.approx(12.0) and row["theta_meas_deg"] == ""
+        rows = list(csv.DictReader(fh))
+    assert [r["reason"] for r in rows] == ["invalid_motion", "no_frame", "moving"]
+    assert (rows[0]["held"], rows[0]["flow_valid"], rows[0]["theta_meas_deg"]) == ("1", "0", "")
+    assert float(rows[2]["cmd_x_px"]) == pytest.approx(steps[2].command_px[0], rel=1e-5)
+    assert float(rows[2]["q3_mm"]) == pytest.approx(steps[2].q_setpoint_mm[3], rel=1e-5)
+    assert float(rows[0]["distance_px"]) == pytest.approx(math.hypot(189.5, 169.5), rel=1e-5)
+    assert int(rows[1]["t_us"]) == 533333
+    # The period without a frame keeps its row, with a black frame.
+    black = cv2.imread(str(tmp_path / "r" / rows[1]["frame"]), cv2.IMREAD_UNCHANGED)
+    assert black.shape == (380, 400) and not black.any()

@@ -9,15 +9,16 @@ from continuum_servo.adaptation import make_estimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.geometry import signed_angle
-from continuum_servo.hardware.servo import RigConfig, run_servo
+from continuum_servo.hardware.rig import RigConfig
+from continuum_servo.hardware.servo import run_servo
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.sim import SimulatedCatheter, load_environment
 from continuum_servo.teleop import (
+    OperatorTarget,
     ScriptedOperator,
     measure_teleop,
     parse_keys,
-    push_aim,
     virtual_target,
 )
 from continuum_servo.vision.motion import invalid_motion
@@ -80,7 +81,8 @@ def test_run_servo_with_an_operator_commands_the_push_direction():
         next_frame,
         None,
         dry_run=True,
-        aim=push_aim(lambda: push, RigConfig().controller.gain_per_frame),
+        target=OperatorTarget(lambda: push, RigConfig().controller.gain_per_frame),
+        jacobian_at_target=False,
         on_step=steps.append,
     )
     moving = [s for s in steps if s.reason == "moving"]

@@ -111,6 +111,9 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -128,6 +131,7 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         emit=_emit_json,
     )
 
@@ -159,14 +163,15 @@ def servo(
     ),
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.adaptation import DEFAULT_ALPHA, make_estimator
+    from continuum_servo.app import servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
     if max_age < 0:
         raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     servo_session(
         camera=camera,
         robot=robot,
@@ -250,8 +255,8 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.app import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")

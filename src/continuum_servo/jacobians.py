@@ -1,4 +1,4 @@
-"""Image Jacobian providers for the controller: the constant-curvature model, and Broyden.
+"""Image Jacobian providers for the controller: constant, the constant-curvature model, Broyden.
 
 A provider gives ``J`` (2 x n, px per mm of tendon), the image motion of the target per
 tendon displacement, through one interface (:class:`JacobianProvider`):
@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.kinematics import TendonSection, image_jacobian
 
-__all__ = ["BroydenJacobian", "JacobianProvider", "ModelJacobian"]
+__all__ = ["BroydenJacobian", "ConstantJacobian", "JacobianProvider", "ModelJacobian"]
 
 
 @runtime_checkable
@@ -37,6 +37,35 @@ class JacobianProvider(Protocol):
     def observe(self, dq_mm: ArrayLike, flow_px: ArrayLike) -> None:
         """Learn from the step ``dq_mm`` (n,) and the image motion ``flow_px`` (2,) it made."""
         ...
+
+
+class ConstantJacobian:
+    """A fixed Jacobian ``J`` (2 x n, px/mm): for a robot whose J the user already has.
+
+    Parameters
+    ----------
+    jacobian : array_like, shape (2, n)
+        Image motion of the target per tendon displacement, px/mm; finite.
+
+    Examples
+    --------
+    >>> jac = ConstantJacobian([[250.0, 0.0, -250.0, 0.0], [0.0, 250.0, 0.0, -250.0]])
+    >>> jac.matrix([0.0] * 4, None).shape
+    (2, 4)
+    """
+
+    def __init__(self, jacobian: ArrayLike) -> None:
+        jac = np.array(jacobian, dtype=np.float64)
+        if jac.ndim != 2 or jac.shape[0] != 2 or not np.all(np.isfinite(jac)):
+            raise ValueError(f"jacobian must be a finite (2, n) matrix, got shape {jac.shape}")
+        self._jac = jac
+
+    def matrix(self, q_mm: ArrayLike, target_px: ArrayLike | None) -> NDArray[np.float64]:
+        """``J`` itself (a copy), whatever ``q_mm`` and ``target_px``."""
+        return self._jac.copy()
+
+    def observe(self, dq_mm: ArrayLike, flow_px: ArrayLike) -> None:
+        """Nothing to learn: ``J`` is given."""
 
 
 class ModelJacobian:

@@ -4,7 +4,8 @@ A recording is a folder::
 
     meta.json       format, version, tendon count, frame size, and what the caller adds
                     (source, estimator, alpha, controller config, ...)
-    samples.csv     one row per frame: the trial log columns of
+    samples.csv     one row per period (:func:`~continuum_servo.logs.step_row`): the
+                    trial log columns of
                     :func:`~continuum_servo.logs.trial_csv_columns` plus
                     ``frame`` (file name), ``t_us`` (exact time, integer microseconds),
                     ``held``, ``reason``, ``flow_valid``, ``flow_quality``
@@ -25,14 +26,23 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from continuum_servo.errors import InputError
-from continuum_servo.logs import TrialCsvWriter, atomic_write_json, trial_csv_columns
+from continuum_servo.logs import (
+    FrameTruth,
+    TrialCsvWriter,
+    atomic_write_json,
+    step_row,
+    trial_csv_columns,
+)
+
+if TYPE_CHECKING:
+    from continuum_servo.loop import LoopStep
 
 __all__ = ["RECORDING_FORMAT", "Recorder", "Recording", "load_recording"]
 
@@ -40,10 +50,6 @@ RECORDING_FORMAT = "continuum-servo-recording"
 _VERSION = 1
 # t_us: the frame time in whole microseconds, exact (the trial log's floats keep 6 digits).
 _EXTRA_COLUMNS = ("frame", "t_us", "held", "reason", "flow_valid", "flow_quality")
-
-
-def _deg(angle_rad: float | None) -> float | None:
-    return None if angle_rad is None else math.degrees(angle_rad)
 
 
 class Recorder:
@@ -65,7 +71,7 @@ class Recorder:
     Examples
     --------
     >>> with Recorder("run1", n_tendons=4, meta={"alpha": 0.95}) as rec:  # doctest: +SKIP
-    ...     rec.write(t_s, frame, command_px=out.command_px, q_setpoint_mm=out.q_setpoint_mm)
+    ...     rec.write_step(loop.step(t_s, delivery, q_mm))
     """
 
     def __init__(
@@ -97,6 +103,7 @@ class Recorder:
             "created_unix_s": time.time(),
             **(meta or {}),
         }
+        self._columns = frozenset(trial_csv_columns(n_tendons, _EXTRA_COLUMNS))
         self._csv = TrialCsvWriter(
             self.directory / "samples.csv", trial_csv_columns(n_tendons, _EXTRA_COLUMNS)
         )
@@ -104,134 +111,58 @@ class Recorder:
         self.frames = 0
         atomic_write_json(self.directory / "meta.json", self.meta)
 
-    def write(
-        self,
-        t_s: float,
-        frame: NDArray[np.uint8],
-        *,
-        command_px: ArrayLike,
-        q_setpoint_mm: ArrayLike,
-        flow_px: ArrayLike | None = None,
-        flow_valid: bool = False,
-        flow_quality: float | None = None,
-        target_px: ArrayLike | None = None,
-        theta_hat_rad: float | None = None,
-        theta_meas_rad: float | None = None,
-        held: bool = False,
-        reason: str = "",
-        true_roll_rad: float | None = None,
-    ) -> int:
-        """Save one frame and its row; return the frame index.
+    def write_step(self, step: LoopStep, truth: FrameTruth | None = None) -> int:
+        """Record one loop period: its frame and its log row (:func:`~continuum_servo.logs.
+        step_row`); return the frame index.
 
         Parameters
         ----------
-        t_s : float
-            Frame time, s (from the start of the run).
-        frame : ndarray of uint8, shape (H, W) or (H, W, 3)
-        command_px : array_like, shape (2,)
-            Image command ``c`` sent after this frame (zeros when held), px.
-        q_setpoint_mm : array_like, shape (n,)
-            Tendon set-points sent after this frame, mm.
-        flow_px : array_like, shape (2,), optional
-            Image motion over the interval ending at this frame, px.
-        flow_valid, flow_quality : bool, float
-            The tracker's verdict on ``flow_px``.
-        target_px : array_like, shape (2,), optional
-            Detected marker, px; None when not seen.
-        theta_hat_rad, theta_meas_rad : float, optional
-            Correction used for the command and the measurement accepted this frame.
-        held, reason : bool, str
-            Whether the controller held and why.
-        true_roll_rad : float, optional
+        step : LoopStep
+        truth : FrameTruth, optional
             Ground truth (simulation only).
         """
-        img = np.asarray(frame)
-        if img.dtype != np.uint8 or img.ndim not in (2, 3):
-            raise ValueError(
-                f"frame must be uint8 (H, W) or (H, W, 3), got {img.dtype} {img.shape}"
-            )
-        if self._shape is None:
-            self._shape = img.shape
-            self.meta["frame_shape"] = list(img.shape)
-            atomic_write_json(self.directory / "meta.json", self.meta)
-        elif img.shape != self._shape:
-            raise ValueError(f"frame shape changed from {self._shape} to {img.shape}")
-        q = np.asarray(q_setpoint_mm, dtype=np.float64).reshape(-1)
-        if q.shape != (self.n_tendons,):
-            raise ValueError(f"q_setpoint_mm must have shape ({self.n_tendons},), got {q.shape}")
-        cmd = np.asarray(command_px, dtype=np.float64).reshape(2)
+        return self.write_row(step.frame, step_row(step, truth))
+
+    def write_row(self, frame: object, row: Mapping[str, Any]) -> int:
+        """Save one frame and its row of log columns; return the frame index.
+
+        Parameters
+        ----------
+        frame : ndarray of uint8, shape (H, W) or (H, W, 3), or None
+            What arrived. Anything that is not an image of the recording's shape (no
+            frame, a malformed one the safety gate rejected) is saved as a black frame,
+            so every period keeps its row and a replay still reads every file.
+        row : mapping
+            Values under :func:`~continuum_servo.logs.trial_csv_columns` names, as
+            :func:`~continuum_servo.logs.step_row` makes them; ``t_s`` is required.
+        """
+        img = self._image(frame)
         name = f"{self.frames:06d}.png"
         if not cv2.imwrite(str(self.frames_dir / name), img):
             raise OSError(f"{self.frames_dir / name}: cannot write frame")
-        row: dict[str, Any] = {
-            "t_s": float(t_s),
-            "cmd_x_px": float(cmd[0]),
-            "cmd_y_px": float(cmd[1]),
-            "theta_hat_deg": _deg(theta_hat_rad),
-            "theta_meas_deg": _deg(theta_meas_rad),
-            "true_roll_deg": _deg(true_roll_rad),
-            "frame": f"frames/{name}",
-            "t_us": round(float(t_s) * 1e6),
-            "held": bool(held),
-            "reason": reason,
-            "flow_valid": bool(flow_valid),
-            "flow_quality": flow_quality,
-            **{f"q{i}_mm": float(v) for i, v in enumerate(q)},
-        }
-        if flow_px is not None:
-            flow = np.asarray(flow_px, dtype=np.float64).reshape(2)
-            row["flow_x_px"], row["flow_y_px"] = float(flow[0]), float(flow[1])
-        if target_px is not None:
-            target = np.asarray(target_px, dtype=np.float64).reshape(2)
-            h, w = img.shape[:2]
-            centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])  # PinholeCamera.centre_px
-            row["target_x_px"], row["target_y_px"] = float(target[0]), float(target[1])
-            row["distance_px"] = float(np.hypot(*(target - centre)))
-        self._csv.write(row)
+        t_s = float(row["t_s"])
+        extra = {"frame": f"frames/{name}", "t_us": round(t_s * 1e6)}
+        self._csv.write({k: v for k, v in {**row, **extra}.items() if k in self._columns})
         self.frames += 1
         return self.frames - 1
 
-    def write_step(
-        self,
-        t_s: float,
-        frame: NDArray[np.uint8],
-        output: Any,
-        motion: Any,
-        target_px: ArrayLike | None,
-        *,
-        true_roll_rad: float | None = None,
-    ) -> int:
-        """Record one controller step: :meth:`write` filled from its outputs.
-
-        Parameters
-        ----------
-        t_s, frame : float, ndarray
-            As in :meth:`write`.
-        output : ControlOutput
-            What :meth:`ServoController.step <continuum_servo.control.ServoController.step>`
-            returned for ``frame``.
-        motion : ImageMotion or None
-            The tracker's measurement on ``frame``.
-        target_px : array_like, shape (2,), or None
-            The detected marker.
-        true_roll_rad : float, optional
-            Ground truth (simulation only).
-        """
-        return self.write(
-            t_s,
-            frame,
-            command_px=output.command_px,
-            q_setpoint_mm=output.q_setpoint_mm,
-            flow_px=None if motion is None else motion.flow,
-            flow_valid=False if motion is None else bool(motion.valid),
-            flow_quality=None if motion is None else float(motion.quality),
-            target_px=target_px,
-            theta_hat_rad=output.theta_hat_rad,
-            theta_meas_rad=output.theta_meas_rad,
-            held=output.held,
-            reason=output.reason,
-            true_roll_rad=true_roll_rad,
+    def _image(self, frame: object) -> NDArray[np.uint8]:
+        """The frame to save: ``frame`` if it is an image of the recording's shape."""
+        ok = (
+            isinstance(frame, np.ndarray)
+            and frame.dtype == np.uint8
+            and (frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 3))
         )
+        if self._shape is None:
+            if not ok:
+                raise ValueError("the first recorded frame must be a uint8 (H, W) or (H, W, 3)")
+            assert isinstance(frame, np.ndarray)
+            self._shape = frame.shape
+            self.meta["frame_shape"] = list(frame.shape)
+            atomic_write_json(self.directory / "meta.json", self.meta)
+        if ok and frame.shape == self._shape:  # type: ignore[union-attr]
+            return frame  # type: ignore[return-value]
+        return np.zeros(self._shape, np.uint8)
 
     def close(self) -> None:
         """Close the CSV and record the frame count in ``meta.json`` (idempotent)."""

@@ -190,29 +190,28 @@ def write_replay(result: ReplayResult, out_dir: str | Path) -> tuple[Path, Path]
 
 
 def plot_replay(result: ReplayResult, path: str | Path) -> None:
-    """Plot each replayed theta_hat (and the recorded one, dashed) in degrees over time."""
-    import matplotlib
+    """Plot each replayed theta_hat (and the recorded one, dashed) in degrees over time.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The figure is a :class:`matplotlib.figure.Figure` of its own (no pyplot, the caller's
+    backend untouched).
+    """
+    from matplotlib.figure import Figure
 
-    fig, ax = plt.subplots(figsize=(7.0, 3.6), constrained_layout=True)
-    try:
-        for label, theta in result.theta_hat_rad.items():
-            ax.plot(result.t_s, np.degrees(theta), label=label)
-        if np.any(np.isfinite(result.recorded_theta_hat_rad)):
-            ax.plot(
-                result.t_s,
-                np.degrees(result.recorded_theta_hat_rad),
-                "k--",
-                linewidth=1.0,
-                label="recorded (online)",
-            )
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("theta_hat (deg)")
-        ax.set_title("Orientation estimate replayed on recorded frames")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize="small")
-        fig.savefig(path, dpi=110)
-    finally:
-        plt.close(fig)
+    fig = Figure(figsize=(7.0, 3.6), layout="constrained")
+    ax = fig.subplots()
+    for label, theta in result.theta_hat_rad.items():
+        ax.plot(result.t_s, np.degrees(theta), label=label)
+    if np.any(np.isfinite(result.recorded_theta_hat_rad)):
+        ax.plot(
+            result.t_s,
+            np.degrees(result.recorded_theta_hat_rad),
+            "k--",
+            linewidth=1.0,
+            label="recorded (online)",
+        )
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("theta_hat (deg)")
+    ax.set_title("Orientation estimate replayed on recorded frames")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    fig.savefig(path, dpi=110)

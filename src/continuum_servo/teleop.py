@@ -6,8 +6,9 @@ and, inside a tortuous path, the view moves along ``M u`` with ``M ~ s R(psi)``:
 by the path's roll. With the paper's correction the command is ``J^+ R(theta_hat) u``
 and, once ``theta_hat = -psi``, the view moves where the operator pushes.
 
-The push reuses the visual servo unchanged: a push ``u`` (px/frame) becomes a *virtual
-target* at
+The push reuses the visual servo unchanged (the project's one loop,
+:class:`~continuum_servo.loop.ServoLoop`, with :class:`OperatorTarget` as its target): a
+push ``u`` (px/frame) becomes a *virtual target* at
 
 .. math:: t = c - u / K_p
 
@@ -36,25 +37,27 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.adaptation import OrientationEstimator, make_estimator
+from continuum_servo.adaptation import DEFAULT_ALPHA, OrientationEstimator, make_estimator
+from continuum_servo.camera import PinholeCamera
 from continuum_servo.control import ControllerConfig, ServoController
-from continuum_servo.errors import InputError
 from continuum_servo.geometry import signed_angle
-from continuum_servo.hardware.servo import Aim, RigConfig, ServoSummary, servo_session
 from continuum_servo.jacobians import ModelJacobian
+from continuum_servo.loop import LoopConfig, ServoLoop, TargetFix
 from continuum_servo.sim import SimulatedCatheter, load_environment
-from continuum_servo.vision import FeatureTracker
+from continuum_servo.vision import TrackerConfig
+
+# The measurement's loop: the tracker's own defaults, as the rig (RIG_LOOP_CONFIG).
+_MEASURE_LOOP = LoopConfig(tracker=TrackerConfig())
 
 __all__ = [
     "KEY_DIRECTIONS",
     "KeyboardOperator",
+    "OperatorTarget",
     "ScriptedOperator",
     "TeleopMeasurement",
     "measure_teleop",
     "measure_teleop_table",
     "parse_keys",
-    "push_aim",
-    "teleop_session",
     "view_motion_px",
     "virtual_target",
 ]
@@ -164,17 +167,35 @@ class KeyboardOperator:
         return None if self.direction is None else self.speed_px * self.direction
 
 
-def push_aim(push: Callable[[], NDArray[np.float64] | None], gain_per_frame: float) -> Aim:
-    """An ``aim`` for :func:`~continuum_servo.hardware.servo.run_servo` from an operator.
+class OperatorTarget:
+    """An operator's push as the loop's :class:`~continuum_servo.loop.TargetProvider`.
 
-    ``push()`` returns the wanted image motion (px/frame) or None (the controller holds).
+    Each frame asks ``push()`` for the wanted image motion ``u`` (px/frame) and returns
+    the virtual target :func:`virtual_target` ``c - u / K_p`` around the frame's centre
+    ``c``; no push (None): a lost target, so the controller holds.
+
+    Parameters
+    ----------
+    push : callable
+        ``push() -> (2,) px or None``, e.g. :meth:`KeyboardOperator.poll`.
+    gain_per_frame : float
+        The controller's ``K_p``.
     """
 
-    def aim(frame: NDArray[np.uint8], centre_px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        u = push()
-        return None if u is None else virtual_target(u, centre_px, gain_per_frame)
+    def __init__(self, push: Callable[[], NDArray[np.float64] | None], gain_per_frame: float):
+        self.push = push
+        self.gain_per_frame = gain_per_frame
 
-    return aim
+    def locate(self, frame: NDArray[np.uint8], t_s: float) -> TargetFix:
+        """The virtual target for this frame's push."""
+        u = self.push()
+        if u is None:
+            return TargetFix.lost()
+        h, w = frame.shape[:2]
+        return TargetFix(virtual_target(u, PinholeCamera(w, h).centre_px, self.gain_per_frame))
+
+    def reset(self) -> None:
+        """Nothing to forget: the operator's keys latch by themselves."""
 
 
 @dataclass(frozen=True)
@@ -301,23 +322,23 @@ def measure_teleop(
     jac = ModelJacobian(
         environment.section, camera, environment.fixture_distance_mm, at_target=False
     )
-    controller = ServoController(config, jac, estimator, camera.centre_px)
-    tracker = FeatureTracker()
+    frame_index = [0]
+    target = OperatorTarget(lambda: operator.push(frame_index[0]), config.gain_per_frame)
+    loop = ServoLoop(ServoController(config, jac, estimator, camera=camera), target, _MEASURE_LOOP)
     n_frames = max(1, round(seconds * environment.camera.fps))
     n_warmup = round(warmup_s * environment.camera.fps)
     q = np.zeros(environment.section.n_tendons)
     angles = []
     frame = sim.reset(seed=seed)
     for k in range(n_frames):
-        motion = tracker.update(frame)
-        u = operator.push(k)
-        out = controller.step(virtual_target(u, camera.centre_px, config.gain_per_frame), motion, q)
-        q = out.q_setpoint_mm
+        frame_index[0] = k
+        step = loop.step(sim.t_s, (sim.t_s, frame), q)
+        q = step.q_setpoint_mm
         point = _axis_point_base_mm(sim)
         frame = sim.step(q)
         seen = view_motion_px(sim, point)
-        if k >= n_warmup and not out.held and float(np.hypot(*seen)) > min_motion_px:
-            angles.append(float(signed_angle(u, seen)))
+        if k >= n_warmup and not step.held and float(np.hypot(*seen)) > min_motion_px:
+            angles.append(float(signed_angle(operator.push(k), seen)))
     return TeleopMeasurement(
         env_name=environment.name,
         estimator=label,
@@ -329,7 +350,7 @@ def measure_teleop(
 
 
 def measure_teleop_table(
-    envs: Sequence[str], *, alpha: float = 0.95, seconds: float = 12.0, seed: int = 0
+    envs: Sequence[str], *, alpha: float = DEFAULT_ALPHA, seconds: float = 12.0, seed: int = 0
 ) -> list[dict[str, Any]]:
     """:meth:`TeleopMeasurement.row` for each environment, without and with correction."""
     rows = []
@@ -340,46 +361,3 @@ def measure_teleop_table(
         ):
             rows.append(measure_teleop(env, est, label=label, seconds=seconds, seed=seed).row())
     return rows
-
-
-def teleop_session(
-    *,
-    camera: str,
-    robot: str | None,
-    rig: RigConfig,
-    estimator: OrientationEstimator,
-    estimator_meta: dict[str, Any],
-    speed_px: float = 3.0,
-    look: bool = False,
-    dry_run: bool = False,
-    seconds: float | None = None,
-    record: str | None = None,
-    allow_remote: bool = False,
-    emit: Callable[[dict[str, Any]], None],
-) -> ServoSummary:
-    """What ``continuum-servo teleop`` does live: arrow keys drive the view.
-
-    The servo session (:func:`~continuum_servo.hardware.servo.servo_session`: camera,
-    link, holds, recording) runs with the keyboard operator's virtual target; ``q``
-    quits, space stops pushing (the controller then holds).
-    """
-    if not speed_px > 0:
-        raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
-    if not sys.stdin.isatty():
-        raise InputError("teleop: stdin is not a terminal (arrow keys need one)")
-    operator = KeyboardOperator(speed_px, look=look)
-    with operator.terminal():
-        return servo_session(
-            camera=camera,
-            robot=robot,
-            rig=rig,
-            estimator=estimator,
-            estimator_meta={**estimator_meta, "teleop": True, "look": look},
-            dry_run=dry_run,
-            seconds=seconds,
-            record=record,
-            allow_remote=allow_remote,
-            aim=push_aim(operator.poll, rig.controller.gain_per_frame),
-            stop=lambda: operator.quit,
-            emit=emit,
-        )

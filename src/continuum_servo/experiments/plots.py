@@ -1,6 +1,9 @@
 """Figures of the paper's study, drawn from measured trial series.
 
-matplotlib is imported lazily (Agg backend) so that the maths never depends on it.
+matplotlib is imported lazily so that the maths never depends on it, and every figure is a
+:class:`matplotlib.figure.Figure` of its own: the caller's backend and pyplot state are
+never touched. The figures read :class:`TrialSeries`, which a
+:class:`~continuum_servo.experiments.trial.TrialRecord` is.
 
 - :func:`plot_distance`: pixel distance to the target over time, one panel per
   environment, one line per alpha (the paper's Fig. 5).
@@ -12,64 +15,61 @@ matplotlib is imported lazily (Agg backend) so that the maths never depends on i
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 __all__ = ["TrialSeries", "plot_distance", "plot_target_path", "plot_theta_hat"]
 
 
-@dataclass(frozen=True)
-class TrialSeries:
-    """Per-frame signals of one trial needed by the figures.
-
-    Attributes
-    ----------
-    env, estimator : str
-    alpha : float
-    seed : int
-    t_s : ndarray, shape (T,)
-    target_px : ndarray, shape (T, 2)
-        Marker centre (NaN where not seen).
-    distance_px : ndarray, shape (T,)
-    theta_hat_deg : ndarray, shape (T,)
-    true_correction_deg : ndarray, shape (T,)
-        Minus the simulated roll (what theta_hat should reach).
-    image_size_px : tuple of int
-        ``(width, height)``.
-    """
-
-    env: str
-    estimator: str
-    alpha: float
-    seed: int
-    t_s: NDArray[np.float64]
-    target_px: NDArray[np.float64]
-    distance_px: NDArray[np.float64]
-    theta_hat_deg: NDArray[np.float64]
-    true_correction_deg: NDArray[np.float64]
-    image_size_px: tuple[int, int] = (400, 380)
+class TrialSeries(Protocol):
+    """What the figures read of a trial: a :class:`~continuum_servo.experiments.trial.
+    TrialRecord` (the one trial result) has all of it."""
 
     @property
-    def label(self) -> str:
-        """Legend label: ``alpha = 0.95`` for the paper's IIR, else the estimator name too."""
-        if self.estimator == "iir":
-            return f"alpha = {self.alpha:g}"
-        if self.estimator == "none":
-            return "none (alpha = 1)"
-        return f"{self.estimator} (alpha = {self.alpha:g})"
+    def env(self) -> str: ...
+
+    @property
+    def estimator(self) -> str: ...
+
+    @property
+    def alpha(self) -> float: ...
+
+    @property
+    def seed(self) -> int: ...
+
+    @property
+    def label(self) -> str: ...
+
+    @property
+    def t_s(self) -> NDArray[np.float64]: ...  # (T,)
+
+    @property
+    def target_px(self) -> NDArray[np.float64]: ...  # (T, 2), NaN where not seen
+
+    @property
+    def distance_px(self) -> NDArray[np.float64]: ...  # (T,)
+
+    @property
+    def theta_hat_deg(self) -> NDArray[np.float64]: ...  # (T,)
+
+    @property
+    def true_correction_deg(self) -> NDArray[np.float64]: ...  # (T,)
+
+    @property
+    def image_size_px(self) -> tuple[int, int]: ...  # (width, height)
 
 
-def _pyplot() -> Any:
-    import matplotlib
+def _figure(figsize: tuple[float, float]) -> Figure:
+    """A figure of its own (no pyplot): the caller's backend and figures are left alone."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(figsize=figsize)
 
 
 def _envs(series: Sequence[TrialSeries]) -> list[str]:
@@ -77,18 +77,19 @@ def _envs(series: Sequence[TrialSeries]) -> list[str]:
 
 
 def _colours(series: Sequence[TrialSeries]) -> dict[str, Any]:
-    plt = _pyplot()
+    from matplotlib import colormaps
+
     labels = list(dict.fromkeys(s.label for s in sorted(series, key=lambda s: -s.alpha)))
-    cmap = plt.get_cmap("tab10")
+    cmap = colormaps["tab10"]
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
-def _panels(series: Sequence[TrialSeries], ylabel: str, title: str) -> tuple[Any, Any, list[str]]:
-    plt = _pyplot()
+def _panels(
+    series: Sequence[TrialSeries], ylabel: str, title: str
+) -> tuple[Figure, Any, list[str]]:
     envs = _envs(series)
-    fig, axes = plt.subplots(
-        len(envs), 1, figsize=(8.0, 2.6 * len(envs) + 0.6), sharex=True, squeeze=False
-    )
+    fig = _figure((8.0, 2.6 * len(envs) + 0.6))
+    axes = fig.subplots(len(envs), 1, sharex=True, squeeze=False)
     for ax, env in zip(axes[:, 0], envs, strict=True):
         ax.set_title(env, fontsize=10)
         ax.set_ylabel(ylabel)
@@ -98,11 +99,10 @@ def _panels(series: Sequence[TrialSeries], ylabel: str, title: str) -> tuple[Any
     return fig, axes[:, 0], envs
 
 
-def _save(fig: Any, path: str | Path) -> Path:
+def _save(fig: Figure, path: str | Path) -> Path:
     out = Path(path)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
-    _pyplot().close(fig)
     return out
 
 
@@ -183,10 +183,12 @@ def plot_target_path(
             chosen.append(cands[0])
     if not chosen:
         return None
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.0, 5.8))
+    from matplotlib.patches import Rectangle
+
+    fig = _figure((6.0, 5.8))
+    ax = fig.subplots()
     w, h = chosen[0].image_size_px
-    ax.add_patch(plt.Rectangle((0, 0), w - 1, h - 1, fill=False, color="0.5", lw=1))
+    ax.add_patch(Rectangle((0, 0), w - 1, h - 1, fill=False, color="0.5", lw=1))
     cx, cy = (w - 1) / 2, (h - 1) / 2
     colours = _colours(chosen)
     for s in chosen:

@@ -33,26 +33,26 @@ from continuum_servo.adaptation import (
     make_estimator,
 )
 from continuum_servo.config import FrozenModel
-from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
+from continuum_servo.control import ControllerConfig, ServoController
+from continuum_servo.geometry import wrap_angle
+from continuum_servo.hardware.rig import rig_from_environment
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
-from continuum_servo.logs import FrameTruth, step_row
+from continuum_servo.logs import FrameTruth
 from continuum_servo.loop import LoopConfig, LoopStep, MarkerTarget, ServoLoop
 from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
-from continuum_servo.vision import ImageMotion, TrackerConfig
+from continuum_servo.vision import TrackerConfig
 
-__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
+__all__ = ["FrameCallback", "Trial", "TrialConfig", "TrialRecord", "run_trial"]
 
-FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, dict[str, Any]], None]
-"""``on_frame(k, frame, motion, output, row)``, called after the controller's step on frame k.
+FrameCallback = Callable[[LoopStep, FrameTruth], None]
+"""``on_frame(step, truth)``, called after each camera period of a trial.
 
-``row`` holds the frame's signals under the per-frame log's column names
-(:func:`continuum_servo.logs.trial_csv_columns`, plus ``held``, ``reason``,
-``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
-``true_target_y_px`` and ``faults``, the injected faults that struck the frame, joined
-by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
-arrived (also when the safety gate rejected it), or a black frame when nothing did.
+``step`` is the loop's :class:`~continuum_servo.loop.LoopStep` (every signal of the
+period; ``step.frame`` is what arrived, None when nothing did), ``truth`` the
+simulator's :class:`~continuum_servo.logs.FrameTruth`. The period's log row is
+:func:`continuum_servo.logs.step_row(step, truth) <continuum_servo.logs.step_row>`.
 """
 
 
@@ -141,8 +141,10 @@ class TrialConfig(FrozenModel):
 class TrialRecord:
     """Every frame's signals of one trial; ``T`` frames, ``n`` tendons.
 
-    Missing values (marker not seen, no accepted measurement) are NaN here; the CSV
-    writer turns them into empty cells.
+    The one in-memory result of a trial: what the study's summaries and figures read
+    (:mod:`continuum_servo.experiments.summary`, :mod:`continuum_servo.experiments.plots`).
+    Missing values (marker not seen, no accepted measurement, a column a CSV read back
+    did not have) are NaN here; the CSV writer turns them into empty cells.
 
     Attributes
     ----------
@@ -185,6 +187,8 @@ class TrialRecord:
         Wall-clock time spent in each stage: ``render`` (simulator step, rendering and
         fault injection), ``safety`` (frame gate and watchdog), ``detect`` (marker),
         ``track`` (KLT and image motion), ``control``.
+    image_size_px : tuple of int
+        ``(width, height)`` of the camera.
     """
 
     config: TrialConfig
@@ -209,6 +213,41 @@ class TrialRecord:
     faults: tuple[str, ...]
     wall_s: float
     stage_s: dict[str, float]
+    image_size_px: tuple[int, int] = (400, 380)
+
+    @property
+    def env(self) -> str:
+        """The environment's name (the figures' panel)."""
+        return self.env_name
+
+    @property
+    def estimator(self) -> str:
+        """``iir``, ``none``, ``kalman``, or ``broyden`` (the Broyden Jacobian)."""
+        return "broyden" if self.config.jacobian == "broyden" else self.config.estimator
+
+    @property
+    def seed(self) -> int:
+        """The simulator's seed."""
+        return self.config.seed
+
+    @property
+    def label(self) -> str:
+        """Legend label: ``alpha = 0.95`` for the paper's IIR, else the estimator name too."""
+        if self.estimator == "iir":
+            return f"alpha = {self.alpha:g}"
+        if self.estimator == "none":
+            return "none (alpha = 1)"
+        return f"{self.estimator} (alpha = {self.alpha:g})"
+
+    @property
+    def theta_hat_deg(self) -> NDArray[np.float64]:
+        """``theta_hat`` per frame, degrees, shape (T,)."""
+        return np.degrees(self.theta_hat_rad)
+
+    @property
+    def true_correction_deg(self) -> NDArray[np.float64]:
+        """What ``theta_hat`` should reach, ``wrap(-psi)``, degrees, shape (T,)."""
+        return np.degrees(wrap_angle(-self.true_roll_rad))
 
     @property
     def n_frames(self) -> int:
@@ -247,116 +286,137 @@ def _jacobian(cfg: TrialConfig, env: Environment) -> JacobianProvider:
 
 
 def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
-    if cfg.controller is not None:
-        return cfg.controller
-    return ControllerConfig(
-        q_limit_mm=env.robot.q_limit_mm,
-        rate_limit_mm_s=env.robot.rate_limit_mm_s,
-        dt_s=1.0 / env.camera.fps,
-    )
+    """The configured controller, or the environment's limits and frame period."""
+    return rig_from_environment(env).controller if cfg.controller is None else cfg.controller
+
+
+class Trial:
+    """One trial being run: the loop, the simulator and every period so far.
+
+    :func:`run_trial` is ``Trial(config).run(on_frame)``; a caller that may be
+    interrupted (the study, on Ctrl-C or SIGTERM) keeps the :class:`Trial` and takes
+    :meth:`record` of the periods that ran.
+
+    Parameters
+    ----------
+    config : TrialConfig
+    """
+
+    def __init__(self, config: TrialConfig) -> None:
+        env = config.environment()
+        self.config, self.env = config, env
+        self.estimator = config.make_estimator()
+        controller = ServoController(
+            _controller_config(config, env),
+            _jacobian(config, env),
+            self.estimator,
+            camera=env.pinhole_camera,
+        )
+        self.loop = ServoLoop(controller, MarkerTarget(env.scene.marker), config.loop)
+        self.sim = FaultyCatheter(
+            SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed
+        )
+        self.n_frames = max(1, round(config.seconds * env.camera.fps))
+        self.steps: list[LoopStep] = []
+        self.truths: list[FrameTruth] = []
+        self.wall_s = 0.0
+        self.render_s = 0.0
+
+    def run(self, on_frame: FrameCallback | None = None) -> TrialRecord:
+        """Run every period (see :func:`run_trial`); returns :meth:`record`."""
+        sim, clock = self.sim, time.perf_counter
+        q = np.zeros(self.env.section.n_tendons)
+        start = clock()
+        try:
+            delivery = sim.reset(seed=self.config.seed)
+            self.render_s += clock() - start
+            for k in range(self.n_frames):
+                step = self.loop.step(sim.t_s, delivery, q)
+                q = step.q_setpoint_mm
+                truth = FrameTruth(
+                    true_roll_rad=sim.true_roll_rad,
+                    true_target_px=sim.marker_px(),
+                    q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
+                    faults="+".join(sim.active),
+                )
+                self.steps.append(step)
+                self.truths.append(truth)
+                if on_frame is not None:
+                    on_frame(step, truth)
+                if k + 1 < self.n_frames:
+                    t_render = clock()
+                    delivery = sim.step(q)
+                    self.render_s += clock() - t_render
+        finally:
+            self.wall_s += clock() - start
+        return self.record()
+
+    def frame_of(self, step: LoopStep) -> NDArray[np.uint8]:
+        """The period's frame as a camera image: what arrived, or black if none did."""
+        frame = step.frame
+        if isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim in (2, 3):
+            return frame
+        return np.zeros(self.sim.frame_shape, np.uint8)
+
+    def record(self) -> TrialRecord:
+        """The :class:`TrialRecord` of the periods run so far."""
+        steps, truths = self.steps, self.truths
+        camera = self.env.pinhole_camera
+        centre = camera.centre_px
+        target = _stack([s.target_px for s in steps], 2)
+        return TrialRecord(
+            config=self.config,
+            env_name=self.env.name,
+            alpha=_effective_alpha(self.estimator),
+            centre_px=centre,
+            t_s=np.array([s.t_s for s in steps], dtype=np.float64),
+            target_px=target,
+            distance_px=np.linalg.norm(target - centre, axis=1),
+            true_target_px=_stack([t.true_target_px for t in truths], 2),
+            theta_hat_rad=np.array([s.theta_hat_rad for s in steps], dtype=np.float64),
+            theta_meas_rad=_stack([s.theta_meas_rad for s in steps], None),
+            flow_px=_stack([s.motion.flow for s in steps], 2),
+            flow_valid=np.array([s.motion.valid for s in steps], dtype=bool),
+            flow_quality=np.array([s.motion.quality for s in steps], dtype=np.float64),
+            command_px=_stack([s.command_px for s in steps], 2),
+            q_setpoint_mm=_stack([s.q_setpoint_mm for s in steps], self.env.section.n_tendons),
+            q_motor_mm=_stack([t.q_motor_mm for t in truths], self.env.section.n_tendons),
+            true_roll_rad=np.array([t.true_roll_rad for t in truths], dtype=np.float64),
+            held=np.array([s.held for s in steps], dtype=bool),
+            reason=tuple(s.reason for s in steps),
+            faults=tuple(t.faults for t in truths),
+            wall_s=self.wall_s,
+            stage_s={"render": self.render_s, **self.loop.stage_s},
+            image_size_px=(camera.width_px, camera.height_px),
+        )
+
+
+def _stack(values: list[Any], width: int | None) -> NDArray[np.float64]:
+    """Rows of ``values`` as a float array, shape (T, width) or (T,); None -> NaN."""
+    shape = () if width is None else (width,)
+    rows = [np.full(shape, np.nan) if v is None else v for v in values]
+    return np.array(rows, dtype=np.float64).reshape(len(rows), *shape)
 
 
 def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:
     """Run one closed-loop trial on rendered frames and record every frame.
 
-    Per frame ``k``: detect the marker and track features in the frame, let the
-    controller step (it learns from the flow, then commands), send the set-points, and
-    render frame ``k + 1``. The first frame gives no motion, so the controller holds on
-    it. The marker detector searches around the last detection first.
+    Per camera period ``k``: the project's one loop (:class:`~continuum_servo.loop.
+    ServoLoop`) admits what the camera delivered through the safety gate, detects the
+    marker (searching around the last detection first), tracks features, and lets the
+    controller step (it learns from the flow, then commands); the set-points go to the
+    simulator, which renders frame ``k + 1``. The first frame gives no motion, so the
+    controller holds on it.
 
     Parameters
     ----------
     config : TrialConfig
     on_frame : callable, optional
-        ``on_frame(k, frame, motion, output, row)`` after each step (a CSV log, a video
-        writer), see :data:`FrameCallback`.
+        ``on_frame(step, truth)`` after each period (a CSV log, a video writer), see
+        :data:`FrameCallback`.
 
     Returns
     -------
     TrialRecord
     """
-    env = config.environment()
-    estimator = config.make_estimator()
-    controller = ServoController(
-        _controller_config(config, env),
-        _jacobian(config, env),
-        estimator,
-        camera=env.pinhole_camera,
-    )
-    loop = ServoLoop(controller, MarkerTarget(env.scene.marker), config.loop)
-    sim = FaultyCatheter(SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed)
-    n_frames = max(1, round(config.seconds * env.camera.fps))
-    steps: list[LoopStep] = []
-    truths: list[FrameTruth] = []
-    q = np.zeros(env.section.n_tendons)
-    clock = time.perf_counter
-    start = clock()
-    delivery = sim.reset(seed=config.seed)
-    no_frame = np.zeros(sim.frame_shape, np.uint8)  # what on_frame sees when none arrived
-    render_s = clock() - start
-    for k in range(n_frames):
-        step = loop.step(sim.t_s, delivery, q)
-        q = step.q_setpoint_mm
-        truth = FrameTruth(
-            true_roll_rad=sim.true_roll_rad,
-            true_target_px=sim.marker_px(),
-            q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
-            faults="+".join(sim.active),
-        )
-        steps.append(step)
-        truths.append(truth)
-        if on_frame is not None:
-            frame = no_frame if delivery is None else delivery[1]
-            on_frame(k, frame, step.motion, step.output, step_row(step, truth))
-        if k + 1 < n_frames:
-            t4 = clock()
-            delivery = sim.step(q)
-            render_s += clock() - t4
-    wall_s = clock() - start
-    return _record(
-        config, env, estimator, steps, truths, wall_s, {"render": render_s, **loop.stage_s}
-    )
-
-
-def _record(
-    config: TrialConfig,
-    env: Environment,
-    estimator: OrientationEstimator,
-    steps: list[LoopStep],
-    truths: list[FrameTruth],
-    wall_s: float,
-    stage_s: dict[str, float],
-) -> TrialRecord:
-    """The :class:`TrialRecord` of a trial's loop steps and ground truth."""
-
-    def nan_if_none(v: NDArray[np.float64] | float | None, shape: tuple[int, ...] = ()) -> Any:
-        return np.full(shape, np.nan) if v is None else v
-
-    target = np.array([nan_if_none(s.target_px, (2,)) for s in steps], dtype=np.float64)
-    centre = env.pinhole_camera.centre_px
-    return TrialRecord(
-        config=config,
-        env_name=env.name,
-        alpha=_effective_alpha(estimator),
-        centre_px=centre,
-        t_s=np.array([s.t_s for s in steps]),
-        target_px=target.reshape(-1, 2),
-        distance_px=np.linalg.norm(target.reshape(-1, 2) - centre, axis=1),
-        true_target_px=np.array(
-            [nan_if_none(t.true_target_px, (2,)) for t in truths], dtype=np.float64
-        ).reshape(-1, 2),
-        theta_hat_rad=np.array([s.theta_hat_rad for s in steps]),
-        theta_meas_rad=np.array([nan_if_none(s.theta_meas_rad) for s in steps], dtype=np.float64),
-        flow_px=np.array([s.motion.flow for s in steps], dtype=np.float64).reshape(-1, 2),
-        flow_valid=np.array([s.motion.valid for s in steps], dtype=bool),
-        flow_quality=np.array([s.motion.quality for s in steps], dtype=np.float64),
-        command_px=np.array([s.command_px for s in steps], dtype=np.float64).reshape(-1, 2),
-        q_setpoint_mm=np.array([s.q_setpoint_mm for s in steps], dtype=np.float64),
-        q_motor_mm=np.array([t.q_motor_mm for t in truths], dtype=np.float64),
-        true_roll_rad=np.array([t.true_roll_rad for t in truths]),
-        held=np.array([s.held for s in steps], dtype=bool),
-        reason=tuple(s.reason for s in steps),
-        faults=tuple(t.faults for t in truths),
-        wall_s=wall_s,
-        stage_s=stage_s,
-    )
+    return Trial(config).run(on_frame)

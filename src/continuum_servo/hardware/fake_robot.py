@@ -22,13 +22,13 @@ import numpy as np
 from continuum_servo.errors import InputError
 from continuum_servo.hardware.link import Channel, RobotReceiver
 from continuum_servo.hardware.protocol import FrameEncoding, StateFlags
-from continuum_servo.hardware.signals import stop_on_signals
 from continuum_servo.hardware.transport import (
     Endpoint,
     UdpTransport,
     open_transport,
     parse_endpoint,
 )
+from continuum_servo.signals import stop_on_signals
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
 __all__ = ["FakeRobot", "open_fake_robot", "serve_fake_robot"]
@@ -72,16 +72,54 @@ class FakeRobot:
         self._was_holding: bool | None = None
         self._holds_seen: dict[str, int] = {}
 
-    def tick(self) -> None:
-        """One camera period: apply the current target, step the simulator, report."""
+    def tick(self, *, sim_time: bool = False) -> None:
+        """One camera period: apply the current target, step the simulator, report.
+
+        The frame is stamped with the wall clock, or with the simulated time.
+        """
         target = self.receiver.target_mm(self.sim.q_motor_mm)
         self._report_hold_changes()
         frame = self.sim.step(target)
         self.ticks += 1
         self.max_abs_applied_mm = max(self.max_abs_applied_mm, float(np.max(np.abs(target))))
+        self._report(frame, target, self.sim.t_s if sim_time else time.time())
+
+    def _report(self, frame: np.ndarray, target: np.ndarray, capture_t_s: float) -> None:
         self.receiver.send_state(self.sim.q_motor_mm, target)
         if self.send_frames:
-            self.receiver.send_frame(frame, capture_t_s=time.time(), encoding=self.encoding)
+            self.receiver.send_frame(frame, capture_t_s=capture_t_s, encoding=self.encoding)
+
+    def run_lockstep(
+        self,
+        *,
+        seed: int = 0,
+        seconds: float | None = None,
+        stop: Callable[[], bool] | None = None,
+    ) -> dict[str, Any]:
+        """Serve in lockstep: one simulator frame per new SETPOINT, stamped with simulated time.
+
+        Once the controller has spoken, the frame at rest (``sim.reset(seed)``) goes out;
+        each new set-point then steps the simulator once and answers with the next
+        frame. The controller sees exactly the frames a simulated trial with the same
+        seed renders, whatever the wall clock does (tests/test_lockstep.py).
+
+        Returns
+        -------
+        dict
+            :meth:`summary`.
+        """
+        frame = self.sim.reset(seed=seed)
+        start = time.monotonic()
+        seen: int | None = None
+        while (seconds is None or time.monotonic() - start < seconds) and not (stop and stop()):
+            self.receiver.poll(0.01)
+            if seen is None and self.receiver.watchdog.age_s() < float("inf"):
+                seen = self.receiver.last_setpoint_seq
+                self._report(frame, self.sim.q_motor_mm, self.sim.t_s)
+            elif seen is not None and self.receiver.last_setpoint_seq != seen:
+                seen = self.receiver.last_setpoint_seq
+                self.tick(sim_time=True)
+        return self.summary()
 
     def _report_hold_changes(self) -> None:
         holding = bool(self.receiver.flags() & StateFlags.HOLDING)
@@ -181,6 +219,7 @@ def serve_fake_robot(
     seconds: float | None = None,
     heartbeat_timeout_s: float = 0.3,
     allow_remote: bool = False,
+    lockstep: bool = False,
     emit: EventSink,
 ) -> dict[str, Any]:
     """What ``continuum-servo fake-robot`` does: serve until ``seconds`` or a signal.
@@ -192,6 +231,9 @@ def serve_fake_robot(
         ``listening`` event) or ``serial://DEVICE``; loopback unless ``allow_remote``.
     env : str
         Simulator environment: preset name or TOML file.
+    lockstep : bool
+        One frame per set-point, stamped with simulated time (:meth:`FakeRobot.run_lockstep`),
+        instead of real time.
     emit : callable
         Receives the events (listening, hold, resume, summary).
 
@@ -219,7 +261,10 @@ def serve_fake_robot(
     summary: dict[str, Any] = {}
     try:
         with stop_on_signals() as stopped:
-            summary = robot.run(seconds=seconds, stop=stopped)
+            if lockstep:
+                summary = robot.run_lockstep(seed=seed, seconds=seconds, stop=stopped)
+            else:
+                summary = robot.run(seconds=seconds, stop=stopped)
     finally:
         robot.close()
         emit(summary or robot.summary())

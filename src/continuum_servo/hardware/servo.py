@@ -1,124 +1,94 @@
-"""The controller on real frames against a robot link: ``continuum-servo servo``.
+"""The visual servo on real frames against a robot link: :func:`run_servo`.
 
-Per frame (from a camera, a video, an image folder, or FRAME messages from the robot):
-detect the marker, track features, let :class:`~continuum_servo.control.ServoController`
-step, and send the set-points over the link. Safety, in order:
+Per frame (from a camera, a video, an image folder, or FRAME messages from the robot)
+the rig runs the project's one per-frame pipeline, :class:`~continuum_servo.loop.
+ServoLoop` (safety gate, target, tracking, controller), and sends the set-points over
+the link. Safety, in order:
 
-- no frame within ``frame_timeout_s``: hold (nothing is sent but heartbeats);
+- no frame within the watchdog's timeout (``RigConfig.safety.frame_timeout_s``): the
+  period holds as ``no_frame``, or ``watchdog`` once the timeout passed, as in a
+  simulated trial (nothing is sent but heartbeats);
 - a frame the safety gate rejects (frozen, out of order, blank, saturated, malformed;
   :class:`~continuum_servo.safety.SafetyMonitor`): hold, the tracker keeps its last good
-  frame, and it restarts after a gap longer than ``frame_timeout_s``;
-- robot lost (no valid STATE within the link's timeout): hold, and forget the last
-  command so that no stale command is paired with the next flow;
+  frame, and it restarts after a gap longer than the timeout;
+- robot lost (no valid STATE within the link's timeout): hold as ``robot_lost`` and
+  forget the last command so that no stale command is paired with the next flow; the
+  frame is still tracked;
 - the robot reports HOLDING or ESTOP: continue from the positions it holds;
 - ``dry_run``: everything is computed, logged and recorded, but no SETPOINT is sent
   (heartbeats still are, so a robot on the link stays alive and holds still).
 
-Every hold is counted by reason in the :class:`ServoSummary`.
+Every hold is counted by reason in the :class:`ServoSummary`. With ``lockstep`` (a
+simulator behind the link that advances one frame per set-point, ``fake-robot
+--lockstep``) the set-points go out on every period, held ones too, and the loop's
+clock is the frames' timestamps: the rig path then computes exactly what
+:func:`~continuum_servo.experiments.trial.run_trial` computes (tests/test_lockstep.py).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field
 
 from continuum_servo.adaptation import OrientationEstimator
-from continuum_servo.camera import PinholeCamera
-from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
-from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
-from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, NetworkRobotLink, RobotLink
+from continuum_servo.control import ControlOutput, ServoController
+from continuum_servo.hardware.frames import Frame, FrameGetter
+from continuum_servo.hardware.link import RobotLink
 from continuum_servo.hardware.protocol import StateFlags
-from continuum_servo.hardware.signals import stop_on_signals
-from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.hardware.rig import RigConfig
 from continuum_servo.jacobians import ModelJacobian
-from continuum_servo.kinematics import TendonSection
+from continuum_servo.logs import step_row
+from continuum_servo.loop import LoopStep, MarkerTarget, ServoLoop, TargetProvider
 from continuum_servo.recording import Recorder
-from continuum_servo.safety import SafetyConfig, SafetyMonitor
-from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig
-from continuum_servo.vision.markers import make_marker_detector
-from continuum_servo.vision.sources import FrameSource, open_source
+from continuum_servo.vision import ImageMotion
 
-__all__ = [
-    "Aim",
-    "RigConfig",
-    "ServoStep",
-    "ServoSummary",
-    "link_frames",
-    "load_rig",
-    "marker_aim",
-    "run_servo",
-    "servo_session",
-    "source_frames",
-]
-
-Frame = tuple[float, NDArray[np.uint8]]
-
-
-class RigConfig(FrozenModel):
-    """The nominal model of a rig: what the controller assumes (loadable from TOML).
-
-    The defaults are the simulator's default robot and camera, so ``servo`` against
-    ``fake-robot`` needs no file.
-
-    Parameters
-    ----------
-    length_mm, tendon_radius_mm, n_tendons : float, float, int
-        Bending section (constant-curvature model).
-    hfov_deg : float
-        Endoscope horizontal field of view; the image size comes from the frames.
-    depth_mm : float
-        Nominal distance of the scene along the optical axis, mm.
-    marker : {"aruco", "dot"}
-        Target marker detector.
-    controller : ControllerConfig
-        Gains and tendon limits (mm, mm/s) of the controller; ``dt_s`` is the frame period.
-    tracker : TrackerConfig
-    """
-
-    length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
-    tendon_radius_mm: float = Field(0.8, gt=0.0, allow_inf_nan=False)
-    n_tendons: int = Field(4, ge=3, le=16)
-    hfov_deg: float = Field(100.0, gt=1.0, lt=170.0)
-    depth_mm: float = Field(15.0, gt=0.0, allow_inf_nan=False)
-    marker: Literal["aruco", "dot"] = "aruco"
-    controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
-    tracker: TrackerConfig = TrackerConfig()
-
-    @property
-    def section(self) -> TendonSection:
-        """The nominal :class:`TendonSection`."""
-        return TendonSection(self.length_mm, self.tendon_radius_mm, self.n_tendons)
-
-
-def load_rig(path: str | None) -> RigConfig:
-    """The rig file's :class:`RigConfig`, or the defaults for ``None``; errors name the file."""
-    if path is None:
-        return RigConfig()
-    return model_from_mapping(RigConfig, load_toml(path), str(path))
+__all__ = ["ServoStep", "ServoSummary", "run_servo", "step_event"]
 
 
 @dataclass(frozen=True)
 class ServoStep:
-    """What one frame did, for logs (and the dry-run printout).
+    """One period of the rig's loop: its :class:`~continuum_servo.loop.LoopStep`, and
+    whether its set-points went out."""
 
-    ``output`` is None when the step was skipped (robot lost); ``reason`` then says why.
-    """
-
-    k: int
-    t_s: float
-    target_px: NDArray[np.float64] | None
-    motion: ImageMotion | None
-    output: ControlOutput | None
+    step: LoopStep
     sent: bool
-    reason: str
+
+    @property
+    def k(self) -> int:
+        """Period index."""
+        return self.step.k
+
+    @property
+    def t_s(self) -> float:
+        """Time of the period, s (the frame's)."""
+        return self.step.t_s
+
+    @property
+    def target_px(self) -> NDArray[np.float64] | None:
+        """The target, (2,) px, or None."""
+        return self.step.target_px
+
+    @property
+    def motion(self) -> ImageMotion:
+        """The tracker's measurement."""
+        return self.step.motion
+
+    @property
+    def output(self) -> ControlOutput:
+        """What the controller decided (a hold when the period held)."""
+        return self.step.output
+
+    @property
+    def reason(self) -> str:
+        """``moving`` or the hold's reason."""
+        return self.step.reason
 
 
 @dataclass
@@ -134,6 +104,20 @@ class ServoSummary:
     last_distance_px: float | None = None
     wall_s: float = 0.0
     link: dict[str, Any] = field(default_factory=dict)
+
+    def add(self, step: LoopStep, sent: bool) -> None:
+        """Count one period (a period without a frame counts as a hold, not a frame)."""
+        self.frames += step.frame is not None
+        self.setpoints_sent += sent
+        if step.held:
+            self.holds[step.reason] += 1
+        self.theta_hat_rad = step.theta_hat_rad
+        q_peak = float(np.max(np.abs(step.q_setpoint_mm)))
+        self.max_abs_setpoint_mm = max(self.max_abs_setpoint_mm, q_peak)
+        if (dist := step.distance_px) is not None:
+            if self.first_distance_px is None:
+                self.first_distance_px = dist
+            self.last_distance_px = dist
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly form, angles in degrees."""
@@ -151,108 +135,132 @@ class ServoSummary:
         }
 
 
-def link_frames(link: RobotLink) -> Callable[[float], Frame | None]:
-    """A frame getter reading FRAME messages from ``link`` (the ``--camera robot`` case).
-
-    The getter waits at most ``timeout_s`` for the next complete frame; frames that
-    arrived together are served in order, the time is the robot's capture time.
-    """
-    queue: list[tuple[NDArray[np.uint8], float]] = []
-    t0: list[float] = []
-
-    def get(timeout_s: float) -> Frame | None:
-        deadline = time.monotonic() + timeout_s
-        while not queue:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            queue.extend(link.poll(min(left, 0.01)))
-            link.keepalive()
-        image, capture_t_s = queue.pop(0)
-        if not t0:
-            t0.append(capture_t_s)
-        return capture_t_s - t0[0], image
-
-    return get
+def step_event(servo_step: ServoStep) -> dict[str, Any]:
+    """The ``step`` event of ``servo --verbose`` (and every dry run), from the log row."""
+    step = servo_step.step
+    row = step_row(step)
+    target = None if row["target_x_px"] is None else [row["target_x_px"], row["target_y_px"]]
+    return {
+        "event": "step",
+        "k": step.k,
+        "t_s": round(row["t_s"], 6),
+        "target_px": target,
+        "sent": servo_step.sent,
+        "reason": row["reason"],
+        "command_px": [row["cmd_x_px"], row["cmd_y_px"]],
+        "q_setpoint_mm": [row[f"q{i}_mm"] for i in range(step.q_setpoint_mm.size)],
+        "theta_hat_deg": row["theta_hat_deg"],
+    }
 
 
-def source_frames(
-    frames: Iterator[Frame], raw: Callable[[], NDArray[np.uint8] | None]
-) -> Callable[[float], Frame | None]:
-    """A frame getter over a :class:`~continuum_servo.vision.sources.FrameSource` iterator.
+class _RigClock:
+    """The rig loop's two times per period: the log's ``t_s`` and the watchdog's.
 
-    ``raw()`` returns the source's raw (BGR or gray) last frame, which the marker
-    detector needs for a coloured dot. The end of a file source ends the run.
+    ``t_s`` is the frame's timestamp; a period without a readable one takes the last
+    timestamp plus the monotonic time since it arrived. The watchdog runs on the
+    monotonic clock, or on the frame times in lockstep (where wall time means nothing).
     """
 
-    def get(timeout_s: float) -> Frame | None:
-        t_s, gray = next(frames)
-        image = raw()
-        return t_s, gray if image is None else image
+    def __init__(self, lockstep: bool) -> None:
+        self.lockstep = lockstep
+        self._start = time.monotonic()
+        self._last: tuple[float, float] | None = None  # (frame time, monotonic at arrival)
 
-    return get
+    def times(self, got: Frame | None) -> tuple[float, float]:
+        mono = time.monotonic() - self._start
+        stamp = _stamp(got)
+        if stamp is not None:
+            self._last = (stamp, mono)
+            t_s = stamp
+        elif self._last is None:
+            t_s = mono
+        else:
+            t_s = self._last[0] + (0.0 if self.lockstep else mono - self._last[1])
+        return t_s, (t_s if self.lockstep else mono)
 
 
-Aim = Callable[[NDArray[np.uint8], NDArray[np.float64]], NDArray[np.float64] | None]
-"""``aim(frame, centre_px) -> target_px`` (2,) or None: the pixel driven to the centre."""
+def _stamp(got: Frame | None) -> float | None:
+    if got is None:
+        return None
+    try:
+        stamp = float(got[0])
+    except (TypeError, ValueError):
+        return None
+    return stamp if math.isfinite(stamp) else None
 
 
-def marker_aim(kind: str) -> Aim:
-    """Aim at the detected marker, searching around the last detection first."""
-    detector = make_marker_detector(kind)
-    last_seen: list[NDArray[np.float64]] = []
+def _rig_loop(
+    rig: RigConfig,
+    estimator: OrientationEstimator,
+    frame: NDArray[np.uint8],
+    target: TargetProvider | None,
+    at_target: bool,
+) -> ServoLoop:
+    """The loop for frames of ``frame``'s size (the camera model needs the image size)."""
+    h, w = frame.shape[:2]
+    camera = rig.camera(w, h)
+    jac = ModelJacobian(rig.section, camera, rig.depth_mm, at_target=at_target)
+    controller = ServoController(rig.controller, jac, estimator, camera=camera)
+    return ServoLoop(controller, MarkerTarget(rig.marker) if target is None else target, rig.loop)
 
-    def aim(frame: NDArray[np.uint8], centre_px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        found = detector.detect(frame, roi_hint=last_seen[-1] if last_seen else None)
-        if found is not None:
-            last_seen[:] = [found]
-        return found
 
-    return aim
+def _robot_q(link: RobotLink | None, q_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The set-points to continue from: the robot's own while it holds or is stopped."""
+    state = None if link is None else link.state
+    if state is not None and state.flags & (StateFlags.HOLDING | StateFlags.ESTOP):
+        return np.asarray(state.q_applied_mm, dtype=np.float64).copy()
+    return q_mm
 
 
 def run_servo(
     rig: RigConfig,
     estimator: OrientationEstimator,
-    next_frame: Callable[[float], Frame | None],
+    next_frame: FrameGetter,
     link: RobotLink | None,
     *,
     dry_run: bool = False,
     seconds: float | None = None,
-    frame_timeout_s: float = 0.5,
     recorder: Recorder | None = None,
     on_step: Callable[[ServoStep], None] | None = None,
     stop: Callable[[], bool] | None = None,
-    aim: Aim | None = None,
+    target: TargetProvider | None = None,
+    jacobian_at_target: bool = True,
+    lockstep: bool = False,
 ) -> ServoSummary:
     """Run the visual servo until ``seconds``, the end of the frames, or ``stop()``.
 
     Parameters
     ----------
     rig : RigConfig
+        Nominal model, controller gains, tracker and safety (``rig.loop``).
     estimator : OrientationEstimator
     next_frame : callable
-        ``next_frame(timeout_s) -> (t_s, frame) or None`` (:func:`link_frames`,
-        :func:`source_frames`); raising StopIteration ends the run.
+        ``next_frame(timeout_s) -> (t_s, frame) or None``
+        (:func:`~continuum_servo.hardware.frames.link_frames`, :func:`~continuum_servo.
+        hardware.frames.source_frames`); raising StopIteration ends the run. It is
+        called with the watchdog's timeout.
     link : RobotLink or None
         None: no robot (``dry_run`` on a camera or a file).
     dry_run : bool
         Compute and log, never send a SETPOINT.
     seconds : float, optional
         Wall-clock duration.
-    frame_timeout_s : float
-        Hold when no frame arrived for this long.
     recorder : Recorder, optional
-        Receives every controlled frame.
+        Receives every period (:meth:`~continuum_servo.recording.Recorder.write_step`).
     on_step : callable, optional
-        Called with a :class:`ServoStep` per frame.
+        Called with a :class:`ServoStep` per period.
     stop : callable, optional
-        Checked every frame; True ends the run.
-    aim : callable, optional
-        ``aim(frame, centre_px) -> target_px or None``: where the controller should
-        drive from. Default: the rig's marker detector (the visual servo task). Teleop
-        passes a virtual target instead (:mod:`continuum_servo.teleop`), and the model
-        Jacobian is then linearized at the image centre.
+        Checked every period; True ends the run.
+    target : TargetProvider, optional
+        Where the controller should drive from. Default: the rig's marker
+        (:class:`~continuum_servo.loop.MarkerTarget`, the visual servo task). Teleop
+        passes an operator's virtual target (:mod:`continuum_servo.teleop`).
+    jacobian_at_target : bool
+        Linearize the model Jacobian at the target (the servo task) or at the image
+        centre (teleop).
+    lockstep : bool
+        Send the set-points on every period (held ones too) and run the watchdog on the
+        frames' timestamps: for a simulator that advances one frame per set-point.
 
     Returns
     -------
@@ -261,88 +269,34 @@ def run_servo(
     if link is None and not dry_run:
         raise ValueError("run_servo needs a robot link unless dry_run")
     summary = ServoSummary()
-    tracker = FeatureTracker(rig.tracker)
-    aim_is_marker = aim is None
-    if aim is None:
-        aim = marker_aim(rig.marker)
-    controller: ServoController | None = None
-    monitor = SafetyMonitor(SafetyConfig(frame_timeout_s=frame_timeout_s))
+    loop: ServoLoop | None = None
     q_mm = np.zeros(rig.n_tendons)
+    clock = _RigClock(lockstep)
     start = time.monotonic()
-    k = 0
     try:
         while seconds is None or time.monotonic() - start < seconds:
             if stop is not None and stop():
                 break
             try:
-                got = next_frame(frame_timeout_s)
+                got = next_frame(rig.safety.frame_timeout_s)
             except StopIteration:
                 break
-            if link is not None:
-                link.poll(0.0)
-                link.keepalive()
-            lost = link is not None and not link.robot_alive()
-            if got is None or lost:
-                # No frame, or robot lost (no valid STATE in time): hold, and forget the
-                # last command so that no later flow is paired with it.
+            lost = _service_link(link)
+            if loop is None and (got is None or np.ndim(got[1]) < 2):
                 summary.holds["robot_lost" if lost else "no_frame"] += 1
-                if controller is not None:
-                    controller.reset()
-                if got is not None:
-                    tracker.update(got[1])  # keep tracking, so the next flow is fresh
-                    summary.frames += 1
-                    if on_step is not None:
-                        on_step(ServoStep(k, got[0], None, None, None, False, "robot_lost"))
-                    k += 1
-                continue
-            t_s, frame = got
-            verdict = monitor.admit(time.monotonic(), got)
-            if not verdict.accepted:
-                summary.holds[verdict.reason] += 1
-                summary.frames += 1
-                if controller is not None:
-                    controller.reset()
-                if on_step is not None:
-                    on_step(ServoStep(k, t_s, None, None, None, False, verdict.reason))
-                k += 1
-                continue
-            if verdict.resumed:
-                tracker.reset()  # the last accepted frame is too old to track from
-            if controller is None:
-                h, w = frame.shape[:2]
-                camera = PinholeCamera(w, h, rig.hfov_deg)
-                jac = ModelJacobian(rig.section, camera, rig.depth_mm, at_target=aim_is_marker)
-                controller = ServoController(rig.controller, jac, estimator, camera.centre_px)
-            target = aim(frame, controller.centre_px)
-            motion = tracker.update(frame)
-            if target is not None:
-                dist = float(np.linalg.norm(target - controller.centre_px))
-                if summary.first_distance_px is None:
-                    summary.first_distance_px = dist
-                summary.last_distance_px = dist
-            summary.frames += 1
-            state = link.state if link is not None else None
-            if state is not None and state.flags & (StateFlags.HOLDING | StateFlags.ESTOP):
-                # The robot holds where its motors are: continue from there.
-                q_mm = np.asarray(state.q_applied_mm, dtype=np.float64).copy()
-            out = controller.step(target, motion, q_mm)
-            sent = False
-            if out.held:
-                summary.holds[out.reason] += 1
-            elif link is not None and not dry_run:
-                link.send_setpoints(out.q_setpoint_mm)
-                summary.setpoints_sent += 1
-                sent = True
-            q_mm = out.q_setpoint_mm
-            summary.max_abs_setpoint_mm = max(
-                summary.max_abs_setpoint_mm, float(np.max(np.abs(q_mm)))
-            )
-            summary.theta_hat_rad = out.theta_hat_rad
+                continue  # nothing to size the camera model by yet
+            if loop is None:
+                loop = _rig_loop(rig, estimator, got[1], target, jacobian_at_target)  # type: ignore[index]
+            t_s, now_s = clock.times(got)
+            q_mm = _robot_q(link, q_mm)
+            step = loop.step(t_s, got, q_mm, now_s=now_s, hold="robot_lost" if lost else None)
+            sent = _send(link, step, dry_run=dry_run, lockstep=lockstep)
+            q_mm = step.q_setpoint_mm
+            summary.add(step, sent)
             if recorder is not None:
-                recorder.write_step(t_s, frame, out, motion, target)
+                recorder.write_step(step)
             if on_step is not None:
-                on_step(ServoStep(k, t_s, target, motion, out, sent, out.reason))
-            k += 1
+                on_step(ServoStep(step, sent))
     finally:
         summary.wall_s = time.monotonic() - start
         if link is not None:
@@ -350,132 +304,18 @@ def run_servo(
     return summary
 
 
-def _step_event(step: ServoStep) -> dict[str, Any]:
-    out = step.output
-    event: dict[str, Any] = {
-        "event": "step",
-        "k": step.k,
-        "t_s": round(step.t_s, 6),
-        "target_px": None if step.target_px is None else [float(v) for v in step.target_px],
-        "sent": step.sent,
-        "reason": step.reason,
-    }
-    if out is not None:
-        event["command_px"] = [float(v) for v in out.command_px]
-        event["q_setpoint_mm"] = [float(v) for v in out.q_setpoint_mm]
-        event["theta_hat_deg"] = float(np.degrees(out.theta_hat_rad))
-    return event
+def _service_link(link: RobotLink | None) -> bool:
+    """Take in what the robot sent, keep it alive; whether the robot is lost."""
+    if link is None:
+        return False
+    link.poll(0.0)
+    link.keepalive()
+    return not link.robot_alive()
 
 
-def servo_session(
-    *,
-    camera: str,
-    robot: str | None,
-    rig: RigConfig,
-    estimator: OrientationEstimator,
-    estimator_meta: dict[str, Any],
-    dry_run: bool = False,
-    seconds: float | None = None,
-    record: str | None = None,
-    allow_remote: bool = False,
-    state_timeout_s: float = 0.5,
-    frame_timeout_s: float = 0.5,
-    max_age_s: float | None = 0.5,
-    verbose: bool = False,
-    aim: Aim | None = None,
-    stop: Callable[[], bool] | None = None,
-    emit: Callable[[dict[str, Any]], None],
-) -> ServoSummary:
-    """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
-
-    Parameters
-    ----------
-    camera : str
-        Camera index, stream URL, video file, image folder, or ``"robot"`` for the
-        frames the robot streams over the link.
-    robot : str or None
-        Robot URL (``udp://127.0.0.1:9870``, ``serial:///dev/ttyUSB0``); may be None
-        only with ``dry_run``.
-    estimator_meta : dict
-        Name and parameters of the estimator, for the recording's ``meta.json``.
-    max_age_s : float or None
-        Reject robot packets older than this (clocks must agree); None: no clock
-        check, for a motor controller without a synchronized clock.
-    verbose : bool
-        Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
-        point of a dry run).
-    aim, stop : callable, optional
-        As in :func:`run_servo` (teleop passes the operator's); ``stop`` is checked
-        besides SIGINT/SIGTERM.
-    emit : callable
-        Receives the events (``step``, ``summary``).
-
-    Returns
-    -------
-    ServoSummary
-    """
-    if seconds is not None and not seconds > 0:
-        raise InputError(f"--seconds: must be > 0, got {seconds}")
-    if robot is None and not dry_run:
-        raise InputError("--robot: required unless --dry-run")
-    if camera == "robot" and robot is None:
-        raise InputError("--camera: 'robot' needs --robot (the frames come over the link)")
-    endpoint = (
-        None
-        if robot is None
-        else parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
-    )
-    link: NetworkRobotLink | None = None
-    source: FrameSource | None = None
-    recorder: Recorder | None = None
-    try:
-        if endpoint is not None:
-            link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
-                state_timeout_s=state_timeout_s,
-            )
-        if camera == "robot":
-            assert link is not None
-            next_frame = link_frames(link)
-        else:
-            source = open_source(camera)
-            frames = iter(source)
-            opened = source
-            next_frame = source_frames(frames, lambda: opened.last_frame)
-        if record is not None:
-            recorder = Recorder(
-                record,
-                n_tendons=rig.n_tendons,
-                meta={
-                    "command": "servo",
-                    "camera": camera,
-                    "robot": robot,
-                    "dry_run": dry_run,
-                    "rig": rig.model_dump(mode="json"),
-                    **estimator_meta,
-                },
-            )
-        log_steps = verbose or dry_run
-        with stop_on_signals() as stopped:
-            summary = run_servo(
-                rig,
-                estimator,
-                next_frame,
-                link,
-                dry_run=dry_run,
-                seconds=seconds,
-                frame_timeout_s=frame_timeout_s,
-                recorder=recorder,
-                on_step=(lambda step: emit(_step_event(step))) if log_steps else None,
-                stop=lambda: stopped() or (stop is not None and stop()),
-                aim=aim,
-            )
-    finally:
-        if link is not None:
-            link.close()  # sends HOLD
-        if recorder is not None:
-            recorder.close()
-        if source is not None:
-            source.close()
-    emit(summary.as_dict())
-    return summary
+def _send(link: RobotLink | None, step: LoopStep, *, dry_run: bool, lockstep: bool) -> bool:
+    """Send the step's set-points unless held (lockstep: always), dry, or the robot lost."""
+    if link is None or dry_run or step.reason == "robot_lost" or (step.held and not lockstep):
+        return False
+    link.send_setpoints(step.q_setpoint_mm)
+    return True

@@ -1,0 +1,199 @@
+"""The application layer beside the CLI: sessions that open devices from user options.
+
+``servo`` and ``teleop`` need a camera (or the robot's frames), a robot link and a
+recorder opened from what the user typed, closed again whatever happens (the link sends
+HOLD), and the run stopped cleanly by SIGINT/SIGTERM. That lives here, not in the
+library: :func:`~continuum_servo.hardware.servo.run_servo` takes opened objects.
+Errors name the CLI options, since this layer is what the options map onto.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from contextlib import ExitStack
+from typing import Any
+
+from continuum_servo.adaptation import OrientationEstimator
+from continuum_servo.errors import InputError
+from continuum_servo.hardware.frames import FrameGetter, link_frames, source_frames
+from continuum_servo.hardware.link import Channel, NetworkRobotLink
+from continuum_servo.hardware.rig import RigConfig
+from continuum_servo.hardware.servo import ServoSummary, run_servo, step_event
+from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.loop import TargetProvider
+from continuum_servo.recording import Recorder
+from continuum_servo.signals import stop_on_signals
+from continuum_servo.teleop import KeyboardOperator, OperatorTarget
+from continuum_servo.vision.sources import open_source
+
+__all__ = ["servo_session", "teleop_session"]
+
+Emit = Callable[[dict[str, Any]], None]
+
+
+def _check_servo_options(
+    camera: str, robot: str | None, dry_run: bool, seconds: float | None
+) -> None:
+    if seconds is not None and not seconds > 0:
+        raise InputError(f"--seconds: must be > 0, got {seconds}")
+    if robot is None and not dry_run:
+        raise InputError("--robot: required unless --dry-run")
+    if camera == "robot" and robot is None:
+        raise InputError("--camera: 'robot' needs --robot (the frames come over the link)")
+
+
+def _frames(stack: ExitStack, camera: str, link: NetworkRobotLink | None) -> FrameGetter:
+    """The frame getter of ``--camera`` (the link's FRAME messages for ``robot``)."""
+    if camera == "robot":
+        assert link is not None
+        return link_frames(link)
+    source = stack.enter_context(open_source(camera))
+    return source_frames(iter(source), lambda: source.last_frame)
+
+
+def servo_session(
+    *,
+    camera: str,
+    robot: str | None,
+    rig: RigConfig,
+    estimator: OrientationEstimator,
+    estimator_meta: dict[str, Any],
+    dry_run: bool = False,
+    seconds: float | None = None,
+    record: str | None = None,
+    allow_remote: bool = False,
+    state_timeout_s: float = 0.5,
+    max_age_s: float | None = 0.5,
+    verbose: bool = False,
+    target: TargetProvider | None = None,
+    jacobian_at_target: bool = True,
+    meta: dict[str, Any] | None = None,
+    stop: Callable[[], bool] | None = None,
+    emit: Emit,
+) -> ServoSummary:
+    """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
+
+    Parameters
+    ----------
+    camera : str
+        Camera index, stream URL, video file, image folder, or ``"robot"`` for the
+        frames the robot streams over the link.
+    robot : str or None
+        Robot URL (``udp://127.0.0.1:9870``, ``serial:///dev/ttyUSB0``); may be None
+        only with ``dry_run``.
+    estimator_meta : dict
+        Name and parameters of the estimator, for the recording's ``meta.json``.
+    max_age_s : float or None
+        Reject robot packets older than this (clocks must agree); None: no clock
+        check, for a motor controller without a synchronized clock.
+    verbose : bool
+        Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
+        point of a dry run).
+    target, jacobian_at_target : optional
+        As in :func:`~continuum_servo.hardware.servo.run_servo` (teleop passes the
+        operator's).
+    meta : dict, optional
+        Further entries for the recording's ``meta.json``.
+    stop : callable, optional
+        Checked besides SIGINT/SIGTERM.
+    emit : callable
+        Receives the events (``step``, ``summary``).
+
+    Returns
+    -------
+    ServoSummary
+    """
+    _check_servo_options(camera, robot, dry_run, seconds)
+    endpoint = (
+        None
+        if robot is None
+        else parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
+    )
+    with ExitStack() as stack:
+        link: NetworkRobotLink | None = None
+        if endpoint is not None:
+            link = NetworkRobotLink(
+                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                state_timeout_s=state_timeout_s,
+            )
+            stack.callback(link.close)  # sends HOLD
+        next_frame = _frames(stack, camera, link)
+        recorder = None
+        if record is not None:
+            recorder = Recorder(
+                record,
+                n_tendons=rig.n_tendons,
+                meta={
+                    "command": "servo",
+                    "camera": camera,
+                    "robot": robot,
+                    "dry_run": dry_run,
+                    "rig": rig.model_dump(mode="json"),
+                    **estimator_meta,
+                    **(meta or {}),
+                },
+            )
+            stack.callback(recorder.close)
+        stopped = stack.enter_context(stop_on_signals())
+        summary = run_servo(
+            rig,
+            estimator,
+            next_frame,
+            link,
+            dry_run=dry_run,
+            seconds=seconds,
+            recorder=recorder,
+            on_step=(lambda s: emit(step_event(s))) if verbose or dry_run else None,
+            stop=lambda: stopped() or (stop is not None and stop()),
+            target=target,
+            jacobian_at_target=jacobian_at_target,
+        )
+    emit(summary.as_dict())
+    return summary
+
+
+def teleop_session(
+    *,
+    camera: str,
+    robot: str | None,
+    rig: RigConfig,
+    estimator: OrientationEstimator,
+    estimator_meta: dict[str, Any],
+    speed_px: float = 3.0,
+    look: bool = False,
+    dry_run: bool = False,
+    seconds: float | None = None,
+    record: str | None = None,
+    allow_remote: bool = False,
+    emit: Emit,
+) -> ServoSummary:
+    """What ``continuum-servo teleop`` does live: arrow keys drive the view.
+
+    The servo session (:func:`servo_session`: camera, link, holds, recording) runs with
+    the keyboard operator's virtual target (:class:`~continuum_servo.teleop.
+    OperatorTarget`, the model Jacobian linearized at the image centre); ``q`` quits,
+    space stops pushing (the controller then holds).
+    """
+    if not speed_px > 0:
+        raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
+    if not sys.stdin.isatty():
+        raise InputError("teleop: stdin is not a terminal (arrow keys need one)")
+    operator = KeyboardOperator(speed_px, look=look)
+    with operator.terminal():
+        return servo_session(
+            camera=camera,
+            robot=robot,
+            rig=rig,
+            estimator=estimator,
+            estimator_meta=estimator_meta,
+            meta={"teleop": True, "look": look},
+            dry_run=dry_run,
+            seconds=seconds,
+            record=record,
+            allow_remote=allow_remote,
+            target=OperatorTarget(operator.poll, rig.controller.gain_per_frame),
+            jacobian_at_target=False,
+            stop=lambda: operator.quit,
+            emit=emit,
+        )

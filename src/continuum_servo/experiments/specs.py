@@ -1,0 +1,149 @@
+"""The study's grid: trial specifications, the study configuration and its file.
+
+A :class:`TrialSpec` is one trial as the user names it (environment, estimator, alpha,
+seed, texture, faults); :func:`trial_config` turns it into the
+:class:`~continuum_servo.experiments.trial.TrialConfig` that runs. A :class:`StudyConfig`
+is the grid (saved as ``study.json``), :func:`trial_specs` its trials.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+from pydantic import Field, field_validator
+
+from continuum_servo.adaptation import DEFAULT_ALPHA
+from continuum_servo.config import FrozenModel, model_from_mapping
+from continuum_servo.errors import InputError
+from continuum_servo.experiments.trial import TrialConfig
+
+__all__ = [
+    "EXTRA_ESTIMATORS",
+    "PAPER_ALPHAS",
+    "PAPER_ENVS",
+    "STUDY_ESTIMATORS",
+    "ExtraEstimator",
+    "StudyConfig",
+    "StudyEstimator",
+    "TrialSpec",
+    "load_study",
+    "trial_config",
+    "trial_specs",
+    "validate_specs",
+]
+
+PAPER_ENVS = ("no-bend", "one-bend", "two-bend")
+PAPER_ALPHAS = (1.0, 0.95, 0.75, 0.5)
+StudyEstimator = Literal["iir", "none", "kalman", "broyden"]
+"""What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden."""
+ExtraEstimator = Literal["kalman", "broyden"]
+"""The variants a study may add beside the paper's IIR (``reproduce --estimator``)."""
+STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
+EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
+
+
+class TrialSpec(FrozenModel):
+    """One trial of a study.
+
+    ``estimator`` is ``iir`` (the paper's filter; alpha 1 is no correction),
+    ``kalman`` (full Kalman filter with the model Jacobian) or ``broyden`` (model-less
+    Broyden Jacobian, no rotation estimate: the baseline).
+    """
+
+    env: str
+    estimator: StudyEstimator = "iir"
+    alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
+    seed: int = Field(0, ge=0)
+    seconds: float = Field(70.0, gt=0.0, le=3600.0)
+    texture: str | None = None
+    faults: str | None = None
+
+    @property
+    def effective_alpha(self) -> float | None:
+        """The IIR's alpha; 1 for ``none`` (the paper's no correction); None for the others."""
+        return {"iir": self.alpha, "none": 1.0}.get(self.estimator)
+
+    @property
+    def trial_id(self) -> str:
+        """File-name-safe identifier, e.g. ``one-bend_iir_a0.95_s0``."""
+        env = Path(self.env).stem if self.env.endswith(".toml") else self.env
+        alpha = f"_a{self.alpha:g}" if self.estimator == "iir" else ""
+        return f"{env}_{self.estimator}{alpha}_s{self.seed}"
+
+
+class StudyConfig(FrozenModel):
+    """The study's grid: every env x alpha (IIR), plus each extra estimator per env, x seeds."""
+
+    envs: tuple[str, ...] = PAPER_ENVS
+    alphas: tuple[float, ...] = PAPER_ALPHAS
+    estimators: tuple[ExtraEstimator, ...] = ()
+    seeds: int = Field(1, ge=1, le=1000)
+    first_seed: int = Field(0, ge=0)
+    seconds: float = Field(70.0, gt=0.0, le=3600.0)
+    texture: str | None = None
+    faults: str | None = None
+
+    @field_validator("alphas")
+    @classmethod
+    def _alphas_in_range(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        bad = [a for a in v if not 0.0 <= a <= 1.0]
+        if bad:
+            raise ValueError(f"alpha must be in [0, 1], got {bad[0]}")
+        return v
+
+
+def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
+    """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
+    common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    specs: list[TrialSpec] = []
+    for env in cfg.envs:
+        for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
+            specs += [TrialSpec(env=env, alpha=a, seed=seed, **common) for a in cfg.alphas]
+            specs += [
+                TrialSpec(env=env, estimator=e, alpha=1.0, seed=seed, **common)
+                for e in cfg.estimators
+            ]
+    return specs
+
+
+def load_study(out_dir: str | Path) -> StudyConfig:
+    """The :class:`StudyConfig` saved in ``out_dir/study.json`` (for ``--resume``)."""
+    path = Path(out_dir) / "study.json"
+    if not path.is_file():
+        raise InputError(f"--resume {out_dir}: no study.json there (not a results folder)")
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable: {exc}") from None
+    return model_from_mapping(StudyConfig, data, str(path))
+
+
+def trial_config(spec: TrialSpec) -> TrialConfig:
+    """The :class:`~continuum_servo.experiments.trial.TrialConfig` of a spec."""
+    from continuum_servo.sim import load_environment
+
+    env = load_environment(spec.env)
+    if spec.texture is not None:
+        env = env.with_texture(spec.texture)
+    if spec.faults is not None:
+        from continuum_servo.sim import environment_with_faults, faults_from_spec
+
+        env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
+    kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
+    if spec.estimator == "iir":
+        kw.update(estimator="iir", alpha=spec.alpha)
+    elif spec.estimator in ("none", "kalman"):
+        kw.update(estimator=spec.estimator)
+    else:
+        kw.update(estimator="none", jacobian="broyden")
+    return TrialConfig(**kw)
+
+
+def validate_specs(specs: Sequence[TrialSpec]) -> None:
+    """Load every environment, texture and fault spec once, so bad input fails before any run."""
+    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+        trial_config(spec)

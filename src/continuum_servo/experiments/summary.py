@@ -1,0 +1,210 @@
+"""A study's summaries and figures, from in-memory trial records.
+
+:func:`trial_summary` is one trial's record of ``summary.json`` from its
+:class:`~continuum_servo.experiments.trial.TrialRecord`; :func:`write_summary` collects
+the saved records into ``summary.json`` and ``summary.md``; :func:`make_figures` draws the
+study's figures from the records. A CSV is read back (:func:`read_trial_record`) only
+for a trial this process did not run (one finished before a ``--resume``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from continuum_servo.experiments.outcome import classify_trial
+from continuum_servo.experiments.plots import plot_distance, plot_target_path, plot_theta_hat
+from continuum_servo.experiments.specs import TrialSpec, trial_config
+from continuum_servo.experiments.trial import TrialRecord
+from continuum_servo.geometry import wrap_angle
+from continuum_servo.logs import atomic_write_json, atomic_write_text, markdown_table
+
+__all__ = [
+    "SUMMARY_COLUMNS",
+    "make_figures",
+    "read_trial_record",
+    "saved_records",
+    "trial_summary",
+    "write_summary",
+]
+
+SUMMARY_COLUMNS = (
+    "env",
+    "estimator",
+    "alpha",
+    "seed",
+    "outcome",
+    "converged",
+    "time_to_converge_s",
+    "final_distance_px",
+    "theta_hat_final_deg",
+    "true_correction_deg",
+    "theta_hat_std_last_10s_deg",
+)
+
+
+def _env_label(spec: TrialSpec) -> str:
+    return Path(spec.env).stem if spec.env.endswith(".toml") else spec.env
+
+
+def _circular_std_deg(theta_rad: np.ndarray) -> float | None:
+    th = theta_rad[np.isfinite(theta_rad)]
+    if th.size == 0:
+        return None
+    mean = math.atan2(float(np.mean(np.sin(th))), float(np.mean(np.cos(th))))
+    return math.degrees(float(np.std(wrap_angle(th - mean))))
+
+
+def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str, Any]:
+    """The summary record of one trial (fields of ``summary.json``) from its record."""
+    out = classify_trial(record.t_s, record.target_px, record.centre_px)
+    n = record.n_frames
+    theta_deg = record.theta_hat_deg
+    last10 = record.t_s >= record.t_s[-1] - 10.0 if n else np.zeros(0, dtype=bool)
+    return {
+        "id": spec.trial_id,
+        "env": _env_label(spec),
+        "alpha": spec.effective_alpha,
+        "estimator": spec.estimator,
+        "seed": spec.seed,
+        "seconds": n / fps,
+        "frames": n,
+        "converged": out.converged,
+        "time_to_converge_s": out.time_to_converge_s,
+        "outcome": out.outcome,
+        "final_distance_px": out.final_distance_px,
+        "theta_hat_final_deg": float(theta_deg[-1]) if n else None,
+        "true_correction_deg": float(record.true_correction_deg[-1]) if n else None,
+        "theta_hat_std_last_10s_deg": (
+            _circular_std_deg(record.theta_hat_rad[last10]) if n else None
+        ),
+        "csv": f"trials/{spec.trial_id}.csv",
+    }
+
+
+def _column(rows: list[dict[str, str]], name: str) -> np.ndarray:
+    return np.array([float(r[name]) if r.get(name) else np.nan for r in rows], dtype=np.float64)
+
+
+def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
+    """A trial's per-frame CSV read back as a :class:`TrialRecord` (rows so far).
+
+    For a trial run by another process or session (``--resume``); what the CSV does not
+    hold (ground-truth target and motor positions, wall times) is NaN or zero.
+    """
+    with Path(csv_path).open(newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    config = trial_config(spec)
+    env = config.environment()
+    camera, n = env.pinhole_camera, env.section.n_tendons
+
+    def pair(x: str, y: str) -> np.ndarray:
+        return np.stack([_column(rows, x), _column(rows, y)], axis=1).reshape(-1, 2)
+
+    target = pair("target_x_px", "target_y_px")
+    q = np.stack([_column(rows, f"q{i}_mm") for i in range(n)], axis=1).reshape(-1, n)
+    return TrialRecord(
+        config=config,
+        env_name=_env_label(spec),
+        alpha=1.0 if spec.effective_alpha is None else spec.effective_alpha,
+        centre_px=camera.centre_px,
+        t_s=_column(rows, "t_s"),
+        target_px=target,
+        distance_px=np.linalg.norm(target - camera.centre_px, axis=1),
+        true_target_px=np.full_like(target, np.nan),
+        theta_hat_rad=np.radians(_column(rows, "theta_hat_deg")),
+        theta_meas_rad=np.radians(_column(rows, "theta_meas_deg")),
+        flow_px=pair("flow_x_px", "flow_y_px"),
+        flow_valid=_column(rows, "flow_valid") == 1.0,
+        flow_quality=_column(rows, "flow_quality"),
+        command_px=pair("cmd_x_px", "cmd_y_px"),
+        q_setpoint_mm=q,
+        q_motor_mm=np.full_like(q, np.nan),
+        true_roll_rad=np.radians(_column(rows, "true_roll_deg")),
+        held=_column(rows, "held") == 1.0,
+        reason=tuple(r.get("reason", "") for r in rows),
+        faults=tuple(r.get("faults", "") for r in rows),
+        wall_s=0.0,
+        stage_s={},
+        image_size_px=(camera.width_px, camera.height_px),
+    )
+
+
+def saved_records(out: Path) -> dict[str, dict[str, Any]]:
+    """The trial records saved in ``out/trials/*.json``, by trial id (damaged: left out)."""
+    records: dict[str, dict[str, Any]] = {}
+    for path in sorted((out / "trials").glob("*.json")):
+        try:
+            rec = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue  # a damaged record counts as missing: the trial is rerun
+        if isinstance(rec, dict) and "id" in rec:
+            records[str(rec["id"])] = rec
+    return records
+
+
+def write_summary(out_dir: str | Path, specs: Sequence[TrialSpec]) -> list[dict[str, Any]]:
+    """Write ``summary.json`` and ``summary.md`` (atomically) from the saved trial records.
+
+    Trials of ``specs`` that have no record yet are left out. Returns the records.
+    """
+    out = Path(out_dir)
+    saved = saved_records(out)
+    records = [saved[s.trial_id] for s in specs if s.trial_id in saved]
+    public = [{k: v for k, v in r.items() if k != "config"} for r in records]
+    atomic_write_json(out / "summary.json", {"trials": public})
+    lines = ["# Trial summary", ""]
+    lines.append(markdown_table(public, (*SUMMARY_COLUMNS, "interrupted")))
+    missing = len(specs) - len(records)
+    if missing:
+        lines += ["", f"{missing} trial(s) not run yet (`continuum-servo reproduce --resume`)."]
+    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
+    return records
+
+
+def make_figures(
+    out_dir: str | Path, specs: Sequence[TrialSpec], records: Mapping[str, TrialRecord]
+) -> list[Path]:
+    """Draw the study's figures; returns the PNG paths.
+
+    Parameters
+    ----------
+    out_dir : path
+    specs : sequence of TrialSpec
+        The study's trials, in order.
+    records : mapping of str to TrialRecord
+        The in-memory records by trial id; a trial missing there is read from its CSV
+        (:func:`read_trial_record`) if it has one.
+    """
+    out = Path(out_dir)
+    series: list[TrialRecord] = []
+    for spec in specs:
+        record = records.get(spec.trial_id)
+        csv_path = out / "trials" / f"{spec.trial_id}.csv"
+        if record is None and csv_path.is_file():
+            record = read_trial_record(csv_path, spec)
+        if record is not None and record.n_frames:
+            series.append(record)
+    if not series:
+        return []
+    paths = [
+        plot_distance(series, out / "fig_distance.png"),
+        plot_theta_hat(series, out / "fig_theta_hat.png"),
+    ]
+    envs = {s.env for s in series}
+    env = "one-bend" if "one-bend" in envs else series[0].env
+    alphas = sorted(
+        {s.alpha for s in series if s.env == env and s.estimator in ("iir", "none")},
+        reverse=True,
+    )
+    pair = (1.0, 0.95) if {1.0, 0.95} <= set(alphas) else tuple(alphas[:2])
+    path = plot_target_path(series, out / "fig_target_path.png", env=env, alphas=pair)
+    if path is not None:
+        paths.append(path)
+    return paths
