@@ -10,6 +10,7 @@ Errors name the CLI options, since this layer is what the options map onto.
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from typing import Any
@@ -17,10 +18,11 @@ from typing import Any
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.errors import InputError
 from continuum_servo.hardware.frames import FrameGetter, link_frames, source_frames
-from continuum_servo.hardware.link import Channel, NetworkRobotLink
+from continuum_servo.hardware.link import NetworkRobotLink, open_channel
 from continuum_servo.hardware.rig import RigConfig
-from continuum_servo.hardware.servo import ServoSummary, run_servo, step_event
-from continuum_servo.hardware.transport import open_transport, parse_endpoint
+from continuum_servo.hardware.servo import ServoStep, ServoSummary, run_servo, step_event
+from continuum_servo.hardware.transport import parse_endpoint
+from continuum_servo.logs import step_row
 from continuum_servo.loop import TargetProvider
 from continuum_servo.recording import Recorder
 from continuum_servo.signals import stop_on_signals
@@ -52,6 +54,23 @@ def _frames(stack: ExitStack, camera: str, link: NetworkRobotLink | None) -> Fra
     return source_frames(iter(source), lambda: source.last_frame)
 
 
+def _step_sink(emit: Emit | None, view: Any) -> Callable[[ServoStep], None] | None:
+    """The per-period callback: a ``step`` event and/or the live view's sample."""
+    if emit is None and view is None:
+        return None
+
+    def on_step(step: ServoStep) -> None:
+        if emit is not None:
+            emit(step_event(step))
+        if view is not None:
+            from continuum_servo.export.rerun_view import sample_from_row
+
+            row = step_row(step.step, q_motor_mm=step.q_motor_mm)
+            view.log(sample_from_row(row, step.step.q_setpoint_mm.size, step.frame))
+
+    return on_step
+
+
 def servo_session(
     *,
     camera: str,
@@ -65,11 +84,13 @@ def servo_session(
     allow_remote: bool = False,
     state_timeout_s: float = 0.5,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     verbose: bool = False,
     target: TargetProvider | None = None,
     jacobian_at_target: bool = True,
     meta: dict[str, Any] | None = None,
     stop: Callable[[], bool] | None = None,
+    rerun: Any = None,
     emit: Emit,
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -87,6 +108,9 @@ def servo_session(
     max_age_s : float or None
         Reject robot packets older than this (clocks must agree); None: no clock
         check, for a motor controller without a synchronized clock.
+    key_file : str, optional
+        Pre-shared key file (authenticated link); required for a link that leaves the
+        machine.
     verbose : bool
         Emit a ``step`` event per frame (always on with ``dry_run``: the log is the
         point of a dry run).
@@ -97,6 +121,8 @@ def servo_session(
         Further entries for the recording's ``meta.json``.
     stop : callable, optional
         Checked besides SIGINT/SIGTERM.
+    rerun : RerunOptions, optional
+        Show every period in Rerun (:mod:`continuum_servo.export.rerun_view`).
     emit : callable
         Receives the events (``step``, ``summary``).
 
@@ -114,8 +140,9 @@ def servo_session(
         link: NetworkRobotLink | None = None
         if endpoint is not None:
             link = NetworkRobotLink(
-                Channel(open_transport(endpoint, server=False), max_age_s=max_age_s),
+                open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
                 state_timeout_s=state_timeout_s,
+                name=f"--robot {robot}",
             )
             stack.callback(link.close)  # sends HOLD
         next_frame = _frames(stack, camera, link)
@@ -135,6 +162,10 @@ def servo_session(
                 },
             )
             stack.callback(recorder.close)
+        view = None
+        if rerun is not None:
+            view = rerun.open(start_unix_ns=time.time_ns(), name=f"servo {camera}")
+            stack.callback(view.close)
         stopped = stack.enter_context(stop_on_signals())
         summary = run_servo(
             rig,
@@ -144,7 +175,7 @@ def servo_session(
             dry_run=dry_run,
             seconds=seconds,
             recorder=recorder,
-            on_step=(lambda s: emit(step_event(s))) if verbose or dry_run else None,
+            on_step=_step_sink(emit if verbose or dry_run else None, view),
             stop=lambda: stopped() or (stop is not None and stop()),
             target=target,
             jacobian_at_target=jacobian_at_target,
@@ -166,6 +197,8 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
+    rerun: Any = None,
+    key_file: str | None = None,
     emit: Emit,
 ) -> ServoSummary:
     """What ``continuum-servo teleop`` does live: arrow keys drive the view.
@@ -173,7 +206,8 @@ def teleop_session(
     The servo session (:func:`servo_session`: camera, link, holds, recording) runs with
     the keyboard operator's virtual target (:class:`~continuum_servo.teleop.
     OperatorTarget`, the model Jacobian linearized at the image centre); ``q`` quits,
-    space stops pushing (the controller then holds).
+    space stops pushing (the controller then holds). ``rerun`` (RerunOptions) shows
+    every period in Rerun.
     """
     if not speed_px > 0:
         raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
@@ -192,6 +226,8 @@ def teleop_session(
             seconds=seconds,
             record=record,
             allow_remote=allow_remote,
+            key_file=key_file,
+            rerun=rerun,
             target=OperatorTarget(operator.poll, rig.controller.gain_per_frame),
             jacobian_at_target=False,
             stop=lambda: operator.quit,

@@ -33,6 +33,20 @@ def fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+# Options shared by run, servo, replay and teleop (docs/integrations.md).
+_RERUN_OPTION = typer.Option(
+    False, "--rerun", help="Show the run in Rerun (spawn a viewer or connect to the open one)."
+)
+_RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
+
+
+def _rerun(live: bool, save: Path | None) -> object:
+    """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
+    from continuum_servo.export.rerun_view import rerun_options
+
+    return rerun_options(live, save)
+
+
 @app.callback()
 def _root() -> None:
     """Model-free visual control of continuum robots via orientation adaptation."""
@@ -95,6 +109,11 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_KEY_OPTION = typer.Option(
+    None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
+)
+
+
 @app.command("fake-robot")
 def fake_robot(
     listen: str = typer.Option(
@@ -114,6 +133,7 @@ def fake_robot(
     lockstep: bool = typer.Option(
         False, "--lockstep", help="One frame per set-point, stamped with simulated time."
     ),
+    key: Path | None = _KEY_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -132,8 +152,54 @@ def fake_robot(
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
         lockstep=lockstep,
+        key_file=None if key is None else str(key),
         emit=_emit_json,
     )
+
+
+@app.command("dynamixel-sim")
+def dynamixel_sim(
+    ids: str = typer.Option("1,2,3,4", "--ids", help="Servo ids on the bus, comma separated."),
+    mm_per_rev: float = typer.Option(6.0, "--mm-per-rev", help="Tendon travel per turn, mm."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="Rig TOML file: its [dynamixel] table maps motors to tendons."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    servo: bool = typer.Option(
+        False, "--servo", help="Also run the visual servo here, on the catheter's camera."
+    ),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+) -> None:
+    """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
+    from continuum_servo.hardware.dynamixel import parse_ids
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.rig import load_rig
+
+    if not mm_per_rev > 0:
+        raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
+    serve_dynamixel_sim(
+        ids=parse_ids(ids, "--ids"),
+        mm_per_rev=mm_per_rev,
+        rig=load_rig(None if rig is None else str(rig)),
+        env=env,
+        seed=seed,
+        seconds=seconds,
+        servo_alpha=alpha if servo else None,
+        emit=_emit_json,
+    )
+
+
+@app.command()
+def keygen(
+    out: Path = typer.Option(..., "--out", help="Key file to create (never overwritten)."),  # noqa: B008
+) -> None:
+    """Write a new random key for an authenticated robot link (mode 0600; docs/hardware.md)."""
+    from continuum_servo.hardware.keys import write_new_key
+
+    path = write_new_key(out, field="--out")
+    typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
 @app.command()
@@ -161,6 +227,9 @@ def servo(
     max_age: float = typer.Option(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
+    key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import DEFAULT_ALPHA, make_estimator
@@ -169,8 +238,8 @@ def servo(
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
-    if max_age < 0:
-        raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
+    if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
+        raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     servo_session(
         camera=camera,
@@ -183,7 +252,9 @@ def servo(
         record=None if record is None else str(record),
         allow_remote=allow_remote,
         max_age_s=None if max_age == 0 else max_age,
+        key_file=None if key is None else str(key),
         verbose=verbose,
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
 
@@ -198,6 +269,8 @@ def replay(
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
@@ -205,10 +278,15 @@ def replay(
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
+    view_options = _rerun(rerun, rerun_save)
     recording = load_recording(directory)
     estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
+    if view_options is not None:
+        from continuum_servo.export.rerun_view import show_replay
+
+        show_replay(view_options, recording, result)
     typer.echo(f"replayed {len(recording)} frames from {directory}")
     for label, theta in result.theta_hat_rad.items():
         n_used = int(result.accepted[label].sum())
@@ -239,6 +317,9 @@ def teleop(
     record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+    key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
     from continuum_servo.adaptation import make_estimator
@@ -273,8 +354,33 @@ def teleop(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+@app.command()
+def export(
+    directory: Path = typer.Argument(  # noqa: B008
+        ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
+    ),
+    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    out: Path = typer.Option(  # noqa: B008
+        ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
+    ),
+    trial: str | None = typer.Option(None, "--trial", help="Trial id, in a folder of several."),
+    start_time: str | None = typer.Option(
+        None, "--start-time", help="Wall clock of t = 0: ISO 8601 or Unix s (older recordings)."
+    ),
+) -> None:
+    """Export a run for Foxglove / ROS 2 (rosbag2, mcap) or Rerun (docs/integrations.md)."""
+    from continuum_servo.export import export_run
+
+    counts = export_run(directory, fmt, out, trial=trial, start_time=start_time)
+    typer.echo(f"wrote {out} ({sum(counts.values())} {'rows' if fmt == 'rerun' else 'messages'})")
+    for name, count in counts.items():
+        typer.echo(f"  {name}: {count}")
 
 
 _OPTION_OF_FIELD = {
@@ -451,6 +557,8 @@ def run(
     record: Path | None = typer.Option(  # noqa: B008
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
@@ -468,6 +576,7 @@ def run(
         "faults": faults,
     }
     spec = _from_options(TrialSpec, data)
+    view = _rerun(rerun, rerun_save)
     cfg = StudyConfig(
         envs=(env,),
         alphas=(alpha,),
@@ -478,7 +587,14 @@ def run(
     )
     out_dir = out or _default_out()
     result = run_study(
-        cfg, out_dir, jobs=1, video=video, record=record, show_progress=progress, specs=[spec]
+        cfg,
+        out_dir,
+        jobs=1,
+        video=video,
+        record=record,
+        rerun=view,
+        show_progress=progress,
+        specs=[spec],
     )
     _report_study(result, out_dir)
 

@@ -42,6 +42,7 @@ __all__ = [
     "atomic_write_text",
     "finite_or_none",
     "markdown_table",
+    "motor_columns",
     "step_row",
     "trial_csv_columns",
 ]
@@ -71,6 +72,11 @@ def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
         Further columns appended after ``true_roll_deg`` (e.g. ``held``, ``reason``).
     """
     return [*BASE_COLUMNS, *(f"q{i}_mm" for i in range(n_tendons)), "true_roll_deg", *extra]
+
+
+def motor_columns(n_tendons: int) -> list[str]:
+    """Measured motor position columns ``q0_motor_mm .. q{n-1}_motor_mm`` (mm)."""
+    return [f"q{i}_motor_mm" for i in range(n_tendons)]
 
 
 @dataclass(frozen=True)
@@ -103,7 +109,12 @@ def _deg(angle_rad: float | None) -> float | None:
     return None if angle_rad is None else math.degrees(angle_rad)
 
 
-def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
+def step_row(
+    step: LoopStep,
+    truth: FrameTruth | None = None,
+    *,
+    q_motor_mm: NDArray[np.float64] | None = None,
+) -> dict[str, Any]:
     """One period's log row (user units: degrees; None for a missing value).
 
     Parameters
@@ -111,7 +122,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
     step : LoopStep
     truth : FrameTruth, optional
         The simulator's ground truth (``true_roll_deg``, ``true_target_x_px``,
-        ``true_target_y_px``, ``faults``); None on the rig (empty cells).
+        ``true_target_y_px``, ``faults``, its motors); None on the rig (empty cells).
+    q_motor_mm : ndarray, shape (n,), optional
+        Measured motor positions (the rig's STATE); default the truth's, if any.
 
     Returns
     -------
@@ -119,7 +132,8 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         ``t_s``, ``target_x_px``, ``target_y_px``, ``distance_px``, ``theta_hat_deg``,
         ``theta_meas_deg``, ``flow_x_px``, ``flow_y_px``, ``cmd_x_px``, ``cmd_y_px``,
         ``q{i}_mm``, ``true_roll_deg``, ``held``, ``reason``, ``flow_valid``,
-        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``.
+        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``,
+        and the simulated motors' positions ``q{i}_motor_mm`` (:func:`motor_columns`).
     """
     target = step.target_px
     out, motion = step.output, step.motion
@@ -145,6 +159,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         "true_target_y_px": None if true_target is None else float(true_target[1]),
         "faults": None if truth is None else truth.faults,
     }
+    motors = truth.q_motor_mm if q_motor_mm is None and truth is not None else q_motor_mm
+    if motors is not None:
+        row.update(zip(motor_columns(len(motors)), (float(q) for q in motors), strict=True))
     return row
 
 

@@ -2,13 +2,15 @@
 
 A recording is a folder::
 
-    meta.json       format, version, tendon count, frame size, and what the caller adds
-                    (source, estimator, alpha, controller config, ...)
+    meta.json       format, version, tendon count, frame size, ``start_unix_ns`` (the
+                    wall-clock time of ``t_s = 0``, ns since the Unix epoch), and what
+                    the caller adds (source, estimator, alpha, controller config, ...)
     samples.csv     one row per period (:func:`~continuum_servo.logs.step_row`): the
                     trial log columns of
                     :func:`~continuum_servo.logs.trial_csv_columns` plus
                     ``frame`` (file name), ``t_us`` (exact time, integer microseconds),
-                    ``held``, ``reason``, ``flow_valid``, ``flow_quality``
+                    ``held``, ``reason``, ``flow_valid``, ``flow_quality`` and the
+                    measured motor positions ``q0_motor_mm ..`` (empty when unknown)
     frames/         000000.png, 000001.png, ... (lossless, so a replay sees the same pixels)
 
 Row ``k`` holds frame ``k``, the flow measured over the interval ending at frame ``k``
@@ -37,6 +39,7 @@ from continuum_servo.logs import (
     FrameTruth,
     TrialCsvWriter,
     atomic_write_json,
+    motor_columns,
     step_row,
     trial_csv_columns,
 )
@@ -103,15 +106,20 @@ class Recorder:
             "created_unix_s": time.time(),
             **(meta or {}),
         }
-        self._columns = frozenset(trial_csv_columns(n_tendons, _EXTRA_COLUMNS))
-        self._csv = TrialCsvWriter(
-            self.directory / "samples.csv", trial_csv_columns(n_tendons, _EXTRA_COLUMNS)
-        )
+        columns = trial_csv_columns(n_tendons, (*_EXTRA_COLUMNS, *motor_columns(n_tendons)))
+        self._columns = frozenset(columns)
+        self._csv = TrialCsvWriter(self.directory / "samples.csv", columns)
         self._shape: tuple[int, ...] | None = None
         self.frames = 0
         atomic_write_json(self.directory / "meta.json", self.meta)
 
-    def write_step(self, step: LoopStep, truth: FrameTruth | None = None) -> int:
+    def write_step(
+        self,
+        step: LoopStep,
+        truth: FrameTruth | None = None,
+        *,
+        q_motor_mm: NDArray[np.float64] | None = None,
+    ) -> int:
         """Record one loop period: its frame and its log row (:func:`~continuum_servo.logs.
         step_row`); return the frame index.
 
@@ -120,8 +128,11 @@ class Recorder:
         step : LoopStep
         truth : FrameTruth, optional
             Ground truth (simulation only).
+        q_motor_mm : array_like, shape (n,), optional
+            Measured motor positions at this frame, mm (the robot's STATE, or the
+            simulator's motors); None when unknown (a dry run without a robot).
         """
-        return self.write_row(step.frame, step_row(step, truth))
+        return self.write_row(step.frame, step_row(step, truth, q_motor_mm=q_motor_mm))
 
     def write_row(self, frame: object, row: Mapping[str, Any]) -> int:
         """Save one frame and its row of log columns; return the frame index.
@@ -136,17 +147,17 @@ class Recorder:
             Values under :func:`~continuum_servo.logs.trial_csv_columns` names, as
             :func:`~continuum_servo.logs.step_row` makes them; ``t_s`` is required.
         """
-        img = self._image(frame)
+        t_s = float(row["t_s"])
+        img = self._image(frame, t_s)
         name = f"{self.frames:06d}.png"
         if not cv2.imwrite(str(self.frames_dir / name), img):
             raise OSError(f"{self.frames_dir / name}: cannot write frame")
-        t_s = float(row["t_s"])
         extra = {"frame": f"frames/{name}", "t_us": round(t_s * 1e6)}
         self._csv.write({k: v for k, v in {**row, **extra}.items() if k in self._columns})
         self.frames += 1
         return self.frames - 1
 
-    def _image(self, frame: object) -> NDArray[np.uint8]:
+    def _image(self, frame: object, t_s: float) -> NDArray[np.uint8]:
         """The frame to save: ``frame`` if it is an image of the recording's shape."""
         ok = (
             isinstance(frame, np.ndarray)
@@ -159,6 +170,8 @@ class Recorder:
             assert isinstance(frame, np.ndarray)
             self._shape = frame.shape
             self.meta["frame_shape"] = list(frame.shape)
+            # The wall clock of t_s = 0, so that exports carry absolute times.
+            self.meta["start_unix_ns"] = time.time_ns() - round(t_s * 1e9)
             atomic_write_json(self.directory / "meta.json", self.meta)
         if ok and frame.shape == self._shape:  # type: ignore[union-attr]
             return frame  # type: ignore[return-value]
@@ -198,6 +211,13 @@ class Recording:
     target_px : ndarray, shape (K, 2)
         Recorded marker position (NaN where not seen).
     frame_paths : list of Path
+    theta_meas_rad : ndarray, shape (K,)
+        Measurement accepted on each frame (NaN where none).
+    true_roll_rad : ndarray, shape (K,)
+        Simulated roll ``psi`` (NaN off the simulator).
+    q_motor_mm : ndarray, shape (K, n)
+        Measured motor positions (NaN where unknown, and in recordings made before
+        they were recorded).
     """
 
     directory: Path
@@ -209,6 +229,9 @@ class Recording:
     theta_hat_rad: NDArray[np.float64]
     target_px: NDArray[np.float64]
     frame_paths: list[Path]
+    theta_meas_rad: NDArray[np.float64]
+    true_roll_rad: NDArray[np.float64]
+    q_motor_mm: NDArray[np.float64]
 
     def __len__(self) -> int:
         return len(self.frame_paths)
@@ -234,6 +257,17 @@ def _number(text: str, source: str, field: str, *, required: bool) -> float:
     if not math.isfinite(value):
         raise InputError(f"{source}: field '{field}': not finite")
     return value
+
+
+_OPTIONAL_NUMBERS = (
+    "flow_x_px",
+    "flow_y_px",
+    "theta_hat_deg",
+    "theta_meas_deg",
+    "true_roll_deg",
+    "target_x_px",
+    "target_y_px",
+)
 
 
 def load_recording(directory: str | Path) -> Recording:
@@ -278,8 +312,10 @@ def load_recording(directory: str | Path) -> Recording:
         src = f"{csv_path}: line {line}"
         for name in ("t_us", "cmd_x_px", "cmd_y_px", *(f"q{i}_mm" for i in range(n))):
             cols.setdefault(name, []).append(_number(row[name], src, name, required=True))
-        for name in ("flow_x_px", "flow_y_px", "theta_hat_deg", "target_x_px", "target_y_px"):
-            cols.setdefault(name, []).append(_number(row[name], src, name, required=False))
+        for name in (*_OPTIONAL_NUMBERS, *motor_columns(n)):
+            # Motor columns are absent in recordings made before they were recorded.
+            value = row.get(name) or ""
+            cols.setdefault(name, []).append(_number(value, src, name, required=False))
     paths = []
     for line, row in enumerate(rows, start=2):
         rel = Path(row["frame"])
@@ -297,4 +333,7 @@ def load_recording(directory: str | Path) -> Recording:
         theta_hat_rad=np.radians(arr["theta_hat_deg"]),
         target_px=np.stack([arr["target_x_px"], arr["target_y_px"]], axis=1),
         frame_paths=paths,
+        theta_meas_rad=np.radians(arr["theta_meas_deg"]),
+        true_roll_rad=np.radians(arr["true_roll_deg"]),
+        q_motor_mm=np.stack([arr[name] for name in motor_columns(n)], axis=1),
     )

@@ -20,14 +20,9 @@ from typing import Any
 import numpy as np
 
 from continuum_servo.errors import InputError
-from continuum_servo.hardware.link import Channel, RobotReceiver
+from continuum_servo.hardware.link import RobotReceiver, open_channel
 from continuum_servo.hardware.protocol import FrameEncoding, StateFlags
-from continuum_servo.hardware.transport import (
-    Endpoint,
-    UdpTransport,
-    open_transport,
-    parse_endpoint,
-)
+from continuum_servo.hardware.transport import Endpoint, UdpTransport, parse_endpoint
 from continuum_servo.signals import stop_on_signals
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
@@ -186,15 +181,19 @@ def open_fake_robot(
     encoding: FrameEncoding = FrameEncoding.RAW,
     heartbeat_timeout_s: float = 0.3,
     max_age_s: float | None = 0.5,
+    key_file: str | None = None,
     on_event: EventSink | None = None,
 ) -> FakeRobot:
     """Bind ``listen`` (UDP or serial) and build the fake robot around ``sim``.
 
-    A ``listening`` event gives the bound address (useful with port 0).
+    A ``listening`` event gives the bound address (useful with port 0) and whether the
+    link is authenticated (``key_file``: see
+    :func:`~continuum_servo.hardware.link.open_channel`).
     """
-    transport = open_transport(listen, server=True)
+    channel = open_channel(listen, server=True, key_file=key_file, max_age_s=max_age_s)
+    transport = channel.transport
     receiver = RobotReceiver(
-        Channel(transport, max_age_s=max_age_s),
+        channel,
         n_tendons=sim.section.n_tendons,
         q_limit_mm=sim.q_limit_mm,
         heartbeat_timeout_s=heartbeat_timeout_s,
@@ -205,7 +204,14 @@ def open_fake_robot(
             address = str(Endpoint("udp", host=host, port=port))
         else:
             address = str(listen)
-        on_event({"event": "listening", "address": address, "frames": send_frames})
+        on_event(
+            {
+                "event": "listening",
+                "address": address,
+                "frames": send_frames,
+                "authenticated": channel.key is not None,
+            }
+        )
     return FakeRobot(receiver, sim, send_frames=send_frames, encoding=encoding, on_event=on_event)
 
 
@@ -220,6 +226,7 @@ def serve_fake_robot(
     heartbeat_timeout_s: float = 0.3,
     allow_remote: bool = False,
     lockstep: bool = False,
+    key_file: str | None = None,
     emit: EventSink,
 ) -> dict[str, Any]:
     """What ``continuum-servo fake-robot`` does: serve until ``seconds`` or a signal.
@@ -234,6 +241,8 @@ def serve_fake_robot(
     lockstep : bool
         One frame per set-point, stamped with simulated time (:meth:`FakeRobot.run_lockstep`),
         instead of real time.
+    key_file : str, optional
+        Pre-shared key file; required for a non-loopback ``listen``.
     emit : callable
         Receives the events (listening, hold, resume, summary).
 
@@ -256,6 +265,7 @@ def serve_fake_robot(
         send_frames=send_frames,
         encoding=encoding,
         heartbeat_timeout_s=heartbeat_timeout_s,
+        key_file=key_file,
         on_event=emit,
     )
     summary: dict[str, Any] = {}

@@ -9,6 +9,7 @@ from pydantic import Field
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.control import ControllerConfig
+from continuum_servo.hardware.dynamixel import DynamixelRig
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.loop import RIG_LOOP_CONFIG, LoopConfig
 from continuum_servo.safety import SafetyConfig
@@ -45,6 +46,9 @@ class RigConfig(FrozenModel):
         not the simulated trial's).
     safety : SafetyConfig
         Frame gate and watchdog; default a 0.5 s watchdog (``RIG_LOOP_CONFIG``).
+    dynamixel : DynamixelRig or None
+        Which Dynamixel motor drives which tendon (``--robot dynamixel://...``);
+        None: tendon ``i`` on the URL's ``ids[i]``.
     """
 
     length_mm: float = Field(20.0, gt=0.0, allow_inf_nan=False)
@@ -57,6 +61,7 @@ class RigConfig(FrozenModel):
     controller: ControllerConfig = ControllerConfig(q_limit_mm=1.0, rate_limit_mm_s=4.0)
     tracker: TrackerConfig = RIG_LOOP_CONFIG.tracker
     safety: SafetyConfig = RIG_LOOP_CONFIG.safety
+    dynamixel: DynamixelRig | None = None
 
     @property
     def section(self) -> TendonSection:

@@ -54,11 +54,19 @@ __all__ = ["ServoStep", "ServoSummary", "run_servo", "step_event"]
 
 @dataclass(frozen=True)
 class ServoStep:
-    """One period of the rig's loop: its :class:`~continuum_servo.loop.LoopStep`, and
-    whether its set-points went out."""
+    """One period of the rig's loop: its :class:`~continuum_servo.loop.LoopStep`,
+    whether its set-points went out, and the motor positions of the robot's last STATE
+    (mm; None without a robot)."""
 
     step: LoopStep
     sent: bool
+    q_motor_mm: NDArray[np.float64] | None = None
+
+    @property
+    def frame(self) -> NDArray[np.uint8] | None:
+        """The period's frame, None when none (or no image) arrived."""
+        frame = self.step.frame
+        return frame if isinstance(frame, np.ndarray) and frame.ndim in (2, 3) else None
 
     @property
     def k(self) -> int:
@@ -293,15 +301,22 @@ def run_servo(
             sent = _send(link, step, dry_run=dry_run, lockstep=lockstep)
             q_mm = step.q_setpoint_mm
             summary.add(step, sent)
+            measured = _measured_motors(link)
             if recorder is not None:
-                recorder.write_step(step)
+                recorder.write_step(step, q_motor_mm=measured)
             if on_step is not None:
-                on_step(ServoStep(step, sent))
+                on_step(ServoStep(step, sent, measured))
     finally:
         summary.wall_s = time.monotonic() - start
         if link is not None:
             summary.link = link.counters()
     return summary
+
+
+def _measured_motors(link: RobotLink | None) -> NDArray[np.float64] | None:
+    """The motor positions of the robot's last STATE, mm (None before any)."""
+    state = None if link is None else link.state
+    return None if state is None else np.asarray(state.q_motor_mm, dtype=np.float64)
 
 
 def _service_link(link: RobotLink | None) -> bool:
