@@ -118,7 +118,7 @@ def _series(env, alpha, estimator="iir", seed=0):
         t_s=t,
         target_px=target,
         distance_px=np.hypot(*(target - CENTRE).T),
-        true_target_px=nan2,
+        true_target_px=target,
         theta_hat_rad=np.radians(-30 * (1 - np.exp(-t))),
         theta_meas_rad=zeros,
         flow_px=nan2,

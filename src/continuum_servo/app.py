@@ -13,7 +13,7 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.errors import InputError
@@ -28,6 +28,9 @@ from continuum_servo.recording import Recorder
 from continuum_servo.signals import stop_on_signals
 from continuum_servo.teleop import KeyboardOperator, OperatorTarget
 from continuum_servo.vision.sources import open_source
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions, RerunView
 
 __all__ = ["servo_session", "teleop_session"]
 
@@ -54,7 +57,7 @@ def _frames(stack: ExitStack, camera: str, link: NetworkRobotLink | None) -> Fra
     return source_frames(iter(source), lambda: source.last_frame)
 
 
-def _step_sink(emit: Emit | None, view: Any) -> Callable[[ServoStep], None] | None:
+def _step_sink(emit: Emit | None, view: RerunView | None) -> Callable[[ServoStep], None] | None:
     """The per-period callback: a ``step`` event and/or the live view's sample."""
     if emit is None and view is None:
         return None
@@ -90,7 +93,7 @@ def servo_session(
     jacobian_at_target: bool = True,
     meta: dict[str, Any] | None = None,
     stop: Callable[[], bool] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     emit: Emit,
 ) -> ServoSummary:
     """What ``continuum-servo servo`` does: open the camera, the link and the recorder, run.
@@ -197,7 +200,7 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     key_file: str | None = None,
     emit: Emit,
 ) -> ServoSummary:

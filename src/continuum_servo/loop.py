@@ -9,8 +9,9 @@ order:
    ``(timestamp_s, frame)`` pair, or None); after a gap longer than the watchdog's
    timeout the tracker and the target provider restart;
 2. a :class:`TargetProvider` says where the target is in the frame (:class:`TargetFix`;
-   the marker detectors through :class:`MarkerTarget`, an operator's virtual target in
-   teleoperation, later the patch tracker and task schedules);
+   the marker detectors through :class:`MarkerTarget`, the patch tracker
+   (:class:`~continuum_servo.vision.patch.PatchTracker`, ``--target patch:...``; see
+   :func:`make_target`), an operator's virtual target in teleoperation, task schedules);
 3. the :class:`~continuum_servo.vision.FeatureTracker` measures the image motion;
 4. the :class:`~continuum_servo.control.ServoController` learns from the motion and
    steps (or holds).
@@ -43,6 +44,8 @@ from continuum_servo.safety import Admission, SafetyConfig, SafetyMonitor, hold_
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
 from continuum_servo.vision.markers import MarkerDetector
 from continuum_servo.vision.motion import invalid_motion
+from continuum_servo.vision.patch import PatchTracker, parse_target
+from continuum_servo.vision.target import TargetFix
 
 __all__ = [
     "RIG_LOOP_CONFIG",
@@ -53,34 +56,11 @@ __all__ = [
     "ServoLoop",
     "TargetFix",
     "TargetProvider",
+    "make_target",
 ]
 
 STAGES = ("safety", "detect", "track", "control")
 """The stages of :meth:`ServoLoop.step` whose wall-clock cost is measured."""
-
-
-@dataclass(frozen=True)
-class TargetFix:
-    """Where the target is in one frame.
-
-    Attributes
-    ----------
-    px : ndarray, shape (2,), or None
-        Target ``(x, y)`` in image px; None when not seen (lost).
-    index : int
-        Which target of a task is active (a sequence task); 0 for a single target.
-    confidence : float
-        In ``[0, 1]``; 0 when lost.
-    """
-
-    px: NDArray[np.float64] | None
-    index: int = 0
-    confidence: float = 1.0
-
-    @classmethod
-    def lost(cls, index: int = 0) -> TargetFix:
-        """No target in this frame (``px`` None, confidence 0)."""
-        return cls(None, index, 0.0)
 
 
 class TargetProvider(Protocol):
@@ -120,6 +100,28 @@ class MarkerTarget:
     def reset(self) -> None:
         """Search the whole next frame."""
         self._last_px = None
+
+
+def make_target(target: str, marker: str = "aruco", *, seed: int = 0) -> TargetProvider:
+    """The provider of a ``--target``: ``marker`` (the ``marker`` detector) or a patch.
+
+    Parameters
+    ----------
+    target : str
+        ``marker``, ``patch:X,Y[,SIZE]`` or ``patch:auto[,SIZE]``
+        (:func:`~continuum_servo.vision.patch.parse_target`).
+    marker : str
+        The marker detector's kind for ``marker`` (``"aruco"``, ``"dot"``).
+    seed : int
+        Seed of ``patch:auto``'s choice.
+
+    Raises
+    ------
+    InputError
+        A malformed ``--target``.
+    """
+    spec = parse_target(target)
+    return PatchTracker(spec, seed=seed) if spec.is_patch else MarkerTarget(marker)
 
 
 class LoopConfig(FrozenModel):

@@ -5,6 +5,8 @@ matplotlib is imported lazily so that the maths never depends on it, and every f
 never touched. The figures read :class:`TrialSeries`, which a
 :class:`~continuum_servo.experiments.trial.TrialRecord` is.
 
+The target is the true one (the marker, or a patch target's fixture point).
+
 - :func:`plot_distance`: pixel distance to the target over time, one panel per
   environment, one line per alpha (the paper's Fig. 5).
 - :func:`plot_target_path`: the target's path in pixel space for two alphas in one
@@ -50,10 +52,10 @@ class TrialSeries(Protocol):
     def t_s(self) -> NDArray[np.float64]: ...  # (T,)
 
     @property
-    def target_px(self) -> NDArray[np.float64]: ...  # (T, 2), NaN where not seen
+    def true_target_px(self) -> NDArray[np.float64]: ...  # (T, 2), NaN out of view
 
     @property
-    def distance_px(self) -> NDArray[np.float64]: ...  # (T,)
+    def true_distance_px(self) -> NDArray[np.float64]: ...  # (T,)
 
     @property
     def theta_hat_deg(self) -> NDArray[np.float64]: ...  # (T,)
@@ -115,7 +117,7 @@ def plot_distance(series: Sequence[TrialSeries], path: str | Path, *, tol_px: fl
         for s in (s for s in series if s.env == env):
             ax.plot(
                 s.t_s,
-                s.distance_px,
+                s.true_distance_px,
                 color=colours[s.label],
                 lw=1.0,
                 label=None if s.label in seen else s.label,
@@ -192,7 +194,7 @@ def plot_target_path(
     cx, cy = (w - 1) / 2, (h - 1) / 2
     colours = _colours(chosen)
     for s in chosen:
-        xy = s.target_px
+        xy = s.true_target_px
         ax.plot(xy[:, 0], xy[:, 1], color=colours[s.label], lw=1.0, label=s.label)
         first = np.flatnonzero(np.isfinite(xy[:, 0]))
         if first.size:

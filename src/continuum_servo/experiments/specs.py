@@ -18,7 +18,8 @@ from pydantic import Field, field_validator
 from continuum_servo.adaptation import DEFAULT_ALPHA
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.trial import TrialConfig
+from continuum_servo.experiments.trial import TrialConfig, check_target
+from continuum_servo.vision.patch import checked_target
 
 __all__ = [
     "EXTRA_ESTIMATORS",
@@ -60,6 +61,13 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -85,6 +93,13 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @field_validator("alphas")
     @classmethod
@@ -97,7 +112,13 @@ class StudyConfig(FrozenModel):
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
-    common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    common = {
+        "seconds": cfg.seconds,
+        "texture": cfg.texture,
+        "faults": cfg.faults,
+        "target": cfg.target,
+        "plant": cfg.plant,
+    }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
@@ -126,14 +147,19 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
     """The :class:`~continuum_servo.experiments.trial.TrialConfig` of a spec."""
     from continuum_servo.sim import load_environment
 
-    env = load_environment(spec.env)
+    env = load_environment(spec.env).with_plant(spec.plant)
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
         from continuum_servo.sim import environment_with_faults, faults_from_spec
 
         env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
-    kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
+    kw: dict[str, Any] = {
+        "env": env,
+        "seconds": spec.seconds,
+        "seed": spec.seed,
+        "target": spec.target,
+    }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha)
     elif spec.estimator in ("none", "kalman"):
@@ -144,6 +170,13 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
 
 
 def validate_specs(specs: Sequence[TrialSpec]) -> None:
-    """Load every environment, texture and fault spec once, so bad input fails before any run."""
-    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+    """Load every environment, texture and fault spec once, so bad input fails before any run.
+
+    A patch target is also taken from each scene's first frame (a featureless patch or
+    one outside the image fails here, naming ``--target``).
+    """
+    for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         trial_config(spec)
+    patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
+    for spec in patches.values():
+        check_target(trial_config(spec))

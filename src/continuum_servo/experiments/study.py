@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from continuum_servo.config import FrozenModel
 from continuum_servo.errors import InputError
@@ -60,6 +60,12 @@ from continuum_servo.logs import (
     trial_csv_columns,
 )
 
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
+
 __all__ = [
     "PAPER_ALPHAS",
     "PAPER_ENVS",
@@ -72,7 +78,15 @@ __all__ = [
     "trial_specs",
 ]
 
-EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality", "faults")
+EXTRA_CSV_COLUMNS = (
+    "held",
+    "reason",
+    "flow_valid",
+    "flow_quality",
+    "faults",
+    "true_target_x_px",
+    "true_target_y_px",
+)
 
 
 def run_one_trial(
@@ -82,7 +96,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
 ) -> tuple[dict[str, Any], TrialRecord]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -233,7 +247,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
-    rerun: Any = None,
+    rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:

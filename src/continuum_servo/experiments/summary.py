@@ -62,8 +62,12 @@ def _circular_std_deg(theta_rad: np.ndarray) -> float | None:
 
 
 def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str, Any]:
-    """The summary record of one trial (fields of ``summary.json``) from its record."""
-    out = classify_trial(record.t_s, record.target_px, record.centre_px)
+    """The summary record of one trial (fields of ``summary.json``) from its record.
+
+    Verdicts and metrics come from the true target (the marker, or the fixture point of a
+    patch target), not from what the detector reported.
+    """
+    out = classify_trial(record.t_s, record.true_target_px, record.centre_px)
     n = record.n_frames
     theta_deg = record.theta_hat_deg
     last10 = record.t_s >= record.t_s[-1] - 10.0 if n else np.zeros(0, dtype=bool)
@@ -96,7 +100,8 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
     """A trial's per-frame CSV read back as a :class:`TrialRecord` (rows so far).
 
     For a trial run by another process or session (``--resume``); what the CSV does not
-    hold (ground-truth target and motor positions, wall times) is NaN or zero.
+    hold (wall times; the motors and the true target in logs older than those columns)
+    is NaN or zero, the true target then the detected one.
     """
     with Path(csv_path).open(newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
@@ -108,6 +113,9 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
         return np.stack([_column(rows, x), _column(rows, y)], axis=1).reshape(-1, 2)
 
     target = pair("target_x_px", "target_y_px")
+    # Logs written before the true target was logged fall back to the detected one.
+    has_truth = bool(rows) and "true_target_x_px" in rows[0]
+    truth = pair("true_target_x_px", "true_target_y_px") if has_truth else target
     q = np.stack([_column(rows, f"q{i}_mm") for i in range(n)], axis=1).reshape(-1, n)
     return TrialRecord(
         config=config,
@@ -117,7 +125,7 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
         t_s=_column(rows, "t_s"),
         target_px=target,
         distance_px=np.linalg.norm(target - camera.centre_px, axis=1),
-        true_target_px=np.full_like(target, np.nan),
+        true_target_px=truth,
         theta_hat_rad=np.radians(_column(rows, "theta_hat_deg")),
         theta_meas_rad=np.radians(_column(rows, "theta_meas_deg")),
         flow_px=pair("flow_x_px", "flow_y_px"),
@@ -125,7 +133,9 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
         flow_quality=_column(rows, "flow_quality"),
         command_px=pair("cmd_x_px", "cmd_y_px"),
         q_setpoint_mm=q,
-        q_motor_mm=np.full_like(q, np.nan),
+        q_motor_mm=np.stack([_column(rows, f"q{i}_motor_mm") for i in range(n)], axis=1).reshape(
+            -1, n
+        ),
         true_roll_rad=np.radians(_column(rows, "true_roll_deg")),
         held=_column(rows, "held") == 1.0,
         reason=tuple(r.get("reason", "") for r in rows),

@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
@@ -35,16 +35,24 @@ from continuum_servo.adaptation import (
 from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.geometry import wrap_angle
-from continuum_servo.hardware.rig import rig_from_environment
+from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
 from continuum_servo.logs import FrameTruth
-from continuum_servo.loop import LoopConfig, LoopStep, MarkerTarget, ServoLoop
+from continuum_servo.loop import LoopConfig, LoopStep, ServoLoop, make_target
 from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.vision import TrackerConfig
+from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
-__all__ = ["FrameCallback", "Trial", "TrialConfig", "TrialRecord", "run_trial"]
+__all__ = [
+    "FrameCallback",
+    "Trial",
+    "TrialConfig",
+    "TrialRecord",
+    "check_target",
+    "run_trial",
+]
 
 FrameCallback = Callable[[LoopStep, FrameTruth], None]
 """``on_frame(step, truth)``, called after each camera period of a trial.
@@ -97,6 +105,11 @@ class TrialConfig(FrozenModel):
     safety : SafetyConfig
         Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`); default the
         :class:`~continuum_servo.loop.LoopConfig`'s (0.25 s watchdog on simulated time).
+    target : str
+        ``marker`` (the scene's marker) or a patch target ``patch:X,Y[,SIZE]`` /
+        ``patch:auto[,SIZE]`` (:mod:`continuum_servo.vision.patch`): the scene is then
+        rendered without its marker, and the true target is the fixture point under the
+        patch's centre in the first frame.
     """
 
     env: str | Environment = "one-bend"
@@ -111,6 +124,12 @@ class TrialConfig(FrozenModel):
     tracker: TrackerConfig = LoopConfig().tracker
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -121,8 +140,14 @@ class TrialConfig(FrozenModel):
         return self
 
     def environment(self) -> Environment:
-        """The :class:`Environment` (loading a preset or file; bad input: InputError)."""
-        return self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        """The :class:`Environment` (loading a preset or file; bad input: InputError).
+
+        With a patch target the scene has no marker (``scene.marker = "none"``).
+        """
+        env = self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        if parse_target(self.target).is_patch:
+            env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
+        return env
 
     def make_estimator(self) -> OrientationEstimator:
         """The configured estimator (bad parameters: InputError naming the field)."""
@@ -287,7 +312,7 @@ def _jacobian(cfg: TrialConfig, env: Environment) -> JacobianProvider:
 
 def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
     """The configured controller, or the environment's limits and frame period."""
-    return rig_from_environment(env).controller if cfg.controller is None else cfg.controller
+    return controller_for(env) if cfg.controller is None else cfg.controller
 
 
 class Trial:
@@ -312,7 +337,8 @@ class Trial:
             self.estimator,
             camera=env.pinhole_camera,
         )
-        self.loop = ServoLoop(controller, MarkerTarget(env.scene.marker), config.loop)
+        self.target = make_target(config.target, env.scene.marker, seed=config.seed)
+        self.loop = ServoLoop(controller, self.target, config.loop)
         self.sim = FaultyCatheter(
             SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed
         )
@@ -333,9 +359,10 @@ class Trial:
             for k in range(self.n_frames):
                 step = self.loop.step(sim.t_s, delivery, q)
                 q = step.q_setpoint_mm
+                _patch_truth(self.target, sim)
                 truth = FrameTruth(
                     true_roll_rad=sim.true_roll_rad,
-                    true_target_px=sim.marker_px(),
+                    true_target_px=sim.target_px(),
                     q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
                     faults="+".join(sim.active),
                 )
@@ -396,6 +423,28 @@ def _stack(values: list[Any], width: int | None) -> NDArray[np.float64]:
     shape = () if width is None else (width,)
     rows = [np.full(shape, np.nan) if v is None else v for v in values]
     return np.array(rows, dtype=np.float64).reshape(len(rows), *shape)
+
+
+def check_target(config: TrialConfig) -> None:
+    """Take a patch target's template from the trial's first frame, so a bad one fails early.
+
+    Raises
+    ------
+    InputError
+        The patch leaves the image, is too small or featureless (naming ``--target``).
+    """
+    if not parse_target(config.target).is_patch:
+        return
+    env = config.environment()
+    frame = SimulatedCatheter(env, seed=config.seed).reset(seed=config.seed)
+    make_target(config.target, env.scene.marker, seed=config.seed).locate(frame, 0.0)
+
+
+def _patch_truth(target: object, sim: FaultyCatheter) -> None:
+    """Once a patch target has its template, make the fixture point under it the truth."""
+    if isinstance(target, PatchTracker) and target.centre_px is not None:
+        if not sim.sim.has_target_point:
+            sim.sim.set_target_point(target.centre_px, target.spec.size_px)
 
 
 def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:

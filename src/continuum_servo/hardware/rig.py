@@ -18,7 +18,7 @@ from continuum_servo.vision import TrackerConfig
 if TYPE_CHECKING:
     from continuum_servo.sim import Environment
 
-__all__ = ["RigConfig", "load_rig", "rig_from_environment"]
+__all__ = ["RigConfig", "controller_for", "load_rig", "rig_from_environment"]
 
 
 class RigConfig(FrozenModel):
@@ -85,6 +85,15 @@ def load_rig(path: str | None) -> RigConfig:
     return model_from_mapping(RigConfig, load_toml(path), str(path))
 
 
+def controller_for(env: Environment) -> ControllerConfig:
+    """The controller defaults with the environment's tendon limits and frame period."""
+    return ControllerConfig(
+        q_limit_mm=env.robot.q_limit_mm,
+        rate_limit_mm_s=env.robot.rate_limit_mm_s,
+        dt_s=1.0 / env.camera.fps,
+    )
+
+
 def rig_from_environment(
     env: Environment, *, loop: LoopConfig | None = None, depth_mm: float | None = None
 ) -> RigConfig:
@@ -112,11 +121,7 @@ def rig_from_environment(
         k1=camera.k1,
         depth_mm=env.fixture_distance_mm if depth_mm is None else depth_mm,
         marker=env.scene.marker,
-        controller=ControllerConfig(
-            q_limit_mm=env.robot.q_limit_mm,
-            rate_limit_mm_s=env.robot.rate_limit_mm_s,
-            dt_s=1.0 / env.camera.fps,
-        ),
+        controller=controller_for(env),
         tracker=loop.tracker,
         safety=loop.safety,
     )
