@@ -271,6 +271,7 @@ def test_older_recording_takes_start_time_or_its_creation_time(recording, tmp_pa
             "--start-time",
         ),
         (["{res}", "--format", "mcap", "--out", "{tmp}/x.mcap", "--trial", "nope"], "--trial"),
+        (["{rec}", "--format", "mcap", "--out", "{tmp}/x.mcap", "--trial", "a"], "is a recording"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_overwrites_nothing(

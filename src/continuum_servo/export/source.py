@@ -233,6 +233,8 @@ def load_rig_log(
     if not root.is_dir():
         raise InputError(f"{root}: folder not found")
     if (root / "meta.json").is_file():
+        if trial is not None:
+            raise InputError(f"--trial: {root} is a recording (one run), not a trial folder")
         return log_of_recording(load_recording(root), start_time)
     if (root / "study.json").is_file():
         return _from_trial_folder(root, trial, start_time)
