@@ -226,6 +226,10 @@ def _video_path(video: str | Path | None, spec: TrialSpec, single: bool) -> Path
     return v if single else v.with_name(f"{v.stem}_{spec.trial_id}{v.suffix}")
 
 
+def _path_text(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
 class StudyResult(FrozenModel):
     """What :func:`run_study` did."""
 
@@ -250,6 +254,7 @@ def run_study(
     rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
+    executor: Any = None,
 ) -> StudyResult:
     """Run a study (or one trial) into ``out_dir``: logs, summary and figures.
 
@@ -273,6 +278,9 @@ def run_study(
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
         Run these instead of :func:`trial_specs` of ``cfg`` (the ``run`` command).
+    executor : Executor, optional
+        Run the trials there (``reproduce --engine ray``,
+        :mod:`continuum_servo.experiments.study_remote`) instead of the process pool.
 
     Returns
     -------
@@ -308,13 +316,26 @@ def run_study(
     results: dict[str, TrialRecord] = {}
     single = len(specs) == 1
 
-    def finished(trial_id: str, summary: dict[str, Any], result: TrialRecord) -> None:
+    frames = 0
+
+    def finished(trial_id: str, summary: dict[str, Any], result: TrialRecord | None) -> None:
+        nonlocal frames
         ran.append(trial_id)
-        results[trial_id] = result
+        frames += int(summary["frames"])
+        if result is not None:  # a remote trial's record stays there: its CSV is read
+            results[trial_id] = result
         write_summary(out, specs)
 
     with _progress(show_progress, total_frames, len(todo)) as advance:
-        if jobs == 1:
+        if executor is not None:
+            from continuum_servo.experiments.study_remote import run_trials_on
+
+            def on_record(rec: dict[str, Any]) -> None:
+                finished(str(rec["id"]), rec, None)
+
+            videos = [_path_text(_video_path(video, s, single)) for s in todo]
+            interrupted = run_trials_on(executor, todo, out, videos, advance, on_record, errors)
+        elif jobs == 1:
             for spec in todo:
                 try:
                     summary, result = run_one_trial(
@@ -353,7 +374,6 @@ def run_study(
             for trial_id in silent:
                 errors.setdefault(trial_id, "worker ended without a record")
     records = write_summary(out, specs)
-    frames = sum(results[t].n_frames for t in ran)
     figures = [] if interrupted else [str(p) for p in make_figures(out, specs, results)]
     return StudyResult(
         records=records,
