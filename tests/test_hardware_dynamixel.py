@@ -31,7 +31,8 @@ from continuum_servo.hardware.dynamixel import (
     profile_velocity_units,
 )
 from continuum_servo.hardware.dynamixel_sim import SimulatedServoBus, crc16
-from continuum_servo.hardware.servo import RigConfig, load_rig, run_servo
+from continuum_servo.hardware.rig import RigConfig, load_rig
+from continuum_servo.hardware.servo import run_servo
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
 MM_PER_REV = 6.0

@@ -140,6 +140,9 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
     key: Path | None = _KEY_OPTION,
     plant: str | None = _PLANT_OPTION,
 ) -> None:
@@ -159,6 +162,7 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         key_file=None if key is None else str(key),
         emit=_emit_json,
         plant=plant,
@@ -183,7 +187,7 @@ def dynamixel_sim(
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
     from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
-    from continuum_servo.hardware.servo import load_rig
+    from continuum_servo.hardware.rig import load_rig
 
     if not mm_per_rev > 0:
         raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
@@ -240,13 +244,15 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.adaptation import DEFAULT_ALPHA
+    from continuum_servo.app import servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     servo_session(
         camera=camera,
         robot=robot,
@@ -360,8 +366,8 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.app import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
