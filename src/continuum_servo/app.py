@@ -127,7 +127,8 @@ def servo_session(
     rerun : RerunOptions, optional
         Show every period in Rerun (:mod:`continuum_servo.export.rerun_view`).
     emit : callable
-        Receives the events (``step``, ``summary``).
+        Receives the events (``hold`` and ``resume`` as they happen, ``step``,
+        ``summary``).
 
     Returns
     -------
@@ -182,6 +183,7 @@ def servo_session(
             stop=lambda: stopped() or (stop is not None and stop()),
             target=target,
             jacobian_at_target=jacobian_at_target,
+            on_event=emit,  # hold / resume as they happen, whatever the verbosity
         )
     emit(summary.as_dict())
     return summary

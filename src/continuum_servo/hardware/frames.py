@@ -6,6 +6,8 @@ A getter is ``next_frame(timeout_s) -> (t_s, frame) or None``: it waits at most
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -52,12 +54,41 @@ def source_frames(
     """A frame getter over a :class:`~continuum_servo.vision.sources.FrameSource` iterator.
 
     ``raw()`` returns the source's raw (BGR or gray) last frame, which the marker
-    detector needs for a coloured dot. The end of a file source ends the run.
+    detector needs for a coloured dot. A reader thread takes the frames from the source
+    (at most two ahead, so a file source is still read in order, frame by frame), and
+    the getter waits at most ``timeout_s`` for the next one: a source that stalls (a
+    camera that stops delivering) returns None, and the loop holds, instead of blocking
+    the loop and its heartbeats. The end of the source ends the run (StopIteration); an
+    error while reading is raised in the caller.
     """
+    ready: queue.Queue[Frame | BaseException | None] = queue.Queue(maxsize=2)
+
+    def read() -> None:
+        try:
+            for t_s, gray in frames:
+                image = raw()  # right after the frame, in this thread: the same frame
+                ready.put((t_s, gray if image is None else image))
+        except Exception as exc:  # handed to the caller, who reports it
+            ready.put(exc)
+        ready.put(None)
+
+    threading.Thread(target=read, name="frame-source", daemon=True).start()
+    ended = False
 
     def get(timeout_s: float) -> Frame | None:
-        t_s, gray = next(frames)
-        image = raw()
-        return t_s, gray if image is None else image
+        nonlocal ended
+        if ended:
+            raise StopIteration
+        try:
+            item = ready.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None
+        if item is None:
+            ended = True
+            raise StopIteration
+        if isinstance(item, BaseException):
+            ended = True
+            raise item
+        return item
 
     return get

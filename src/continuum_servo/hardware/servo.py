@@ -18,7 +18,9 @@ the link. Safety, in order:
 - ``dry_run``: everything is computed, logged and recorded, but no SETPOINT is sent
   (heartbeats still are, so a robot on the link stays alive and holds still).
 
-Every hold is counted by reason in the :class:`ServoSummary`. With ``lockstep`` (a
+Every hold is counted by reason in the :class:`ServoSummary`, and each change between
+holding and moving is reported as it happens (``on_event``: ``hold`` with its reason,
+``resume``; the CLI prints them as JSON lines, as ``fake-robot`` does). With ``lockstep`` (a
 simulator behind the link that advances one frame per set-point, ``fake-robot
 --lockstep``) the set-points go out on every period, held ones too, and the loop's
 clock is the frames' timestamps: the rig path then computes exactly what
@@ -49,7 +51,7 @@ from continuum_servo.loop import LoopStep, MarkerTarget, ServoLoop, TargetProvid
 from continuum_servo.recording import Recorder
 from continuum_servo.vision import ImageMotion
 
-__all__ = ["ServoStep", "ServoSummary", "run_servo", "step_event"]
+__all__ = ["HoldEvents", "ServoStep", "ServoSummary", "run_servo", "step_event"]
 
 
 @dataclass(frozen=True)
@@ -161,6 +163,29 @@ def step_event(servo_step: ServoStep) -> dict[str, Any]:
     }
 
 
+class HoldEvents:
+    """Turn the periods' hold status into ``hold`` / ``resume`` events on transitions.
+
+    Parameters
+    ----------
+    sink : callable
+        Receives ``{"event": "hold", "reason": ..., "t_s": ...}`` when a hold begins,
+        ``{"event": "resume", "t_s": ...}`` when the loop moves again.
+    """
+
+    def __init__(self, sink: Callable[[dict[str, Any]], None]) -> None:
+        self.sink = sink
+        self.holding = False
+
+    def period(self, t_s: float, held: bool, reason: str) -> None:
+        """Report the period at ``t_s`` (s): held or moving, and why."""
+        if held and not self.holding:
+            self.sink({"event": "hold", "reason": reason, "t_s": round(t_s, 6)})
+        elif self.holding and not held:
+            self.sink({"event": "resume", "t_s": round(t_s, 6)})
+        self.holding = held
+
+
 class _RigClock:
     """The rig loop's two times per period: the log's ``t_s`` and the watchdog's.
 
@@ -234,6 +259,7 @@ def run_servo(
     target: TargetProvider | None = None,
     jacobian_at_target: bool = True,
     lockstep: bool = False,
+    on_event: Callable[[dict[str, Any]], None] | None = None,
 ) -> ServoSummary:
     """Run the visual servo until ``seconds``, the end of the frames, or ``stop()``.
 
@@ -269,6 +295,8 @@ def run_servo(
     lockstep : bool
         Send the set-points on every period (held ones too) and run the watchdog on the
         frames' timestamps: for a simulator that advances one frame per set-point.
+    on_event : callable, optional
+        Receives the ``hold`` and ``resume`` events (:class:`HoldEvents`).
 
     Returns
     -------
@@ -280,6 +308,7 @@ def run_servo(
     loop: ServoLoop | None = None
     q_mm = np.zeros(rig.n_tendons)
     clock = _RigClock(lockstep)
+    events = HoldEvents(on_event) if on_event is not None else None
     start = time.monotonic()
     try:
         while seconds is None or time.monotonic() - start < seconds:
@@ -291,7 +320,10 @@ def run_servo(
                 break
             lost = _service_link(link)
             if loop is None and (got is None or np.ndim(got[1]) < 2):
-                summary.holds["robot_lost" if lost else "no_frame"] += 1
+                reason = "robot_lost" if lost else "no_frame"
+                summary.holds[reason] += 1
+                if events is not None:
+                    events.period(clock.times(got)[0], True, reason)
                 continue  # nothing to size the camera model by yet
             if loop is None:
                 loop = _rig_loop(rig, estimator, got[1], target, jacobian_at_target)  # type: ignore[index]
@@ -301,6 +333,8 @@ def run_servo(
             sent = _send(link, step, dry_run=dry_run, lockstep=lockstep)
             q_mm = step.q_setpoint_mm
             summary.add(step, sent)
+            if events is not None:
+                events.period(step.t_s, step.held, step.reason)
             measured = _measured_motors(link)
             if recorder is not None:
                 recorder.write_step(step, q_motor_mm=measured)

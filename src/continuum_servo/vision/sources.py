@@ -91,12 +91,23 @@ class _CaptureSource(FrameSource):
     def _timestamp(self, k: int) -> float:
         """Timestamp of the k-th frame read, s."""
 
+    # How long reads may keep failing before the source ends: 0 for files (a failed
+    # read is their end); a live camera retries (a dropped USB frame is not the end).
+    give_up_s: float = 0.0
+
     def __iter__(self) -> Iterator[Frame]:
         k = 0
+        failing_since: float | None = None
         while True:
             ok, raw = self._cap.read()
             if not ok or raw is None:
-                return
+                now = time.monotonic()
+                failing_since = now if failing_since is None else failing_since
+                if now - failing_since >= self.give_up_s:
+                    return
+                time.sleep(0.01)
+                continue
+            failing_since = None
             yield self._emit(self._timestamp(k), raw)
             k += 1
 
@@ -117,6 +128,8 @@ class CameraSource(_CaptureSource):
     InputError
         The device or URL cannot be opened.
     """
+
+    give_up_s = 5.0  # failed reads are retried for this long (the servo holds meanwhile)
 
     def __init__(self, device: int | str) -> None:
         label = f"camera {device}" if isinstance(device, int) else f"camera stream {device}"
