@@ -387,6 +387,7 @@ def test_servo_records_the_robots_motors_and_saves_the_view(fake_robot, tmp_path
     assert np.abs(rec.q_motor_mm).max() <= 1.0 + 1e-9
     rows, values = _rrd_rows(rrd)
     assert rows["/camera/image"] == rows["/camera/image/command"] == len(rec)
+    assert 0 < rows["/camera/image/points"] <= len(rec)  # the tracked features, live
     for i in range(4):
         np.testing.assert_allclose(
             values[f"/tendons/position/q{i}"], rec.q_motor_mm[:, i], rtol=1e-5, atol=1e-9

@@ -22,7 +22,6 @@ from continuum_servo.hardware.link import NetworkRobotLink, open_channel
 from continuum_servo.hardware.rig import RigConfig
 from continuum_servo.hardware.servo import ServoStep, ServoSummary, run_servo, step_event
 from continuum_servo.hardware.transport import parse_endpoint
-from continuum_servo.logs import step_row
 from continuum_servo.loop import TargetProvider
 from continuum_servo.recording import Recorder
 from continuum_servo.signals import stop_on_signals
@@ -66,10 +65,9 @@ def _step_sink(emit: Emit | None, view: RerunView | None) -> Callable[[ServoStep
         if emit is not None:
             emit(step_event(step))
         if view is not None:
-            from continuum_servo.export.rerun_view import sample_from_row
+            from continuum_servo.export.rerun_view import sample_from_step
 
-            row = step_row(step.step, q_motor_mm=step.q_motor_mm)
-            view.log(sample_from_row(row, step.step.q_setpoint_mm.size, step.frame))
+            view.log(sample_from_step(step.step, frame=step.frame, q_motor_mm=step.q_motor_mm))
 
     return on_step
 

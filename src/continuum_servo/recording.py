@@ -218,6 +218,8 @@ class Recording:
     q_motor_mm : ndarray, shape (K, n)
         Measured motor positions (NaN where unknown, and in recordings made before
         they were recorded).
+    flow_valid : ndarray of bool, shape (K,)
+        The tracker's verdict on each recorded flow.
     """
 
     directory: Path
@@ -232,6 +234,7 @@ class Recording:
     theta_meas_rad: NDArray[np.float64]
     true_roll_rad: NDArray[np.float64]
     q_motor_mm: NDArray[np.float64]
+    flow_valid: NDArray[np.bool_]
 
     def __len__(self) -> int:
         return len(self.frame_paths)
@@ -336,4 +339,5 @@ def load_recording(directory: str | Path) -> Recording:
         theta_meas_rad=np.radians(arr["theta_meas_deg"]),
         true_roll_rad=np.radians(arr["true_roll_deg"]),
         q_motor_mm=np.stack([arr[name] for name in motor_columns(n)], axis=1),
+        flow_valid=np.array([row["flow_valid"] == "1" for row in rows], dtype=bool),
     )

@@ -63,9 +63,6 @@ from continuum_servo.logs import (
 if TYPE_CHECKING:
     from continuum_servo.export.rerun_view import RerunOptions
 
-if TYPE_CHECKING:
-    from continuum_servo.export.rerun_view import RerunOptions
-
 __all__ = [
     "PAPER_ALPHAS",
     "PAPER_ENVS",
@@ -174,9 +171,9 @@ def run_one_trial(
             if recorder is not None:
                 recorder.write_step(step, truth)
             if view is not None:
-                from continuum_servo.export.rerun_view import sample_from_row
+                from continuum_servo.export.rerun_view import sample_from_step
 
-                view.log(sample_from_row(row, n, trial.frame_of(step), step.motion.points_curr))
+                view.log(sample_from_step(step, frame=trial.frame_of(step), truth=truth))
             pending += 1
             if progress is not None and pending >= 30:
                 progress(pending)

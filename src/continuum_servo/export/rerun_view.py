@@ -28,7 +28,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,6 +38,10 @@ from continuum_servo.export import check_new_output
 from continuum_servo.export.source import RigLog, log_of_recording
 from continuum_servo.geometry import wrap_angle
 
+if TYPE_CHECKING:
+    from continuum_servo.logs import FrameTruth
+    from continuum_servo.loop import LoopStep
+
 __all__ = [
     "ARROW_SCALE",
     "TIMELINE",
@@ -46,7 +50,6 @@ __all__ = [
     "ViewSample",
     "log_to_view",
     "rerun_options",
-    "sample_from_row",
     "sample_from_step",
     "show_replay",
     "write_rrd",
@@ -282,63 +285,43 @@ def rerun_options(live: bool, save: str | Path | None) -> RerunOptions | None:
     return None if not live and save is None else RerunOptions(live, save)
 
 
-def _opt(value: Any) -> NDArray[np.float64] | None:
-    return None if value is None else np.asarray(value, dtype=np.float64)
-
-
-def sample_from_row(
-    row: dict[str, Any],
-    n_tendons: int,
+def sample_from_step(
+    step: LoopStep,
+    *,
     frame: NDArray[np.uint8] | None = None,
-    points_px: NDArray[np.float64] | None = None,
+    truth: FrameTruth | None = None,
+    q_motor_mm: ArrayLike | None = None,
 ) -> ViewSample:
-    """A view sample from a per-frame log row (degrees, None for missing: the trial's
-    :data:`~continuum_servo.experiments.trial.FrameCallback` row)."""
+    """A view sample from one period of the loop (:class:`~continuum_servo.loop.LoopStep`).
 
-    def rad(name: str) -> float | None:
-        return None if row.get(name) is None else math.radians(row[name])
-
-    def pair(prefix: str) -> NDArray[np.float64] | None:
-        x, y = row.get(f"{prefix}_x_px"), row.get(f"{prefix}_y_px")
-        return None if x is None or y is None else np.array([x, y], dtype=np.float64)
-
-    motors = [row.get(f"q{i}_motor_mm") for i in range(n_tendons)]
-    return ViewSample(
-        t_s=float(row["t_s"]),
-        frame=frame,
-        points_px=points_px,
-        target_px=pair("target"),
-        flow_px=pair("flow"),
-        command_px=pair("cmd"),
-        distance_px=row.get("distance_px"),
-        theta_hat_rad=rad("theta_hat_deg"),
-        theta_meas_rad=rad("theta_meas_deg"),
-        true_roll_rad=rad("true_roll_deg"),
-        q_setpoint_mm=np.array([row[f"q{i}_mm"] for i in range(n_tendons)], dtype=np.float64),
-        q_motor_mm=None if None in motors else np.array(motors, dtype=np.float64),
-    )
-
-
-def sample_from_step(step: Any) -> ViewSample:
-    """A view sample from a :class:`~continuum_servo.hardware.servo.ServoStep`."""
-    out, motion = step.output, step.motion
-    target = _opt(step.target_px)
-    distance = None
-    if target is not None and step.frame is not None:
-        h, w = step.frame.shape[:2]  # distance to PinholeCamera.centre_px
-        distance = float(np.hypot(target[0] - (w - 1) / 2.0, target[1] - (h - 1) / 2.0))
+    Parameters
+    ----------
+    step : LoopStep
+    frame : ndarray of uint8, optional
+        The camera image of the period (default: the step's frame, if it is one).
+    truth : FrameTruth, optional
+        The simulator's ground truth: the true roll and the motors.
+    q_motor_mm : array_like, shape (n,), optional
+        Measured motor positions (the rig's STATE); default the truth's.
+    """
+    if frame is None and isinstance(step.frame, np.ndarray) and step.frame.ndim in (2, 3):
+        frame = step.frame
+    motion = step.motion
+    if q_motor_mm is None and truth is not None:
+        q_motor_mm = truth.q_motor_mm
     return ViewSample(
         t_s=step.t_s,
-        frame=step.frame,
-        points_px=None if motion is None else _opt(motion.points_curr),
-        target_px=target,
-        flow_px=None if motion is None or not motion.valid else _opt(motion.flow),
-        command_px=None if out is None else _opt(out.command_px),
-        distance_px=distance,
-        theta_hat_rad=None if out is None else out.theta_hat_rad,
-        theta_meas_rad=None if out is None else out.theta_meas_rad,
-        q_setpoint_mm=None if out is None else _opt(out.q_setpoint_mm),
-        q_motor_mm=_opt(step.q_motor_mm),
+        frame=frame,
+        points_px=np.asarray(motion.points_curr, dtype=np.float64),
+        target_px=step.target_px,
+        flow_px=np.asarray(motion.flow, dtype=np.float64) if motion.valid else None,
+        command_px=step.command_px,
+        distance_px=step.distance_px,
+        theta_hat_rad=step.theta_hat_rad,
+        theta_meas_rad=step.theta_meas_rad,
+        true_roll_rad=None if truth is None else truth.true_roll_rad,
+        q_setpoint_mm=step.q_setpoint_mm,
+        q_motor_mm=None if q_motor_mm is None else np.asarray(q_motor_mm, dtype=np.float64),
     )
 
 

@@ -44,8 +44,9 @@ class RigLog:
     t_ns : ndarray of int64, shape (K,)
         Frame times from the start, ns.
     target_px, flow_px, command_px : ndarray, shape (K, 2)
-        Detected marker (NaN where not seen), measured flow (NaN where none) and the
-        command sent after the frame, px (flow and command per frame).
+        Detected marker (NaN where not seen), measured flow (NaN where none was
+        measured or the tracker rejected it) and the command sent after the frame, px
+        (flow and command per frame).
     distance_px : ndarray, shape (K,)
         ``|target - centre|`` (NaN where not seen).
     theta_hat_rad, theta_meas_rad, true_roll_rad : ndarray, shape (K,)
@@ -137,7 +138,7 @@ def log_of_recording(recording: Recording, start_time: str | None = None) -> Rig
         start_unix_ns=start_time_ns(recording.directory, recording.meta, start_time),
         t_ns=np.round(recording.t_s * 1e9).astype(np.int64),
         target_px=recording.target_px,
-        flow_px=recording.flow_px,
+        flow_px=np.where(recording.flow_valid[:, None], recording.flow_px, np.nan),
         command_px=recording.command_px,
         distance_px=np.linalg.norm(recording.target_px - centre, axis=1),
         theta_hat_rad=recording.theta_hat_rad,
@@ -199,7 +200,7 @@ def _from_trial_folder(directory: Path, trial: str | None, start_time: str | Non
         start_unix_ns=start_time_ns(directory, None, start_time),
         t_ns=np.round(col("t_s") * 1e9).astype(np.int64),
         target_px=pair("target"),
-        flow_px=pair("flow"),
+        flow_px=np.where(col("flow_valid")[:, None] == 1, pair("flow"), np.nan),
         command_px=pair("cmd"),
         distance_px=col("distance_px"),
         theta_hat_rad=np.radians(col("theta_hat_deg")),
