@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -398,3 +400,91 @@ def test_dynamixel_sim_servo_closes_the_loop_in_one_command(capsys):
     # the hold at exit); no tendon left the limits.
     assert bus["counts"]["sync_writes"] == servo["link"]["sent"]["SETPOINT"] + 2
     assert max(abs(q) for q in bus["q_motor_mm"]) <= 1.0 + MM_PER_TICK
+
+
+@pytest.fixture(scope="module")
+def marker_frames(tmp_path_factory):
+    """Forty rendered frames of the 'no-bend' scene as an image folder (the camera)."""
+    sim = SimulatedCatheter(load_environment("no-bend"), seed=3)
+    folder = tmp_path_factory.mktemp("frames")
+    frame = sim.reset(seed=3)
+    for k in range(40):
+        assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
+        frame = sim.step(np.full(4, 0.005 * k))
+    return folder
+
+
+def _robot_url(bus: SimulatedServoBus) -> str:
+    return f"dynamixel://{bus.device}?ids=1,2,3,4&baud=1000000&mm_per_rev={MM_PER_REV:g}"
+
+
+def test_servo_cli_drives_the_bus_and_holds_at_exit(bus_factory, marker_frames, capsys):
+    bus = bus_factory()
+    argv = ["servo", "--camera", str(marker_frames), "--robot", _robot_url(bus), "--verbose"]
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 0
+    events = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    summary = events[-1]
+    sent = summary["link"]["sent"]["SETPOINT"]
+    assert sent == sum(e["sent"] for e in events if e["event"] == "step") > 0
+    _wait_until(lambda: bus.counts["sync_writes"] == sent + 2)  # + start-up goals + hold
+    # The last goals are the hold: the present positions read at exit, torque still on.
+    goals = np.array([bus.servos[i].get(ADDR_GOAL_POSITION, 4) for i in (1, 2, 3, 4)])
+    assert np.max(np.abs(goals - bus.present_ticks())) <= round(0.05 / MM_PER_TICK)
+    assert all(s.torque for s in bus.servos.values())
+
+
+def test_teleop_cli_on_the_bus(bus_factory, marker_frames):
+    bus = bus_factory()
+    primary, secondary = os.openpty()  # teleop reads arrow keys from a terminal
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "continuum_servo.cli", "teleop", "--camera",
+             str(marker_frames), "--robot", _robot_url(bus), "--seconds", "30"],
+            stdin=secondary, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        while proc.poll() is None:  # keys sent before teleop reads the terminal are flushed
+            os.write(primary, b"\x1b[C")  # push right (latched)
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        os.close(secondary)
+        os.close(primary)
+    assert proc.returncode == 0, err
+    summary = json.loads(out.splitlines()[-1])
+    assert summary["link"]["robot_lost"] == 0
+    sent = summary["link"]["sent"]["SETPOINT"]
+    assert sent > 0
+    _wait_until(lambda: bus.counts["sync_writes"] == sent + 2)
+
+
+@pytest.mark.parametrize(
+    ("robot", "message"),
+    [
+        ("dynamixel:///dev/ttyNONE?ids=1,2,3,4&mm_per_rev=6", "--robot: cannot open"),
+        ("dynamixel:///dev/ttyNONE?ids=1,2,3,4", "field 'mm_per_rev' is required"),
+        ("BUS?ids=1,2,3,4&baud=1000000&mm_per_rev=6", "servo id 3 on /dev/"),  # silent
+    ],
+)
+def test_servo_cli_bad_dynamixel_robot_exits_2_with_one_line(
+    bus_factory, marker_frames, robot, message
+):
+    bus = bus_factory()
+    bus.silence(3)
+    robot = robot.replace("BUS", f"dynamixel://{bus.device}")
+    proc = subprocess.run(
+        [sys.executable, "-m", "continuum_servo.cli", "servo", "--camera", str(marker_frames),
+         "--robot", robot],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and message in proc.stderr, proc.stderr
+    assert not any(s.torque for s in bus.servos.values())
+
+
+def test_camera_robot_is_refused_on_a_dynamixel_bus(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["servo", "--camera", "robot", "--robot", "dynamixel:///dev/ttyUSB0?ids=1"])
+    assert info.value.code == 2
+    assert "a Dynamixel bus has none" in capsys.readouterr().err

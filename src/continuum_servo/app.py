@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING, Any
 
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.errors import InputError
+from continuum_servo.hardware.dynamixel import open_dynamixel_link
 from continuum_servo.hardware.frames import FrameGetter, link_frames, source_frames
-from continuum_servo.hardware.link import NetworkRobotLink, open_channel
+from continuum_servo.hardware.link import NetworkRobotLink, RobotLink, open_channel
 from continuum_servo.hardware.rig import RigConfig
 from continuum_servo.hardware.servo import ServoStep, ServoSummary, run_servo, step_event
 from continuum_servo.hardware.transport import parse_endpoint
@@ -46,9 +47,54 @@ def _check_servo_options(
         raise InputError("--robot: required unless --dry-run")
     if camera == "robot" and robot is None:
         raise InputError("--camera: 'robot' needs --robot (the frames come over the link)")
+    if camera == "robot" and _is_dynamixel(robot):
+        raise InputError("--camera: 'robot' needs a link with frames; a Dynamixel bus has none")
 
 
-def _frames(stack: ExitStack, camera: str, link: NetworkRobotLink | None) -> FrameGetter:
+def _is_dynamixel(robot: str | None) -> bool:
+    return robot is not None and robot.strip().startswith("dynamixel://")
+
+
+def _open_link(
+    stack: ExitStack,
+    robot: str | None,
+    rig: RigConfig,
+    *,
+    allow_remote: bool,
+    key_file: str | None,
+    max_age_s: float | None,
+    state_timeout_s: float,
+) -> RobotLink | None:
+    """The link of ``--robot``, closed (the robot holding) when ``stack`` closes.
+
+    ``dynamixel://`` is a Dynamixel bus (:mod:`continuum_servo.hardware.dynamixel`, the
+    rig's ``[dynamixel]`` table and limits); anything else is the package's protocol
+    over UDP or serial.
+    """
+    if robot is None:
+        return None
+    link: RobotLink
+    if _is_dynamixel(robot):
+        link = open_dynamixel_link(
+            robot,
+            rig.dynamixel,
+            n_tendons=rig.n_tendons,
+            q_limit_mm=rig.controller.q_limit_mm,
+            rate_limit_mm_s=rig.controller.rate_limit_mm_s,
+            state_timeout_s=state_timeout_s,
+        )
+    else:
+        endpoint = parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
+        link = NetworkRobotLink(
+            open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
+            state_timeout_s=state_timeout_s,
+            name=f"--robot {robot}",
+        )
+    stack.callback(link.close)  # holds the robot
+    return link
+
+
+def _frames(stack: ExitStack, camera: str, link: RobotLink | None) -> FrameGetter:
     """The frame getter of ``--camera`` (the link's FRAME messages for ``robot``)."""
     if camera == "robot":
         assert link is not None
@@ -104,8 +150,9 @@ def servo_session(
         Camera index, stream URL, video file, image folder, or ``"robot"`` for the
         frames the robot streams over the link.
     robot : str or None
-        Robot URL (``udp://127.0.0.1:9870``, ``serial:///dev/ttyUSB0``); may be None
-        only with ``dry_run``.
+        Robot URL (``udp://127.0.0.1:9870``, ``serial:///dev/ttyUSB0``,
+        ``dynamixel:///dev/ttyUSB0?ids=1,2,3,4&mm_per_rev=31.4``); may be None only with
+        ``dry_run``.
     estimator_meta : dict
         Name and parameters of the estimator, for the recording's ``meta.json``.
     max_age_s : float or None
@@ -134,20 +181,16 @@ def servo_session(
     ServoSummary
     """
     _check_servo_options(camera, robot, dry_run, seconds)
-    endpoint = (
-        None
-        if robot is None
-        else parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
-    )
     with ExitStack() as stack:
-        link: NetworkRobotLink | None = None
-        if endpoint is not None:
-            link = NetworkRobotLink(
-                open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
-                state_timeout_s=state_timeout_s,
-                name=f"--robot {robot}",
-            )
-            stack.callback(link.close)  # sends HOLD
+        link = _open_link(
+            stack,
+            robot,
+            rig,
+            allow_remote=allow_remote,
+            key_file=key_file,
+            max_age_s=max_age_s,
+            state_timeout_s=state_timeout_s,
+        )
         next_frame = _frames(stack, camera, link)
         recorder = None
         if record is not None:

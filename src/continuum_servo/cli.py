@@ -220,7 +220,10 @@ def servo(
         ..., "--camera", help="Camera index, stream URL, video file, image folder, or 'robot'."
     ),
     robot: str | None = typer.Option(
-        None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
+        None,
+        "--robot",
+        help="Robot URL: udp://127.0.0.1:9870, serial:///dev/ttyUSB0?baud=N, or "
+        "dynamixel:///dev/ttyUSB0?ids=1,2,3,4&baud=N&mm_per_rev=X.",
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
@@ -334,7 +337,9 @@ def teleop(
     camera: str | None = typer.Option(
         None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
     ),
-    robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
+    robot: str | None = typer.Option(
+        None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
+    ),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
