@@ -486,3 +486,24 @@ def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, tmp_path):
         server.wait(timeout=10)
     rows, _ = _rrd_rows(received)  # a file without its footer: read up to its last message
     assert rows["/camera/image"] == rows["/camera/image/command"] == 12
+
+
+def test_rerun_without_a_viewer_exits_2_before_the_run(tmp_path):
+    with socket.socket() as probe:
+        if probe.connect_ex(("127.0.0.1", 9876)) == 0:
+            pytest.skip("a viewer listens on 9876")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    argv = ["run", "--env", "no-bend", "--seconds", "0.2", "--out", tmp_path / "res", "--rerun"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: --rerun: no Rerun viewer on 127.0.0.1:9876 and none could be started "
+        "(no display?); use --rerun-save FILE.rrd"
+    ]
+    assert not (tmp_path / "res").exists()

@@ -23,7 +23,10 @@ from __future__ import annotations
 import logging
 import math
 import re
+import shutil
 import socket
+import subprocess
+import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -71,24 +74,50 @@ def _viewer_listening(timeout_s: float = 0.5) -> bool:
         return False
 
 
-def ensure_viewer() -> None:
-    """Spawn a Rerun viewer on 127.0.0.1:VIEWER_PORT unless one listens there already.
+def _viewer_executable() -> str:
+    """The Rerun viewer binary that ships with rerun-sdk (else ``rerun`` on the PATH)."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).parent / "rerun"
+        if binary.is_file():
+            return str(binary)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise InputError("--rerun: no Rerun viewer executable (pip install rerun-sdk)")
+    return found
+
+
+def ensure_viewer(timeout_s: float = 10.0) -> None:
+    """Start a Rerun viewer on 127.0.0.1:VIEWER_PORT unless one listens there already.
+
+    The viewer is bound to loopback (Rerun's own spawn listens on every interface) and
+    detached, so it stays open after the run.
 
     Raises
     ------
     InputError
-        None listens and none could be started (no display, no ``rerun`` executable).
+        None listens and none could be started (no display, no executable).
     """
     if _viewer_listening():
         return
-    import rerun as rr
-
-    rr.spawn(port=VIEWER_PORT, connect=False, recording=rr.RecordingStream(APPLICATION_ID))
-    if not _viewer_listening():
-        raise InputError(
-            f"--rerun: no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
-            "started (no display?); use --rerun-save FILE.rrd"
-        )
+    argv = [_viewer_executable(), "--bind", "127.0.0.1", "--port", str(VIEWER_PORT)]
+    dev = subprocess.DEVNULL
+    viewer = subprocess.Popen(argv, stdin=dev, stdout=dev, stderr=dev, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and viewer.poll() is None:
+        if _viewer_listening(0.2):
+            return
+        time.sleep(0.1)
+    if viewer.poll() is None:
+        viewer.kill()  # started but never listened: do not leave it behind
+    viewer.wait()
+    raise InputError(
+        f"--rerun: no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
+        "started (no display?); use --rerun-save FILE.rrd"
+    )
 
 
 @dataclass(frozen=True)
