@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -17,6 +18,9 @@ except ImportError:  # pragma: no cover - depends on the installed typer
 
 from continuum_servo import __version__
 from continuum_servo.errors import InputError
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 app = typer.Typer(
     name="continuum-servo",
@@ -31,6 +35,20 @@ def fail(message: str) -> typer.Exit:
     """Print a one-line error on stderr and return the exit (status 2) to raise."""
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
+
+
+# Options shared by run, servo, replay and teleop (docs/integrations.md).
+_RERUN_OPTION = typer.Option(
+    False, "--rerun", help="Show the run in Rerun (spawn a viewer or connect to the open one)."
+)
+_RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
+
+
+def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
+    """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
+    from continuum_servo.export.rerun_view import rerun_options
+
+    return rerun_options(live, save)
 
 
 @app.callback()
@@ -61,6 +79,11 @@ def envs(
             typer.echo(f"  {key + ':':<12s}{value}")
 
 
+_PLANT_OPTION = typer.Option(
+    None, "--plant", help="Simulator plant: effects (default) or physics (docs/physics.md)."
+)
+
+
 @app.command()
 def snapshot(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
@@ -69,6 +92,7 @@ def snapshot(
     texture: Path | None = typer.Option(  # noqa: B008
         None, "--texture", help="Image file to use as the fixture texture."
     ),
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Write the simulated camera view at rest, as the controller sees it."""
     import cv2
@@ -79,7 +103,7 @@ def snapshot(
         raise InputError(f"--out: '{out}' must end in .png")
     if not out.parent.is_dir():
         raise InputError(f"--out: directory '{out.parent}' does not exist")
-    environment = load_environment(env)
+    environment = load_environment(env).with_plant(plant)
     if texture is not None:
         environment = environment.with_texture(texture)
     frame = SimulatedCatheter(environment, seed=seed).reset(seed=seed)
@@ -116,7 +140,11 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
     key: Path | None = _KEY_OPTION,
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -134,7 +162,43 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         key_file=None if key is None else str(key),
+        emit=_emit_json,
+        plant=plant,
+    )
+
+
+@app.command("dynamixel-sim")
+def dynamixel_sim(
+    ids: str = typer.Option("1,2,3,4", "--ids", help="Servo ids on the bus, comma separated."),
+    mm_per_rev: float = typer.Option(6.0, "--mm-per-rev", help="Tendon travel per turn, mm."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="Rig TOML file: its [dynamixel] table maps motors to tendons."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    servo: bool = typer.Option(
+        False, "--servo", help="Also run the visual servo here, on the catheter's camera."
+    ),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+) -> None:
+    """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
+    from continuum_servo.hardware.dynamixel import parse_ids
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.rig import load_rig
+
+    if not mm_per_rev > 0:
+        raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
+    serve_dynamixel_sim(
+        ids=parse_ids(ids, "--ids"),
+        mm_per_rev=mm_per_rev,
+        rig=load_rig(None if rig is None else str(rig)),
+        env=env,
+        seed=seed,
+        seconds=seconds,
+        servo_alpha=alpha if servo else None,
         emit=_emit_json,
     )
 
@@ -156,7 +220,10 @@ def servo(
         ..., "--camera", help="Camera index, stream URL, video file, image folder, or 'robot'."
     ),
     robot: str | None = typer.Option(
-        None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
+        None,
+        "--robot",
+        help="Robot URL: udp://127.0.0.1:9870, serial:///dev/ttyUSB0?baud=N, or "
+        "dynamixel:///dev/ttyUSB0?ids=1,2,3,4&baud=N&mm_per_rev=X.",
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
@@ -176,21 +243,24 @@ def servo(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
     key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.adaptation import DEFAULT_ALPHA
+    from continuum_servo.app import servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     servo_session(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         dry_run=dry_run,
         seconds=seconds,
@@ -199,8 +269,24 @@ def servo(
         max_age_s=None if max_age == 0 else max_age,
         key_file=None if key is None else str(key),
         verbose=verbose,
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+def _estimator(name: str, params: dict) -> object:
+    """``make_estimator(name, **params)``; an error in a field names its option (--alpha)."""
+    from continuum_servo.adaptation import make_estimator
+
+    try:
+        return make_estimator(name, **params)
+    except InputError as exc:
+        message = str(exc)
+        for key in params:
+            _, found, rest = message.partition(f"field '{key}': ")
+            if found:
+                raise InputError(f"--{key}: {rest}") from None
+        raise
 
 
 @app.command()
@@ -213,6 +299,8 @@ def replay(
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
@@ -220,10 +308,15 @@ def replay(
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
+    view_options = _rerun(rerun, rerun_save)
     recording = load_recording(directory)
     estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
+    if view_options is not None:
+        from continuum_servo.export.rerun_view import show_replay
+
+        show_replay(view_options, recording, result)
     typer.echo(f"replayed {len(recording)} frames from {directory}")
     for label, theta in result.theta_hat_rad.items():
         n_used = int(result.accepted[label].sum())
@@ -244,7 +337,9 @@ def teleop(
     camera: str | None = typer.Option(
         None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
     ),
-    robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
+    robot: str | None = typer.Option(
+        None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
+    ),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
@@ -255,13 +350,18 @@ def teleop(
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
     key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
-    from continuum_servo.adaptation import make_estimator
     from continuum_servo.logs import markdown_table
 
     if measure:
         from continuum_servo.sim import PRESETS
+
+        if seconds is not None and not seconds > 3.0:  # the first 3 s are left out
+            raise InputError(f"--seconds: must be > 3 s with --measure, got {seconds}")
+        _estimator("iir", {"alpha": alpha})  # a bad --alpha is named before the runs
         from continuum_servo.teleop import measure_teleop_table
 
         rows = measure_teleop_table(
@@ -271,8 +371,8 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.app import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
@@ -281,7 +381,7 @@ def teleop(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         speed_px=speed,
         look=look,
@@ -290,8 +390,32 @@ def teleop(
         record=None if record is None else str(record),
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+@app.command()
+def export(
+    directory: Path = typer.Argument(  # noqa: B008
+        ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
+    ),
+    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    out: Path = typer.Option(  # noqa: B008
+        ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
+    ),
+    trial: str | None = typer.Option(None, "--trial", help="Trial id, in a folder of several."),
+    start_time: str | None = typer.Option(
+        None, "--start-time", help="Wall clock of t = 0: ISO 8601 or Unix s (older recordings)."
+    ),
+) -> None:
+    """Export a run for Foxglove / ROS 2 (rosbag2, mcap) or Rerun (docs/integrations.md)."""
+    from continuum_servo.export import export_run
+
+    counts = export_run(directory, fmt, out, trial=trial, start_time=start_time)
+    typer.echo(f"wrote {out} ({sum(counts.values())} {'rows' if fmt == 'rerun' else 'messages'})")
+    for name, count in counts.items():
+        typer.echo(f"  {name}: {count}")
 
 
 _OPTION_OF_FIELD = {
@@ -313,7 +437,8 @@ def _from_options(model: type, data: dict) -> object:
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else ""
         option = _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-        raise fail(f"{option}: {first.get('msg', 'invalid value')}") from None
+        message = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
+        raise fail(f"{option}: {message}") from None
 
 
 def _default_out() -> Path:
@@ -386,6 +511,14 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
+
+_ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
+_ADDRESS_OPTION = typer.Option(
+    None, "--address", help="With --engine ray: 'auto' or ray://HOST:PORT (default: a local Ray)."
+)
 
 
 @app.command()
@@ -410,6 +543,7 @@ def reproduce(
     ),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
@@ -417,6 +551,9 @@ def reproduce(
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -443,12 +580,19 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "plant": plant,
+            "target": target,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
-    result = run_study(
-        cfg, out_dir, jobs=jobs, resume=resume is not None, video=video, show_progress=progress
-    )
+    from continuum_servo.experiments.executor import make_executor
+
+    kw = {"jobs": jobs, "resume": resume is not None, "video": video, "show_progress": progress}
+    if engine == "local" and address is None:  # today's process pool
+        result = run_study(cfg, out_dir, **kw)
+    else:
+        with make_executor(engine, jobs=jobs, address=address) as executor:
+            result = run_study(cfg, out_dir, executor=executor, **kw)
     _report_study(result, out_dir)
 
 
@@ -461,6 +605,7 @@ def run(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
@@ -468,7 +613,10 @@ def run(
     record: Path | None = typer.Option(  # noqa: B008
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
@@ -483,8 +631,11 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "plant": plant,
+        "target": target,
     }
     spec = _from_options(TrialSpec, data)
+    view = _rerun(rerun, rerun_save)
     cfg = StudyConfig(
         envs=(env,),
         alphas=(alpha,),
@@ -492,12 +643,106 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        plant=spec.plant,
+        target=spec.target,
     )
     out_dir = out or _default_out()
     result = run_study(
-        cfg, out_dir, jobs=1, video=video, record=record, show_progress=progress, specs=[spec]
+        cfg,
+        out_dir,
+        jobs=1,
+        video=video,
+        record=record,
+        rerun=view,
+        show_progress=progress,
+        specs=[spec],
     )
     _report_study(result, out_dir)
+
+
+@app.command()
+def sweep(
+    sweep_file: Path | None = typer.Argument(  # noqa: B008
+        None, help="TOML sweep file (docs/robustness.md); options override its keys."
+    ),
+    param: list[str] | None = typer.Option(  # noqa: B008
+        None, "--param", help="NAME=LO:HI:STEP (grid), NAME=LO:HI (range), NAME=A,B (repeatable)."
+    ),
+    samples: int | None = typer.Option(None, "--samples", help="Latin-hypercube points."),
+    design_seed: int | None = typer.Option(None, "--design-seed", help="Seed of the hypercube."),
+    env: str | None = typer.Option(None, "--env", help="Base environment (default one-bend)."),
+    estimator: list[str] | None = typer.Option(  # noqa: B008
+        None, "--estimator", help="Estimators (repeatable; default iir)."
+    ),
+    alpha: list[float] | None = typer.Option(  # noqa: B008
+        None, "--alpha", help="IIR alphas (repeatable; default 0.95)."
+    ),
+    task: list[str] | None = typer.Option(  # noqa: B008
+        None, "--task", help="Tasks (repeatable; default target)."
+    ),
+    seconds: float | None = typer.Option(None, "--seconds", help="Length of each trial, s."),
+    seeds: int | None = typer.Option(None, "--seeds", help="Repeat each point with N seeds."),
+    seed: int | None = typer.Option(None, "--seed", help="First seed."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel trials."),
+    out: Path | None = _OUT_OPTION,
+    resume: bool = typer.Option(False, "--resume", help="Continue the sweep in --out."),
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
+    progress: bool = _PROGRESS_OPTION,
+) -> None:
+    """Sweep environment parameters x estimators: one table, success maps (docs/robustness.md)."""
+    from continuum_servo.experiments.executor import make_executor
+    from continuum_servo.experiments.sweep import (
+        design_from_file,
+        design_from_options,
+        load_design,
+        parse_param,
+        run_sweep,
+    )
+
+    if resume and out is None:
+        raise InputError("--resume: give the sweep's folder with --out")
+    data = design_from_file(sweep_file) if sweep_file is not None else {}
+    data["params"] = {**data.get("params", {}), **dict(parse_param(p) for p in param or [])}
+    given = {
+        "samples": samples,
+        "design_seed": design_seed,
+        "env": env,
+        "estimators": tuple(estimator) if estimator else None,
+        "alphas": tuple(alpha) if alpha else None,
+        "tasks": tuple(task) if task else None,
+        "seconds": seconds,
+        "seeds": seeds,
+        "first_seed": seed,
+    }
+    data.update({k: v for k, v in given.items() if v is not None})
+    nothing_given = sweep_file is None and not param and all(v is None for v in given.values())
+    if resume and nothing_given:
+        design = load_design(out)
+    else:
+        design = design_from_options(data, "" if sweep_file is None else str(sweep_file))
+    out_dir = out or _default_out()
+    with make_executor(engine, jobs=jobs, address=address) as executor:
+        result = run_sweep(design, out_dir, executor, resume=resume, show_progress=progress)
+    n = len(result.rows)
+    conv = sum(bool(r["converged"]) for r in result.rows)
+    per = result.wall_s / result.ran if result.ran else 0.0
+    typer.echo(
+        f"{n} row(s) ({result.ran} run now, {result.skipped} kept, {result.retried} retried), "
+        f"{conv} converged; {result.wall_s:.1f} s wall ({per:.2f} s per trial run, "
+        f"{executor.jobs} worker(s), engine {engine}); wrote "
+        + ", ".join(Path(f).name for f in result.files)
+        + f" in {out_dir}"
+    )
+    for trial_id, err in result.errors.items():
+        typer.echo(f"error: trial {trial_id}: {err}", err=True)
+    if result.interrupted:
+        typer.echo(
+            f"interrupted: rows so far kept; continue with --out {out_dir} --resume", err=True
+        )
+        raise typer.Exit(code=130)
+    if result.errors:
+        raise typer.Exit(code=1)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -91,12 +91,23 @@ class _CaptureSource(FrameSource):
     def _timestamp(self, k: int) -> float:
         """Timestamp of the k-th frame read, s."""
 
+    # How long reads may keep failing before the source ends: 0 for files (a failed
+    # read is their end); a live camera retries (a dropped USB frame is not the end).
+    give_up_s: float = 0.0
+
     def __iter__(self) -> Iterator[Frame]:
         k = 0
+        failing_since: float | None = None
         while True:
             ok, raw = self._cap.read()
             if not ok or raw is None:
-                return
+                now = time.monotonic()
+                failing_since = now if failing_since is None else failing_since
+                if now - failing_since >= self.give_up_s:
+                    return
+                time.sleep(0.01)
+                continue
+            failing_since = None
             yield self._emit(self._timestamp(k), raw)
             k += 1
 
@@ -117,6 +128,8 @@ class CameraSource(_CaptureSource):
     InputError
         The device or URL cannot be opened.
     """
+
+    give_up_s = 5.0  # failed reads are retried for this long (the servo holds meanwhile)
 
     def __init__(self, device: int | str) -> None:
         label = f"camera {device}" if isinstance(device, int) else f"camera stream {device}"
@@ -302,7 +315,8 @@ def open_source(spec: int | str | Path | SimulatorLike, **options: Any) -> Frame
     """
     if isinstance(spec, SimulatorLike):
         return SimulatorSource(spec, **options)
-    if isinstance(spec, bool):
+    if isinstance(spec, bool) or (isinstance(spec, str) and not spec.strip()):
+        # An empty string would otherwise open the current folder as an image folder.
         raise InputError(f"source: expected a camera index, URL, path or simulator, got {spec!r}")
     if isinstance(spec, int) or (isinstance(spec, str) and spec.strip().isdigit()):
         return CameraSource(int(spec), **options)
