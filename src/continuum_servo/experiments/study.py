@@ -238,6 +238,9 @@ class StudyResult(FrozenModel):
     figures: list[str]
     wall_s: float
     frames: int
+    phase_s: dict[str, float] = {}
+    """Where ``wall_s`` went: ``trials`` (the trials, net of summaries), ``summaries``
+    (the summary rewritten after every trial and at the end), ``figures``."""
 
 
 def run_study(
@@ -314,6 +317,14 @@ def run_study(
     single = len(specs) == 1
 
     frames = 0
+    summaries_s = 0.0
+
+    def summarize() -> list[dict[str, Any]]:
+        nonlocal summaries_s
+        t0 = time.perf_counter()
+        records = write_summary(out, specs)
+        summaries_s += time.perf_counter() - t0
+        return records
 
     def finished(trial_id: str, summary: dict[str, Any], result: TrialRecord | None) -> None:
         nonlocal frames
@@ -321,7 +332,7 @@ def run_study(
         frames += int(summary["frames"])
         if result is not None:  # a remote trial's record stays there: its CSV is read
             results[trial_id] = result
-        write_summary(out, specs)
+        summarize()
 
     with _progress(show_progress, total_frames, len(todo)) as advance:
         if executor is not None:
@@ -370,8 +381,11 @@ def run_study(
             interrupted, silent = run_pool(todo, task, jobs, handle)
             for trial_id in silent:
                 errors.setdefault(trial_id, "worker ended without a record")
-    records = write_summary(out, specs)
+    trials_end, summaries_during_trials_s = time.perf_counter(), summaries_s
+    records = summarize()
+    figures_start = time.perf_counter()
     figures = [] if interrupted else [str(p) for p in make_figures(out, specs, results)]
+    end = time.perf_counter()
     return StudyResult(
         records=records,
         ran=ran,
@@ -379,8 +393,13 @@ def run_study(
         errors=errors,
         interrupted=interrupted,
         figures=figures,
-        wall_s=time.perf_counter() - started,
+        wall_s=end - started,
         frames=frames,
+        phase_s={
+            "trials": trials_end - started - summaries_during_trials_s,
+            "summaries": summaries_s,
+            "figures": end - figures_start,
+        },
     )
 
 
