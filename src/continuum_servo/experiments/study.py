@@ -27,6 +27,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pydantic import Field
+
 from continuum_servo.config import FrozenModel
 from continuum_servo.errors import InputError
 from continuum_servo.experiments.pool import (
@@ -238,7 +240,7 @@ class StudyResult(FrozenModel):
     figures: list[str]
     wall_s: float
     frames: int
-    phase_s: dict[str, float] = {}
+    phase_s: dict[str, float] = Field(default_factory=dict)
     """Where ``wall_s`` went: ``trials`` (the trials, net of summaries), ``summaries``
     (the summary rewritten after every trial and at the end), ``figures``."""
 
