@@ -2,6 +2,12 @@
 
 Run: ``python benchmarks/bench_tracker.py``. One core (``cv2.setNumThreads(1)``).
 
+It also prints the per-frame cost of the two target providers on simulator clips: the
+ArUco marker detector (with its search window around the last centre, as in the loop)
+on the frames of a marker trial, and the patch tracker (``patch:auto``, issue 16: at most
+0.5 ms per frame) on the frames of a markerless patch trial, both one-bend, alpha 0.95,
+seed 0, 6 s; each frame's best time over the repeats.
+
 The clip: a 400 x 380 camera moving smoothly over a textured photograph (scikit-image
 ``astronaut`` at 2x, plus sensor noise from a seeded generator): a translation of up to
 about 3 px per frame along a Lissajous path with a slow roll of +-3 deg and a slight zoom,
@@ -26,6 +32,9 @@ import cv2
 import numpy as np
 from skimage import data
 
+from continuum_servo.experiments.trial import TrialConfig, run_trial
+from continuum_servo.loop import make_target
+from continuum_servo.sim import SimulatedCatheter
 from continuum_servo.vision import FeatureTracker, TrackerConfig
 from continuum_servo.vision.motion import AGGREGATORS
 
@@ -112,6 +121,41 @@ def record(cfg: TrackerConfig, frames: list[np.ndarray], truth: np.ndarray):
     return points, tracker.n_redetections, valid, err, n_tracks, motions
 
 
+def trial_clip(target: str, seconds: float = 6.0) -> list[np.ndarray]:
+    """The frames a closed-loop one-bend trial to ``target`` saw (re-rendered, seed 0)."""
+    cfg = TrialConfig(env="one-bend", alpha=0.95, seconds=seconds, target=target, seed=0)
+    rec = run_trial(cfg)
+    sim = SimulatedCatheter(cfg.environment(), seed=0)
+    frames = [sim.reset(seed=0)]
+    frames += [sim.step(q) for q in rec.q_setpoint_mm[:-1]]
+    return frames
+
+
+def provider_ms(target: str, marker: str, frames: list[np.ndarray]) -> tuple[float, float]:
+    """Mean over frames of each frame's best ``locate`` time (ms), and the share found."""
+    best = np.full(len(frames), np.inf)
+    found = 0
+    clock = time.perf_counter
+    for _ in range(REPEATS):
+        provider = make_target(target, marker, seed=0)
+        found = 0
+        for i, f in enumerate(frames):
+            start = clock()
+            fix = provider.locate(f, i / 30.0)
+            best[i] = min(best[i], clock() - start)
+            found += fix.px is not None
+    return 1e3 * float(best[1:].mean()), found / len(frames)
+
+
+def targets() -> None:
+    """Per-frame cost of the marker detector and the patch tracker on simulator clips."""
+    marker_ms, marker_found = provider_ms("marker", "aruco", trial_clip("marker"))
+    patch_ms, patch_found = provider_ms("patch:auto", "aruco", trial_clip("patch:auto"))
+    print(f"target: aruco marker {marker_ms:.3f} ms/frame (found {100 * marker_found:.0f}%), "
+          f"patch tracker {patch_ms:.3f} ms/frame (tracked {100 * patch_found:.0f}%), "
+          f"ratio {patch_ms / marker_ms:.2f}; target: patch <= 0.5 ms")  # fmt: skip
+
+
 def main() -> None:
     cv2.setNumThreads(1)
     frames, truth = servo_clip(N_FRAMES)
@@ -153,6 +197,7 @@ def main() -> None:
                 per_call[j] = min(per_call[j], clock() - start)
         print(f"aggregation '{name}' alone: {1e6 * per_call.mean():7.1f} us per frame")
     print("targets: ratio <= 1.2, re-detection < 10% of frames")
+    targets()
 
 
 if __name__ == "__main__":

@@ -173,7 +173,7 @@ class PatchConfig(FrozenModel):
     window_px: int = Field(15, ge=5, le=41)
     pyramid_levels: int = Field(1, ge=0, le=4)
     margin_px: int = Field(10, ge=2, le=64)
-    refine_px: float = Field(0.5, gt=0.0)
+    refine_px: float = Field(1.5, gt=0.0)
     lost_ncc: float = Field(0.45, gt=-1.0, lt=1.0)
     anchor_ncc: float = Field(0.85, gt=-1.0, lt=1.0)
     reacquire_ncc: float = Field(0.75, gt=-1.0, lt=1.0)
@@ -303,6 +303,19 @@ def _relight(
     return cv2.convertScaleAbs(cv2.multiply(warped, gain, dtype=cv2.CV_32F))
 
 
+def _median(values: NDArray[np.float64]) -> float:
+    """Median of a 1-D array (``np.partition``: a few microseconds on tens of values)."""
+    n = len(values)
+    part = np.partition(values, (n - 1) // 2 if n % 2 else [n // 2 - 1, n // 2])
+    return float(part[(n - 1) // 2]) if n % 2 else 0.5 * float(part[n // 2 - 1] + part[n // 2])
+
+
+def _solve_affine(x: NDArray[np.float64], dst: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Least squares ``dst = x a``: ``a`` (3, 2) from the normal equations (Cholesky)."""
+    _, a = cv2.solve(x.T @ x, x.T @ dst, flags=cv2.DECOMP_CHOLESKY)
+    return a
+
+
 def _fit_affine(
     x: NDArray[np.float64], start: NDArray[np.float64], dst: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], int]:
@@ -317,15 +330,15 @@ def _fit_affine(
     number of inliers (below 3: no fit, ``A`` is NaN).
     """
     d = dst - start
-    dev = np.hypot(*(d - np.median(d, axis=0)).T)
-    keep = dev <= max(1.0, 3.0 * float(np.median(dev)))
+    dev = np.hypot(d[:, 0] - _median(d[:, 0]), d[:, 1] - _median(d[:, 1]))
+    keep = dev <= max(1.0, 3.0 * _median(dev))
     for _ in range(2):
         if keep.sum() < 3:
             return np.full((2, 3), np.nan), int(keep.sum())
-        xk = x[keep]
-        a = np.linalg.solve(xk.T @ xk, xk.T @ dst[keep])
-        res = np.hypot(*(x @ a - dst).T)
-        keep &= res <= max(3.0 * float(np.median(res[keep])), 0.5)
+        a = _solve_affine(x[keep], dst[keep])
+        r = x @ a - dst
+        res = np.hypot(r[:, 0], r[:, 1])
+        keep &= res <= max(3.0 * _median(res[keep]), 0.5)
     return a.T, int(keep.sum())
 
 
@@ -444,6 +457,10 @@ class PatchTracker:
         self._ctx = ctx
         self._template = np.ascontiguousarray(ctx[m : m + size, m : m + size])
         self._template_texture = _texture(self._template)
+        # Zero-mean, unit-norm template: the check's correlation is one dot product.
+        t = self._template.astype(np.float32).ravel()
+        t -= t.mean()
+        self._template_unit = t / max(float(np.sqrt(t @ t)), 1e-6)
         self._x = np.hstack([pts.astype(np.float64), np.ones((len(pts), 1))])
         self._pts32 = np.ascontiguousarray(pts.reshape(-1, 1, 2))
 
@@ -529,7 +546,10 @@ class PatchTracker:
         shifted[:, 2] += affine[:, :2].sum(axis=1) * m  # output (0, 0) is the patch's corner
         back = cv2.warpAffine(gray, shifted, (size, size),
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)  # fmt: skip
-        return float(cv2.matchTemplate(back, self._template, cv2.TM_CCOEFF_NORMED)[0, 0])
+        b = back.astype(np.float32).ravel()
+        b -= b.mean()
+        norm = float(np.sqrt(b @ b))
+        return float(b @ self._template_unit) / norm if norm > 0 else 0.0
 
     def _reacquire(self, gray: NDArray[np.uint8]) -> TargetFix:
         """Search around the last centre, then the whole frame; align on a strong peak."""
