@@ -79,6 +79,11 @@ def envs(
             typer.echo(f"  {key + ':':<12s}{value}")
 
 
+_PLANT_OPTION = typer.Option(
+    None, "--plant", help="Simulator plant: effects (default) or physics (docs/physics.md)."
+)
+
+
 @app.command()
 def snapshot(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
@@ -87,6 +92,7 @@ def snapshot(
     texture: Path | None = typer.Option(  # noqa: B008
         None, "--texture", help="Image file to use as the fixture texture."
     ),
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Write the simulated camera view at rest, as the controller sees it."""
     import cv2
@@ -97,7 +103,7 @@ def snapshot(
         raise InputError(f"--out: '{out}' must end in .png")
     if not out.parent.is_dir():
         raise InputError(f"--out: directory '{out.parent}' does not exist")
-    environment = load_environment(env)
+    environment = load_environment(env).with_plant(plant)
     if texture is not None:
         environment = environment.with_texture(texture)
     frame = SimulatedCatheter(environment, seed=seed).reset(seed=seed)
@@ -135,6 +141,7 @@ def fake_robot(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
     key: Path | None = _KEY_OPTION,
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -154,6 +161,7 @@ def fake_robot(
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
         emit=_emit_json,
+        plant=plant,
     )
 
 
@@ -479,6 +487,11 @@ _TARGET_OPTION = typer.Option(
     "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
 )
 
+_ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
+_ADDRESS_OPTION = typer.Option(
+    None, "--address", help="With --engine ray: 'auto' or ray://HOST:PORT (default: a local Ray)."
+)
+
 
 @app.command()
 def reproduce(
@@ -502,6 +515,7 @@ def reproduce(
     ),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
@@ -510,6 +524,8 @@ def reproduce(
     ),
     progress: bool = _PROGRESS_OPTION,
     target: str = _TARGET_OPTION,
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -536,13 +552,19 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "plant": plant,
             "target": target,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
-    result = run_study(
-        cfg, out_dir, jobs=jobs, resume=resume is not None, video=video, show_progress=progress
-    )
+    from continuum_servo.experiments.executor import make_executor
+
+    kw = {"jobs": jobs, "resume": resume is not None, "video": video, "show_progress": progress}
+    if engine == "local" and address is None:  # today's process pool
+        result = run_study(cfg, out_dir, **kw)
+    else:
+        with make_executor(engine, jobs=jobs, address=address) as executor:
+            result = run_study(cfg, out_dir, executor=executor, **kw)
     _report_study(result, out_dir)
 
 
@@ -555,6 +577,7 @@ def run(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
@@ -580,6 +603,7 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "plant": plant,
         "target": target,
     }
     spec = _from_options(TrialSpec, data)
@@ -591,6 +615,7 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        plant=spec.plant,
         target=spec.target,
     )
     out_dir = out or _default_out()
@@ -605,6 +630,91 @@ def run(
         specs=[spec],
     )
     _report_study(result, out_dir)
+
+
+@app.command()
+def sweep(
+    sweep_file: Path | None = typer.Argument(  # noqa: B008
+        None, help="TOML sweep file (docs/robustness.md); options override its keys."
+    ),
+    param: list[str] | None = typer.Option(  # noqa: B008
+        None, "--param", help="NAME=LO:HI:STEP (grid), NAME=LO:HI (range), NAME=A,B (repeatable)."
+    ),
+    samples: int | None = typer.Option(None, "--samples", help="Latin-hypercube points."),
+    design_seed: int | None = typer.Option(None, "--design-seed", help="Seed of the hypercube."),
+    env: str | None = typer.Option(None, "--env", help="Base environment (default one-bend)."),
+    estimator: list[str] | None = typer.Option(  # noqa: B008
+        None, "--estimator", help="Estimators (repeatable; default iir)."
+    ),
+    alpha: list[float] | None = typer.Option(  # noqa: B008
+        None, "--alpha", help="IIR alphas (repeatable; default 0.95)."
+    ),
+    task: list[str] | None = typer.Option(  # noqa: B008
+        None, "--task", help="Tasks (repeatable; default target)."
+    ),
+    seconds: float | None = typer.Option(None, "--seconds", help="Length of each trial, s."),
+    seeds: int | None = typer.Option(None, "--seeds", help="Repeat each point with N seeds."),
+    seed: int | None = typer.Option(None, "--seed", help="First seed."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel trials."),
+    out: Path | None = _OUT_OPTION,
+    resume: bool = typer.Option(False, "--resume", help="Continue the sweep in --out."),
+    engine: str = _ENGINE_OPTION,
+    address: str | None = _ADDRESS_OPTION,
+    progress: bool = _PROGRESS_OPTION,
+) -> None:
+    """Sweep environment parameters x estimators: one table, success maps (docs/robustness.md)."""
+    from continuum_servo.experiments.executor import make_executor
+    from continuum_servo.experiments.sweep import (
+        design_from_file,
+        design_from_options,
+        load_design,
+        parse_param,
+        run_sweep,
+    )
+
+    if resume and out is None:
+        raise InputError("--resume: give the sweep's folder with --out")
+    data = design_from_file(sweep_file) if sweep_file is not None else {}
+    data["params"] = {**data.get("params", {}), **dict(parse_param(p) for p in param or [])}
+    given = {
+        "samples": samples,
+        "design_seed": design_seed,
+        "env": env,
+        "estimators": tuple(estimator) if estimator else None,
+        "alphas": tuple(alpha) if alpha else None,
+        "tasks": tuple(task) if task else None,
+        "seconds": seconds,
+        "seeds": seeds,
+        "first_seed": seed,
+    }
+    data.update({k: v for k, v in given.items() if v is not None})
+    nothing_given = sweep_file is None and not param and all(v is None for v in given.values())
+    if resume and nothing_given:
+        design = load_design(out)
+    else:
+        design = design_from_options(data, "" if sweep_file is None else str(sweep_file))
+    out_dir = out or _default_out()
+    with make_executor(engine, jobs=jobs, address=address) as executor:
+        result = run_sweep(design, out_dir, executor, resume=resume, show_progress=progress)
+    n = len(result.rows)
+    conv = sum(bool(r["converged"]) for r in result.rows)
+    per = result.wall_s / result.ran if result.ran else 0.0
+    typer.echo(
+        f"{n} row(s) ({result.ran} run now, {result.skipped} kept, {result.retried} retried), "
+        f"{conv} converged; {result.wall_s:.1f} s wall ({per:.2f} s per trial run, "
+        f"{executor.jobs} worker(s), engine {engine}); wrote "
+        + ", ".join(Path(f).name for f in result.files)
+        + f" in {out_dir}"
+    )
+    for trial_id, err in result.errors.items():
+        typer.echo(f"error: trial {trial_id}: {err}", err=True)
+    if result.interrupted:
+        typer.echo(
+            f"interrupted: rows so far kept; continue with --out {out_dir} --resume", err=True
+        )
+        raise typer.Exit(code=130)
+    if result.errors:
+        raise typer.Exit(code=1)
 
 
 def main(argv: list[str] | None = None) -> None:

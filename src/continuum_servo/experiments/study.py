@@ -110,6 +110,7 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
     @field_validator("target")
@@ -141,6 +142,7 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
     @field_validator("target")
@@ -164,6 +166,7 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "texture": cfg.texture,
         "faults": cfg.faults,
         "target": cfg.target,
+        "plant": cfg.plant,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
@@ -197,7 +200,7 @@ def _trial_config(spec: TrialSpec) -> Any:
     from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
-    env = load_environment(spec.env)
+    env = load_environment(spec.env).with_plant(spec.plant)
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
@@ -532,6 +535,10 @@ def _video_path(video: str | Path | None, spec: TrialSpec, single: bool) -> Path
     return v if single else v.with_name(f"{v.stem}_{spec.trial_id}{v.suffix}")
 
 
+def _path_text(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
 def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: bool) -> None:
     """Worker process: run trials from ``tasks`` until None arrives or a trial is interrupted."""
     import cv2
@@ -566,7 +573,7 @@ def validate_specs(specs: Sequence[TrialSpec]) -> None:
     """
     from continuum_servo.experiments.trial import check_target
 
-    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+    for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         _trial_config(spec)
     patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
     for spec in patches.values():
@@ -597,6 +604,7 @@ def run_study(
     rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
+    executor: Any = None,
 ) -> StudyResult:
     """Run a study (or one trial) into ``out_dir``: logs, summary and figures.
 
@@ -620,6 +628,9 @@ def run_study(
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
         Run these instead of :func:`trial_specs` of ``cfg`` (the ``run`` command).
+    executor : Executor, optional
+        Run the trials there (``reproduce --engine ray``,
+        :mod:`continuum_servo.experiments.study_remote`) instead of the process pool.
 
     Returns
     -------
@@ -654,7 +665,18 @@ def run_study(
     interrupted = False
     frames = 0
     with _progress(show_progress, total_frames, len(todo)) as advance:
-        if jobs == 1:
+        if executor is not None:
+            from continuum_servo.experiments.study_remote import run_trials_on
+
+            def on_record(rec: dict[str, Any]) -> None:
+                nonlocal frames
+                ran.append(str(rec["id"]))
+                frames += int(rec["frames"])
+                write_summary(out, specs)
+
+            videos = [_path_text(_video_path(video, s, len(specs) == 1)) for s in todo]
+            interrupted = run_trials_on(executor, todo, out, videos, advance, on_record, errors)
+        elif jobs == 1:
             single = len(specs) == 1
             for spec in todo:
                 try:
