@@ -140,6 +140,9 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
     key: Path | None = _KEY_OPTION,
     plant: str | None = _PLANT_OPTION,
 ) -> None:
@@ -159,6 +162,7 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         key_file=None if key is None else str(key),
         emit=_emit_json,
         plant=plant,
@@ -183,7 +187,7 @@ def dynamixel_sim(
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
     from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
-    from continuum_servo.hardware.servo import load_rig
+    from continuum_servo.hardware.rig import load_rig
 
     if not mm_per_rev > 0:
         raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
@@ -240,19 +244,20 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.adaptation import DEFAULT_ALPHA
+    from continuum_servo.app import servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     servo_session(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         dry_run=dry_run,
         seconds=seconds,
@@ -264,6 +269,21 @@ def servo(
         rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+def _estimator(name: str, params: dict) -> object:
+    """``make_estimator(name, **params)``; an error in a field names its option (--alpha)."""
+    from continuum_servo.adaptation import make_estimator
+
+    try:
+        return make_estimator(name, **params)
+    except InputError as exc:
+        message = str(exc)
+        for key in params:
+            _, found, rest = message.partition(f"field '{key}': ")
+            if found:
+                raise InputError(f"--{key}: {rest}") from None
+        raise
 
 
 @app.command()
@@ -329,11 +349,14 @@ def teleop(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
-    from continuum_servo.adaptation import make_estimator
     from continuum_servo.logs import markdown_table
 
     if measure:
         from continuum_servo.sim import PRESETS
+
+        if seconds is not None and not seconds > 3.0:  # the first 3 s are left out
+            raise InputError(f"--seconds: must be > 3 s with --measure, got {seconds}")
+        _estimator("iir", {"alpha": alpha})  # a bad --alpha is named before the runs
         from continuum_servo.teleop import measure_teleop_table
 
         rows = measure_teleop_table(
@@ -343,8 +366,8 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.app import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
@@ -353,7 +376,7 @@ def teleop(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         speed_px=speed,
         look=look,

@@ -109,7 +109,12 @@ def _deg(angle_rad: float | None) -> float | None:
     return None if angle_rad is None else math.degrees(angle_rad)
 
 
-def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
+def step_row(
+    step: LoopStep,
+    truth: FrameTruth | None = None,
+    *,
+    q_motor_mm: NDArray[np.float64] | None = None,
+) -> dict[str, Any]:
     """One period's log row (user units: degrees; None for a missing value).
 
     Parameters
@@ -117,7 +122,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
     step : LoopStep
     truth : FrameTruth, optional
         The simulator's ground truth (``true_roll_deg``, ``true_target_x_px``,
-        ``true_target_y_px``, ``faults``); None on the rig (empty cells).
+        ``true_target_y_px``, ``faults``, its motors); None on the rig (empty cells).
+    q_motor_mm : ndarray, shape (n,), optional
+        Measured motor positions (the rig's STATE); default the truth's, if any.
 
     Returns
     -------
@@ -152,9 +159,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         "true_target_y_px": None if true_target is None else float(true_target[1]),
         "faults": None if truth is None else truth.faults,
     }
-    if truth is not None:
-        motors = (float(q) for q in truth.q_motor_mm)
-        row.update(zip(motor_columns(len(truth.q_motor_mm)), motors, strict=True))
+    motors = truth.q_motor_mm if q_motor_mm is None and truth is not None else q_motor_mm
+    if motors is not None:
+        row.update(zip(motor_columns(len(motors)), (float(q) for q in motors), strict=True))
     return row
 
 

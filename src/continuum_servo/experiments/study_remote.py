@@ -23,7 +23,8 @@ def _remote_trial(job: tuple[dict[str, Any], str, str | None]) -> dict[str, Any]
     from continuum_servo.experiments.study import TrialSpec, run_one_trial
 
     spec, out_dir, video = job
-    return run_one_trial(TrialSpec.model_validate(spec), out_dir, video=video)
+    summary, _ = run_one_trial(TrialSpec.model_validate(spec), out_dir, video=video)
+    return summary
 
 
 def run_trials_on(

@@ -46,8 +46,9 @@ from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.experiments.executor import Executor
 from continuum_servo.experiments.logs import atomic_write_json, atomic_write_text
-from continuum_servo.experiments.plots import TrialSeries
-from continuum_servo.experiments.study import TrialSpec, _progress, _trial_config, trial_summary
+from continuum_servo.experiments.specs import TrialSpec, trial_config
+from continuum_servo.experiments.study import _progress
+from continuum_servo.experiments.summary import trial_summary
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.sim import Environment, load_environment
 
@@ -487,21 +488,6 @@ def _set(data: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
     data[path[-1]] = value
 
 
-def _series(record: Any, trial: SweepTrial) -> TrialSeries:
-    """The :class:`TrialSeries` of a :class:`~continuum_servo.experiments.trial.TrialRecord`."""
-    return TrialSeries(
-        env=record.env_name,
-        estimator=trial.estimator,
-        alpha=trial.alpha,
-        seed=trial.seed,
-        t_s=record.t_s,
-        target_px=record.target_px,
-        distance_px=record.distance_px,
-        theta_hat_deg=np.degrees(record.theta_hat_rad),
-        true_correction_deg=np.degrees(wrap_angle(-record.true_roll_rad)),
-    )
-
-
 def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     """Run one sweep trial and return its row (:data:`RESULT_COLUMNS`).
 
@@ -515,9 +501,9 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     started = time.perf_counter()
     env = environment_for(trial.env, trial.point)
     spec = trial.spec()
-    cfg = _trial_config(spec).model_copy(update={"env": env})
+    cfg = trial_config(spec).model_copy(update={"env": env})
     record = run_trial(cfg)
-    summary = trial_summary(spec, _series(record, trial), record.centre_px, env.camera.fps)
+    summary = trial_summary(spec, record, env.camera.fps)
     error = summary.get("theta_hat_error_final_deg")
     if error is None and summary["theta_hat_final_deg"] is not None:
         diff = summary["theta_hat_final_deg"] - summary["true_correction_deg"]

@@ -53,8 +53,9 @@ from continuum_servo.hardware.dynamixel import (
     default_rig,
     open_dynamixel_link,
 )
-from continuum_servo.hardware.servo import RigConfig, ServoSummary, run_servo
-from continuum_servo.hardware.signals import stop_on_signals
+from continuum_servo.hardware.rig import RigConfig
+from continuum_servo.hardware.servo import ServoSummary, run_servo
+from continuum_servo.signals import stop_on_signals
 from continuum_servo.sim import SimulatedCatheter, load_environment
 
 __all__ = [
