@@ -23,10 +23,11 @@ from continuum_servo.hardware.rig import RigConfig
 from continuum_servo.hardware.servo import ServoStep, ServoSummary, run_servo, step_event
 from continuum_servo.hardware.transport import parse_endpoint
 from continuum_servo.logs import step_row
-from continuum_servo.loop import TargetProvider
+from continuum_servo.loop import TargetProvider, make_target
 from continuum_servo.recording import Recorder
 from continuum_servo.signals import stop_on_signals
 from continuum_servo.teleop import KeyboardOperator, OperatorTarget
+from continuum_servo.vision.patch import TargetSpec, parse_target
 from continuum_servo.vision.sources import open_source
 
 if TYPE_CHECKING:
@@ -202,6 +203,7 @@ def teleop_session(
     allow_remote: bool = False,
     rerun: RerunOptions | None = None,
     key_file: str | None = None,
+    target: str | None = None,
     emit: Emit,
 ) -> ServoSummary:
     """What ``continuum-servo teleop`` does live: arrow keys drive the view.
@@ -210,13 +212,26 @@ def teleop_session(
     the keyboard operator's virtual target (:class:`~continuum_servo.teleop.
     OperatorTarget`, the model Jacobian linearized at the image centre); ``q`` quits,
     space stops pushing (the controller then holds). ``rerun`` (RerunOptions) shows
-    every period in Rerun.
+    every period in Rerun. ``c`` takes the patch at the image centre as the held target:
+    with no arrow held the servo keeps that feature at the centre; ``target`` (a
+    ``--target``, optional) is held from the start; an arrow releases either (a
+    ``target`` event reports a centre patch too featureless to take).
     """
     if not speed_px > 0:
         raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
+    hold = None if target is None else make_target(target, rig.marker)
+    size = parse_target(target).size_px if target is not None else TargetSpec().size_px
     if not sys.stdin.isatty():
         raise InputError("teleop: stdin is not a terminal (arrow keys need one)")
     operator = KeyboardOperator(speed_px, look=look)
+    provider = OperatorTarget(
+        operator.poll,
+        rig.controller.gain_per_frame,
+        centre=operator.take_centre,
+        hold=hold,
+        size_px=size,
+        on_error=lambda message: emit({"event": "target", "error": message}),
+    )
     with operator.terminal():
         return servo_session(
             camera=camera,
@@ -224,14 +239,14 @@ def teleop_session(
             rig=rig,
             estimator=estimator,
             estimator_meta=estimator_meta,
-            meta={"teleop": True, "look": look},
+            meta={"teleop": True, "look": look, "target": target},
             dry_run=dry_run,
             seconds=seconds,
             record=record,
             allow_remote=allow_remote,
             key_file=key_file,
             rerun=rerun,
-            target=OperatorTarget(operator.poll, rig.controller.gain_per_frame),
+            target=provider,
             jacobian_at_target=False,
             stop=lambda: operator.quit,
             emit=emit,

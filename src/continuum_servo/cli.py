@@ -119,6 +119,9 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 _KEY_OPTION = typer.Option(
     None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
 )
@@ -242,6 +245,7 @@ def servo(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import DEFAULT_ALPHA
@@ -253,10 +257,15 @@ def servo(
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
+    from continuum_servo.loop import make_target
+
+    rig_config = load_rig(None if rig is None else str(rig))
     servo_session(
         camera=camera,
         robot=robot,
-        rig=load_rig(None if rig is None else str(rig)),
+        rig=rig_config,
+        target=make_target(target, rig_config.marker),
+        meta={"target": target},
         estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         dry_run=dry_run,
@@ -347,8 +356,17 @@ def teleop(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str | None = typer.Option(
+        None,
+        "--target",
+        help="Held while no arrow is: marker, patch:X,Y[,SIZE], patch:auto (key c: centre).",
+    ),
 ) -> None:
-    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
+    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat).
+
+    Key c takes the patch at the image centre as the target: with no arrow held, the
+    servo keeps that feature at the centre (an arrow releases it).
+    """
     from continuum_servo.logs import markdown_table
 
     if measure:
@@ -386,6 +404,7 @@ def teleop(
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
         rerun=_rerun(rerun, rerun_save),
+        target=target,
         emit=_emit_json,
     )
 
@@ -506,9 +525,6 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
-_TARGET_OPTION = typer.Option(
-    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
-)
 
 _ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
 _ADDRESS_OPTION = typer.Option(

@@ -40,11 +40,13 @@ from numpy.typing import ArrayLike, NDArray
 from continuum_servo.adaptation import DEFAULT_ALPHA, OrientationEstimator, make_estimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.control import ControllerConfig, ServoController
+from continuum_servo.errors import InputError
 from continuum_servo.geometry import signed_angle
 from continuum_servo.jacobians import ModelJacobian
-from continuum_servo.loop import LoopConfig, ServoLoop, TargetFix
+from continuum_servo.loop import LoopConfig, ServoLoop, TargetFix, TargetProvider
 from continuum_servo.sim import SimulatedCatheter, load_environment
 from continuum_servo.vision import TrackerConfig
+from continuum_servo.vision.patch import PatchTracker, TargetSpec
 
 # The measurement's loop: the tracker's own defaults, as the rig (RIG_LOOP_CONFIG).
 _MEASURE_LOOP = LoopConfig(tracker=TrackerConfig())
@@ -97,7 +99,8 @@ def virtual_target(
 
 def parse_keys(data: bytes) -> list[str]:
     """Key names in terminal input: ``up``/``down``/``left``/``right`` (ANSI escapes),
-    ``stop`` (space), ``quit`` (``q`` or Ctrl-C); other bytes are ignored."""
+    ``stop`` (space), ``centre`` (``c``: hold the feature at the image centre), ``quit``
+    (``q`` or Ctrl-C); other bytes are ignored."""
     keys = []
     i = 0
     while i < len(data):
@@ -109,6 +112,8 @@ def parse_keys(data: bytes) -> list[str]:
         byte = data[i : i + 1]
         if byte == b" ":
             keys.append("stop")
+        elif byte in (b"c", b"C"):
+            keys.append("centre")
         elif byte in (b"q", b"Q", b"\x03"):
             keys.append("quit")
         i += 1
@@ -117,6 +122,9 @@ def parse_keys(data: bytes) -> list[str]:
 
 class KeyboardOperator:
     """Arrow keys in a terminal: the last arrow is held until space (stop) or ``q`` (quit).
+
+    ``c`` stops pushing and asks for the patch at the image centre to be held there
+    (:meth:`take_centre`, read by :class:`OperatorTarget`).
 
     Keys latch because a terminal sends key repeats only after a delay, which would
     stutter a held key. Use as a context manager: it puts the terminal in cbreak mode
@@ -135,6 +143,7 @@ class KeyboardOperator:
         self.sign = -1.0 if look else 1.0
         self.direction: NDArray[np.float64] | None = None
         self.quit = False
+        self.centre_requested = False
 
     @contextmanager
     def terminal(self) -> Iterator[KeyboardOperator]:
@@ -162,9 +171,17 @@ class KeyboardOperator:
                     self.quit = True
                 elif key == "stop":
                     self.direction = None
+                elif key == "centre":
+                    self.direction = None
+                    self.centre_requested = True
                 else:
                     self.direction = self.sign * np.array(KEY_DIRECTIONS[key])
         return None if self.direction is None else self.speed_px * self.direction
+
+    def take_centre(self) -> bool:
+        """Whether ``c`` was pressed since the last call (the request is consumed)."""
+        requested, self.centre_requested = self.centre_requested, False
+        return requested
 
 
 class OperatorTarget:
@@ -172,7 +189,11 @@ class OperatorTarget:
 
     Each frame asks ``push()`` for the wanted image motion ``u`` (px/frame) and returns
     the virtual target :func:`virtual_target` ``c - u / K_p`` around the frame's centre
-    ``c``; no push (None): a lost target, so the controller holds.
+    ``c``. Without a push the held target, if any, is servoed (a patch or the marker: the
+    servo keeps it where the controller drives it, the image centre); with neither, a
+    lost target, so the controller holds. ``centre()`` returning True takes the patch at
+    the frame's centre as the held target (the operator steered a feature into view);
+    a push releases the held target.
 
     Parameters
     ----------
@@ -180,22 +201,63 @@ class OperatorTarget:
         ``push() -> (2,) px or None``, e.g. :meth:`KeyboardOperator.poll`.
     gain_per_frame : float
         The controller's ``K_p``.
+    centre : callable, optional
+        ``centre() -> bool``, e.g. :meth:`KeyboardOperator.take_centre`.
+    hold : TargetProvider, optional
+        Held from the start (``teleop --target``).
+    size_px : int
+        Side of the patch the centre key takes.
+    on_error : callable, optional
+        Receives the one-line reason when the centre patch cannot be tracked
+        (featureless): the request is dropped and the operator keeps control.
     """
 
-    def __init__(self, push: Callable[[], NDArray[np.float64] | None], gain_per_frame: float):
+    def __init__(
+        self,
+        push: Callable[[], NDArray[np.float64] | None],
+        gain_per_frame: float,
+        *,
+        centre: Callable[[], bool] | None = None,
+        hold: TargetProvider | None = None,
+        size_px: int = 48,
+        on_error: Callable[[str], None] | None = None,
+    ):
         self.push = push
         self.gain_per_frame = gain_per_frame
+        self.centre = centre
+        self.hold = hold
+        self.size_px = size_px
+        self.on_error = on_error
+        self._keyed = False  # the held target came from the centre key (not the CLI)
 
     def locate(self, frame: NDArray[np.uint8], t_s: float) -> TargetFix:
-        """The virtual target for this frame's push."""
+        """The virtual target for this frame's push, else the held target's fix."""
         u = self.push()
-        if u is None:
-            return TargetFix.lost()
         h, w = frame.shape[:2]
-        return TargetFix(virtual_target(u, PinholeCamera(w, h).centre_px, self.gain_per_frame))
+        centre_px = PinholeCamera(w, h).centre_px
+        if u is not None:
+            self.hold, self._keyed = None, False
+            return TargetFix(virtual_target(u, centre_px, self.gain_per_frame))
+        if self.centre is not None and self.centre():
+            spec = TargetSpec("patch", (float(centre_px[0]), float(centre_px[1])), self.size_px)
+            self.hold, self._keyed = PatchTracker(spec), True
+        if self.hold is None:
+            return TargetFix.lost()
+        try:
+            return self.hold.locate(frame, t_s)
+        except InputError as exc:
+            if not self._keyed:
+                raise  # the command line's --target: the user's input, exit 2
+            # A featureless centre: drop the request, the operator keeps control.
+            self.hold = None
+            if self.on_error is not None:
+                self.on_error(str(exc))
+            return TargetFix.lost()
 
     def reset(self) -> None:
-        """Nothing to forget: the operator's keys latch by themselves."""
+        """Restart the held target's tracking (the operator's keys latch by themselves)."""
+        if self.hold is not None:
+            self.hold.reset()
 
 
 @dataclass(frozen=True)
