@@ -568,7 +568,7 @@ class PatchTracker:
         windows = [(max(cx - r, 0), max(cy - r, 0), min(cx + r + 1, w), min(cy + r + 1, h))]
         self._lost_frames += 1
         if self._lost_frames % cfg.full_search_every == 1 or cfg.full_search_every == 1:
-            windows.append((0, 0, w, h))  # the whole frame costs ~10x: not on every frame
+            windows.append((0, 0, w, h))  # the whole frame costs ~8x: not on every frame
         for x0, y0, x1, y1 in windows:
             if x1 - x0 <= size or y1 - y0 <= size:
                 continue
