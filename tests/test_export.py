@@ -47,7 +47,7 @@ def _source():
         "command_px": rng.normal(0, 3, (K, 2)),
         "q_setpoint_mm": rng.normal(0, 0.5, (K, 4)),
         "q_motor_mm": rng.normal(0, 0.5, (K, 4)),  # measured: not the set-points
-        "flow_px": rng.normal(0, 2, (K, 2)),
+        "flow_px": np.vstack([np.full((1, 2), np.nan), rng.normal(0, 2, (K - 1, 2))]),
         "target_px": rng.uniform(0, 190, (K, 2)),
         "seen": np.arange(K) % 3 != 0,
         "theta_hat_rad": np.linspace(0.0, -0.7, K),
@@ -127,9 +127,16 @@ def _angle(q):
     return 2.0 * math.atan2(q.z, q.w)
 
 
-def _check_against_source(messages, src, start_ns):
-    """Each message equals the source signal of its frame, found by its stamp."""
-    stamps = start_ns + np.round(src["t_s"] * 1e6).astype(np.int64) * 1000
+def _recording_stamps(src, start_ns):
+    """A recording's frame times: ``start + t_us`` (whole microseconds), ns."""
+    return start_ns + np.round(src["t_s"] * 1e6).astype(np.int64) * 1000
+
+
+def _check_against_source(messages, src, stamps):
+    """Each message equals the source signal of its frame, found by its stamp.
+
+    Returns the messages per topic and what the source says they should be.
+    """
     frame_of = {int(s): k for k, s in enumerate(stamps)}
     seen = Counter()
     for topic, _, log_time, msg in messages:
@@ -157,18 +164,21 @@ def _check_against_source(messages, src, start_ns):
             np.testing.assert_allclose(msg.position, want * 1e-3, rtol=1e-5, atol=1e-12)  # m
         else:
             raise AssertionError(f"unexpected topic {topic}")
-    n_seen = int(src["seen"].sum())
-    n_meas = int(np.isfinite(src["theta_meas_rad"]).sum())
-    return seen, {
-        "/endoscope/image/compressed": K,
-        "/servo/target": n_seen,
-        "/servo/flow": K - 1,
-        "/servo/command": K,
-        "/servo/theta_hat": K,
-        "/servo/theta_meas": n_meas,
-        "/tendons/setpoint": K,
-        "/tendons/position": K,
+
+    def rows(name):
+        return int(np.isfinite(src[name].reshape(len(stamps), -1)).all(axis=1).sum())
+
+    want = {
+        "/endoscope/image/compressed": len(src.get("frames", [])),
+        "/servo/target": int(src["seen"].sum()),
+        "/servo/flow": rows("flow_px"),
+        "/servo/command": len(stamps),
+        "/servo/theta_hat": rows("theta_hat_rad"),
+        "/servo/theta_meas": rows("theta_meas_rad"),
+        "/tendons/setpoint": len(stamps),
+        "/tendons/position": rows("q_motor_mm"),
     }
+    return seen, {topic: n for topic, n in want.items() if n}
 
 
 def test_rosbag2_of_a_recording_reads_back_message_by_message(recording, tmp_path, capsys):
@@ -177,7 +187,9 @@ def test_rosbag2_of_a_recording_reads_back_message_by_message(recording, tmp_pat
     code, out, err = _cli(["export", root, "--format", "rosbag2", "--out", bag], capsys)
     assert code == 0, err
     assert sorted(p.name for p in bag.iterdir()) == ["bag.mcap", "metadata.yaml"]
-    seen, want = _check_against_source(_read_mcap(bag / "bag.mcap"), src, START_NS)
+    stamps = _recording_stamps(src, START_NS)
+    seen, want = _check_against_source(_read_mcap(bag / "bag.mcap"), src, stamps)
+    assert want["/servo/flow"] == K - 1 and want["/servo/target"] < K  # gaps exercised
     assert seen == want
     info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["storage_identifier"] == "mcap"
@@ -206,13 +218,33 @@ def test_trial_folder_bag_has_no_image_and_the_simulated_motors(sim_run, tmp_pat
     code, _, err = _cli(["export", res, "--format", "mcap", "--out", tmp_path / "t.mcap"], capsys)
     assert code == 0, err
     messages = _read_mcap(tmp_path / "t.mcap")
-    topics = Counter(t for t, *_ in messages)
-    assert "/endoscope/image/compressed" not in topics
     (csv_path,) = (res / "trials").glob("*.csv")
     with csv_path.open() as fh:
         rows = list(csv.DictReader(fh))
-    assert topics["/tendons/position"] == topics["/tendons/setpoint"] == len(rows) == 15
+    assert len(rows) == 15
     start = (res / "study.json").stat().st_mtime_ns  # the folder's time
+
+    def col(name):
+        return np.array([float(r[name]) if r[name] else np.nan for r in rows])
+
+    def pair(prefix):
+        return np.stack([col(f"{prefix}_x_px"), col(f"{prefix}_y_px")], axis=1)
+
+    src = {
+        "t_s": col("t_s"),
+        "target_px": pair("target"),
+        "seen": np.isfinite(col("target_x_px")),
+        "flow_px": np.where(col("flow_valid")[:, None] == 1, pair("flow"), np.nan),
+        "command_px": pair("cmd"),
+        "theta_hat_rad": np.radians(col("theta_hat_deg")),
+        "theta_meas_rad": np.radians(col("theta_meas_deg")),
+        "q_setpoint_mm": np.stack([col(f"q{i}_mm") for i in range(4)], axis=1),
+        "q_motor_mm": np.stack([col(f"q{i}_motor_mm") for i in range(4)], axis=1),
+    }
+    stamps = start + np.round(src["t_s"] * 1e9).astype(np.int64)
+    seen, want = _check_against_source(messages, src, stamps)  # every message, no image
+    assert seen == want and "/endoscope/image/compressed" not in seen
+    assert want["/tendons/position"] == 15 and 0 < want["/servo/flow"] < 15
     position = [m for t, _, _, m in messages if t == "/tendons/position"]
     setpoint = [m for t, _, _, m in messages if t == "/tendons/setpoint"]
     for row, pos, sp in zip(rows, position, setpoint, strict=True):
@@ -260,7 +292,9 @@ def test_older_recording_takes_start_time_or_its_creation_time(recording, tmp_pa
     argv = ["export", old, "--format", "mcap", "--out", tmp_path / "a.mcap", "--start-time", given]
     assert _cli(argv, capsys)[0] == 0
     start = round(datetime.fromisoformat(given).timestamp() * 1e9)
-    seen, want = _check_against_source(_read_mcap(tmp_path / "a.mcap"), src, start)
+    seen, want = _check_against_source(
+        _read_mcap(tmp_path / "a.mcap"), src, _recording_stamps(src, start)
+    )
     assert seen == want
     assert _cli(["export", old, "--format", "mcap", "--out", tmp_path / "b.mcap"], capsys)[0] == 0
     first = _read_mcap(tmp_path / "b.mcap")[0][2]
@@ -452,35 +486,38 @@ def test_teleop_rerun_save_on_a_terminal(image_folder, tmp_path):
     assert rows["/tendons/setpoint/q0"] == 12
 
 
+@pytest.fixture
+def viewer_port(monkeypatch):
+    """A free loopback port as the viewer's, so that parallel test runs never meet."""
+    from continuum_servo.export import rerun_view
+
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    monkeypatch.setattr(rerun_view, "VIEWER_PORT", port)
+    return port
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, tmp_path):
-    """``--rerun`` connects to the viewer already listening on 127.0.0.1:9876 (here
-    Rerun's own headless server, saving what it receives)."""
+def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, viewer_port, tmp_path, capsys):
+    """``--rerun`` connects to the viewer already listening on loopback (here Rerun's own
+    headless server, saving what it receives)."""
     import rerun_cli
 
     viewer = Path(rerun_cli.__file__).parent / "rerun"  # the binary itself, no wrapper
-    with socket.socket() as probe:
-        if probe.connect_ex(("127.0.0.1", 9876)) == 0:
-            pytest.skip("port 9876 is taken")
     received = tmp_path / "received.rrd"
+    argv = [viewer, "--bind", "127.0.0.1", "--port", viewer_port, "--save", received]
     server = subprocess.Popen(
-        [str(viewer), "--bind", "127.0.0.1", "--port", "9876", "--save", str(received)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        [str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     try:
         deadline = time.monotonic() + 20
-        while socket.socket().connect_ex(("127.0.0.1", 9876)) != 0:
+        while socket.socket().connect_ex(("127.0.0.1", viewer_port)) != 0:
             assert time.monotonic() < deadline and server.poll() is None, "no rerun server"
             time.sleep(0.1)
         argv = ["servo", "--camera", image_folder, "--dry-run", "--rerun"]
-        proc = subprocess.run(
-            [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        assert proc.returncode == 0, proc.stderr
+        code, _, err = _cli(argv, capsys)
+        assert code == 0, err
     finally:
         server.terminate()
         server.wait(timeout=10)
@@ -488,22 +525,14 @@ def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, tmp_path):
     assert rows["/camera/image"] == rows["/camera/image/command"] == 12
 
 
-def test_rerun_without_a_viewer_exits_2_before_the_run(tmp_path):
-    with socket.socket() as probe:
-        if probe.connect_ex(("127.0.0.1", 9876)) == 0:
-            pytest.skip("a viewer listens on 9876")
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+def test_rerun_without_a_viewer_exits_2_before_the_run(viewer_port, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)  # the viewer cannot open a window
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     argv = ["run", "--env", "no-bend", "--seconds", "0.2", "--out", tmp_path / "res", "--rerun"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
-    )
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == [
-        "error: --rerun: no Rerun viewer on 127.0.0.1:9876 and none could be started "
-        "(no display?); use --rerun-save FILE.rrd"
+    code, _, err = _cli(argv, capsys)
+    assert code == 2
+    assert err.strip().splitlines() == [
+        f"error: --rerun: no Rerun viewer on 127.0.0.1:{viewer_port} and none could be "
+        "started (no display?); use --rerun-save FILE.rrd"
     ]
     assert not (tmp_path / "res").exists()
