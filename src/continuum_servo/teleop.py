@@ -6,8 +6,9 @@ and, inside a tortuous path, the view moves along ``M u`` with ``M ~ s R(psi)``:
 by the path's roll. With the paper's correction the command is ``J^+ R(theta_hat) u``
 and, once ``theta_hat = -psi``, the view moves where the operator pushes.
 
-The push reuses the visual servo unchanged: a push ``u`` (px/frame) becomes a *virtual
-target* at
+The push reuses the visual servo unchanged (the project's one loop,
+:class:`~continuum_servo.loop.ServoLoop`, with :class:`OperatorTarget` as its target): a
+push ``u`` (px/frame) becomes a *virtual target* at
 
 .. math:: t = c - u / K_p
 
@@ -31,33 +32,34 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.adaptation import OrientationEstimator, make_estimator
+from continuum_servo.adaptation import DEFAULT_ALPHA, OrientationEstimator, make_estimator
+from continuum_servo.camera import PinholeCamera
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.errors import InputError
 from continuum_servo.geometry import signed_angle
-from continuum_servo.hardware.servo import Aim, RigConfig, ServoSummary, servo_session
 from continuum_servo.jacobians import ModelJacobian
+from continuum_servo.loop import LoopConfig, ServoLoop, TargetFix, TargetProvider
 from continuum_servo.sim import SimulatedCatheter, load_environment
-from continuum_servo.vision import FeatureTracker
+from continuum_servo.vision import TrackerConfig
+from continuum_servo.vision.patch import PatchTracker, TargetSpec
 
-if TYPE_CHECKING:
-    from continuum_servo.export.rerun_view import RerunOptions
+# The measurement's loop: the tracker's own defaults, as the rig (RIG_LOOP_CONFIG).
+_MEASURE_LOOP = LoopConfig(tracker=TrackerConfig())
 
 __all__ = [
     "KEY_DIRECTIONS",
     "KeyboardOperator",
+    "OperatorTarget",
     "ScriptedOperator",
     "TeleopMeasurement",
     "measure_teleop",
     "measure_teleop_table",
     "parse_keys",
-    "push_aim",
-    "teleop_session",
     "view_motion_px",
     "virtual_target",
 ]
@@ -97,7 +99,8 @@ def virtual_target(
 
 def parse_keys(data: bytes) -> list[str]:
     """Key names in terminal input: ``up``/``down``/``left``/``right`` (ANSI escapes),
-    ``stop`` (space), ``quit`` (``q`` or Ctrl-C); other bytes are ignored."""
+    ``stop`` (space), ``centre`` (``c``: hold the feature at the image centre), ``quit``
+    (``q`` or Ctrl-C); other bytes are ignored."""
     keys = []
     i = 0
     while i < len(data):
@@ -109,6 +112,8 @@ def parse_keys(data: bytes) -> list[str]:
         byte = data[i : i + 1]
         if byte == b" ":
             keys.append("stop")
+        elif byte in (b"c", b"C"):
+            keys.append("centre")
         elif byte in (b"q", b"Q", b"\x03"):
             keys.append("quit")
         i += 1
@@ -117,6 +122,9 @@ def parse_keys(data: bytes) -> list[str]:
 
 class KeyboardOperator:
     """Arrow keys in a terminal: the last arrow is held until space (stop) or ``q`` (quit).
+
+    ``c`` stops pushing and asks for the patch at the image centre to be held there
+    (:meth:`take_centre`, read by :class:`OperatorTarget`).
 
     Keys latch because a terminal sends key repeats only after a delay, which would
     stutter a held key. Use as a context manager: it puts the terminal in cbreak mode
@@ -135,6 +143,7 @@ class KeyboardOperator:
         self.sign = -1.0 if look else 1.0
         self.direction: NDArray[np.float64] | None = None
         self.quit = False
+        self.centre_requested = False
 
     @contextmanager
     def terminal(self) -> Iterator[KeyboardOperator]:
@@ -162,22 +171,93 @@ class KeyboardOperator:
                     self.quit = True
                 elif key == "stop":
                     self.direction = None
+                elif key == "centre":
+                    self.direction = None
+                    self.centre_requested = True
                 else:
                     self.direction = self.sign * np.array(KEY_DIRECTIONS[key])
         return None if self.direction is None else self.speed_px * self.direction
 
+    def take_centre(self) -> bool:
+        """Whether ``c`` was pressed since the last call (the request is consumed)."""
+        requested, self.centre_requested = self.centre_requested, False
+        return requested
 
-def push_aim(push: Callable[[], NDArray[np.float64] | None], gain_per_frame: float) -> Aim:
-    """An ``aim`` for :func:`~continuum_servo.hardware.servo.run_servo` from an operator.
 
-    ``push()`` returns the wanted image motion (px/frame) or None (the controller holds).
+class OperatorTarget:
+    """An operator's push as the loop's :class:`~continuum_servo.loop.TargetProvider`.
+
+    Each frame asks ``push()`` for the wanted image motion ``u`` (px/frame) and returns
+    the virtual target :func:`virtual_target` ``c - u / K_p`` around the frame's centre
+    ``c``. Without a push the held target, if any, is servoed (a patch or the marker: the
+    servo keeps it where the controller drives it, the image centre); with neither, a
+    lost target, so the controller holds. ``centre()`` returning True takes the patch at
+    the frame's centre as the held target (the operator steered a feature into view);
+    a push releases the held target.
+
+    Parameters
+    ----------
+    push : callable
+        ``push() -> (2,) px or None``, e.g. :meth:`KeyboardOperator.poll`.
+    gain_per_frame : float
+        The controller's ``K_p``.
+    centre : callable, optional
+        ``centre() -> bool``, e.g. :meth:`KeyboardOperator.take_centre`.
+    hold : TargetProvider, optional
+        Held from the start (``teleop --target``).
+    size_px : int
+        Side of the patch the centre key takes.
+    on_error : callable, optional
+        Receives the one-line reason when the centre patch cannot be tracked
+        (featureless): the request is dropped and the operator keeps control.
     """
 
-    def aim(frame: NDArray[np.uint8], centre_px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        u = push()
-        return None if u is None else virtual_target(u, centre_px, gain_per_frame)
+    def __init__(
+        self,
+        push: Callable[[], NDArray[np.float64] | None],
+        gain_per_frame: float,
+        *,
+        centre: Callable[[], bool] | None = None,
+        hold: TargetProvider | None = None,
+        size_px: int = 48,
+        on_error: Callable[[str], None] | None = None,
+    ):
+        self.push = push
+        self.gain_per_frame = gain_per_frame
+        self.centre = centre
+        self.hold = hold
+        self.size_px = size_px
+        self.on_error = on_error
+        self._keyed = False  # the held target came from the centre key (not the CLI)
 
-    return aim
+    def locate(self, frame: NDArray[np.uint8], t_s: float) -> TargetFix:
+        """The virtual target for this frame's push, else the held target's fix."""
+        u = self.push()
+        h, w = frame.shape[:2]
+        centre_px = PinholeCamera(w, h).centre_px
+        if u is not None:
+            self.hold, self._keyed = None, False
+            return TargetFix(virtual_target(u, centre_px, self.gain_per_frame))
+        if self.centre is not None and self.centre():
+            spec = TargetSpec("patch", (float(centre_px[0]), float(centre_px[1])), self.size_px)
+            self.hold, self._keyed = PatchTracker(spec), True
+        if self.hold is None:
+            return TargetFix.lost()
+        try:
+            return self.hold.locate(frame, t_s)
+        except InputError as exc:
+            if not self._keyed:
+                raise  # the command line's --target: the user's input, exit 2
+            # A featureless centre: drop the request, the operator keeps control.
+            self.hold = None
+            if self.on_error is not None:
+                self.on_error(str(exc))
+            return TargetFix.lost()
+
+    def reset(self) -> None:
+        """Restart the held target's tracking (the operator's keys latch by themselves)."""
+        if self.hold is not None:
+            self.hold.reset()
 
 
 @dataclass(frozen=True)
@@ -304,23 +384,23 @@ def measure_teleop(
     jac = ModelJacobian(
         environment.section, camera, environment.fixture_distance_mm, at_target=False
     )
-    controller = ServoController(config, jac, estimator, camera.centre_px)
-    tracker = FeatureTracker()
+    frame_index = [0]
+    target = OperatorTarget(lambda: operator.push(frame_index[0]), config.gain_per_frame)
+    loop = ServoLoop(ServoController(config, jac, estimator, camera=camera), target, _MEASURE_LOOP)
     n_frames = max(1, round(seconds * environment.camera.fps))
     n_warmup = round(warmup_s * environment.camera.fps)
     q = np.zeros(environment.section.n_tendons)
     angles = []
     frame = sim.reset(seed=seed)
     for k in range(n_frames):
-        motion = tracker.update(frame)
-        u = operator.push(k)
-        out = controller.step(virtual_target(u, camera.centre_px, config.gain_per_frame), motion, q)
-        q = out.q_setpoint_mm
+        frame_index[0] = k
+        step = loop.step(sim.t_s, (sim.t_s, frame), q)
+        q = step.q_setpoint_mm
         point = _axis_point_base_mm(sim)
         frame = sim.step(q)
         seen = view_motion_px(sim, point)
-        if k >= n_warmup and not out.held and float(np.hypot(*seen)) > min_motion_px:
-            angles.append(float(signed_angle(u, seen)))
+        if k >= n_warmup and not step.held and float(np.hypot(*seen)) > min_motion_px:
+            angles.append(float(signed_angle(operator.push(k), seen)))
     return TeleopMeasurement(
         env_name=environment.name,
         estimator=label,
@@ -332,7 +412,7 @@ def measure_teleop(
 
 
 def measure_teleop_table(
-    envs: Sequence[str], *, alpha: float = 0.95, seconds: float = 12.0, seed: int = 0
+    envs: Sequence[str], *, alpha: float = DEFAULT_ALPHA, seconds: float = 12.0, seed: int = 0
 ) -> list[dict[str, Any]]:
     """:meth:`TeleopMeasurement.row` for each environment, without and with correction."""
     rows = []
@@ -343,51 +423,3 @@ def measure_teleop_table(
         ):
             rows.append(measure_teleop(env, est, label=label, seconds=seconds, seed=seed).row())
     return rows
-
-
-def teleop_session(
-    *,
-    camera: str,
-    robot: str | None,
-    rig: RigConfig,
-    estimator: OrientationEstimator,
-    estimator_meta: dict[str, Any],
-    speed_px: float = 3.0,
-    look: bool = False,
-    dry_run: bool = False,
-    seconds: float | None = None,
-    record: str | None = None,
-    allow_remote: bool = False,
-    rerun: RerunOptions | None = None,
-    key_file: str | None = None,
-    emit: Callable[[dict[str, Any]], None],
-) -> ServoSummary:
-    """What ``continuum-servo teleop`` does live: arrow keys drive the view.
-
-    The servo session (:func:`~continuum_servo.hardware.servo.servo_session`: camera,
-    link, holds, recording) runs with the keyboard operator's virtual target; ``q``
-    quits, space stops pushing (the controller then holds). ``rerun`` (RerunOptions)
-    shows every frame in Rerun.
-    """
-    if not speed_px > 0:
-        raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
-    if not sys.stdin.isatty():
-        raise InputError("teleop: stdin is not a terminal (arrow keys need one)")
-    operator = KeyboardOperator(speed_px, look=look)
-    with operator.terminal():
-        return servo_session(
-            camera=camera,
-            robot=robot,
-            rig=rig,
-            estimator=estimator,
-            estimator_meta={**estimator_meta, "teleop": True, "look": look},
-            dry_run=dry_run,
-            seconds=seconds,
-            record=record,
-            allow_remote=allow_remote,
-            key_file=key_file,
-            aim=push_aim(operator.poll, rig.controller.gain_per_frame),
-            stop=lambda: operator.quit,
-            rerun=rerun,
-            emit=emit,
-        )
