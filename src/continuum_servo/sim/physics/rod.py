@@ -21,6 +21,10 @@ element and Voronoi dilatations). :func:`step` integrates them with PyElastica's
 ``PositionVerlet`` and its ``AnalyticalLinearDamper``
 (``v <- v exp(-nu dt)``, ``omega <- omega exp(-nu_r dt)^e``). ``tests/test_physics.py``
 checks the step against PyElastica's own on the same graded rod.
+
+numba's on-disk cache keys each kernel by its own file only, and
+:func:`~continuum_servo.sim.physics.mechanics.advance` compiles these kernels into itself:
+after editing this file, clear ``__pycache__/*.nbi`` (or touch ``mechanics.py``).
 """
 
 from __future__ import annotations

@@ -12,6 +12,10 @@ and start tangent ``w`` is at the angle
           (X-C)\cdot u_0),\ 0,\ \alpha\big)
 
 and on a segment at ``clip((X - P) . t, 0, l)``.
+
+numba's on-disk cache keys each kernel by its own file only, and
+:func:`~continuum_servo.sim.physics.mechanics.advance` compiles these kernels into itself:
+after editing this file, clear ``__pycache__/*.nbi`` (or touch ``mechanics.py``).
 """
 
 from __future__ import annotations
