@@ -12,6 +12,7 @@ For the three fixtures and both tendon routings, and beside them the effect mode
 - with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight.
 
     PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
+    PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 """
 
 from __future__ import annotations
@@ -127,10 +128,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--stability", action="store_true", help="also the 70 s run")
+    parser.add_argument("--markdown", default=None, help="only print the tables of this JSON")
+    parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
     args = parser.parse_args()
+    if args.markdown:
+        with open(args.markdown, encoding="utf-8") as fh:
+            print(markdown(json.load(fh)), end="")
+        return
     results: dict[str, object] = {}
     for name in ENVS:
         effects = SimulatedCatheter(_env(name, "effects"), seed=0)
+        if args.m_only:
+            results[f"{name} effects"] = {"M": _m_rows(effects)}
+            for routing in ("coil", "lumen"):
+                sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
+                results[f"{name} {routing}"] = {"M": _m_rows(sim)}
+                print(name, routing, json.dumps(results[f"{name} {routing}"]), flush=True)
+            continue
         results[f"{name} effects"] = {"M": _m_rows(effects), "loop": _loop(effects)}
         print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
         for routing in ("coil", "lumen"):
@@ -152,3 +166,36 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def markdown(results: dict) -> str:  # type: ignore[type-arg]
+    """The tables of docs/physics.md from a results JSON."""
+    lines = ["| plant | probe point | rotation + / - (deg) | scale + / - | anisotropy + / - |"]
+    lines.append("| --- | --- | --- | --- | --- |")
+    for key, entry in results.items():
+        for point in ("rest", "pair0 +0.5", "pair1 +0.5"):
+            if "M" not in entry:
+                continue
+            p, m = entry["M"][f"{point} +"], entry["M"][f"{point} -"]
+            lines.append(
+                f"| {key} | {point} | {p['rotation_deg']} / {m['rotation_deg']} | "
+                f"{p['scale']} / {m['scale']} | {p['anisotropy']} / {m['anisotropy']} |"
+            )
+    lines += ["", "| plant | roll per tendon 0..3 (deg) | motor tension (N) | tip / motor |"]
+    lines.append("| --- | --- | --- | --- |")
+    for key, entry in results.items():
+        if "roll" in entry:
+            rows = entry["roll"]
+            roll = ", ".join(f"{r['roll_deg']:+.1f}" for r in rows)
+            tension = ", ".join(f"{r['motor_tension_n']:.2f}" for r in rows)
+            frac = ", ".join(f"{r['tip_fraction']:.2f}" for r in rows)
+            lines.append(f"| {key} | {roll} | {tension} | {frac} |")
+    lines += ["", "| plant | loop width (deg) | loop height (deg) | dead band (% of 2A) |"]
+    lines.append("| --- | --- | --- | --- |")
+    for key, entry in results.items():
+        if "loop" in entry:
+            lp = entry["loop"]
+            lines.append(
+                f"| {key} | {lp['width_deg']} | {lp['height_deg']} | {lp['dead_band_pct']:.0f} |"
+            )
+    return "\n".join(lines) + "\n"

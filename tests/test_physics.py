@@ -241,3 +241,20 @@ def test_cli_rejects_a_tube_tighter_than_the_bore(tmp_path, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bends.0.radius_mm" in err[0]
+
+
+def test_probe_recovers_a_known_rotation_gain_and_anisotropy(tmp_path):
+    from continuum_servo.sim.physics.probe import small_signal_map
+
+    # Effect plant without play: M = g R(psi) diag(1 + a, 1 - a) near the straight pose.
+    toml = tmp_path / "known.toml"
+    toml.write_text(
+        "roll_deg = 30.0\nroll_drift_deg_per_s = 0.0\nanisotropy = 0.2\n"
+        "[friction]\nmu = 0.3\nbacklash_mm = 0.0\nhysteresis_mm = 0.0\n"
+    )
+    sim = SimulatedCatheter(load_environment(toml), seed=0)
+    gain = sim.effects.gain
+    for m in small_signal_map(sim, delta_mm=0.01, take_up_mm=0.01).values():
+        assert m.rotation_deg == pytest.approx(30.0, abs=0.5)
+        assert m.scale == pytest.approx(gain * math.sqrt(1.2 * 0.8), rel=0.02)
+        assert m.anisotropy == pytest.approx(1.2 / 0.8, rel=0.02)

@@ -8,10 +8,10 @@ by frame without rendering; the original is untouched.
 ``c = J dq`` (:func:`~continuum_servo.kinematics.image_jacobian` at the straight pose,
 image centre, nominal depth), to the motion ``v`` the scene point under the image centre
 really makes. For each sign ``s``, the probe first steps each antagonistic pair by
-``s delta`` (taking up the play in that direction), then by ``s delta`` again and
-measures ``v``; with the two pairs' columns ``M_s = [v_a\ v_b][c_a\ c_b]^{-1}``. Its polar
-decomposition ``M = R(\theta) S`` gives the rotation ``theta``, the scale
-``sqrt(det M)`` and the anisotropy ``sigma_1 / sigma_2``.
+``s take_up`` (taking up the play and the friction's dead band in that direction), then
+by ``s delta`` more and measures ``v``; with the two pairs' columns
+``M_s = [v_a\ v_b][c_a\ c_b]^{-1}``. Its polar decomposition ``M = R(\theta) S`` gives
+the rotation ``theta``, the scale ``sqrt(det M)`` and the anisotropy ``sigma_1 / sigma_2``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,11 @@ def _centre_point_base(sim: SimulatedCatheter) -> NDArray[np.float64]:
 
 
 def small_signal_map(
-    sim: SimulatedCatheter, *, delta_mm: float = 0.05, settle_frames: int = 8
+    sim: SimulatedCatheter,
+    *,
+    delta_mm: float = 0.05,
+    take_up_mm: float = 0.25,
+    settle_frames: int = 8,
 ) -> dict[str, SmallSignal]:
     """``M`` at the plant's current state for positive and negative steps (``"+"``, ``"-"``).
 
@@ -90,6 +94,9 @@ def small_signal_map(
         Probed on a quiet copy, from its current motor positions.
     delta_mm : float
         Tendon step of each pair (pull one, release its antagonist), mm.
+    take_up_mm : float
+        The step first made in the same direction, to take up the play and the
+        friction's dead band (they reach 0.1 mm of motor travel on the presets).
     settle_frames : int
         Frames after each step before the image is read (motors and rod at rest).
     """
@@ -106,10 +113,10 @@ def small_signal_map(
         cols_v, cols_c = [], []
         for e in axes:
             twin = quiet_copy(sim)
-            step_frames(twin, q0 + sign * delta_mm * e, settle_frames)
+            step_frames(twin, q0 + sign * take_up_mm * e, settle_frames)
             point = _centre_point_base(twin)
             before = twin.project_px(point)
-            step_frames(twin, q0 + 2.0 * sign * delta_mm * e, settle_frames)
+            step_frames(twin, q0 + sign * (take_up_mm + delta_mm) * e, settle_frames)
             cols_v.append(twin.project_px(point) - before)
             cols_c.append(jac @ (sign * delta_mm * e))
         out[label] = SmallSignal.of(
