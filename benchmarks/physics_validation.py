@@ -37,8 +37,10 @@ def _env(name: str, plant: str, **physics: object):  # type: ignore[no-untyped-d
     return env
 
 
-def _m_rows(sim: SimulatedCatheter) -> dict[str, dict[str, float]]:
-    rows = {}
+def _m_rows(sim: SimulatedCatheter, skip: bool = False) -> dict[str, dict[str, float]]:
+    rows: dict[str, dict[str, float]] = {}
+    if skip:
+        return rows
     n = sim.section.n_tendons
     for label, bias in (("rest", None), ("pair0 +0.5", 0), ("pair1 +0.5", 1)):
         probe_sim = sim
@@ -130,13 +132,15 @@ def main() -> None:
     parser.add_argument("--stability", action="store_true", help="also the 70 s run")
     parser.add_argument("--markdown", default=None, help="only print the tables of this JSON")
     parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
+    parser.add_argument("--no-m", action="store_true", help="everything but the M")
+    parser.add_argument("--env", action="append", default=None, help="fixtures (repeatable)")
     args = parser.parse_args()
     if args.markdown:
         with open(args.markdown, encoding="utf-8") as fh:
             print(markdown(json.load(fh)), end="")
         return
     results: dict[str, object] = {}
-    for name in ENVS:
+    for name in args.env or ENVS:
         effects = SimulatedCatheter(_env(name, "effects"), seed=0)
         if args.m_only:
             results[f"{name} effects"] = {"M": _m_rows(effects)}
@@ -145,11 +149,11 @@ def main() -> None:
                 results[f"{name} {routing}"] = {"M": _m_rows(sim)}
                 print(name, routing, json.dumps(results[f"{name} {routing}"]), flush=True)
             continue
-        results[f"{name} effects"] = {"M": _m_rows(effects), "loop": _loop(effects)}
+        results[f"{name} effects"] = {"M": _m_rows(effects, args.no_m), "loop": _loop(effects)}
         print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
         for routing in ("coil", "lumen"):
             sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
-            entry = {"M": _m_rows(sim), "roll": _roll_rows(sim), "loop": _loop(sim)}
+            entry = {"M": _m_rows(sim, args.no_m), "roll": _roll_rows(sim), "loop": _loop(sim)}
             results[f"{name} {routing}"] = entry
             print(name, routing, json.dumps(entry), flush=True)
         if name != "no-bend":
@@ -174,7 +178,7 @@ def markdown(results: dict) -> str:  # type: ignore[type-arg]
     lines.append("| --- | --- | --- | --- | --- |")
     for key, entry in results.items():
         for point in ("rest", "pair0 +0.5", "pair1 +0.5"):
-            if "M" not in entry:
+            if not entry.get("M"):
                 continue
             p, m = entry["M"][f"{point} +"], entry["M"][f"{point} -"]
             lines.append(
