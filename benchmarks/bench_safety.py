@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/bench_safety.py``. Prints, per 400 x 380 frame, the frame
 gate's cost (``SafetyMonitor.admit`` on fresh rendered frames) as a share of the 4 ms
-per-frame target, and the time ``FaultyCatheter.step`` adds to ``SimulatedCatheter.step``
+per-frame target, and the time ``FaultyCatheter.step_delivery`` adds to ``SimulatedCatheter.step``
 with no fault and with each image-content fault active on every frame (best of 5 runs).
 """
 
@@ -56,8 +56,9 @@ def main() -> None:
         return make
 
     def stepping(subject: SimulatedCatheter | FaultyCatheter) -> None:
+        step = subject.step_delivery if isinstance(subject, FaultyCatheter) else subject.step
         for _ in range(N_FRAMES):
-            subject.step(q)
+            step(q)
 
     bare_ms = _best_ms(plant(None), stepping)
     print(f"sim step       {bare_ms:7.2f} ms/frame")

@@ -190,7 +190,7 @@ def test_the_gate_rejects_exactly_the_frames_that_arrive_out_of_order(spec):
     monitor = SafetyMonitor()
     newest = -math.inf
     rejected = 0
-    delivery = plant.reset(seed=1)
+    delivery = plant.reset_delivery(seed=1)
     for _ in range(200):
         verdict = monitor.admit(plant.t_s, delivery)
         if delivery is None:
@@ -205,5 +205,5 @@ def test_the_gate_rejects_exactly_the_frames_that_arrive_out_of_order(spec):
                 rejected += 1
             if "reorder" in plant.active:
                 assert stamp < plant.t_s - 0.5 / FPS  # an older capture arrived
-        delivery = plant.step(np.zeros(ENV.section.n_tendons))
+        delivery = plant.step_delivery(np.zeros(ENV.section.n_tendons))
     assert rejected > 5

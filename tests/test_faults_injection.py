@@ -43,11 +43,11 @@ def test_no_faults_deliver_the_simulator_frames_exactly():
     plain = SimulatedCatheter(ENV, seed=4)
     faulty = _faulty("none")
     q = _sweep(20)
-    first = faulty.reset(seed=4)
+    first = faulty.reset_delivery(seed=4)
     assert first is not None and first[0] == 0.0
     np.testing.assert_array_equal(first[1], plain.reset(seed=4))
     for k in range(20):
-        got = faulty.step(q[k])
+        got = faulty.step_delivery(q[k])
         assert got is not None
         assert got[0] == pytest.approx((k + 1) / 30.0)
         np.testing.assert_array_equal(got[1], plain.step(q[k]))
@@ -59,7 +59,7 @@ def test_drop_rate_and_periods():
     n = 150
     dropped = []
     for _ in range(n):
-        got = faulty.step(np.zeros(N))
+        got = faulty.step_delivery(np.zeros(N))
         t = faulty.t_s
         assert (got is None) == ("drop" in faulty.active)
         if 2.0 <= t < 3.0:
@@ -73,10 +73,10 @@ def test_drop_rate_and_periods():
 
 def test_freeze_repeats_the_last_delivered_frame_with_a_new_timestamp():
     faulty = _faulty("freeze=0.4")
-    last = faulty.reset(seed=4)
+    last = faulty.reset_delivery(seed=4)
     frozen = 0
     for q in _sweep(60):
-        got = faulty.step(q)
+        got = faulty.step_delivery(q)
         assert got is not None and got[0] > last[0]
         if "freeze" in faulty.active:
             frozen += 1
@@ -91,12 +91,12 @@ def test_reorder_delivers_an_older_frame_with_its_own_timestamp():
     plain = SimulatedCatheter(ENV, seed=4)
     faulty = _faulty("reorder=3-4,reorder_frames=2")
     clean = {0: plain.reset(seed=4)}
-    faulty.reset(seed=4)
+    faulty.reset_delivery(seed=4)
     prev_stamp = 0.0
     q = _sweep(150)
     for k in range(150):
         clean[k + 1] = plain.step(q[k])
-        stamp, frame = faulty.step(q[k])
+        stamp, frame = faulty.step_delivery(q[k])
         if 3.0 <= faulty.t_s < 4.0:
             assert faulty.active == ("reorder",)
             # the frame captured two periods ago, bit for bit, with its older timestamp
@@ -112,7 +112,7 @@ def test_timestamp_jitter_is_gaussian_around_the_capture_time():
     faulty = _faulty("jitter_s=0.004")
     errors = []
     for _ in range(400):
-        stamp, _ = faulty.step(np.zeros(N))
+        stamp, _ = faulty.step_delivery(np.zeros(N))
         errors.append(stamp - faulty.t_s)
     errors = np.array(errors)
     assert abs(errors.mean()) < 4 * 0.004 / math.sqrt(400)
@@ -122,7 +122,7 @@ def test_timestamp_jitter_is_gaussian_around_the_capture_time():
 @pytest.mark.parametrize("kind", ["blank", "saturate"])
 def test_blank_and_saturated_frames(kind):
     faulty = _faulty(f"{kind}=0-1")
-    _, frame = faulty.step(np.zeros(N))
+    _, frame = faulty.step_delivery(np.zeros(N))
     assert faulty.active == (kind,)
     if kind == "blank":
         assert frame.mean() < 3.0 and 0.5 < frame.std() < 3.0  # dark, sensor noise only
@@ -134,7 +134,7 @@ def _clean_and_faulty_frame(spec: str, seed: int = 4):
     plain = SimulatedCatheter(ENV, seed=seed)
     plain.reset(seed=seed)
     faulty = _faulty(spec, seed)
-    return plain.step(np.zeros(N)), faulty.step(np.zeros(N))[1], plain
+    return plain.step(np.zeros(N)), faulty.step_delivery(np.zeros(N))[1], plain
 
 
 def test_occlusion_hides_the_marker_and_nothing_else():
@@ -185,7 +185,7 @@ def test_slack_tendon_stops_following_its_motor():
     for k in range(75):
         q[0] = 0.6 * min(1.0, k / 60.0)  # keeps pulling tendon 0 through the onset
         q[1] = 0.3 * min(1.0, k / 60.0)
-        faulty.step(q)
+        faulty.step_delivery(q)
         distal0.append(faulty.sim.q_distal_mm[0])
         motor0.append(faulty.q_motor_mm[0])
     onset = 30  # the step that starts at t = 1 s
@@ -208,8 +208,8 @@ def test_delayed_commands_shift_the_motor_trajectory_exactly():
     q = _sweep(40)
     m_plain, m_late = [], []
     for k in range(40):
-        plain.step(q[k])
-        late.step(q[k])
+        plain.step_delivery(q[k])
+        late.step_delivery(q[k])
         m_plain.append(plain.q_motor_mm)
         m_late.append(late.q_motor_mm)
         if k >= 3:
@@ -223,7 +223,7 @@ def test_same_seed_same_faults_and_kinds_are_independent():
     runs = []
     for s in (spec, spec, "blank=0.1"):
         faulty = _faulty(s, seed=9)
-        runs.append([(faulty.step(np.zeros(N)), faulty.active)[1] for _ in range(90)])
+        runs.append([(faulty.step_delivery(np.zeros(N)), faulty.active)[1] for _ in range(90)])
     assert runs[0] == runs[1]
     # switching drop, freeze and blur on does not move the blank frames
     assert [("blank" in a) for a in runs[0]] == [("blank" in a) for a in runs[2]]

@@ -25,10 +25,10 @@ def test_servo_loop_holds_on_rejected_frames():
         faults_from_spec("freeze=0.5-0.6,reorder=1-1.05,blank=1.5-1.6"),
         seed=2,
     )
-    deliveries = [plant.reset(seed=2)]
+    deliveries = [plant.reset_delivery(seed=2)]
     expected = ["moving"]
     for _ in range(60):
-        deliveries.append(plant.step(np.zeros(env.section.n_tendons)))
+        deliveries.append(plant.step_delivery(np.zeros(env.section.n_tendons)))
         kinds = plant.active
         expected.append(
             {"freeze": "duplicate_frame", "reorder": "out_of_order", "blank": "blank_frame"}.get(

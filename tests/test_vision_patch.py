@@ -214,10 +214,10 @@ def test_fixture_point_projects_back_to_its_pixel_in_any_pose() -> None:
 def test_occlude_fault_covers_the_patch_target() -> None:
     env = _markerless()
     sim = FaultyCatheter(SimulatedCatheter(env, seed=0), faults_from_spec("occlude=0-1"), seed=0)
-    sim.reset(seed=0)
+    sim.reset_delivery(seed=0)
     px = np.array([270.0, 140.0])
     sim.sim.set_target_point(px, 48)
-    _, covered = sim.step(np.zeros(4))
+    _, covered = sim.step_delivery(np.zeros(4))
     x, y = np.round(sim.target_px()).astype(int)
     spot = covered[y - 24 : y + 25, x - 24 : x + 25].astype(float)
     assert abs(spot.mean() - 70.0) < 3.0 and spot.std() < 5.0  # the flat, dark occluder

@@ -6,6 +6,7 @@ Every user error is printed as one line on stderr with exit status 2, never a tr
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,11 @@ except ImportError:  # pragma: no cover - depends on the installed typer
     from click.exceptions import ClickException as _ClickException
 
 from continuum_servo import __version__
+from continuum_servo.adaptation import DEFAULT_ALPHA, ESTIMATOR_NAMES
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.specs import EXTRA_ESTIMATORS, STUDY_ESTIMATORS
+from continuum_servo.export import EXPORT_FORMATS
+from continuum_servo.hardware.protocol import FrameEncoding
 
 if TYPE_CHECKING:
     from continuum_servo.export.rerun_view import RerunOptions
@@ -49,6 +54,23 @@ def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
     from continuum_servo.export.rerun_view import rerun_options
 
     return rerun_options(live, save)
+
+
+def _listed(names: Sequence[str]) -> str:
+    """``a, b or c``: a library's own choices, for a help text."""
+    return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else "".join(names)
+
+
+def _choose(option: str, value: str, names: Sequence[str]) -> str:
+    """``value`` if it is one of the library's ``names``, else the CLI's one-line error."""
+    if value not in names:
+        raise fail(f"{option}: '{value}' is not one of {', '.join(names)}")
+    return value
+
+
+_ENCODINGS = tuple(e.name.lower() for e in FrameEncoding)
+_ESTIMATOR_HELP = f"{_listed(ESTIMATOR_NAMES)}."
+_EXTRA_HELP = f"Add variants beside the paper's IIR: {', '.join(EXTRA_ESTIMATORS)} (repeatable)."
 
 
 @app.callback()
@@ -132,7 +154,9 @@ def fake_robot(
     env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated scene and noise."),
     state_only: bool = typer.Option(False, "--state-only", help="Stream STATE only, no frames."),
-    encoding: str = typer.Option("raw", "--encoding", help="Frame encoding: raw, png or jpeg."),
+    encoding: str = typer.Option(
+        "raw", "--encoding", help=f"Frame encoding: {_listed(_ENCODINGS)}."
+    ),
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     heartbeat_timeout: float = typer.Option(
         0.3, "--heartbeat-timeout", help="Hold after this long without a heartbeat, s."
@@ -148,17 +172,15 @@ def fake_robot(
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
-    from continuum_servo.hardware.protocol import FrameEncoding
 
-    encodings = {"png": FrameEncoding.PNG, "raw": FrameEncoding.RAW, "jpeg": FrameEncoding.JPEG}
-    if encoding not in encodings:
-        raise InputError(f"--encoding: expected one of png, raw, jpeg, got {encoding!r}")
+    if encoding not in _ENCODINGS:
+        raise InputError(f"--encoding: expected one of {', '.join(_ENCODINGS)}, got {encoding!r}")
     serve_fake_robot(
         listen,
         env=env,
         seed=seed,
         send_frames=not state_only,
-        encoding=encodings[encoding],
+        encoding=FrameEncoding[encoding.upper()],
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
@@ -182,7 +204,7 @@ def dynamixel_sim(
     servo: bool = typer.Option(
         False, "--servo", help="Also run the visual servo here, on the catheter's camera."
     ),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the servo (--servo)."),
 ) -> None:
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
@@ -223,7 +245,7 @@ def servo(
         None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
     rig: Path | None = typer.Option(  # noqa: B008
         None, "--rig", help="TOML file with the rig's nominal model (docs/hardware.md)."
     ),
@@ -244,7 +266,6 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import DEFAULT_ALPHA
     from continuum_servo.app import servo_session
     from continuum_servo.hardware.rig import load_rig
 
@@ -292,7 +313,7 @@ def replay(
     alpha: list[float] | None = typer.Option(  # noqa: B008
         None, "--alpha", help="IIR alpha to replay (repeatable, to compare)."
     ),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
@@ -335,8 +356,8 @@ def teleop(
         None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
     ),
     robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the correction."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
     look: bool = typer.Option(False, "--look", help="Arrows turn the view (content moves back)."),
     rig: Path | None = typer.Option(None, "--rig", help="Rig TOML file."),  # noqa: B008
@@ -395,7 +416,7 @@ def export(
     directory: Path = typer.Argument(  # noqa: B008
         ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
     ),
-    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    fmt: str = typer.Option(..., "--format", help=f"{_listed(EXPORT_FORMATS)}."),
     out: Path = typer.Option(  # noqa: B008
         ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
     ),
@@ -524,7 +545,7 @@ def reproduce(
     estimator: list[str] | None = typer.Option(  # noqa: B008
         None,
         "--estimator",
-        help="Add variants beside the paper's IIR: kalman, broyden (repeatable).",
+        help=_EXTRA_HELP,
     ),
     env: list[str] | None = typer.Option(  # noqa: B008
         None, "--env", help="Environments (default: no-bend, one-bend, two-bend)."
@@ -558,10 +579,7 @@ def reproduce(
         run_study,
     )
 
-    extra = tuple(estimator or ())
-    bad = [e for e in extra if e not in ("kalman", "broyden")]
-    if bad:
-        raise fail(f"--estimator: '{bad[0]}' is not one of kalman, broyden")
+    extra = tuple(_choose("--estimator", e, EXTRA_ESTIMATORS) for e in estimator or ())
     if resume is not None:
         cfg = StudyConfig()
         out_dir = resume
@@ -594,8 +612,8 @@ def reproduce(
 @app.command()
 def run(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha (1: no correction)."),
-    estimator: str = typer.Option("iir", "--estimator", help="iir, none, kalman or broyden."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha (1: no correction)."),
+    estimator: str = typer.Option("iir", "--estimator", help=f"{_listed(STUDY_ESTIMATORS)}."),
     seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
@@ -616,8 +634,7 @@ def run(
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
 
-    if estimator not in ("iir", "none", "kalman", "broyden"):
-        raise fail(f"--estimator: '{estimator}' is not one of iir, none, kalman, broyden")
+    _choose("--estimator", estimator, STUDY_ESTIMATORS)
     data = {
         "env": env,
         "estimator": estimator,

@@ -1,5 +1,8 @@
 """The study's grid: trial specifications, the study configuration and its file.
 
+This module is light (the CLI reads its choices at start-up): the trial machinery is
+imported where a spec becomes a trial.
+
 A :class:`TrialSpec` is one trial as the user names it (environment, estimator, alpha,
 seed, texture, faults); :func:`trial_config` turns it into the
 :class:`~continuum_servo.experiments.trial.TrialConfig` that runs. A :class:`StudyConfig`
@@ -11,15 +14,16 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import Field, field_validator
 
 from continuum_servo.adaptation import DEFAULT_ALPHA
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.trial import TrialConfig, check_target
-from continuum_servo.vision.patch import checked_target
+
+if TYPE_CHECKING:
+    from continuum_servo.experiments.trial import TrialConfig
 
 __all__ = [
     "EXTRA_ESTIMATORS",
@@ -67,6 +71,8 @@ class TrialSpec(FrozenModel):
     @field_validator("target")
     @classmethod
     def _target_syntax(cls, v: str) -> str:
+        from continuum_servo.vision.patch import checked_target
+
         return checked_target(v)
 
     @property
@@ -99,6 +105,8 @@ class StudyConfig(FrozenModel):
     @field_validator("target")
     @classmethod
     def _target_syntax(cls, v: str) -> str:
+        from continuum_servo.vision.patch import checked_target
+
         return checked_target(v)
 
     @field_validator("alphas")
@@ -145,6 +153,7 @@ def load_study(out_dir: str | Path) -> StudyConfig:
 
 def trial_config(spec: TrialSpec) -> TrialConfig:
     """The :class:`~continuum_servo.experiments.trial.TrialConfig` of a spec."""
+    from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
     env = load_environment(spec.env).with_plant(spec.plant)
@@ -175,6 +184,8 @@ def validate_specs(specs: Sequence[TrialSpec]) -> None:
     A patch target is also taken from each scene's first frame (a featureless patch or
     one outside the image fails here, naming ``--target``).
     """
+    from continuum_servo.experiments.trial import check_target
+
     for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         trial_config(spec)
     patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}

@@ -354,7 +354,7 @@ class Trial:
         q = np.zeros(self.env.section.n_tendons)
         start = clock()
         try:
-            delivery = sim.reset(seed=self.config.seed)
+            delivery = sim.reset_delivery(seed=self.config.seed)
             self.render_s += clock() - start
             for k in range(self.n_frames):
                 step = self.loop.step(sim.t_s, delivery, q)
@@ -372,7 +372,7 @@ class Trial:
                     on_frame(step, truth)
                 if k + 1 < self.n_frames:
                     t_render = clock()
-                    delivery = sim.step(q)
+                    delivery = sim.step_delivery(q)
                     self.render_s += clock() - t_render
         finally:
             self.wall_s += clock() - start

@@ -161,7 +161,7 @@ class ContinuumServoEnv(gymnasium.Env):
         self._target: NDArray[np.float64] = self.centre_px.copy()
         self._last_seen: NDArray[np.float64] | None = None
         self._within_s = 0.0
-        delivery = self._sim.reset(seed=sim_seed)
+        delivery = self._sim.reset_delivery(seed=sim_seed)
         obs, info = self._perceive(delivery)
         self._d0 = max(info["distance_px"], 1.0)
         return obs, info
@@ -180,7 +180,7 @@ class ContinuumServoEnv(gymnasium.Env):
             dq = a
         self._q, dq = limit_step(self._q, dq, self.config)
         self._command = jac @ dq
-        obs, info = self._perceive(self._sim.step(self._q))
+        obs, info = self._perceive(self._sim.step_delivery(self._q))
         d = info["distance_px"]
         self._within_s = self._within_s + self.config.dt_s if d <= self.tol_px else 0.0
         terminated = self._within_s >= self.hold_s - 1e-9

@@ -26,15 +26,15 @@ from continuum_servo.sim.environment import (
     derive_effects,
     load_environment,
 )
-from continuum_servo.sim.faults import (
+from continuum_servo.sim.fault_config import (
     CAMERA_FAULTS,
     FaultConfig,
     FaultSchedule,
-    FaultyCatheter,
     SlackTendon,
     environment_with_faults,
-    faults_from_spec,
 )
+from continuum_servo.sim.fault_spec import faults_from_spec
+from continuum_servo.sim.faults import FaultyCatheter
 
 __all__ = [
     "CAMERA_FAULTS",

@@ -41,7 +41,7 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.kinematics import TendonSection
-from continuum_servo.sim.faults import FaultConfig
+from continuum_servo.sim.fault_config import FaultConfig
 from continuum_servo.sim.physics.config import PhysicsConfig
 
 __all__ = [
