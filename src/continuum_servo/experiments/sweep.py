@@ -45,11 +45,11 @@ from pydantic import Field, field_validator
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.experiments.executor import Executor
-from continuum_servo.experiments.logs import atomic_write_json, atomic_write_text
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.study import _progress
 from continuum_servo.experiments.summary import trial_summary
 from continuum_servo.geometry import wrap_angle
+from continuum_servo.logs import atomic_write_json, atomic_write_text
 from continuum_servo.sim import Environment, load_environment
 
 __all__ = [

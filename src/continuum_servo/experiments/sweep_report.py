@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from continuum_servo.experiments.logs import atomic_write_text
+from continuum_servo.logs import atomic_write_text
 
 __all__ = [
     "ROLL_BIN_DEG",

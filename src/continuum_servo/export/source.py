@@ -7,7 +7,7 @@ Two kinds of folder hold a run's per-frame signals:
 - a **trial folder** (``run`` or ``reproduce --out``; :mod:`continuum_servo.experiments.study`):
   ``study.json`` and ``trials/<id>.csv``, no frames.
 
-Both logs use the trial-log columns (:func:`~continuum_servo.experiments.logs.trial_csv_columns`),
+Both logs use the trial-log columns (:func:`~continuum_servo.logs.trial_csv_columns`),
 so both load into the same :class:`RigLog`, with times made absolute by
 :func:`start_time_ns`.
 """
