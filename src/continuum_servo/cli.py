@@ -448,6 +448,16 @@ _OPTION_OF_FIELD = {
 }
 
 
+def _option_of(field: str) -> str:
+    """The option that sets a library field (``first_seed`` -> ``--seed``)."""
+    return _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+
+
+def _user_message(exc: InputError) -> str:
+    """An InputError as the user reads it: a library field named by its option."""
+    return str(exc) if exc.field is None else f"{_option_of(exc.field)}: {exc.detail}"
+
+
 def _from_options(model: type, data: dict) -> object:
     """Validate option values into ``model``; an error names the option, in one line."""
     from pydantic import ValidationError
@@ -771,7 +781,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rc = app(args=argv, standalone_mode=False)
     except InputError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"error: {_user_message(exc)}", err=True)
         sys.exit(2)
     except _ClickException as exc:
         ctx = getattr(exc, "ctx", None)

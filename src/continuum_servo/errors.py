@@ -10,4 +10,18 @@ class InputError(ValueError):
 
     The message is one line and names the input (file or option) and, where there is
     one, the field, e.g. ``env.toml: field 'roll_deg': must be <= 180``.
+
+    Parameters
+    ----------
+    message : str
+    field : str, optional
+        The library field the message is about (``record``, ``resume``): the message
+        then reads ``"<field>: <message>"``, and the CLI, which knows which option sets
+        that field, prints the option instead (``--record: ...``). Library code names
+        fields; only the CLI and the application layer name options.
     """
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message if field is None else f"{field}: {message}")
+        self.field = field
+        self.detail = message

@@ -142,7 +142,7 @@ def load_study(out_dir: str | Path) -> StudyConfig:
     """The :class:`StudyConfig` saved in ``out_dir/study.json`` (for ``--resume``)."""
     path = Path(out_dir) / "study.json"
     if not path.is_file():
-        raise InputError(f"--resume {out_dir}: no study.json there (not a results folder)")
+        raise InputError(f"{out_dir}: no study.json there (not a results folder)", field="resume")
 
     try:
         data = json.loads(path.read_text(encoding="utf-8"))

@@ -298,9 +298,11 @@ def run_study(
     todo = [s for s in specs if s.trial_id not in done or done[s.trial_id].get("interrupted")]
     skipped = [s.trial_id for s in specs if s not in todo]
     if record is not None and len(specs) != 1:
-        raise InputError("--record: recording needs a single trial (use the 'run' command)")
+        raise InputError("recording needs a single trial (use the 'run' command)", field="record")
     if rerun is not None and len(specs) != 1:
-        raise InputError("--rerun: the live view needs a single trial (use the 'run' command)")
+        raise InputError(
+            "the live view needs a single trial (use the 'run' command)", field="rerun"
+        )
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
     if record is not None or rerun is not None:
         jobs = 1
