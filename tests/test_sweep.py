@@ -224,3 +224,34 @@ def test_sweep_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, option):
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {option}") and "\n" not in err
     assert not (out / "rows.jsonl").exists()
+
+
+def test_sigterm_keeps_the_rows_and_resume_finishes_without_duplicates(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "term"
+    args = [sys.executable, "-m", "continuum_servo.cli", "sweep", "--env", "no-bend"]
+    args += ["--param", "roll_deg=-90:90:45", "--seconds", "1", "--jobs", "1", "--no-progress"]
+    proc = subprocess.Popen([*args, "--out", str(out)], stderr=subprocess.PIPE, text=True)
+    rows = out / "rows.jsonl"
+    deadline = time.monotonic() + 240.0
+    while proc.poll() is None and time.monotonic() < deadline:
+        if rows.is_file() and rows.read_text().count("\n") >= 1:
+            proc.send_signal(signal.SIGTERM)
+            break
+        time.sleep(0.05)
+    _, err = proc.communicate(timeout=120.0)
+    assert proc.returncode == 130, err
+    assert "interrupted: rows so far kept" in err
+    kept = [json.loads(line) for line in rows.read_text().splitlines()]
+    assert 1 <= len(kept) < 4
+    csv_rows = (out / "sweep.csv").read_text().splitlines()[1:]
+    assert len(csv_rows) == len(kept)
+    done = subprocess.run([*args, "--out", str(out), "--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    ids = [json.loads(line)["trial_id"] for line in rows.read_text().splitlines()]
+    assert sorted(ids) == [f"{i:06d}" for i in range(4)]
+    assert rows.read_text().startswith("".join(json.dumps(r) + "\n" for r in kept))

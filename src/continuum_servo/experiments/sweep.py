@@ -47,7 +47,14 @@ from continuum_servo.errors import InputError
 from continuum_servo.experiments.executor import Executor
 from continuum_servo.experiments.logs import atomic_write_json, atomic_write_text
 from continuum_servo.experiments.plots import TrialSeries
-from continuum_servo.experiments.study import TrialSpec, _progress, _trial_config, trial_summary
+from continuum_servo.experiments.study import (
+    TrialSpec,
+    _Interrupted,
+    _progress,
+    _sigterm_raises,
+    _trial_config,
+    trial_summary,
+)
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.sim import Environment, load_environment
 
@@ -710,8 +717,9 @@ def run_sweep(
     Returns
     -------
     SweepResult
-        Ctrl-C stops it with ``interrupted=True``; the rows so far are kept and the
-        tables written either way.
+        Ctrl-C or SIGTERM stop it with ``interrupted=True``: the trials under way are
+        dropped (``--resume`` runs them), the rows so far are kept and the tables
+        written either way.
     """
     out = Path(out_dir)
     trials = _prepare(design, out, resume)
@@ -727,15 +735,16 @@ def run_sweep(
         with _progress(show_progress, sum(frames.values()), len(todo)) as advance:
             results: Iterator[Any] = executor.imap_unordered(run_sweep_trial, todo)
             try:
-                for item in results:
-                    trial = todo[item.index]
-                    retried += max(0, item.attempts - 1)
-                    if item.error is not None:
-                        errors[trial.trial_id] = item.error
-                    elif log.append(item.value):
-                        ran += 1
-                    advance(frames[trial.trial_id])
-            except KeyboardInterrupt:
+                with _sigterm_raises():  # SIGTERM stops it as Ctrl-C does
+                    for item in results:
+                        trial = todo[item.index]
+                        retried += max(0, item.attempts - 1)
+                        if item.error is not None:
+                            errors[trial.trial_id] = item.error
+                        elif log.append(item.value):
+                            ran += 1
+                        advance(frames[trial.trial_id])
+            except (KeyboardInterrupt, _Interrupted):
                 interrupted = True
             finally:
                 close = getattr(results, "close", None)
