@@ -34,7 +34,8 @@ def main(n: int = 4) -> None:
         run_sweep_trial(t)
     wall = time.perf_counter() - wall0
     cpu = (time.process_time() - cpu0) / n
-    print(f"{n} trials of {design.seconds:g} s in process: {wall / n:.2f} s wall, {cpu:.2f} s CPU each")
+    print(f"{n} trials of {design.seconds:g} s in process: {wall / n:.2f} s wall, ", end="")
+    print(f"{cpu:.2f} s CPU each")
     print(f"1,000 trials on 2 idle cores: {1000 * cpu / 2 / 60:.1f} min (target 10 min)")
     for name, make in (("local", lambda: LocalExecutor(1)), ("ray", lambda: RayExecutor(1))):
         with make() as ex:
@@ -42,7 +43,8 @@ def main(n: int = 4) -> None:
             done = list(ex.imap_unordered(run_sweep_trial, trials))
             took = time.perf_counter() - start
         assert all(d.error is None for d in done), [d.error for d in done]
-        print(f"engine {name}, 1 worker: {took / n:.2f} s per trial, {took / wall:.2f} x in process")
+        ratio = took / wall
+        print(f"engine {name}, 1 worker: {took / n:.2f} s per trial, {ratio:.2f} x in process")
 
 
 if __name__ == "__main__":
