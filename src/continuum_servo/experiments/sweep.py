@@ -429,12 +429,14 @@ class SweepTrial(FrozenModel):
 
     def spec(self) -> TrialSpec:
         """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
+        task = {"task": self.task} if _task_field is not None else {}  # the study's tasks
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
             alpha=self.alpha,
             seed=self.seed,
             seconds=self.seconds,
+            **task,
         )
 
 
