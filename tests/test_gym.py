@@ -61,3 +61,15 @@ def test_examples_print_their_returns(capsys):
         ["--env", "no-bend", "--episodes", "1", "--seconds", "0.5"]
     )
     assert set(returns) == {"servo", "random"} and "mean return" in capsys.readouterr().out
+
+
+def test_faults_reach_the_environment_and_info_says_why_a_frame_was_held():
+    env = gymnasium.make("ContinuumServo-v0", env="no-bend", faults="blank=0.1-0.2", seconds=0.3)
+    env.reset(seed=0)
+    reasons = []
+    for _ in range(8):
+        obs, *_, info = env.step(np.zeros(2, dtype=np.float32))
+        reasons.append(info["reason"])
+        if info["reason"] != "ok":
+            assert obs[2] == 0.0 and obs[5] == 0.0  # no target, no flow from a held frame
+    assert "ok" in reasons and any(r != "ok" for r in reasons)
