@@ -52,3 +52,44 @@ def test_two_local_nodes_share_the_trials(cluster, tmp_path):
     ]
     ex.close()  # not ours: the cluster stays up
     assert ray.is_initialized()
+
+
+def _running_trials() -> int:
+    import psutil
+
+    count = 0
+    for proc in psutil.Process().children(recursive=True):
+        try:
+            count += bool(proc.cmdline()) and proc.cmdline()[0].startswith("ray::_ray_call")
+        except psutil.Error:
+            continue
+    return count
+
+
+def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
+    import threading
+
+    node = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    design = SweepDesign(
+        env="no-bend",
+        params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
+        seconds=1.0,
+    )  # 3 trials on 3 one-CPU nodes
+    ex = RayExecutor()
+    box = {}
+
+    def sweep() -> None:
+        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+
+    thread = threading.Thread(target=sweep)
+    thread.start()
+    deadline = time.monotonic() + 120.0
+    while _running_trials() < 3 and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert _running_trials() == 3, "the trials did not run at once on the three nodes"
+    cluster.remove_node(node)  # its raylet and workers die with their trial
+    thread.join(timeout=300.0)
+    result = box["result"]
+    assert not result.errors
+    assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
