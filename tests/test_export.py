@@ -62,17 +62,27 @@ def recording(tmp_path_factory):
     with Recorder(root, n_tendons=4, meta={"source": "synthetic"}) as rec:
         for k in range(K):
             meas = src["theta_meas_rad"][k]
-            rec.write(
-                src["t_s"][k],
+            seen, (tx, ty) = bool(src["seen"][k]), src["target_px"][k]
+            h, w = src["frames"][k].shape[:2]
+            rec.write_row(
                 src["frames"][k],
-                command_px=src["command_px"][k],
-                q_setpoint_mm=src["q_setpoint_mm"][k],
-                q_motor_mm=src["q_motor_mm"][k],
-                flow_px=None if k == 0 else src["flow_px"][k],
-                flow_valid=k > 0,
-                target_px=src["target_px"][k] if src["seen"][k] else None,
-                theta_hat_rad=src["theta_hat_rad"][k],
-                theta_meas_rad=None if np.isnan(meas) else meas,
+                {
+                    "t_s": src["t_s"][k],
+                    "cmd_x_px": src["command_px"][k][0],
+                    "cmd_y_px": src["command_px"][k][1],
+                    **{f"q{i}_mm": v for i, v in enumerate(src["q_setpoint_mm"][k])},
+                    **{f"q{i}_motor_mm": v for i, v in enumerate(src["q_motor_mm"][k])},
+                    "flow_x_px": None if k == 0 else src["flow_px"][k][0],
+                    "flow_y_px": None if k == 0 else src["flow_px"][k][1],
+                    "flow_valid": k > 0,
+                    "target_x_px": tx if seen else None,
+                    "target_y_px": ty if seen else None,
+                    "distance_px": math.hypot(tx - (w - 1) / 2, ty - (h - 1) / 2) if seen else None,
+                    "theta_hat_deg": math.degrees(src["theta_hat_rad"][k]),
+                    "theta_meas_deg": None if np.isnan(meas) else math.degrees(meas),
+                    "held": False,
+                    "reason": "",
+                },
             )
     meta = json.loads((root / "meta.json").read_text())
     meta["start_unix_ns"] = START_NS  # a known wall clock, to check the stamps exactly
@@ -271,6 +281,7 @@ def test_older_recording_takes_start_time_or_its_creation_time(recording, tmp_pa
             "--start-time",
         ),
         (["{res}", "--format", "mcap", "--out", "{tmp}/x.mcap", "--trial", "nope"], "--trial"),
+        (["{rec}", "--format", "mcap", "--out", "{tmp}/x.mcap", "--trial", "a"], "is a recording"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_overwrites_nothing(
@@ -376,6 +387,7 @@ def test_servo_records_the_robots_motors_and_saves_the_view(fake_robot, tmp_path
     assert np.abs(rec.q_motor_mm).max() <= 1.0 + 1e-9
     rows, values = _rrd_rows(rrd)
     assert rows["/camera/image"] == rows["/camera/image/command"] == len(rec)
+    assert 0 < rows["/camera/image/points"] <= len(rec)  # the tracked features, live
     for i in range(4):
         np.testing.assert_allclose(
             values[f"/tendons/position/q{i}"], rec.q_motor_mm[:, i], rtol=1e-5, atol=1e-9
@@ -474,3 +486,24 @@ def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, tmp_path):
         server.wait(timeout=10)
     rows, _ = _rrd_rows(received)  # a file without its footer: read up to its last message
     assert rows["/camera/image"] == rows["/camera/image/command"] == 12
+
+
+def test_rerun_without_a_viewer_exits_2_before_the_run(tmp_path):
+    with socket.socket() as probe:
+        if probe.connect_ex(("127.0.0.1", 9876)) == 0:
+            pytest.skip("a viewer listens on 9876")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    argv = ["run", "--env", "no-bend", "--seconds", "0.2", "--out", tmp_path / "res", "--rerun"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "continuum_servo.cli", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: --rerun: no Rerun viewer on 127.0.0.1:9876 and none could be started "
+        "(no display?); use --rerun-save FILE.rrd"
+    ]
+    assert not (tmp_path / "res").exists()

@@ -119,6 +119,9 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 _KEY_OPTION = typer.Option(
     None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
 )
@@ -140,6 +143,9 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
     key: Path | None = _KEY_OPTION,
     plant: str | None = _PLANT_OPTION,
 ) -> None:
@@ -159,6 +165,7 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         key_file=None if key is None else str(key),
         emit=_emit_json,
         plant=plant,
@@ -183,7 +190,7 @@ def dynamixel_sim(
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
     from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
-    from continuum_servo.hardware.servo import load_rig
+    from continuum_servo.hardware.rig import load_rig
 
     if not mm_per_rev > 0:
         raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
@@ -216,7 +223,10 @@ def servo(
         ..., "--camera", help="Camera index, stream URL, video file, image folder, or 'robot'."
     ),
     robot: str | None = typer.Option(
-        None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
+        None,
+        "--robot",
+        help="Robot URL: udp://127.0.0.1:9870, serial:///dev/ttyUSB0?baud=N, or "
+        "dynamixel:///dev/ttyUSB0?ids=1,2,3,4&baud=N&mm_per_rev=X.",
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
@@ -238,21 +248,28 @@ def servo(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.adaptation import DEFAULT_ALPHA
+    from continuum_servo.app import servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
+    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
+    from continuum_servo.loop import make_target
+
+    rig_config = load_rig(None if rig is None else str(rig))
     servo_session(
         camera=camera,
         robot=robot,
-        rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        rig=rig_config,
+        target=make_target(target, rig_config.marker),
+        meta={"target": target},
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         dry_run=dry_run,
         seconds=seconds,
@@ -264,6 +281,21 @@ def servo(
         rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+def _estimator(name: str, params: dict) -> object:
+    """``make_estimator(name, **params)``; an error in a field names its option (--alpha)."""
+    from continuum_servo.adaptation import make_estimator
+
+    try:
+        return make_estimator(name, **params)
+    except InputError as exc:
+        message = str(exc)
+        for key in params:
+            _, found, rest = message.partition(f"field '{key}': ")
+            if found:
+                raise InputError(f"--{key}: {rest}") from None
+        raise
 
 
 @app.command()
@@ -314,7 +346,9 @@ def teleop(
     camera: str | None = typer.Option(
         None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
     ),
-    robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
+    robot: str | None = typer.Option(
+        None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
+    ),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
     estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
@@ -327,13 +361,25 @@ def teleop(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str | None = typer.Option(
+        None,
+        "--target",
+        help="Held while no arrow is: marker, patch:X,Y[,SIZE], patch:auto (key c: centre).",
+    ),
 ) -> None:
-    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
-    from continuum_servo.adaptation import make_estimator
+    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat).
+
+    Key c takes the patch at the image centre as the target: with no arrow held, the
+    servo keeps that feature at the centre (an arrow releases it).
+    """
     from continuum_servo.logs import markdown_table
 
     if measure:
         from continuum_servo.sim import PRESETS
+
+        if seconds is not None and not seconds > 3.0:  # the first 3 s are left out
+            raise InputError(f"--seconds: must be > 3 s with --measure, got {seconds}")
+        _estimator("iir", {"alpha": alpha})  # a bad --alpha is named before the runs
         from continuum_servo.teleop import measure_teleop_table
 
         rows = measure_teleop_table(
@@ -343,8 +389,8 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.app import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
@@ -353,7 +399,7 @@ def teleop(
         camera=camera,
         robot=robot,
         rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
+        estimator=_estimator(estimator, params),
         estimator_meta={"estimator": estimator, **params},
         speed_px=speed,
         look=look,
@@ -363,6 +409,7 @@ def teleop(
         allow_remote=allow_remote,
         key_file=None if key is None else str(key),
         rerun=_rerun(rerun, rerun_save),
+        target=target,
         emit=_emit_json,
     )
 
@@ -483,9 +530,6 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
-_TARGET_OPTION = typer.Option(
-    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
-)
 
 _ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
 _ADDRESS_OPTION = typer.Option(
