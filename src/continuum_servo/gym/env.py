@@ -1,9 +1,10 @@
 """``ContinuumServo-v0``: the simulated catheter as a Gymnasium environment.
 
-One step is one camera period (1/30 s). The policy takes the controller's place: the
-frame passes the safety gate, the marker detector and the feature tracker exactly as in
-a trial (:func:`~continuum_servo.experiments.trial.run_trial`), and the action becomes
-tendon set-points through the rig's limits.
+One step is one camera period (1/30 s). The policy takes the controller's place: each
+frame goes through the project's one per-frame pipeline, :class:`~continuum_servo.loop.
+ServoLoop` (safety gate, target provider, feature tracker), exactly as in a trial, with
+a controller that only reports what it saw (the policy decides at the next step), and
+the action becomes tendon set-points through the rig's limits.
 
 Observation ``"features"``: float32 ``(9,)``, ``[target_x_px, target_y_px, target_visible,
 flow_x_px, flow_y_px, flow_valid, flow_quality, command_x_px, command_y_px]``: the last
@@ -36,10 +37,15 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from continuum_servo.control import ControllerConfig, damped_pseudo_inverse, limit_step
+from continuum_servo.control import (
+    ControllerConfig,
+    ControlOutput,
+    damped_pseudo_inverse,
+    limit_step,
+)
 from continuum_servo.experiments.sweep import TASK_CHOICES
 from continuum_servo.jacobians import ModelJacobian
-from continuum_servo.safety import SafetyConfig, SafetyMonitor
+from continuum_servo.loop import ServoLoop, make_target
 from continuum_servo.sim import (
     FaultyCatheter,
     SimulatedCatheter,
@@ -47,8 +53,6 @@ from continuum_servo.sim import (
     faults_from_spec,
     load_environment,
 )
-from continuum_servo.vision import FeatureTracker, make_marker_detector
-from continuum_servo.vision.motion import invalid_motion
 
 __all__ = ["ACTIONS", "OBSERVATIONS", "ContinuumServoEnv"]
 
@@ -153,13 +157,10 @@ class ContinuumServoEnv(gymnasium.Env):
         env = self.environment
         if self._sim is None:  # one simulator: it keeps the last seed's scene
             self._sim = FaultyCatheter(SimulatedCatheter(env, seed=sim_seed), env.faults, sim_seed)
-        self._monitor = SafetyMonitor(SafetyConfig())
-        self._tracker = FeatureTracker(_tracker_config())
-        self._detector = make_marker_detector(env.scene.marker)
+        self._loop = ServoLoop(_PolicySlot(self.centre_px), make_target("marker", env.scene.marker))
         self._q = np.zeros(env.section.n_tendons)
         self._command = np.zeros(2)
         self._target: NDArray[np.float64] = self.centre_px.copy()
-        self._last_seen: NDArray[np.float64] | None = None
         self._within_s = 0.0
         delivery = self._sim.reset(seed=sim_seed)
         obs, info = self._perceive(delivery)
@@ -200,23 +201,15 @@ class ContinuumServoEnv(gymnasium.Env):
 
     # ------------------------------------------------------------------ helpers
     def _perceive(self, delivery: Any) -> tuple[Any, dict[str, Any]]:
-        """Safety gate, marker detector and tracker on what arrived (as in a trial)."""
+        """The loop's safety gate, target provider and tracker on what arrived."""
         sim = self._sim
         assert sim is not None
-        verdict = self._monitor.admit(sim.t_s, delivery)
-        if verdict.accepted:
-            frame = delivery[1]
-            if verdict.resumed:  # after the watchdog: the last frame is too old to track from
-                self._tracker.reset()
-            detected = self._detector.detect(frame, roi_hint=self._last_seen)
-            motion = self._tracker.update(frame)
-        else:
-            frame = np.zeros(sim.frame_shape, np.uint8) if delivery is None else delivery[1]
-            detected, motion = None, invalid_motion(verdict.reason)
-        self._frame = frame
+        step = self._loop.step(sim.t_s, delivery, self._q)
+        motion, detected = step.motion, step.target_px
+        # What arrived (also when the gate rejected it), or a black frame when nothing did.
+        self._frame = np.zeros(sim.frame_shape, np.uint8) if delivery is None else delivery[1]
         if detected is not None:
-            self._last_seen = np.asarray(detected, dtype=np.float64)
-            self._target = self._last_seen
+            self._target = np.asarray(detected, dtype=np.float64)
         features = np.array(
             [
                 *self._target,
@@ -244,15 +237,27 @@ class ContinuumServoEnv(gymnasium.Env):
             "true_target_px": true_px,
             "distance_px": distance,
             "t_s": float(sim.t_s),
-            "reason": "ok" if verdict.accepted else str(verdict.reason),
+            "reason": "ok" if step.admission.accepted else str(step.admission.reason),
         }
         if self.observation == "features":
             return features, info
-        return {"features": features, "frame": frame.copy()}, info
+        return {"features": features, "frame": np.array(self._frame, copy=True)}, info
 
 
-def _tracker_config() -> Any:
-    """The trial's tracker configuration (one definition, in TrialConfig)."""
-    from continuum_servo.experiments.trial import TrialConfig
+class _PolicySlot:
+    """The loop's controller while a policy drives: it reports a hold, moves nothing.
 
-    return TrialConfig.model_fields["tracker"].default
+    The policy's action for a frame comes with the next :meth:`ContinuumServoEnv.step`,
+    after the observation, so the loop's own output is a hold (``reason="policy"``).
+    """
+
+    def __init__(self, centre_px: NDArray[np.float64]) -> None:
+        self.centre_px = centre_px
+
+    def step(self, target_px: Any, motion: Any, q_setpoint_now_mm: Any) -> ControlOutput:
+        q = np.asarray(q_setpoint_now_mm, dtype=np.float64)
+        error = np.zeros(2) if target_px is None else self.centre_px - np.asarray(target_px)
+        zeros = np.zeros(2)
+        return ControlOutput(
+            q.copy(), np.zeros_like(q), zeros, zeros, error, 0.0, None, True, "policy"
+        )
