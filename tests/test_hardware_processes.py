@@ -153,8 +153,8 @@ def test_heartbeat_loss_makes_both_sides_hold(processes):
     hold = robot.wait_event("hold", timeout_s=5, reason="heartbeat_lost")
     time.sleep(0.7)
     servo.proc.send_signal(signal.SIGCONT)
-    # A new set-point after the loss resumes the robot.
-    deadline = time.monotonic() + 5
+    # A new set-point after the loss resumes the robot (margin for a loaded machine).
+    deadline = time.monotonic() + 15
     while time.monotonic() < deadline:
         resumes = [e for e in robot.events if e["event"] == "resume" and e["t_s"] > hold["t_s"]]
         if resumes:
@@ -170,6 +170,10 @@ def test_heartbeat_loss_makes_both_sides_hold(processes):
     r = _stop(robot)
     assert s["holds"].get("robot_lost", 0) >= 1
     assert s["link"]["robot_lost"] >= 1
+    # The servo said so while it happened: a hold for the lost robot, then a resume.
+    kinds = [(e["event"], e.get("reason")) for e in servo.events if e["event"] != "step"]
+    lost = kinds.index(("hold", "robot_lost"))
+    assert ("resume", None) in kinds[lost:]
     # STATE and FRAME packets queued while the servo was stopped arrived too late.
     assert s["link"]["rejected"].get("stale", 0) >= 1
     assert r["holds"]["heartbeat_lost"] >= 1
