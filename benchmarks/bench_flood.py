@@ -1,6 +1,6 @@
 """The robot's control period under a packet flood from another local process.
 
-Run: ``python benchmarks/bench_flood.py [--seconds S]``. Starts ``continuum-servo
+Run: ``python benchmarks/bench_flood.py [--seconds S] [--threads N]``. Starts ``continuum-servo
 fake-robot --state-only`` on 127.0.0.1 (its own process), drives it from this process
 with a real controller (a :class:`NetworkRobotLink` sending a set-point every 33 ms),
 and measures the robot's tick rate as the rate of STATE packets arriving here, and the
@@ -82,9 +82,10 @@ def _batch_sender(sock, packets: list[bytes]):
     return batch
 
 
-def _flood(port: int, seconds: float, kind: str) -> None:
+def _flood(port: int, seconds: float, kind: str, threads: int) -> None:
     """The flooder process: send as fast as possible; print how many went out."""
     import socket
+    import threading
 
     from continuum_servo.hardware.protocol import Setpoint, encode_packet
 
@@ -97,16 +98,26 @@ def _flood(port: int, seconds: float, kind: str) -> None:
         packets = [
             encode_packet(Setpoint(q), session=4242, seq=k, t_s=time.time()) for k in range(1, 1025)
         ]
-    send = _batch_sender(sock, packets)
-    sent = errors = 0
+    counts = [[0, 0] for _ in range(threads)]  # sent, errors per thread
+
+    def run(count: list[int]) -> None:
+        send = _batch_sender(sock, packets)
+        while time.perf_counter() - start < seconds:
+            try:
+                count[0] += send()
+            except OSError:  # ECONNREFUSED after the robot exits, or ENOBUFS
+                count[1] += 1
+
     start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        try:
-            sent += send()
-        except OSError:  # ECONNREFUSED after the robot exits, or ENOBUFS
-            errors += 1
+    # ctypes releases the GIL in sendmmsg: threads of this one process send in parallel.
+    workers = [threading.Thread(target=run, args=(c,)) for c in counts]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
     elapsed = time.perf_counter() - start
-    print(json.dumps({"sent": sent, "errors": errors, "rate": sent / elapsed}))
+    sent = sum(c[0] for c in counts)
+    print(json.dumps({"sent": sent, "errors": sum(c[1] for c in counts), "rate": sent / elapsed}))
 
 
 def _robot(seconds: float) -> tuple[subprocess.Popen, int]:
@@ -120,7 +131,7 @@ def _robot(seconds: float) -> tuple[subprocess.Popen, int]:
     return proc, int(listening["address"].rsplit(":", 1)[1])
 
 
-def _measure(seconds: float, kind: str | None) -> dict:
+def _measure(seconds: float, kind: str | None, threads: int) -> dict:
     from continuum_servo.hardware.link import Channel, NetworkRobotLink
     from continuum_servo.hardware.transport import Endpoint, UdpTransport
 
@@ -135,8 +146,9 @@ def _measure(seconds: float, kind: str | None) -> dict:
         next_send = start
         while (now := time.monotonic()) - start < seconds + warmup_s:
             if flooder is None and kind is not None and now - start >= warmup_s * 0.5:
+                command = [sys.executable, __file__, "--flood", str(port), str(seconds + 1.0)]
                 flooder = subprocess.Popen(
-                    [sys.executable, __file__, "--flood", str(port), str(seconds + 1.0), kind],
+                    [*command, kind, "--threads", str(threads)],
                     stdout=subprocess.PIPE,
                     text=True,
                 )
@@ -184,15 +196,16 @@ def _report(row: dict, baseline_hz: float) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--threads", type=int, default=1, help="Flooder threads (one process).")
     parser.add_argument("--flood", nargs=3, metavar=("PORT", "SECONDS", "KIND"))
     args = parser.parse_args()
     if args.flood:
-        _flood(int(args.flood[0]), float(args.flood[1]), args.flood[2])
+        _flood(int(args.flood[0]), float(args.flood[1]), args.flood[2], args.threads)
         return
-    base = _measure(args.seconds, None)
+    base = _measure(args.seconds, None, args.threads)
     _report(base, base["tick_hz"])
     for kind in ("garbage", "wellformed"):
-        _report(_measure(args.seconds, kind), base["tick_hz"])
+        _report(_measure(args.seconds, kind, args.threads), base["tick_hz"])
 
 
 if __name__ == "__main__":

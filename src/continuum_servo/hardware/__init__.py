@@ -6,9 +6,11 @@ See docs/hardware.md for the protocol, the addresses and the safety behaviour.
 from continuum_servo.hardware.link import (
     Channel,
     NetworkRobotLink,
+    RobotBusy,
     RobotLink,
     RobotReceiver,
     Watchdog,
+    open_channel,
 )
 from continuum_servo.hardware.protocol import (
     FrameAssembler,
@@ -41,6 +43,7 @@ __all__ = [
     "Packet",
     "PacketFilter",
     "ProtocolError",
+    "RobotBusy",
     "RobotLink",
     "RobotReceiver",
     "SerialTransport",
@@ -51,6 +54,7 @@ __all__ = [
     "decode_packet",
     "encode_packet",
     "frame_chunks",
+    "open_channel",
     "open_transport",
     "parse_endpoint",
 ]
