@@ -45,6 +45,7 @@ from pydantic import Field, field_validator
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError
 from continuum_servo.experiments.executor import Executor
+from continuum_servo.experiments.pool import Interrupted, sigterm_raises
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.study import _progress
 from continuum_servo.experiments.summary import trial_summary
@@ -423,12 +424,14 @@ class SweepTrial(FrozenModel):
 
     def spec(self) -> TrialSpec:
         """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
+        task = {"task": self.task} if _task_field is not None else {}  # the study's tasks
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
             alpha=self.alpha,
             seed=self.seed,
             seconds=self.seconds,
+            **task,
         )
 
 
@@ -696,8 +699,9 @@ def run_sweep(
     Returns
     -------
     SweepResult
-        Ctrl-C stops it with ``interrupted=True``; the rows so far are kept and the
-        tables written either way.
+        Ctrl-C or SIGTERM stop it with ``interrupted=True``: the trials under way are
+        dropped (``--resume`` runs them), the rows so far are kept and the tables
+        written either way.
     """
     out = Path(out_dir)
     trials = _prepare(design, out, resume)
@@ -713,15 +717,16 @@ def run_sweep(
         with _progress(show_progress, sum(frames.values()), len(todo)) as advance:
             results: Iterator[Any] = executor.imap_unordered(run_sweep_trial, todo)
             try:
-                for item in results:
-                    trial = todo[item.index]
-                    retried += max(0, item.attempts - 1)
-                    if item.error is not None:
-                        errors[trial.trial_id] = item.error
-                    elif log.append(item.value):
-                        ran += 1
-                    advance(frames[trial.trial_id])
-            except KeyboardInterrupt:
+                with sigterm_raises():  # SIGTERM stops it as Ctrl-C does
+                    for item in results:
+                        trial = todo[item.index]
+                        retried += max(0, item.attempts - 1)
+                        if item.error is not None:
+                            errors[trial.trial_id] = item.error
+                        elif log.append(item.value):
+                            ran += 1
+                        advance(frames[trial.trial_id])
+            except (KeyboardInterrupt, Interrupted):
                 interrupted = True
             finally:
                 close = getattr(results, "close", None)
