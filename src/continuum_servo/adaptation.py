@@ -36,12 +36,17 @@ from abc import ABC, abstractmethod
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from continuum_servo.config import FrozenModel, model_from_mapping
+from continuum_servo.correction import (
+    CORRECTION_NAMES,
+    CorrectionEstimator,
+    make_correction_estimator,
+)
 from continuum_servo.errors import InputError
-from continuum_servo.geometry import signed_angle, unsigned_angle, wrap_angle
+from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
     "ESTIMATOR_NAMES",
@@ -261,6 +266,23 @@ class OrientationEstimator(ABC):
         self._theta_hat_rad = float(wrap_angle(self._fuse(z, flow_norm, min(q, 1.0))))
         return True
 
+    def correct(self, u_px: ArrayLike) -> NDArray[np.float64]:
+        r"""The command handed to ``J^+`` for a wanted image motion ``u``.
+
+        .. math:: c = R(\hat\theta)\, u
+
+        Parameters
+        ----------
+        u_px : array_like, shape (2,)
+            Wanted image motion, px.
+
+        Returns
+        -------
+        ndarray, shape (2,)
+            Corrected command ``c``, px.
+        """
+        return rotate(u_px, self._theta_hat_rad)
+
     @abstractmethod
     def _fuse(self, z_rad: float, flow_norm_px: float, quality: float) -> float:
         """New estimate from the accepted measurement ``z_rad`` (finite)."""
@@ -385,22 +407,24 @@ _REGISTRY: dict[str, tuple[type[MeasurementParams], type[OrientationEstimator]]]
     "iir": (IIRParams, IIREstimator),
     "kalman": (KalmanParams, KalmanEstimator),
 }
-ESTIMATOR_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+ESTIMATOR_NAMES: tuple[str, ...] = (*_REGISTRY, *CORRECTION_NAMES)
 
 
-def make_estimator(name: str, **params: Any) -> OrientationEstimator:
-    """Build an orientation estimator by name.
+def make_estimator(name: str, **params: Any) -> OrientationEstimator | CorrectionEstimator:
+    """Build an estimator by name.
 
     Parameters
     ----------
-    name : {"none", "iir", "kalman"}
+    name : {"none", "iir", "kalman", "vector", "affine", "auto"}
+        The last three learn gain too (:mod:`continuum_servo.correction`).
     **params
-        Fields of :class:`MeasurementParams`, :class:`IIRParams` or
-        :class:`KalmanParams` respectively, e.g. ``alpha=0.95``.
+        Fields of :class:`MeasurementParams`, :class:`IIRParams`,
+        :class:`KalmanParams` or the correction estimators' parameter models
+        respectively, e.g. ``alpha=0.95``.
 
     Returns
     -------
-    OrientationEstimator
+    OrientationEstimator or CorrectionEstimator
 
     Raises
     ------
@@ -408,6 +432,8 @@ def make_estimator(name: str, **params: Any) -> OrientationEstimator:
         One line naming the estimator and the field for an unknown name, an unknown
         parameter or an out-of-range value.
     """
+    if name in CORRECTION_NAMES:
+        return make_correction_estimator(name, **params)
     try:
         params_model, cls = _REGISTRY[name]
     except KeyError:

@@ -33,7 +33,6 @@ from pydantic import Field
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel
-from continuum_servo.geometry import rotate
 from continuum_servo.jacobians import JacobianProvider
 
 __all__ = [
@@ -243,7 +242,10 @@ class ServoController:
 
         # 1. Learn from the interval that just ended.
         accepted = self.estimator.update(
-            self._prev_command_px, flow, valid=bool(motion.valid), quality=float(motion.quality)
+            command_px=self._prev_command_px,
+            flow_px=flow,
+            valid=bool(motion.valid),
+            quality=float(motion.quality),
         )
         theta_meas = self.estimator.last_measurement_rad if accepted else None
         if self._prev_dq_mm is not None and self._prev_dq_mm.shape == (n,):
@@ -258,7 +260,7 @@ class ServoController:
         jac = np.asarray(self.jacobian.matrix(q_now, target), dtype=np.float64)
         if jac.shape != (2, n) or not np.all(np.isfinite(jac)):
             return self._hold(q_now, theta, "non_finite", target)
-        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ rotate(u, theta)
+        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ self.estimator.correct(u)
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
         max_dq = cfg.rate_limit_mm_s * cfg.dt_s

@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "angle_of",
+    "polar_parts",
     "rotate",
     "rotation_matrix",
     "signed_angle",
@@ -157,3 +158,29 @@ def rotate(vec: ArrayLike, theta_rad: float) -> NDArray[np.float64]:
     """Rotate image vector(s) of shape ``(..., 2)`` by ``theta_rad``: ``R(theta) @ v``."""
     v = _as_vec2(vec, "vec")
     return v @ rotation_matrix(theta_rad).T
+
+
+def polar_parts(matrix: ArrayLike) -> tuple[float, float, float]:
+    r"""Rotation angle, scale and anisotropy of a 2 x 2 matrix by its polar decomposition.
+
+    ``M = R(phi) S`` with ``S`` symmetric positive semi-definite; from the SVD
+    ``M = U diag(s_1, s_2) V^T``, ``R = U D V^T`` with ``D = diag(1, det(U V^T))`` (the
+    nearest rotation, also for a reflecting ``M``), ``scale = sqrt(s_1 s_2)`` (the
+    geometric mean of the gains) and ``anisotropy = s_1 / s_2 >= 1``.
+
+    Parameters
+    ----------
+    matrix : array_like, shape (2, 2)
+
+    Returns
+    -------
+    (float, float, float)
+        ``phi`` (rad, in [-pi, pi)), ``scale`` and ``anisotropy`` (inf for a singular M).
+    """
+    m = np.asarray(matrix, dtype=np.float64).reshape(2, 2)
+    u, s, vt = np.linalg.svd(m)
+    d = np.diag([1.0, float(np.sign(np.linalg.det(u @ vt))) or 1.0])
+    r = u @ d @ vt
+    phi = float(wrap_angle(math.atan2(r[1, 0], r[0, 0])))
+    aniso = float(s[0] / s[1]) if s[1] > 0 else math.inf
+    return phi, float(math.sqrt(s[0] * s[1])), aniso

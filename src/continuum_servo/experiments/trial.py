@@ -62,12 +62,13 @@ class TrialConfig(FrozenModel):
     ----------
     env : str or Environment
         Preset name, path to an environment TOML file, or an :class:`Environment`.
-    estimator : {"none", "iir", "kalman"}
+    estimator : {"none", "iir", "kalman", "vector", "affine", "auto"}
     alpha : float, optional
         The IIR filter's alpha (default 0.95); only for ``estimator="iir"``.
     estimator_params : dict
         Further estimator parameters (``form``, ``angle``, ``min_flow_px``, the Kalman
-        sigmas, ...), see :mod:`continuum_servo.adaptation`.
+        sigmas, ...), see :mod:`continuum_servo.adaptation` and
+        :mod:`continuum_servo.correction`.
     jacobian : {"model", "broyden"}
         Constant-curvature model, or Broyden's update started from the model at the
         straight configuration.
@@ -97,7 +98,7 @@ class TrialConfig(FrozenModel):
     """
 
     env: str | Environment = "one-bend"
-    estimator: Literal["none", "iir", "kalman"] = "iir"
+    estimator: Literal["none", "iir", "kalman", "vector", "affine", "auto"] = "iir"
     alpha: float | None = Field(None, ge=0.0, le=1.0)
     estimator_params: dict[str, Any] = Field(default_factory=dict)
     jacobian: Literal["model", "broyden"] = "model"

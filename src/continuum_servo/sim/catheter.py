@@ -16,7 +16,34 @@ from continuum_servo.sim.plant import TendonPlant
 from continuum_servo.sim.render import EndoscopeRenderer, distort_normalized
 from continuum_servo.sim.scene import Fixture, build_fixture
 
-__all__ = ["SimulatedCatheter"]
+__all__ = ["SimulatedCatheter", "project_from_pose"]
+
+
+def project_from_pose(
+    tip2base: NDArray[np.float64], points_base_mm: ArrayLike, camera: PinholeCamera
+) -> NDArray[np.float64]:
+    """Image position of base-frame points seen from a tip pose (distortion included).
+
+    Parameters
+    ----------
+    tip2base : ndarray, shape (4, 4)
+        Camera (tip) pose in the base frame, mm.
+    points_base_mm : array_like, shape (..., 3)
+    camera : PinholeCamera
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Pixels ``(x, y)``; NaN for points behind the camera.
+    """
+    p = np.asarray(points_base_mm, dtype=np.float64)
+    p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
+    z = p_cam[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
+    if camera.k1 != 0.0:
+        xy = distort_normalized(xy, camera.k1)
+    return camera.focal_px * xy + camera.centre_px
 
 
 class SimulatedCatheter:
@@ -214,15 +241,7 @@ class SimulatedCatheter:
         ndarray, shape (..., 2)
             Pixels ``(x, y)``; NaN for points behind the camera.
         """
-        pose = self.tip2base
-        p = np.asarray(points_base_mm, dtype=np.float64)
-        p_cam = (p - pose[:3, 3]) @ pose[:3, :3]
-        z = p_cam[..., 2:3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
-        if self.camera.k1 != 0.0:
-            xy = distort_normalized(xy, self.camera.k1)
-        return self.camera.focal_px * xy + self.camera.centre_px
+        return project_from_pose(self.tip2base, points_base_mm, self.camera)
 
     def marker_px(self) -> NDArray[np.float64] | None:
         """Marker centre in the image, shape (2,), or None when it is out of view."""

@@ -1,0 +1,708 @@
+r"""Estimators of the full image correction: rotation, gain and anisotropy of ``v = M c``.
+
+The paper's filters (:mod:`continuum_servo.adaptation`) learn only the angle of
+``M = J_* J^+``; the plant also scales (capstan gain 0.5 to 0.7 on the presets) and, on
+rigs whose tendon pairs differ, stretches one direction more than the other. The three
+estimators here learn more of ``M`` and hand the controller the command that undoes it
+(:meth:`CorrectionEstimator.correct`):
+
+``vector``
+    The least-squares similarity ``v ~ m c``, ``m = s e^{i psi}`` in complex notation
+    (``z = x + i y``), by weighted Procrustes with forgetting per pixel of commanded
+    travel (:class:`VectorEstimator`); ``c = u / m = R(theta_hat) u / s_hat``.
+``affine``
+    Recursive least squares on the full 2 x 2 ``M`` with the same forgetting, bounded in
+    condition number (:class:`AffineEstimator`); ``c = M_hat^-1 u``, regularised.
+``auto``
+    A Kalman filter on ``m`` that tunes itself from its innovations: the measurement
+    noise by residual covariance matching, the process noise by the innovations'
+    whiteness (:class:`AutoEstimator`); no alpha to choose.
+
+All three share one measurement path (:class:`CorrectionEstimator.update`): per-frame
+pairs ``(c_k, v_k)`` are summed over a short window (:class:`MeasurementWindow`; a
+window also closes where the command reverses) because the tip's jitter and the
+backlash's dead band enter a displacement once, not once per frame, and the window's
+travel is ``sum |c_k|``. They also drive :class:`~continuum_servo.excitation.Dither`
+(on by default, ``excitation=false`` turns it off): a window that holds dithered frames
+teaches the rotation only, since the dead band shrinks the dither's flow and would bias
+the gain low. No NaN or inf ever reaches an estimate (``update`` discards any step that
+would produce one).
+
+Sign conventions as in :mod:`continuum_servo.adaptation`: ``theta_hat = -psi`` is the
+angle that rotates the observed flow onto the command.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field, model_validator
+
+from continuum_servo.config import FrozenModel, model_from_mapping
+from continuum_servo.errors import InputError
+from continuum_servo.excitation import Dither, DitherParams
+from continuum_servo.geometry import polar_parts, wrap_angle
+
+__all__ = [
+    "CORRECTION_NAMES",
+    "AffineEstimator",
+    "AffineParams",
+    "AutoEstimator",
+    "AutoParams",
+    "CorrectionEstimator",
+    "CorrectionParams",
+    "MeasurementWindow",
+    "VectorEstimator",
+    "VectorParams",
+    "WindowPair",
+    "make_correction_estimator",
+]
+
+
+def _cplx(vec: NDArray[np.float64]) -> complex:
+    return complex(float(vec[0]), float(vec[1]))
+
+
+def _vec(z: complex) -> NDArray[np.float64]:
+    return np.array([z.real, z.imag])
+
+
+@dataclass(frozen=True)
+class WindowPair:
+    """A closed measurement window: summed command and flow, travel, dither flag.
+
+    Attributes
+    ----------
+    command_px, flow_px : ndarray, shape (2,)
+        ``C = sum c_k`` and ``V = sum v_k`` over the window's frames, px.
+    travel_px : float
+        ``sum |c_k|``, the commanded path length, px.
+    dithered : bool
+        Whether any frame's command held a dither step.
+    """
+
+    command_px: NDArray[np.float64]
+    flow_px: NDArray[np.float64]
+    travel_px: float
+    dithered: bool
+
+
+class MeasurementWindow:
+    r"""Sums consecutive frame pairs ``(c_k, v_k)`` into displacements over a window.
+
+    A window of moves closes after ``frames`` pairs, or before a pair whose command
+    points against the window's summed command (a reversal: the backlash takes up a
+    dead band there, and summing across it would cancel commanded travel that moved
+    nothing).
+
+    Dithered pairs go to a separate least-squares accumulator over ``dither_frames``
+    pairs (a pair of dither cycles, one of each sense),
+    :math:`S = \sum_k \bar c_k v_k`, :math:`P = \sum_k |c_k|^2`, closed as the
+    equivalent pair ``C = sqrt(P)``, ``V = S / sqrt(P)`` (same ``conj(C) V`` and
+    ``|C|^2``): over equal numbers of frames of each sense the phase lag of the tip's
+    circle cancels, whereas the angle of a short window inside one cycle carries it.
+    A dither run that stops before ``dither_frames`` is dropped.
+
+    Parameters
+    ----------
+    frames : int
+        Pairs per window of moves (1: every frame is its own measurement).
+    dither_frames : int
+        Dithered pairs per dither measurement.
+    """
+
+    def __init__(self, frames: int, dither_frames: int) -> None:
+        self.frames = frames
+        self.dither_frames = dither_frames
+        self.clear()
+
+    def clear(self) -> None:
+        """Drop the open window (after a frame that could not be used)."""
+        self._clear_moves()
+        self._clear_dither()
+
+    def _clear_moves(self) -> None:
+        self._c = np.zeros(2)
+        self._v = np.zeros(2)
+        self._travel = 0.0
+        self._n = 0
+
+    def _clear_dither(self) -> None:
+        self._s = 0j
+        self._p = 0.0
+        self._d_travel = 0.0
+        self._nd = 0
+
+    def _close_moves(self) -> WindowPair:
+        pair = WindowPair(self._c.copy(), self._v.copy(), self._travel, False)
+        self._clear_moves()
+        return pair
+
+    def add(
+        self, command_px: NDArray[np.float64], flow_px: NDArray[np.float64], dithered: bool
+    ) -> list[WindowPair]:
+        """Add one frame pair; return the windows it closed (zero, one or two)."""
+        closed = []
+        travel = math.hypot(command_px[0], command_px[1])
+        if dithered:
+            if self._n:
+                closed.append(self._close_moves())
+            self._s += _cplx(command_px).conjugate() * _cplx(flow_px)
+            self._p += travel * travel
+            self._d_travel += travel
+            self._nd += 1
+            if self._nd >= self.dither_frames and self._p > 0.0:
+                root = math.sqrt(self._p)
+                closed.append(
+                    WindowPair(np.array([root, 0.0]), _vec(self._s / root), self._d_travel, True)
+                )
+                self._clear_dither()
+            return closed
+        self._clear_dither()
+        if self._n and float(command_px @ self._c) < 0.0:
+            closed.append(self._close_moves())
+        self._c += command_px
+        self._v += flow_px
+        self._travel += travel
+        self._n += 1
+        if self._n >= self.frames:
+            closed.append(self._close_moves())
+        return closed
+
+
+class CorrectionParams(FrozenModel):
+    """Measurement and excitation parameters shared by ``vector``, ``affine``, ``auto``.
+
+    Parameters
+    ----------
+    window_frames : int
+        Frames summed into one measurement (:class:`MeasurementWindow`).
+    min_command_px : float
+        A window is used only if its summed command ``|C|`` exceeds this, px.
+    min_flow_px : float
+        ... and its summed flow ``|V|`` exceeds this (0: least squares needs no flow
+        gate, and one would bias the gain up by dropping the frames friction ate).
+    min_quality : float
+        Frames whose tracking quality is below this are not used.
+    max_motion_px : float
+        A frame whose command or flow is longer than this (px) is not a motion of the
+        tip (no camera frame moves that far): it is dropped, which also keeps every
+        product finite.
+    theta0_rad, scale0 : float
+        Initial correction angle and gain (``M_0 = s_0 R(-theta_0)``).
+    scale_min, scale_max : float
+        Bounds on the learned gain (on each singular value for ``affine``), so a
+        wrong early estimate cannot multiply a command by more than ``1 / scale_min``.
+    excitation : bool
+        Run the :class:`~continuum_servo.excitation.Dither` near the target.
+    dither : DitherParams
+        Its parameters (on the command line ``dither.period_frames=...``).
+    """
+
+    window_frames: int = Field(4, ge=1, le=1000)
+    min_command_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
+    min_flow_px: float = Field(0.0, ge=0.0, allow_inf_nan=False)
+    min_quality: float = Field(0.0, ge=0.0, le=1.0)
+    max_motion_px: float = Field(1000.0, gt=0.0, le=1e6)
+    theta0_rad: float = Field(0.0, allow_inf_nan=False)
+    scale0: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    scale_min: float = Field(0.2, gt=0.0, allow_inf_nan=False)
+    scale_max: float = Field(5.0, gt=0.0, allow_inf_nan=False)
+    excitation: bool = True
+    dither: DitherParams = DitherParams()
+
+    @model_validator(mode="after")
+    def _scale_bounds(self) -> CorrectionParams:
+        if not self.scale_min <= self.scale0 <= self.scale_max:
+            raise ValueError("need scale_min <= scale0 <= scale_max")
+        return self
+
+
+class CorrectionEstimator(ABC):
+    """Common measurement path of the gain-compensating estimators.
+
+    Subclasses implement :meth:`_fuse` (one window pair into the estimate, returning
+    False to discard it), :attr:`matrix` (the current ``M_hat``), :meth:`_reset_state`
+    and, where it is cheaper than inverting ``M_hat``, :meth:`correct`.
+    """
+
+    params: CorrectionParams
+
+    def __init__(self, params: CorrectionParams) -> None:
+        self.params = params
+        self._window = MeasurementWindow(params.window_frames, 2 * params.dither.period_frames)
+        self.dither: Dither | None = Dither(params.dither) if params.excitation else None
+        self._dithered_last = False
+        self.reset()
+
+    # -- the estimate -------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def matrix(self) -> NDArray[np.float64]:
+        """``M_hat``, shape (2, 2): the learned map from command to flow."""
+
+    @property
+    def theta_hat_rad(self) -> float:
+        """Correction angle ``-phi`` of the polar rotation ``R(phi)`` of ``M_hat``, rad."""
+        return float(wrap_angle(-polar_parts(self.matrix)[0]))
+
+    @property
+    def scale(self) -> float:
+        """Learned gain ``sqrt(s_1 s_2)`` of ``M_hat``."""
+        return polar_parts(self.matrix)[1]
+
+    @property
+    def anisotropy(self) -> float:
+        """Ratio ``s_1 / s_2 >= 1`` of ``M_hat``'s singular values."""
+        return polar_parts(self.matrix)[2]
+
+    @property
+    def last_measurement_rad(self) -> float | None:
+        """Angle ``atan2(V x C, V . C)`` of the last accepted window, rad; None before."""
+        return self._last_measurement_rad
+
+    def correct(self, u_px: ArrayLike) -> NDArray[np.float64]:
+        """Command to hand to ``J^+`` for the wanted image motion ``u``, shape (2,) px.
+
+        ``c = M_hat^-1 u`` (:meth:`_undo`), plus this frame's dither step when the
+        excitation runs. Call it once per command: it advances the dither.
+        """
+        u = np.asarray(u_px, dtype=np.float64).reshape(2)
+        c = self._undo(u)
+        self._dithered_last = False
+        if self.dither is not None:
+            step = self.dither.offset_step(u)
+            self._dithered_last = self.dither.active
+            c = c + step
+        return c
+
+    @abstractmethod
+    def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``M_hat^-1 u`` (regularised where ``M_hat`` could be ill-conditioned)."""
+
+    # -- learning -----------------------------------------------------------------------
+    def update(
+        self,
+        *,
+        command_px: ArrayLike,
+        flow_px: ArrayLike,
+        valid: bool = True,
+        quality: float = 1.0,
+    ) -> bool:
+        """Add one frame's pair; fuse every window it closes.
+
+        Parameters
+        ----------
+        command_px : array_like, shape (2,)
+            Command ``c`` handed to ``J^+`` for the frame whose motion is ``flow_px``.
+        flow_px : array_like, shape (2,)
+            Observed image motion ``v`` over that frame, px.
+        valid, quality
+            The tracker's verdict; an invalid, low-quality or non-finite frame clears
+            the open window.
+
+        Returns
+        -------
+        bool
+            True if a window closed on this frame and was fused.
+        """
+        c = np.asarray(command_px, dtype=np.float64).reshape(-1)
+        v = np.asarray(flow_px, dtype=np.float64).reshape(-1)
+        if c.shape != (2,) or v.shape != (2,):
+            raise ValueError(
+                f"command_px and flow_px must have shape (2,), got {c.shape} and {v.shape}"
+            )
+        dithered, self._dithered_last = self._dithered_last, False
+        p = self.params
+        q = float(quality)
+        usable = valid and math.isfinite(q) and q >= p.min_quality
+        usable = usable and bool(np.all(np.isfinite(c)) and np.all(np.isfinite(v)))
+        usable = usable and max(float(np.max(np.abs(c))), float(np.max(np.abs(v)))) <= (
+            p.max_motion_px
+        )
+        if not usable:
+            self._window.clear()
+            return False
+        if dithered and self.dither is not None:
+            self.dither.observe(v)
+        if math.hypot(c[0], c[1]) == 0.0:
+            return False  # the loop held: this flow answers no command
+        accepted = False
+        for pair in self._window.add(c, v, dithered):
+            big = math.hypot(*pair.command_px) > p.min_command_px
+            if big and math.hypot(*pair.flow_px) > p.min_flow_px and self._fuse(pair):
+                self._last_measurement_rad = float(
+                    wrap_angle(cmath.phase(_cplx(pair.command_px) / _cplx(pair.flow_px)))
+                    if np.any(pair.flow_px)
+                    else 0.0
+                )
+                accepted = True
+        return accepted
+
+    @abstractmethod
+    def _fuse(self, pair: WindowPair) -> bool:
+        """Fuse one window; False (and the estimate unchanged) if it would not be finite."""
+
+    def reset(self) -> None:
+        """Back to the initial estimate; open window, dither and measurement cleared."""
+        self._window.clear()
+        self._last_measurement_rad: float | None = None
+        self._dithered_last = False
+        if self.dither is not None:
+            self.dither.reset()
+        self._reset_state()
+
+    @abstractmethod
+    def _reset_state(self) -> None:
+        """Initial estimate (``M_0 = s_0 R(-theta_0)``) and its bookkeeping."""
+
+    def _m0(self) -> complex:
+        return self.params.scale0 * cmath.exp(-1j * self.params.theta0_rad)
+
+    def _bounded(self, m: complex) -> complex:
+        """``m`` with its magnitude clipped to ``[scale_min, scale_max]``."""
+        p = self.params
+        mag = abs(m)
+        if mag == 0.0:
+            return complex(p.scale_min, 0.0)
+        return m * (min(max(mag, p.scale_min), p.scale_max) / mag)
+
+
+def _similarity(m: complex) -> NDArray[np.float64]:
+    """The 2 x 2 matrix of multiplication by ``m``: ``s R(arg m)``."""
+    return np.array([[m.real, -m.imag], [m.imag, m.real]])
+
+
+class VectorParams(CorrectionParams):
+    """Parameters of :class:`VectorEstimator`.
+
+    Parameters
+    ----------
+    travel_px : float
+        ``L``: a window of travel ``d`` multiplies the old sums by ``exp(-d / L)``, so
+        the estimate remembers about the last ``L`` px of commanded travel.
+    prior_px2 : float
+        Weight of the initial estimate, in px^2 of command (a 1 px command's worth).
+    """
+
+    travel_px: float = Field(300.0, gt=0.0, allow_inf_nan=False)
+    prior_px2: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+
+
+class VectorEstimator(CorrectionEstimator):
+    r"""Weighted Procrustes similarity ``v ~ m c`` with forgetting per px of travel.
+
+    In complex notation (``C``, ``V`` a window's summed command and flow), the
+    least-squares ``m`` minimising :math:`\sum_k w_k |V_k - m C_k|^2` is
+
+    .. math:: \hat m = \frac{S_{cv}}{S_{cc}}, \quad
+              S_{cv} \leftarrow \lambda S_{cv} + \bar C V, \quad
+              S_{cc} \leftarrow \lambda S_{cc} + |C|^2, \quad
+              \lambda = e^{-d / L}
+
+    (the complex ratio of the weighted sums, each window weighted by ``|C|^2``, so
+    jitter-sized windows count little; ``d`` the window's travel, so nothing decays
+    while nothing moves), started from ``S_cv = w_0 m_0``, ``S_cc = w_0``. Then
+    ``theta_hat = -arg m``, ``s_hat = |m|`` clipped to ``[scale_min, scale_max]``, and
+    the controller sends ``c = R(theta_hat) u / s_hat``. Dithered windows (their gain
+    is shrunk by the dead band) update a second pair of sums that sets the angle only:
+    the magnitude stays the one learned from moves.
+    """
+
+    params: VectorParams
+
+    def __init__(self, params: VectorParams | None = None) -> None:
+        super().__init__(params or VectorParams())
+
+    def _reset_state(self) -> None:
+        w0 = self.params.prior_px2
+        self._s_cv = w0 * self._m0()  # all windows: the angle
+        self._s_cc = w0
+        self._g_cv = w0 * self._m0()  # windows without dither: the gain
+        self._g_cc = w0
+
+    @property
+    def m_hat(self) -> complex:
+        """Learned ``m = s_hat e^{-i theta_hat}`` (gain bounded)."""
+        angle = cmath.phase(self._s_cv) if self._s_cv != 0 else cmath.phase(self._m0())
+        gain = abs(self._g_cv) / self._g_cc
+        return self._bounded(cmath.rect(gain if math.isfinite(gain) else 0.0, angle))
+
+    @property
+    def matrix(self) -> NDArray[np.float64]:
+        return _similarity(self.m_hat)
+
+    def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _vec(_cplx(u) / self.m_hat)
+
+    def _fuse(self, pair: WindowPair) -> bool:
+        lam = math.exp(-pair.travel_px / self.params.travel_px)
+        c, v = _cplx(pair.command_px), _cplx(pair.flow_px)
+        s_cv, s_cc = lam * self._s_cv + c.conjugate() * v, lam * self._s_cc + abs(c) ** 2
+        g_cv, g_cc = self._g_cv, self._g_cc
+        if not pair.dithered:
+            g_cv, g_cc = lam * g_cv + c.conjugate() * v, lam * g_cc + abs(c) ** 2
+        new = (s_cv.real, s_cv.imag, s_cc, g_cv.real, g_cv.imag, g_cc)
+        if not (all(math.isfinite(x) for x in new) and s_cc > 0 and g_cc > 0):
+            return False
+        self._s_cv, self._s_cc, self._g_cv, self._g_cc = s_cv, s_cc, g_cv, g_cc
+        return True
+
+
+class AffineParams(CorrectionParams):
+    """Parameters of :class:`AffineEstimator`.
+
+    Parameters
+    ----------
+    travel_px : float
+        ``L`` of the forgetting ``lambda = exp(-d / L)`` per window of travel ``d``.
+    p0_per_px2 : float
+        Initial covariance ``P_0 = p_0 I`` (px^-2): the prior weighs ``1 / p_0`` px^2.
+    p_max_per_px2 : float
+        Bound on ``P``'s eigenvalues, so a direction that is never excited does not
+        wind up (its forgetting would otherwise grow ``P`` without limit).
+    max_condition : float
+        Bound on ``s_1 / s_2`` of ``M_hat`` (singular values raised to it).
+    regularisation : float
+        ``delta`` of the command ``c = (M^T M + delta^2 I)^-1 M^T u``.
+    """
+
+    travel_px: float = Field(300.0, gt=0.0, allow_inf_nan=False)
+    p0_per_px2: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    p_max_per_px2: float = Field(10.0, gt=0.0, allow_inf_nan=False)
+    max_condition: float = Field(4.0, ge=1.0, le=1e6)
+    regularisation: float = Field(0.02, ge=0.0, le=1.0)
+
+
+class AffineEstimator(CorrectionEstimator):
+    r"""Recursive least squares on ``V = M C`` with forgetting per px of travel.
+
+    Per window (``C``, ``V`` summed command and flow, travel ``d``,
+    :math:`\lambda = e^{-d/L}`):
+
+    .. math::
+        k = \frac{P C}{\lambda + C^\top P C}, \quad
+        M \leftarrow M + (V - M C)\,k^\top, \quad
+        P \leftarrow \frac{P - k C^\top P}{\lambda}
+
+    then ``P``'s eigenvalues are clipped to ``p_max`` and ``M``'s singular values to
+    ``[scale_min, scale_max]`` and to at least ``s_1 / max_condition``. A dithered window
+    keeps the singular values and axes it had (``M = R_new S_old`` in polar form): the
+    dither teaches the rotation only. The controller sends
+    ``c = (M^T M + delta^2 I)^-1 M^T u``; :attr:`theta_hat_rad`, :attr:`scale` and
+    :attr:`anisotropy` come from the polar decomposition (:func:`polar_parts`).
+    """
+
+    params: AffineParams
+
+    def __init__(self, params: AffineParams | None = None) -> None:
+        super().__init__(params or AffineParams())
+
+    def _reset_state(self) -> None:
+        self._m = _similarity(self._m0())
+        self._p = self.params.p0_per_px2 * np.eye(2)
+
+    @property
+    def matrix(self) -> NDArray[np.float64]:
+        return self._m.copy()
+
+    @property
+    def covariance(self) -> NDArray[np.float64]:
+        """RLS covariance ``P``, shape (2, 2), px^-2."""
+        return self._p.copy()
+
+    def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        m = self._m
+        d2 = self.params.regularisation**2
+        return np.linalg.solve(m.T @ m + d2 * np.eye(2), m.T @ u)
+
+    def _bound(self, m: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = self.params
+        u, s, vt = np.linalg.svd(m)
+        s = np.clip(s, p.scale_min, p.scale_max)
+        s[1] = max(s[1], s[0] / p.max_condition)
+        return (u * s) @ vt
+
+    def _fuse(self, pair: WindowPair) -> bool:
+        c, v = pair.command_px, pair.flow_px
+        lam = math.exp(-pair.travel_px / self.params.travel_px)
+        pc = self._p @ c
+        k = pc / (lam + float(c @ pc))
+        m = self._m + np.outer(v - self._m @ c, k)
+        p_new = (self._p - np.outer(k, pc)) / lam
+        if not (np.all(np.isfinite(m)) and np.all(np.isfinite(p_new))):
+            return False
+        w, q = np.linalg.eigh(0.5 * (p_new + p_new.T))
+        p_new = (q * np.clip(w, 1e-12, self.params.p_max_per_px2)) @ q.T
+        if pair.dithered:
+            phi_new = polar_parts(m)[0]
+            phi_old = polar_parts(self._m)[0]
+            m = _similarity(cmath.exp(1j * (phi_new - phi_old))) @ self._m
+        self._m = self._bound(m)
+        self._p = p_new
+        return True
+
+
+class AutoParams(CorrectionParams):
+    """Parameters of :class:`AutoEstimator` (initial values; it tunes its own noises).
+
+    Parameters
+    ----------
+    p0_rad2 : float
+        Initial variance of the angle and of the log-gain (pi^2 / 3: unknown).
+    r0_px2 : float
+        Initial noise variance per axis of a window's summed flow, px^2.
+    q0_per_px : float
+        Initial process noise of the angle and log-gain per px of commanded travel.
+    q_min_per_px, q_max_per_px : float
+        Bounds on the tuned process noise.
+    memory : int
+        Windows over which the innovation statistics are averaged (exponential weight
+        ``1 / memory``): a statistics horizon, not a filter gain.
+    """
+
+    p0_rad2: float = Field(math.pi**2 / 3.0, gt=0.0, allow_inf_nan=False)
+    r0_px2: float = Field(0.05, gt=0.0, allow_inf_nan=False)
+    q0_per_px: float = Field(1e-5, gt=0.0, allow_inf_nan=False)
+    q_min_per_px: float = Field(1e-9, gt=0.0, allow_inf_nan=False)
+    q_max_per_px: float = Field(1e-2, gt=0.0, allow_inf_nan=False)
+    memory: int = Field(50, ge=2, le=100_000)
+
+    @model_validator(mode="after")
+    def _q_bounds(self) -> AutoParams:
+        if not self.q_min_per_px <= self.q0_per_px <= self.q_max_per_px:
+            raise ValueError("need q_min_per_px <= q0_per_px <= q_max_per_px")
+        return self
+
+
+class AutoEstimator(CorrectionEstimator):
+    r"""Self-tuning Kalman filters on the angle and the log-gain of ``m = e^{l + i psi}``.
+
+    Two scalar random walks per px of travel ``d``, both measured from a window's
+    summed command ``C`` and flow ``V`` (complex): the angle ``psi`` by
+    ``z = arg(V / C)`` from every window, the log-gain ``l`` by ``y = log(|V| / |C|)``
+    from windows without dither (the dead band shrinks the dither's flow). A flow
+    with noise ``r`` per axis has angle and log-length noise ``R = r / |V|^2``, so a
+    jitter-sized window weighs little. For each filter (estimate ``x``, variance ``p``,
+    innovation :math:`\epsilon`, wrapped for the angle):
+
+    .. math::
+        p^- = p + q d, \quad K = \frac{p^-}{p^- + R}, \quad
+        x \leftarrow x + K \epsilon, \quad p \leftarrow (1 - K) p^-
+
+    The noises are estimated from the angle's innovations, with an exponential average
+    :math:`\langle\cdot\rangle` over ``memory`` windows:
+
+    - ``r`` by residual covariance matching (Mohamed and Schwarz, 1999):
+      :math:`\hat r = \langle |V|^2 (\epsilon^{+2} + p)\rangle` with
+      :math:`\epsilon^+` the post-fit residual;
+    - ``q`` by the innovations' whiteness (Mehra, 1970): an optimal filter's
+      normalised innovations :math:`\tilde\epsilon_k = \epsilon_k / \sqrt{p^- + R}` are
+      white; a gain too small for a drifting roll makes consecutive ones correlate
+      positively, a gain too large negatively. Per window
+      :math:`\log q \mathrel{+}= \rho`, :math:`\rho = \langle\tilde\epsilon_k
+      \tilde\epsilon_{k-1}\rangle`, clipped to ``[q_min, q_max]``.
+
+    No alpha and no schedule: the gain follows ``p^- / (p^- + R)``, large while the
+    estimate is uncertain, small once the innovations are white and the roll still.
+    """
+
+    params: AutoParams
+
+    def __init__(self, params: AutoParams | None = None) -> None:
+        super().__init__(params or AutoParams())
+
+    def _reset_state(self) -> None:
+        p = self.params
+        m0 = self._m0()
+        self._psi, self._log_gain = cmath.phase(m0), math.log(abs(m0))
+        self._var_psi = self._var_gain = p.p0_rad2
+        self._r = p.r0_px2
+        self._log_q = math.log(p.q0_per_px)
+        self._rho = 0.0
+        self._prev_innov: float | None = None
+
+    @property
+    def m_hat(self) -> complex:
+        """Learned ``m`` (gain bounded)."""
+        return self._bounded(cmath.rect(math.exp(self._log_gain), self._psi))
+
+    @property
+    def matrix(self) -> NDArray[np.float64]:
+        return _similarity(self.m_hat)
+
+    @property
+    def noise(self) -> dict[str, float]:
+        """Tuned noises ``r_px2``, ``q_per_px`` and the angle's variance ``p_rad2``."""
+        return {"r_px2": self._r, "q_per_px": math.exp(self._log_q), "p_rad2": self._var_psi}
+
+    def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _vec(_cplx(u) / self.m_hat)
+
+    def _fuse(self, pair: WindowPair) -> bool:
+        prm = self.params
+        c, v = _cplx(pair.command_px), _cplx(pair.flow_px)
+        v2 = abs(v) ** 2
+        if not (v2 > 0.0 and math.isfinite(v2) and abs(c) > 0.0):
+            return False
+        ratio = v / c
+        q_d = math.exp(self._log_q) * pair.travel_px
+        r_meas = self._r / v2
+        # angle
+        p_prior = self._var_psi + q_d
+        innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
+        gain = p_prior / (p_prior + r_meas)
+        psi = float(wrap_angle(self._psi + gain * innov))
+        var_psi = (1.0 - gain) * p_prior
+        resid = float(wrap_angle(cmath.phase(ratio) - psi))
+        if not all(math.isfinite(x) for x in (psi, var_psi, resid)):
+            return False
+        w = 1.0 / prm.memory
+        self._r = max((1 - w) * self._r + w * v2 * (resid * resid + var_psi), 1e-12)
+        norm = innov / math.sqrt(p_prior + r_meas)
+        if self._prev_innov is not None:
+            self._rho = (1 - w) * self._rho + w * max(min(norm * self._prev_innov, 3.0), -3.0)
+            lo, hi = math.log(prm.q_min_per_px), math.log(prm.q_max_per_px)
+            self._log_q = min(max(self._log_q + self._rho, lo), hi)
+        self._prev_innov = norm
+        self._psi, self._var_psi = psi, var_psi
+        # log-gain, from windows without dither
+        if not pair.dithered:
+            pg = self._var_gain + q_d
+            kg = pg / (pg + r_meas)
+            self._log_gain += kg * (math.log(abs(ratio)) - self._log_gain)
+            p = self.params
+            self._log_gain = min(max(self._log_gain, math.log(p.scale_min)), math.log(p.scale_max))
+            self._var_gain = (1.0 - kg) * pg
+        return True
+
+
+_REGISTRY: dict[str, tuple[type[CorrectionParams], type[CorrectionEstimator]]] = {
+    "vector": (VectorParams, VectorEstimator),
+    "affine": (AffineParams, AffineEstimator),
+    "auto": (AutoParams, AutoEstimator),
+}
+CORRECTION_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def make_correction_estimator(name: str, **params: Any) -> CorrectionEstimator:
+    """Build ``vector``, ``affine`` or ``auto`` from validated keyword parameters.
+
+    Raises
+    ------
+    InputError
+        One line naming the estimator and the field (unknown name, key or bad value).
+    """
+    try:
+        params_model, cls = _REGISTRY[name]
+    except KeyError:
+        raise InputError(
+            f"estimator: unknown name {name!r} (expected one of {', '.join(CORRECTION_NAMES)})"
+        ) from None
+    return cls(model_from_mapping(params_model, params, f"estimator {name!r}"))

@@ -1,0 +1,179 @@
+"""Persistent excitation: a small circular dither of the command once the target is reached.
+
+Near the set-point the controller's commands shrink to the size of the tip's jitter, so
+an estimator that learns from commands and flows stops learning, and a roll that creeps
+after convergence is never followed. :class:`Dither` adds, while the wanted step ``|u|``
+is below ``on_below_px``, a command offset that runs around a circle of radius ``A``
+through the current set-point (offset 0 at the start and at the end of every cycle):
+
+.. math:: d_n(\\varphi) = A\\,\\big(\\cos\\varphi - 1,\\; \\sigma_n \\sin\\varphi\\big),
+          \\qquad \\varphi = 2\\pi k / N, \\quad \\sigma_n = (-1)^n
+
+(``N`` frames a cycle, ``k`` the frame in cycle ``n``). The sense ``sigma`` alternates
+from one cycle to the next: the tendons' backlash and the motors' lag make the tip's
+circle lag the command's by a phase ``phi``, which would read as a rotation of ``-phi``
+in the flow of one sense and ``+phi`` in the other, so over a pair of cycles it cancels.
+
+What is bounded is the tip's true motion, not the command: the backlash's dead band
+(5 to 28 px of command on the presets) has to be taken up before the tip moves at all.
+The amplitude adapts once per cycle from the tip's measured excursion ``E``, the
+diameter of its circle at the dither's frequency in the integrated flow, by lock-in
+detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count):
+
+.. math:: A \\leftarrow \\operatorname{clip}\\Big(A\\,\\operatorname{clip}\\big(
+          E^* / \\max(E, E_{min}),\\ 0.7,\\ 1.4\\big),\\ A_{min},\\ A_{max}\\Big)
+
+with ``E*`` = ``target_px`` (0.5 px by default: the tip stays within 1 px of where it
+rested, measured in docs/method.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field, model_validator
+
+from continuum_servo.config import FrozenModel
+
+__all__ = ["Dither", "DitherParams"]
+
+
+class DitherParams(FrozenModel):
+    """Parameters of :class:`Dither`.
+
+    Parameters
+    ----------
+    period_frames : int
+        ``N``, frames per cycle (30: 1 s at 30 fps).
+    target_px : float
+        ``E*``, the wanted excursion of the tip in the image, px.
+    start_px, min_px, max_px : float
+        Initial amplitude ``A`` and its bounds, px of command.
+    on_below_px : float
+        The dither runs while the wanted step ``|u|`` (px/frame) is below this (0.25:
+        within 5 px of the target at the default gain 0.05 per frame).
+    """
+
+    period_frames: int = Field(30, ge=4, le=10_000)
+    target_px: float = Field(0.5, gt=0.0, le=10.0)
+    start_px: float = Field(3.0, gt=0.0, allow_inf_nan=False)
+    min_px: float = Field(0.5, gt=0.0, allow_inf_nan=False)
+    max_px: float = Field(40.0, gt=0.0, le=1000.0)
+    on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> DitherParams:
+        if not self.min_px <= self.start_px <= self.max_px:
+            raise ValueError("need min_px <= start_px <= max_px")
+        return self
+
+
+class Dither:
+    """Circular, sense-alternating dither of the command with an adaptive amplitude.
+
+    Call :meth:`offset_step` once per command (it returns the increment of the dither
+    offset to add to this frame's command), and :meth:`observe` with the flow that
+    answers the previous command.
+
+    Parameters
+    ----------
+    params : DitherParams
+    """
+
+    _E_MIN_PX = 0.05  # below this an excursion is tracking noise: grow at the capped rate
+
+    def __init__(self, params: DitherParams | None = None) -> None:
+        self.params = params or DitherParams()
+        self.reset()
+
+    def reset(self) -> None:
+        """Amplitude back to ``start_px``, offset and cycle back to zero."""
+        self.amplitude_px = self.params.start_px
+        self._k = 0
+        self._cycle = 0
+        self._offset = np.zeros(2)
+        self._positions: list[NDArray[np.float64]] = [np.zeros(2)]
+        self.last_excursion_px: float | None = None
+        self.active = False
+
+    def _offset_at(self, k: int) -> NDArray[np.float64]:
+        phi = 2.0 * math.pi * k / self.params.period_frames
+        sense = 1.0 if self._cycle % 2 == 0 else -1.0
+        return self.amplitude_px * np.array([math.cos(phi) - 1.0, sense * math.sin(phi)])
+
+    def offset_step(self, u_px: ArrayLike) -> NDArray[np.float64]:
+        """Dither increment for this frame's command, shape (2,) px (zero when off).
+
+        Parameters
+        ----------
+        u_px : array_like, shape (2,)
+            The wanted image step; the dither runs while ``|u| < on_below_px``.
+        """
+        u = np.asarray(u_px, dtype=np.float64).reshape(2)
+        on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
+        if not on:
+            if self.active:  # interrupted: the next run starts a fresh cycle from here
+                self._k = 0
+                self._positions = [np.zeros(2)]
+                self._offset = np.zeros(2)
+            self.active = False
+            return np.zeros(2)
+        self.active = True
+        self._k += 1
+        new = self._offset_at(self._k)
+        step = new - self._offset
+        self._offset = new
+        if self._k >= self.params.period_frames:
+            self._end_cycle()
+        return step
+
+    def observe(self, flow_px: ArrayLike) -> None:
+        """Integrate the flow answering the last dithered command (the tip's motion, px)."""
+        if not self.active:
+            return
+        v = np.asarray(flow_px, dtype=np.float64).reshape(2)
+        if np.all(np.isfinite(v)) and math.hypot(v[0], v[1]) < 1e3:
+            self._positions.append(self._positions[-1] + v)
+
+    def _end_cycle(self) -> None:
+        p = np.asarray(self._positions)
+        n = self.params.period_frames
+        if len(p) > n // 2:
+            self.last_excursion_px = self.excursion_px(p, n)
+            prm = self.params
+            ratio = prm.target_px / max(self.last_excursion_px, self._E_MIN_PX)
+            amplitude = self.amplitude_px * min(max(ratio, 0.7), 1.4)
+            self.amplitude_px = min(max(amplitude, prm.min_px), prm.max_px)
+        self._k = 0
+        self._cycle += 1
+        self._offset = np.zeros(2)
+        self._positions = [np.zeros(2)]
+
+    @staticmethod
+    def excursion_px(positions_px: NDArray[np.float64], period_frames: int) -> float:
+        r"""Diameter of the tip's circle at the dither's frequency, from integrated flow.
+
+        Lock-in detection: the positions ``p_k`` (k frames into the cycle), detrended
+        by the line from the first to the last, projected on the fundamental,
+
+        .. math:: a = \frac{2}{N} \sum_k (p_k - \ell_k)\, e^{-2\pi i k / N}, \qquad
+                  E = 2 \sqrt{(|a_x|^2 + |a_y|^2) / 2}
+
+        so tracking noise and the tip's jitter average out (by ``sqrt(N)``) instead of
+        setting a floor, as the largest distance from the line would.
+
+        Parameters
+        ----------
+        positions_px : ndarray, shape (K, 2)
+            Integrated flow from the cycle's start, px.
+        period_frames : int
+            ``N``.
+        """
+        p = np.asarray(positions_px, dtype=np.float64)
+        s = np.linspace(0.0, 1.0, len(p))[:, None]
+        resid = p - (p[0] + s * (p[-1] - p[0]))
+        phase = np.exp(-2j * np.pi * np.arange(len(p)) / period_frames)
+        a = (2.0 / period_frames) * (phase @ resid)
+        return float(2.0 * math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
