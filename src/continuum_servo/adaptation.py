@@ -49,6 +49,7 @@ from continuum_servo.errors import InputError
 from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
+    "DEFAULT_ALPHA",
     "ESTIMATOR_NAMES",
     "IIREstimator",
     "IIRParams",
@@ -63,6 +64,9 @@ __all__ = [
 ]
 
 AngleKind = Literal["signed", "acos"]
+
+DEFAULT_ALPHA = 0.95
+"""The IIR filter's default alpha, everywhere (library, trials, CLI): the paper's best."""
 
 
 def angle_from_flow(
@@ -160,7 +164,7 @@ class IIRParams(MeasurementParams):
         Initial estimate.
     """
 
-    alpha: float = Field(0.95, ge=0.0, le=1.0)
+    alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
     form: Literal["circular", "paper"] = "circular"
     theta0_rad: float = Field(0.0, allow_inf_nan=False)
 
@@ -222,13 +226,16 @@ class OrientationEstimator(ABC):
 
     def update(
         self,
+        *,
         command_px: ArrayLike,
         flow_px: ArrayLike,
-        *,
         valid: bool = True,
         quality: float = 1.0,
     ) -> bool:
         """Fuse one frame's measurement if it passes the gates.
+
+        Keyword-only: :func:`angle_from_flow` takes the flow first, this the command
+        first, and swapping the two silently measures ``+psi`` instead of ``-psi``.
 
         Parameters
         ----------
