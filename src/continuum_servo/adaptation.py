@@ -224,6 +224,16 @@ class OrientationEstimator(ABC):
         """The last accepted measurement ``theta_meas``, rad; None before the first."""
         return self._last_measurement_rad
 
+    @property
+    def scale(self) -> float:
+        """Learned gain: 1, these filters correct the rotation only."""
+        return 1.0
+
+    @property
+    def anisotropy(self) -> float:
+        """Learned anisotropy: 1, these filters correct the rotation only."""
+        return 1.0
+
     def update(
         self,
         *,

@@ -122,6 +122,8 @@ class ControlOutput:
         ``non_finite`` (:data:`HoldReason`); or, when the loop held before the controller
         saw a frame, the reason of :mod:`continuum_servo.safety` (``no_frame``,
         ``duplicate_frame``, ``watchdog``, ...).
+    scale_hat, anisotropy_hat : float
+        The estimator's learned gain and anisotropy (1 for the rotation estimators).
     """
 
     q_setpoint_mm: NDArray[np.float64]
@@ -133,6 +135,8 @@ class ControlOutput:
     theta_meas_rad: float | None
     held: bool
     reason: str
+    scale_hat: float = 1.0
+    anisotropy_hat: float = 1.0
 
 
 def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]:
@@ -296,6 +300,8 @@ class ServoController:
             theta_meas_rad=theta_meas,
             held=False,
             reason="moving",
+            scale_hat=self.estimator.scale,
+            anisotropy_hat=self.estimator.anisotropy,
         )
 
     @staticmethod
@@ -345,4 +351,6 @@ class ServoController:
             theta_meas_rad=None,
             held=True,
             reason=reason,
+            scale_hat=self.estimator.scale,
+            anisotropy_hat=self.estimator.anisotropy,
         )

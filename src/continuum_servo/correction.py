@@ -84,13 +84,16 @@ class WindowPair:
     travel_px : float
         ``sum |c_k|``, the commanded path length, px.
     dithered : bool
-        Whether any frame's command held a dither step.
+        Whether it is a dither measurement (:class:`MeasurementWindow`).
+    frames : int
+        Frame pairs summed.
     """
 
     command_px: NDArray[np.float64]
     flow_px: NDArray[np.float64]
     travel_px: float
     dithered: bool
+    frames: int
 
 
 class MeasurementWindow:
@@ -99,7 +102,10 @@ class MeasurementWindow:
     A window of moves closes after ``frames`` pairs, or before a pair whose command
     points against the window's summed command (a reversal: the backlash takes up a
     dead band there, and summing across it would cancel commanded travel that moved
-    nothing).
+    nothing). After a reversal of the per-frame command (``c_k . c_{k-1} < 0``) and at
+    the start, the first ``settle_px`` of commanded travel are not measured at all:
+    there the backlash is being taken up, the tendon pairs re-engage one after the
+    other, and the tip moves less than commanded and in a bent direction.
 
     Dithered pairs go to a separate least-squares accumulator over ``dither_frames``
     pairs (a pair of dither cycles, one of each sense),
@@ -115,11 +121,16 @@ class MeasurementWindow:
         Pairs per window of moves (1: every frame is its own measurement).
     dither_frames : int
         Dithered pairs per dither measurement.
+    settle_px : float
+        Commanded travel skipped after a reversal, px.
     """
 
-    def __init__(self, frames: int, dither_frames: int) -> None:
+    def __init__(self, frames: int, dither_frames: int, settle_px: float = 0.0) -> None:
         self.frames = frames
         self.dither_frames = dither_frames
+        self.settle_px = settle_px
+        self._since_reversal_px = 0.0
+        self._last_command: NDArray[np.float64] | None = None
         self.clear()
 
     def clear(self) -> None:
@@ -140,7 +151,7 @@ class MeasurementWindow:
         self._nd = 0
 
     def _close_moves(self) -> WindowPair:
-        pair = WindowPair(self._c.copy(), self._v.copy(), self._travel, False)
+        pair = WindowPair(self._c.copy(), self._v.copy(), self._travel, False, self._n)
         self._clear_moves()
         return pair
 
@@ -159,12 +170,18 @@ class MeasurementWindow:
             self._nd += 1
             if self._nd >= self.dither_frames and self._p > 0.0:
                 root = math.sqrt(self._p)
-                closed.append(
-                    WindowPair(np.array([root, 0.0]), _vec(self._s / root), self._d_travel, True)
-                )
+                equiv_c, equiv_v = np.array([root, 0.0]), _vec(self._s / root)
+                closed.append(WindowPair(equiv_c, equiv_v, self._d_travel, True, self._nd))
                 self._clear_dither()
             return closed
         self._clear_dither()
+        last, self._last_command = self._last_command, command_px.copy()
+        if last is not None and float(command_px @ last) < 0.0:
+            self._since_reversal_px = 0.0
+        self._since_reversal_px += travel
+        if self._since_reversal_px <= self.settle_px:
+            self._clear_moves()
+            return closed
         if self._n and float(command_px @ self._c) < 0.0:
             closed.append(self._close_moves())
         self._c += command_px
@@ -183,6 +200,10 @@ class CorrectionParams(FrozenModel):
     ----------
     window_frames : int
         Frames summed into one measurement (:class:`MeasurementWindow`).
+    settle_px : float
+        Commanded travel not measured after a reversal and at the start, px (0 by
+        default: at the start the estimate is what is unknown, and the first frames'
+        measurements are what turns the loop toward the target).
     min_command_px : float
         A window is used only if its summed command ``|C|`` exceeds this, px.
     min_flow_px : float
@@ -198,7 +219,10 @@ class CorrectionParams(FrozenModel):
         Initial correction angle and gain (``M_0 = s_0 R(-theta_0)``).
     scale_min, scale_max : float
         Bounds on the learned gain (on each singular value for ``affine``), so a
-        wrong early estimate cannot multiply a command by more than ``1 / scale_min``.
+        wrong early estimate cannot multiply a command by more than ``1 / scale_min``
+        (0.4 to 2.5: the presets' gains are 0.5 to 0.95; the first frames, whose flow
+        the backlash and the motors' lag shrink, would otherwise drive it to ~0.1 and
+        the command to ten times the step).
     excitation : bool
         Run the :class:`~continuum_servo.excitation.Dither` near the target.
     dither : DitherParams
@@ -206,14 +230,15 @@ class CorrectionParams(FrozenModel):
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
+    settle_px: float = Field(0.0, ge=0.0, le=1e4)
     min_command_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
     min_flow_px: float = Field(0.0, ge=0.0, allow_inf_nan=False)
     min_quality: float = Field(0.0, ge=0.0, le=1.0)
     max_motion_px: float = Field(1000.0, gt=0.0, le=1e6)
     theta0_rad: float = Field(0.0, allow_inf_nan=False)
     scale0: float = Field(1.0, gt=0.0, allow_inf_nan=False)
-    scale_min: float = Field(0.2, gt=0.0, allow_inf_nan=False)
-    scale_max: float = Field(5.0, gt=0.0, allow_inf_nan=False)
+    scale_min: float = Field(0.4, gt=0.0, allow_inf_nan=False)
+    scale_max: float = Field(2.5, gt=0.0, allow_inf_nan=False)
     excitation: bool = True
     dither: DitherParams = DitherParams()
 
@@ -236,7 +261,6 @@ class CorrectionEstimator(ABC):
 
     def __init__(self, params: CorrectionParams) -> None:
         self.params = params
-        self._window = MeasurementWindow(params.window_frames, 2 * params.dither.period_frames)
         self.dither: Dither | None = Dither(params.dither) if params.excitation else None
         self._dithered_last = False
         self.reset()
@@ -277,7 +301,7 @@ class CorrectionEstimator(ABC):
         c = self._undo(u)
         self._dithered_last = False
         if self.dither is not None:
-            step = self.dither.offset_step(u)
+            step = self.dither.offset_step(u, self.scale)
             self._dithered_last = self.dither.active
             c = c + step
         return c
@@ -351,7 +375,8 @@ class CorrectionEstimator(ABC):
 
     def reset(self) -> None:
         """Back to the initial estimate; open window, dither and measurement cleared."""
-        self._window.clear()
+        p = self.params
+        self._window = MeasurementWindow(p.window_frames, 2 * p.dither.period_frames, p.settle_px)
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
         if self.dither is not None:
@@ -361,6 +386,18 @@ class CorrectionEstimator(ABC):
     @abstractmethod
     def _reset_state(self) -> None:
         """Initial estimate (``M_0 = s_0 R(-theta_0)``) and its bookkeeping."""
+
+    def _effective_travel(self, pair: WindowPair) -> float:
+        """Travel that counts for forgetting, px: a dither window's by what reached the tip.
+
+        The dither's command mostly crosses the dead band; its travel is scaled by
+        ``min(1, (|V| / |C|) / s_hat)``, the fraction of the commanded motion that moved
+        the tip, so a dither cycle forgets what a move of the same tip motion would.
+        """
+        if not pair.dithered:
+            return pair.travel_px
+        gain = math.hypot(*pair.flow_px) / max(math.hypot(*pair.command_px), 1e-300)
+        return pair.travel_px * min(1.0, gain / max(self.scale, 1e-300))
 
     def _m0(self) -> complex:
         return self.params.scale0 * cmath.exp(-1j * self.params.theta0_rad)
@@ -388,11 +425,16 @@ class VectorParams(CorrectionParams):
         ``L``: a window of travel ``d`` multiplies the old sums by ``exp(-d / L)``, so
         the estimate remembers about the last ``L`` px of commanded travel.
     prior_px2 : float
-        Weight of the initial estimate, in px^2 of command (a 1 px command's worth).
+        Weight of the initial angle, in px^2 of command (a 1 px command's worth: the
+        first measurement decides).
+    gain_prior_px2 : float
+        Weight of the initial gain, px^2 (a 10 px command's worth: the first frames'
+        flows are shrunk by the backlash and the motors' lag).
     """
 
     travel_px: float = Field(300.0, gt=0.0, allow_inf_nan=False)
     prior_px2: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    gain_prior_px2: float = Field(100.0, gt=0.0, allow_inf_nan=False)
 
 
 class VectorEstimator(CorrectionEstimator):
@@ -408,7 +450,9 @@ class VectorEstimator(CorrectionEstimator):
 
     (the complex ratio of the weighted sums, each window weighted by ``|C|^2``, so
     jitter-sized windows count little; ``d`` the window's travel, so nothing decays
-    while nothing moves), started from ``S_cv = w_0 m_0``, ``S_cc = w_0``. Then
+    while nothing moves), started from ``S_cv = w_0 m_0``, ``S_cc = w_0``. The angle
+    comes from these sums, the gain ``|G_cv| / G_cc`` from a second pair with a
+    heavier prior ``g_0`` and without the dither's windows. Then
     ``theta_hat = -arg m``, ``s_hat = |m|`` clipped to ``[scale_min, scale_max]``, and
     the controller sends ``c = R(theta_hat) u / s_hat``. Dithered windows (their gain
     is shrunk by the dead band) update a second pair of sums that sets the angle only:
@@ -421,11 +465,11 @@ class VectorEstimator(CorrectionEstimator):
         super().__init__(params or VectorParams())
 
     def _reset_state(self) -> None:
-        w0 = self.params.prior_px2
+        w0, g0 = self.params.prior_px2, self.params.gain_prior_px2
         self._s_cv = w0 * self._m0()  # all windows: the angle
         self._s_cc = w0
-        self._g_cv = w0 * self._m0()  # windows without dither: the gain
-        self._g_cc = w0
+        self._g_cv = g0 * self._m0()  # windows without dither: the gain
+        self._g_cc = g0
 
     @property
     def m_hat(self) -> complex:
@@ -442,7 +486,7 @@ class VectorEstimator(CorrectionEstimator):
         return _vec(_cplx(u) / self.m_hat)
 
     def _fuse(self, pair: WindowPair) -> bool:
-        lam = math.exp(-pair.travel_px / self.params.travel_px)
+        lam = math.exp(-self._effective_travel(pair) / self.params.travel_px)
         c, v = _cplx(pair.command_px), _cplx(pair.flow_px)
         s_cv, s_cc = lam * self._s_cv + c.conjugate() * v, lam * self._s_cc + abs(c) ** 2
         g_cv, g_cc = self._g_cv, self._g_cc
@@ -531,7 +575,7 @@ class AffineEstimator(CorrectionEstimator):
 
     def _fuse(self, pair: WindowPair) -> bool:
         c, v = pair.command_px, pair.flow_px
-        lam = math.exp(-pair.travel_px / self.params.travel_px)
+        lam = math.exp(-self._effective_travel(pair) / self.params.travel_px)
         pc = self._p @ c
         k = pc / (lam + float(c @ pc))
         m = self._m + np.outer(v - self._m @ c, k)
@@ -555,12 +599,16 @@ class AutoParams(CorrectionParams):
     Parameters
     ----------
     p0_rad2 : float
-        Initial variance of the angle and of the log-gain (pi^2 / 3: unknown).
+        Initial variance of the angle (pi^2 / 3: unknown).
+    gain_p0 : float
+        Initial variance of the log-gain (0.05: the first frames' flows, shrunk by
+        the backlash and the motors' lag, do not decide the gain alone).
     r0_px2 : float
         Initial noise variance per axis of a window's summed flow, px^2.
-    q0_per_px : float
-        Initial process noise of the angle and log-gain per px of commanded travel.
-    q_min_per_px, q_max_per_px : float
+    q0_per_frame : float
+        Initial process noise of the angle and log-gain per frame, rad^2 (the roll
+        creeps in time).
+    q_min_per_frame, q_max_per_frame : float
         Bounds on the tuned process noise.
     memory : int
         Windows over which the innovation statistics are averaged (exponential weight
@@ -568,23 +616,25 @@ class AutoParams(CorrectionParams):
     """
 
     p0_rad2: float = Field(math.pi**2 / 3.0, gt=0.0, allow_inf_nan=False)
+    gain_p0: float = Field(0.05, gt=0.0, allow_inf_nan=False)
     r0_px2: float = Field(0.05, gt=0.0, allow_inf_nan=False)
-    q0_per_px: float = Field(1e-5, gt=0.0, allow_inf_nan=False)
-    q_min_per_px: float = Field(1e-9, gt=0.0, allow_inf_nan=False)
-    q_max_per_px: float = Field(1e-2, gt=0.0, allow_inf_nan=False)
+    q0_per_frame: float = Field(1e-5, gt=0.0, allow_inf_nan=False)
+    q_min_per_frame: float = Field(1e-10, gt=0.0, allow_inf_nan=False)
+    q_max_per_frame: float = Field(1e-2, gt=0.0, allow_inf_nan=False)
     memory: int = Field(50, ge=2, le=100_000)
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
-        if not self.q_min_per_px <= self.q0_per_px <= self.q_max_per_px:
-            raise ValueError("need q_min_per_px <= q0_per_px <= q_max_per_px")
+        if not self.q_min_per_frame <= self.q0_per_frame <= self.q_max_per_frame:
+            raise ValueError("need q_min_per_frame <= q0_per_frame <= q_max_per_frame")
         return self
 
 
 class AutoEstimator(CorrectionEstimator):
     r"""Self-tuning Kalman filters on the angle and the log-gain of ``m = e^{l + i psi}``.
 
-    Two scalar random walks per px of travel ``d``, both measured from a window's
+    Two scalar random walks per frame (the roll creeps in time; a window of ``f``
+    frames adds ``q f``), both measured from a window's
     summed command ``C`` and flow ``V`` (complex): the angle ``psi`` by
     ``z = arg(V / C)`` from every window, the log-gain ``l`` by ``y = log(|V| / |C|)``
     from windows without dither (the dead band shrinks the dither's flow). A flow
@@ -593,7 +643,7 @@ class AutoEstimator(CorrectionEstimator):
     innovation :math:`\epsilon`, wrapped for the angle):
 
     .. math::
-        p^- = p + q d, \quad K = \frac{p^-}{p^- + R}, \quad
+        p^- = p + q f, \quad K = \frac{p^-}{p^- + R}, \quad
         x \leftarrow x + K \epsilon, \quad p \leftarrow (1 - K) p^-
 
     The noises are estimated from the angle's innovations, with an exponential average
@@ -622,9 +672,9 @@ class AutoEstimator(CorrectionEstimator):
         p = self.params
         m0 = self._m0()
         self._psi, self._log_gain = cmath.phase(m0), math.log(abs(m0))
-        self._var_psi = self._var_gain = p.p0_rad2
+        self._var_psi, self._var_gain = p.p0_rad2, p.gain_p0
         self._r = p.r0_px2
-        self._log_q = math.log(p.q0_per_px)
+        self._log_q = math.log(p.q0_per_frame)
         self._rho = 0.0
         self._prev_innov: float | None = None
 
@@ -640,7 +690,7 @@ class AutoEstimator(CorrectionEstimator):
     @property
     def noise(self) -> dict[str, float]:
         """Tuned noises ``r_px2``, ``q_per_px`` and the angle's variance ``p_rad2``."""
-        return {"r_px2": self._r, "q_per_px": math.exp(self._log_q), "p_rad2": self._var_psi}
+        return {"r_px2": self._r, "q_per_frame": math.exp(self._log_q), "p_rad2": self._var_psi}
 
     def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
         return _vec(_cplx(u) / self.m_hat)
@@ -652,7 +702,7 @@ class AutoEstimator(CorrectionEstimator):
         if not (v2 > 0.0 and math.isfinite(v2) and abs(c) > 0.0):
             return False
         ratio = v / c
-        q_d = math.exp(self._log_q) * pair.travel_px
+        q_d = math.exp(self._log_q) * pair.frames
         r_meas = self._r / v2
         # angle
         p_prior = self._var_psi + q_d
@@ -668,7 +718,7 @@ class AutoEstimator(CorrectionEstimator):
         norm = innov / math.sqrt(p_prior + r_meas)
         if self._prev_innov is not None:
             self._rho = (1 - w) * self._rho + w * max(min(norm * self._prev_innov, 3.0), -3.0)
-            lo, hi = math.log(prm.q_min_per_px), math.log(prm.q_max_per_px)
+            lo, hi = math.log(prm.q_min_per_frame), math.log(prm.q_max_per_frame)
             self._log_q = min(max(self._log_q + self._rho, lo), hi)
         self._prev_innov = norm
         self._psi, self._var_psi = psi, var_psi

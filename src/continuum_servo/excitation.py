@@ -4,9 +4,10 @@ Near the set-point the controller's commands shrink to the size of the tip's jit
 an estimator that learns from commands and flows stops learning, and a roll that creeps
 after convergence is never followed. :class:`Dither` adds, while the wanted step ``|u|``
 is below ``on_below_px``, a command offset that runs around a circle of radius ``A``
-through the current set-point (offset 0 at the start and at the end of every cycle):
+centred on the set-point (it steps out to the circle when the dither starts and back
+when it stops):
 
-.. math:: d_n(\\varphi) = A\\,\\big(\\cos\\varphi - 1,\\; \\sigma_n \\sin\\varphi\\big),
+.. math:: d_n(\\varphi) = A\\,\\big(\\cos\\varphi,\\; \\sigma_n \\sin\\varphi\\big),
           \\qquad \\varphi = 2\\pi k / N, \\quad \\sigma_n = (-1)^n
 
 (``N`` frames a cycle, ``k`` the frame in cycle ``n``). The sense ``sigma`` alternates
@@ -17,14 +18,15 @@ in the flow of one sense and ``+phi`` in the other, so over a pair of cycles it 
 What is bounded is the tip's true motion, not the command: the backlash's dead band
 (5 to 28 px of command on the presets) has to be taken up before the tip moves at all.
 The amplitude adapts once per cycle from the tip's measured excursion ``E``, the
-diameter of its circle at the dither's frequency in the integrated flow, by lock-in
-detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count):
-
-.. math:: A \\leftarrow \\operatorname{clip}\\Big(A\\,\\operatorname{clip}\\big(
-          E^* / \\max(E, E_{min}),\\ 0.7,\\ 1.4\\big),\\ A_{min},\\ A_{max}\\Big)
-
-with ``E*`` = ``target_px`` (0.5 px by default: the tip stays within 1 px of where it
-rested, measured in docs/method.md).
+radius of its circle at the dither's frequency in the integrated flow, by lock-in
+detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count). It
+grows by a fifth a cycle while ``E`` is below ``E* / 3`` (inside the dead band, where
+``E`` is tracking noise), by a Newton step ``(E* - E) / (2 s_hat)`` between (past the
+dead band the tip's radius grows as ``s_hat (A - r)``), and shrinks by a fifth above
+``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the tip's circle can
+overshoot by up to a fifth of ``A`` times the gain for one cycle;
+``E*`` = ``target_px`` (0.6 px by default, so the tip's circle about where it rested
+stays within 1 px: measured in docs/method.md).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ class DitherParams(FrozenModel):
     period_frames : int
         ``N``, frames per cycle (30: 1 s at 30 fps).
     target_px : float
-        ``E*``, the wanted excursion of the tip in the image, px.
+        ``E*``, the wanted radius of the tip's circle in the image, px.
     start_px, min_px, max_px : float
         Initial amplitude ``A`` and its bounds, px of command.
     on_below_px : float
@@ -57,8 +59,8 @@ class DitherParams(FrozenModel):
     """
 
     period_frames: int = Field(30, ge=4, le=10_000)
-    target_px: float = Field(0.5, gt=0.0, le=10.0)
-    start_px: float = Field(3.0, gt=0.0, allow_inf_nan=False)
+    target_px: float = Field(0.6, gt=0.0, le=10.0)
+    start_px: float = Field(2.0, gt=0.0, allow_inf_nan=False)
     min_px: float = Field(0.5, gt=0.0, allow_inf_nan=False)
     max_px: float = Field(40.0, gt=0.0, le=1000.0)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
@@ -73,7 +75,7 @@ class DitherParams(FrozenModel):
 class Dither:
     """Circular, sense-alternating dither of the command with an adaptive amplitude.
 
-    Call :meth:`offset_step` once per command (it returns the increment of the dither
+    Call :meth:`offset_step` once per command (it returns the change of the dither
     offset to add to this frame's command), and :meth:`observe` with the flow that
     answers the previous command.
 
@@ -82,8 +84,6 @@ class Dither:
     params : DitherParams
     """
 
-    _E_MIN_PX = 0.05  # below this an excursion is tracking noise: grow at the capped rate
-
     def __init__(self, params: DitherParams | None = None) -> None:
         self.params = params or DitherParams()
         self.reset()
@@ -91,35 +91,44 @@ class Dither:
     def reset(self) -> None:
         """Amplitude back to ``start_px``, offset and cycle back to zero."""
         self.amplitude_px = self.params.start_px
-        self._k = 0
-        self._cycle = 0
-        self._offset = np.zeros(2)
-        self._positions: list[NDArray[np.float64]] = [np.zeros(2)]
         self.last_excursion_px: float | None = None
         self.active = False
+        self._offset = np.zeros(2)
+        self._cycle = 0
+        self._gain = 1.0
+        self._start_cycle()
+
+    def _start_cycle(self) -> None:
+        self._k = 0
+        self._positions: list[NDArray[np.float64]] = [np.zeros(2)]
 
     def _offset_at(self, k: int) -> NDArray[np.float64]:
         phi = 2.0 * math.pi * k / self.params.period_frames
         sense = 1.0 if self._cycle % 2 == 0 else -1.0
-        return self.amplitude_px * np.array([math.cos(phi) - 1.0, sense * math.sin(phi)])
+        return self.amplitude_px * np.array([math.cos(phi), sense * math.sin(phi)])
 
-    def offset_step(self, u_px: ArrayLike) -> NDArray[np.float64]:
-        """Dither increment for this frame's command, shape (2,) px (zero when off).
+    def offset_step(self, u_px: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
+        """Change of the dither offset for this frame's command, shape (2,) px.
 
         Parameters
         ----------
         u_px : array_like, shape (2,)
-            The wanted image step; the dither runs while ``|u| < on_below_px``.
+            The wanted image step; the dither runs while ``|u| < on_below_px``. When it
+            stops, the step takes the offset back to zero.
+        gain : float
+            The estimator's learned gain ``s_hat`` (tip px per command px), which
+            limits how far one amplitude step can push the tip (:meth:`_adapted`).
         """
+        self._gain = gain if math.isfinite(gain) and gain > 0 else 1.0
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
         if not on:
-            if self.active:  # interrupted: the next run starts a fresh cycle from here
-                self._k = 0
-                self._positions = [np.zeros(2)]
-                self._offset = np.zeros(2)
+            step = -self._offset
+            self._offset = np.zeros(2)
+            if self.active:  # interrupted: the next run starts a fresh cycle
+                self._start_cycle()
             self.active = False
-            return np.zeros(2)
+            return step
         self.active = True
         self._k += 1
         new = self._offset_at(self._k)
@@ -142,31 +151,45 @@ class Dither:
         n = self.params.period_frames
         if len(p) > n // 2:
             self.last_excursion_px = self.excursion_px(p, n)
-            prm = self.params
-            ratio = prm.target_px / max(self.last_excursion_px, self._E_MIN_PX)
-            amplitude = self.amplitude_px * min(max(ratio, 0.7), 1.4)
-            self.amplitude_px = min(max(amplitude, prm.min_px), prm.max_px)
-        self._k = 0
+            self.amplitude_px = self._adapted(self.last_excursion_px)
         self._cycle += 1
-        self._offset = np.zeros(2)
-        self._positions = [np.zeros(2)]
+        self._start_cycle()
+
+    def _adapted(self, excursion_px: float) -> float:
+        """Next amplitude from this cycle's excursion ``E`` (see the module docstring).
+
+        Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
+        by a fifth per cycle; past it the tip's radius grows as ``s_hat (A - r)``, so a
+        Newton step ``(E* - E) / (2 s_hat)`` (at most a fifth of ``A``) closes half the
+        gap; above ``E*`` the amplitude shrinks by a fifth.
+        """
+        prm = self.params
+        a = self.amplitude_px
+        if excursion_px > prm.target_px:
+            a *= 0.8
+        elif excursion_px < prm.target_px / 3.0:
+            a *= 1.2
+        else:
+            a += min(0.2 * a, 0.5 * (prm.target_px - excursion_px) / self._gain)
+        return min(max(a, prm.min_px), prm.max_px)
 
     @staticmethod
-    def excursion_px(positions_px: NDArray[np.float64], period_frames: int) -> float:
-        r"""Diameter of the tip's circle at the dither's frequency, from integrated flow.
+    def excursion_px(positions_px: ArrayLike, period_frames: int) -> float:
+        r"""Radius of the tip's circle at the dither's frequency, from integrated flow.
 
         Lock-in detection: the positions ``p_k`` (k frames into the cycle), detrended
         by the line from the first to the last, projected on the fundamental,
 
         .. math:: a = \frac{2}{N} \sum_k (p_k - \ell_k)\, e^{-2\pi i k / N}, \qquad
-                  E = 2 \sqrt{(|a_x|^2 + |a_y|^2) / 2}
+                  E = \sqrt{(|a_x|^2 + |a_y|^2) / 2}
 
         so tracking noise and the tip's jitter average out (by ``sqrt(N)``) instead of
-        setting a floor, as the largest distance from the line would.
+        setting a floor, as the largest distance from the line would. A circle of
+        radius ``rho`` traced over ``N`` frames gives ``E = rho``.
 
         Parameters
         ----------
-        positions_px : ndarray, shape (K, 2)
+        positions_px : array_like, shape (K, 2)
             Integrated flow from the cycle's start, px.
         period_frames : int
             ``N``.
@@ -176,4 +199,4 @@ class Dither:
         resid = p - (p[0] + s * (p[-1] - p[0]))
         phase = np.exp(-2j * np.pi * np.arange(len(p)) / period_frames)
         a = (2.0 / period_frames) * (phase @ resid)
-        return float(2.0 * math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
+        return float(math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))

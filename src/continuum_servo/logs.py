@@ -31,11 +31,15 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
+from continuum_servo.geometry import polar_parts
+
 if TYPE_CHECKING:
     from continuum_servo.loop import LoopStep
 
 __all__ = [
     "BASE_COLUMNS",
+    "ESTIMATE_COLUMNS",
+    "TRUTH_COLUMNS",
     "FrameTruth",
     "TrialCsvWriter",
     "atomic_write_json",
@@ -58,6 +62,11 @@ BASE_COLUMNS = (
     "cmd_x_px",
     "cmd_y_px",
 )
+
+ESTIMATE_COLUMNS = ("scale_hat", "anisotropy_hat")
+"""The estimator's learned gain and anisotropy (1 for the rotation estimators)."""
+TRUTH_COLUMNS = ("true_rotation_deg", "true_scale", "true_anisotropy")
+"""The polar parts of the simulator's probed small-signal ``M`` (docs/method.md)."""
 
 
 def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
@@ -87,12 +96,16 @@ class FrameTruth:
         The motors' positions at the frame.
     faults : str
         Injected faults that struck the frame, joined by ``+`` ("" for none).
+    true_matrix : ndarray, shape (2, 2), or None
+        The plant's small-signal ``M`` from the latest probe
+        (:func:`continuum_servo.sim.truth.probe_true_matrix`), None if never probed.
     """
 
     true_roll_rad: float
     true_target_px: NDArray[np.float64] | None
     q_motor_mm: NDArray[np.float64]
     faults: str = ""
+    true_matrix: NDArray[np.float64] | None = None
 
 
 def _finite(value: float | None) -> float | None:
@@ -119,7 +132,10 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         ``t_s``, ``target_x_px``, ``target_y_px``, ``distance_px``, ``theta_hat_deg``,
         ``theta_meas_deg``, ``flow_x_px``, ``flow_y_px``, ``cmd_x_px``, ``cmd_y_px``,
         ``q{i}_mm``, ``true_roll_deg``, ``held``, ``reason``, ``flow_valid``,
-        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``.
+        ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``,
+        ``scale_hat``, ``anisotropy_hat`` (the estimator's gain and anisotropy),
+        ``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` (the polar parts of
+        the probed true ``M``; empty without a probe).
     """
     target = step.target_px
     out, motion = step.output, step.motion
@@ -144,8 +160,23 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         "true_target_x_px": None if true_target is None else float(true_target[0]),
         "true_target_y_px": None if true_target is None else float(true_target[1]),
         "faults": None if truth is None else truth.faults,
+        "scale_hat": _finite(out.scale_hat),
+        "anisotropy_hat": _finite(out.anisotropy_hat),
+        **_true_polar(truth),
     }
     return row
+
+
+def _true_polar(truth: FrameTruth | None) -> dict[str, float | None]:
+    """``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` of the probed ``M``."""
+    if truth is None or truth.true_matrix is None:
+        return dict.fromkeys(TRUTH_COLUMNS)
+    phi, scale, aniso = polar_parts(truth.true_matrix)
+    return {
+        "true_rotation_deg": math.degrees(phi),
+        "true_scale": _finite(scale),
+        "true_anisotropy": _finite(aniso),
+    }
 
 
 def finite_or_none(value: Any) -> Any:

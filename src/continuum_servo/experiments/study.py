@@ -45,6 +45,8 @@ from continuum_servo.experiments.plots import (
 )
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import (
+    ESTIMATE_COLUMNS,
+    TRUTH_COLUMNS,
     TrialCsvWriter,
     atomic_write_json,
     atomic_write_text,
@@ -78,7 +80,15 @@ SUMMARY_COLUMNS = (
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
 )
-EXTRA_CSV_COLUMNS = ("held", "reason", "flow_valid", "flow_quality", "faults")
+EXTRA_CSV_COLUMNS = (
+    "held",
+    "reason",
+    "flow_valid",
+    "flow_quality",
+    "faults",
+    *ESTIMATE_COLUMNS,
+    *TRUTH_COLUMNS,
+)
 
 
 class TrialSpec(FrozenModel):

@@ -34,12 +34,14 @@ from continuum_servo.adaptation import (
 )
 from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ControlOutput, ServoController
+from continuum_servo.geometry import polar_parts
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
 from continuum_servo.logs import FrameTruth, step_row
 from continuum_servo.loop import LoopConfig, LoopStep, MarkerTarget, ServoLoop
 from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
+from continuum_servo.sim.truth import probe_true_matrix
 from continuum_servo.vision import ImageMotion, TrackerConfig
 
 __all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
@@ -98,6 +100,10 @@ class TrialConfig(FrozenModel):
     safety : SafetyConfig
         Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`); default the
         :class:`~continuum_servo.loop.LoopConfig`'s (0.25 s watchdog on simulated time).
+    truth_every_frames : int
+        Probe the plant's small-signal ``M`` every this many frames (5: 6 Hz at 30 fps;
+        0: never), :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
+        for the logs only; it never reaches the controller.
     """
 
     env: str | Environment = "one-bend"
@@ -112,6 +118,7 @@ class TrialConfig(FrozenModel):
     tracker: TrackerConfig = LoopConfig().tracker
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
+    truth_every_frames: int = Field(5, ge=0, le=30)
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -186,6 +193,11 @@ class TrialRecord:
         Wall-clock time spent in each stage: ``render`` (simulator step, rendering and
         fault injection), ``safety`` (frame gate and watchdog), ``detect`` (marker),
         ``track`` (KLT and image motion), ``control``.
+    scale_hat, anisotropy_hat : ndarray, shape (T,)
+        The estimator's learned gain and anisotropy (1 for the rotation estimators).
+    true_matrix : ndarray, shape (T, 2, 2)
+        The latest probe of the plant's small-signal ``M`` at frame k (NaN before the
+        first probe or without probes).
     """
 
     config: TrialConfig
@@ -210,6 +222,9 @@ class TrialRecord:
     faults: tuple[str, ...]
     wall_s: float
     stage_s: dict[str, float]
+    scale_hat: NDArray[np.float64]
+    anisotropy_hat: NDArray[np.float64]
+    true_matrix: NDArray[np.float64]
 
     @property
     def n_frames(self) -> int:
@@ -220,6 +235,18 @@ class TrialRecord:
     def true_distance_px(self) -> NDArray[np.float64]:
         """``|true target - centre|`` per frame, shape (T,)."""
         return np.linalg.norm(self.true_target_px - self.centre_px, axis=1)
+
+    @property
+    def true_rotation_rad(self) -> NDArray[np.float64]:
+        """Rotation ``phi`` of the polar decomposition of the probed ``M`` per frame, (T,).
+
+        The correction an estimator should reach is ``-phi`` (NaN before a probe).
+        """
+        out = np.full(self.n_frames, np.nan)
+        for k, m in enumerate(self.true_matrix):
+            if np.all(np.isfinite(m)):
+                out[k] = polar_parts(m)[0]
+        return out
 
     @property
     def ms_per_frame(self) -> float:
@@ -295,14 +322,19 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     delivery = sim.reset(seed=config.seed)
     no_frame = np.zeros(sim.frame_shape, np.uint8)  # what on_frame sees when none arrived
     render_s = clock() - start
+    true_m: NDArray[np.float64] | None = None
     for k in range(n_frames):
         step = loop.step(sim.t_s, delivery, q)
         q = step.q_setpoint_mm
+        if config.truth_every_frames and k % config.truth_every_frames == 0:
+            jac = controller.jacobian.matrix(q, step.target_px)
+            true_m = probe_true_matrix(sim.sim, jac)
         truth = FrameTruth(
             true_roll_rad=sim.true_roll_rad,
             true_target_px=sim.marker_px(),
             q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
             faults="+".join(sim.active),
+            true_matrix=true_m,
         )
         steps.append(step)
         truths.append(truth)
@@ -360,4 +392,9 @@ def _record(
         faults=tuple(t.faults for t in truths),
         wall_s=wall_s,
         stage_s=stage_s,
+        scale_hat=np.array([s.output.scale_hat for s in steps], dtype=np.float64),
+        anisotropy_hat=np.array([s.output.anisotropy_hat for s in steps], dtype=np.float64),
+        true_matrix=np.array(
+            [nan_if_none(t.true_matrix, (2, 2)) for t in truths], dtype=np.float64
+        ).reshape(-1, 2, 2),
     )
