@@ -49,6 +49,7 @@ from continuum_servo.errors import InputError
 from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
+    "ALL_ESTIMATOR_NAMES",
     "DEFAULT_ALPHA",
     "ESTIMATOR_NAMES",
     "IIREstimator",
@@ -424,7 +425,10 @@ _REGISTRY: dict[str, tuple[type[MeasurementParams], type[OrientationEstimator]]]
     "iir": (IIRParams, IIREstimator),
     "kalman": (KalmanParams, KalmanEstimator),
 }
-ESTIMATOR_NAMES: tuple[str, ...] = (*_REGISTRY, *CORRECTION_NAMES)
+ESTIMATOR_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+"""The rotation estimators (the paper's filters)."""
+ALL_ESTIMATOR_NAMES: tuple[str, ...] = (*ESTIMATOR_NAMES, *CORRECTION_NAMES)
+"""Every estimator :func:`make_estimator` builds, the gain-compensating ones last."""
 
 
 def make_estimator(name: str, **params: Any) -> OrientationEstimator | CorrectionEstimator:
@@ -455,6 +459,6 @@ def make_estimator(name: str, **params: Any) -> OrientationEstimator | Correctio
         params_model, cls = _REGISTRY[name]
     except KeyError:
         raise InputError(
-            f"estimator: unknown name {name!r} (expected one of {', '.join(ESTIMATOR_NAMES)})"
+            f"estimator: unknown name {name!r} (expected one of {', '.join(ALL_ESTIMATOR_NAMES)})"
         ) from None
     return cls(model_from_mapping(params_model, params, f"estimator {name!r}"))

@@ -451,8 +451,10 @@ class VectorEstimator(CorrectionEstimator):
     (the complex ratio of the weighted sums, each window weighted by ``|C|^2``, so
     jitter-sized windows count little; ``d`` the window's travel, so nothing decays
     while nothing moves), started from ``S_cv = w_0 m_0``, ``S_cc = w_0``. The angle
-    comes from these sums, the gain ``|G_cv| / G_cc`` from a second pair with a
-    heavier prior ``g_0`` and without the dither's windows. Then
+    comes from these sums, the gain
+    ``(|G_cv| + w_g s_0) / (G_cc + w_g)`` from a second pair without the dither's
+    windows and a prior ``w_g`` (from ``gain_prior_px2``, forgotten alike) on the
+    magnitude alone, so an unknown rotation does not shrink it. Then
     ``theta_hat = -arg m``, ``s_hat = |m|`` clipped to ``[scale_min, scale_max]``, and
     the controller sends ``c = R(theta_hat) u / s_hat``. Dithered windows (their gain
     is shrunk by the dead band) update a second pair of sums that sets the angle only:
@@ -465,17 +467,18 @@ class VectorEstimator(CorrectionEstimator):
         super().__init__(params or VectorParams())
 
     def _reset_state(self) -> None:
-        w0, g0 = self.params.prior_px2, self.params.gain_prior_px2
+        w0 = self.params.prior_px2
         self._s_cv = w0 * self._m0()  # all windows: the angle
         self._s_cc = w0
-        self._g_cv = g0 * self._m0()  # windows without dither: the gain
-        self._g_cc = g0
+        self._g_cv = 0j  # windows without dither: the gain, with a prior on |m| alone
+        self._g_cc = 0.0
+        self._g_w = self.params.gain_prior_px2
 
     @property
     def m_hat(self) -> complex:
         """Learned ``m = s_hat e^{-i theta_hat}`` (gain bounded)."""
         angle = cmath.phase(self._s_cv) if self._s_cv != 0 else cmath.phase(self._m0())
-        gain = abs(self._g_cv) / self._g_cc
+        gain = (abs(self._g_cv) + self._g_w * self.params.scale0) / (self._g_cc + self._g_w)
         return self._bounded(cmath.rect(gain if math.isfinite(gain) else 0.0, angle))
 
     @property
@@ -489,13 +492,14 @@ class VectorEstimator(CorrectionEstimator):
         lam = math.exp(-self._effective_travel(pair) / self.params.travel_px)
         c, v = _cplx(pair.command_px), _cplx(pair.flow_px)
         s_cv, s_cc = lam * self._s_cv + c.conjugate() * v, lam * self._s_cc + abs(c) ** 2
-        g_cv, g_cc = self._g_cv, self._g_cc
+        g_cv, g_cc, g_w = self._g_cv, self._g_cc, self._g_w
         if not pair.dithered:
-            g_cv, g_cc = lam * g_cv + c.conjugate() * v, lam * g_cc + abs(c) ** 2
+            g_cv, g_cc, g_w = lam * g_cv + c.conjugate() * v, lam * g_cc + abs(c) ** 2, lam * g_w
         new = (s_cv.real, s_cv.imag, s_cc, g_cv.real, g_cv.imag, g_cc)
-        if not (all(math.isfinite(x) for x in new) and s_cc > 0 and g_cc > 0):
+        if not (all(math.isfinite(x) for x in new) and s_cc > 0 and g_cc + g_w > 0):
             return False
-        self._s_cv, self._s_cc, self._g_cv, self._g_cc = s_cv, s_cc, g_cv, g_cc
+        self._s_cv, self._s_cc = s_cv, s_cc
+        self._g_cv, self._g_cc, self._g_w = g_cv, g_cc, g_w
         return True
 
 

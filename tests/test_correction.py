@@ -1,0 +1,220 @@
+"""The gain-compensating estimators (vector, affine, auto), their windows and the dither.
+
+Open loop against closed forms: a noiseless similarity or affine map is recovered
+exactly (to rounding) from any excitation, ``correct`` inverts it, the window sums and
+the dither's lock-in have known answers. Properties (hypothesis): no input, however
+huge, tiny or non-finite, puts a NaN or inf in an estimate or a command.
+"""
+
+import cmath
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES, make_estimator
+from continuum_servo.correction import CORRECTION_NAMES, MeasurementWindow
+from continuum_servo.errors import InputError
+from continuum_servo.excitation import Dither, DitherParams
+from continuum_servo.geometry import polar_parts, rotation_matrix, wrap_angle
+from continuum_servo.sim.plant import PlayHysteresis
+
+OPEN_LOOP = {"excitation": False, "window_frames": 1}
+
+
+def _feed(est, matrix, rng, n=200, noise_px=0.0, step_px=3.0):
+    for _ in range(n):
+        c = step_px * rng.standard_normal(2)
+        v = matrix @ c + noise_px * rng.standard_normal(2)
+        est.update(command_px=c, flow_px=v)
+
+
+def test_names_are_registered():
+    assert set(CORRECTION_NAMES) == {"vector", "affine", "auto"}
+    assert ALL_ESTIMATOR_NAMES == ("none", "iir", "kalman", "vector", "affine", "auto")
+
+
+@pytest.mark.parametrize("name", CORRECTION_NAMES)
+@pytest.mark.parametrize("psi_deg", [-170.0, -90.0, 0.0, 45.0, 135.0, 179.0])
+def test_similarity_recovered_and_undone(name, psi_deg):
+    psi = math.radians(psi_deg)
+    matrix = 0.6 * rotation_matrix(psi)
+    est = make_estimator(name, **OPEN_LOOP)
+    # 400 frames: ~1500 px of travel forget the priors (exp(-5) of their weight)
+    _feed(est, matrix, np.random.default_rng(3), n=400)
+    assert abs(wrap_angle(est.theta_hat_rad + psi)) < 1e-3
+    assert est.scale == pytest.approx(0.6, rel=2e-3)
+    u = np.array([2.0, -1.0])
+    # the corrected command, sent through the plant, gives the wanted motion
+    np.testing.assert_allclose(matrix @ est.correct(u), u, atol=5e-3)
+
+
+def test_affine_recovers_anisotropy_and_inverts():
+    # M = R(psi) S with S = diag(1, 0.5) in axes turned by 30 deg: anisotropy 2
+    axes = rotation_matrix(math.radians(30.0))
+    sym = axes @ np.diag([1.0, 0.5]) @ axes.T
+    matrix = rotation_matrix(math.radians(-120.0)) @ sym
+    est = make_estimator("affine", **OPEN_LOOP)
+    _feed(est, matrix, np.random.default_rng(4), n=400)  # the prior forgotten to exp(-5)
+    np.testing.assert_allclose(est.matrix, matrix, atol=1e-4)
+    assert est.anisotropy == pytest.approx(2.0, rel=1e-3)
+    assert est.scale == pytest.approx(math.sqrt(0.5), rel=1e-3)
+    assert abs(wrap_angle(est.theta_hat_rad - math.radians(120.0))) < 1e-3
+    u = np.array([1.0, 3.0])
+    # regularised inverse: delta^2 = 4e-4 against singular values 0.5 and 1
+    np.testing.assert_allclose(matrix @ est.correct(u), u, rtol=2e-3, atol=2e-3)
+
+
+def test_affine_condition_number_bounded():
+    matrix = np.array([[1.0, 0.0], [0.0, 0.01]])  # condition 100
+    est = make_estimator("affine", max_condition=4.0, scale_min=0.001, **OPEN_LOOP)
+    _feed(est, matrix, np.random.default_rng(5))
+    s = np.linalg.svd(est.matrix, compute_uv=False)
+    assert s[0] / s[1] == pytest.approx(4.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["vector", "auto"])
+def test_gain_bounded(name):
+    est = make_estimator(name, scale_min=0.4, scale_max=2.5, **OPEN_LOOP)
+    _feed(est, 0.05 * np.eye(2), np.random.default_rng(6))
+    assert est.scale == pytest.approx(0.4)
+    assert np.linalg.norm(est.correct([1.0, 0.0])) == pytest.approx(2.5)
+
+
+def test_vector_forgets_per_px_of_travel_not_per_frame():
+    est = make_estimator("vector", travel_px=50.0, **OPEN_LOOP)
+    rng = np.random.default_rng(7)
+    _feed(est, rotation_matrix(0.5), rng, n=100)
+    before = est.theta_hat_rad
+    # a thousand frames of commands below the gate move nothing, forget nothing
+    for _ in range(1000):
+        est.update(command_px=[0.1, 0.0], flow_px=[0.0, 0.3])
+    assert est.theta_hat_rad == before
+    # 200 px of travel at the new rotation outweigh the old sums by exp(200 / 50)
+    _feed(est, rotation_matrix(-0.5), rng, n=60, step_px=3.0)
+    assert abs(wrap_angle(est.theta_hat_rad - 0.5)) < 0.05
+
+
+def test_polar_parts_of_rotation_scale_and_reflection():
+    phi, scale, aniso = polar_parts(3.0 * rotation_matrix(2.0))
+    assert (phi, scale, aniso) == pytest.approx((2.0, 3.0, 1.0))
+    # a reflection's nearest rotation still has a finite angle
+    phi, scale, aniso = polar_parts(np.diag([1.0, -2.0]))
+    assert math.isfinite(phi) and scale == pytest.approx(math.sqrt(2.0))
+    assert aniso == pytest.approx(2.0)
+
+
+def test_window_sums_and_closes_at_reversal():
+    win = MeasurementWindow(frames=3, dither_frames=4)
+    c, v = np.array([1.0, 0.0]), np.array([0.0, 0.5])
+    assert win.add(c, v, False) == [] and win.add(c, v, False) == []
+    (pair,) = win.add(c, v, False)
+    np.testing.assert_allclose(pair.command_px, [3.0, 0.0])
+    np.testing.assert_allclose(pair.flow_px, [0.0, 1.5])
+    assert pair.travel_px == pytest.approx(3.0) and pair.frames == 3
+    win.add(c, v, False)
+    (closed,) = win.add(-c, v, False)  # the reversal closes the open window first
+    np.testing.assert_allclose(closed.command_px, [1.0, 0.0])
+
+
+def test_dither_window_is_least_squares_over_both_senses():
+    win = MeasurementWindow(frames=3, dither_frames=4)
+    m = 0.2 * cmath.exp(0.7j)
+    pairs = []
+    for k in range(4):
+        c = np.array([math.cos(k), math.sin(k)])
+        z = m * complex(*c)
+        pairs += win.add(c, np.array([z.real, z.imag]), True)
+    (pair,) = pairs
+    ratio = complex(*pair.flow_px) / complex(*pair.command_px)
+    assert ratio == pytest.approx(m)
+    assert pair.dithered and pair.frames == 4
+
+
+def test_settle_skips_travel_after_a_reversal():
+    win = MeasurementWindow(frames=1, dither_frames=4, settle_px=2.5)
+    c, v = np.array([1.0, 0.0]), np.array([0.5, 0.0])
+    got = [len(win.add(c, v, False)) for _ in range(4)]
+    assert got == [0, 0, 1, 1]  # 1, 2 px skipped; 3 px and on measured
+    got = [len(win.add(-c, v, False)) for _ in range(4)]
+    assert got == [0, 0, 1, 1]
+
+
+def test_excursion_lock_in_of_a_known_circle_and_trend():
+    n = 30
+    k = np.arange(n + 1)
+    circle = 0.7 * np.stack([np.cos(2 * np.pi * k / n), -np.sin(2 * np.pi * k / n)], axis=1)
+    trend = np.outer(k / n, [5.0, -3.0])  # a slow approach along a line
+    assert Dither.excursion_px(circle - circle[0] + trend, n) == pytest.approx(0.7)
+
+
+def test_dither_offset_is_a_closed_circle_of_alternating_sense():
+    dither = Dither(DitherParams(period_frames=8, start_px=2.0))
+    steps = np.array([dither.offset_step([0.0, 0.0]) for _ in range(16)])
+    offsets = np.cumsum(steps, axis=0)
+    radii = np.linalg.norm(offsets, axis=1)
+    np.testing.assert_allclose(radii, 2.0)
+    # first cycle turns +x toward +y, the second the other way
+    assert offsets[1, 1] > 0 and offsets[9, 1] < 0
+    # stopping takes the offset back to the set-point
+    back = dither.offset_step([1.0, 0.0])
+    np.testing.assert_allclose(offsets[-1] + back, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("dead_band_px", [0.0, 10.0, 28.0])
+def test_dither_keeps_the_tip_within_one_px_past_any_dead_band(dead_band_px):
+    # each image axis through a play operator of full width dead_band_px, gain 0.7
+    gain, prm = 0.7, DitherParams(period_frames=30)
+    dither, play = Dither(prm), PlayHysteresis(2, dead_band_px, 0.0)
+    command, tip, flow, tips = np.zeros(2), np.zeros(2), np.zeros(2), []
+    for _ in range(90 * prm.period_frames):
+        dither.observe(flow)
+        command = command + dither.offset_step([0.0, 0.0], gain)
+        new_tip = gain * play(command)
+        flow, tip = new_tip - tip, new_tip
+        tips.append(tip)
+    last = np.array(tips[-20 * prm.period_frames :])
+    rest = last.mean(axis=0)
+    assert np.max(np.linalg.norm(last - rest, axis=1)) <= 1.0
+    # and it does move the tip: the dead band is taken up
+    assert np.max(np.linalg.norm(last - rest, axis=1)) >= prm.target_px / 3.0
+
+
+@pytest.mark.parametrize("name", CORRECTION_NAMES)
+def test_bad_parameters_name_the_field(name):
+    with pytest.raises(InputError, match="window_frames"):
+        make_estimator(name, window_frames=0)
+    with pytest.raises(InputError, match="no_such_key"):
+        make_estimator(name, no_such_key=1)
+    with pytest.raises(InputError, match=r"dither\.period_frames"):
+        make_estimator(name, dither={"period_frames": 1})
+
+
+# -- properties -------------------------------------------------------------------------
+anything = st.floats(allow_nan=True, allow_infinity=True)
+huge_or_tiny = st.floats(min_value=-1e300, max_value=1e300, allow_nan=False)
+frames = st.lists(
+    st.tuples(
+        st.tuples(huge_or_tiny | anything, huge_or_tiny | anything),
+        st.tuples(huge_or_tiny | anything, huge_or_tiny | anything),
+        st.booleans(),
+        anything,
+    ),
+    min_size=1,
+    max_size=40,
+)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(CORRECTION_NAMES), frames, st.booleans(), st.integers(1, 4))
+def test_estimates_and_commands_stay_finite(name, sequence, excitation, window):
+    est = make_estimator(name, excitation=excitation, window_frames=window)
+    for command, flow, valid, quality in sequence:
+        est.update(command_px=command, flow_px=flow, valid=valid, quality=quality)
+        assert math.isfinite(est.theta_hat_rad) and -math.pi <= est.theta_hat_rad < math.pi
+        assert math.isfinite(est.scale) and est.scale > 0
+        assert math.isfinite(est.anisotropy) and est.anisotropy >= 1.0
+        assert np.all(np.isfinite(est.matrix))
+        assert np.all(np.isfinite(est.correct([1.0, -2.0])))
