@@ -87,6 +87,9 @@ class WindowPair:
         Whether it is a dither measurement (:class:`MeasurementWindow`).
     frames : int
         Frame pairs summed.
+    gain : float
+        For a dither measurement, ``sqrt|det(A B^-1)|``: the gain of its least-squares
+        map (shrunk by the dead band); 1 for a window of moves.
     """
 
     command_px: NDArray[np.float64]
@@ -94,6 +97,7 @@ class WindowPair:
     travel_px: float
     dithered: bool
     frames: int
+    gain: float = 1.0
 
 
 class MeasurementWindow:
@@ -109,11 +113,12 @@ class MeasurementWindow:
 
     Dithered pairs go to a separate least-squares accumulator over ``dither_frames``
     pairs (a pair of dither cycles, one of each sense),
-    :math:`S = \sum_k \bar c_k v_k`, :math:`P = \sum_k |c_k|^2`, closed as the
-    equivalent pair ``C = sqrt(P)``, ``V = S / sqrt(P)`` (same ``conj(C) V`` and
-    ``|C|^2``): over equal numbers of frames of each sense the phase lag of the tip's
-    circle cancels, whereas the angle of a short window inside one cycle carries it.
-    A dither run that stops before ``dither_frames`` is dropped.
+    :math:`A = \sum_k v_k c_k^\top`, :math:`B = \sum_k c_k c_k^\top`, closed as two
+    equivalent pairs ``C_i = sqrt(b_i) e_i``, ``V_i = A B^-1 C_i`` (``B = sum b_i e_i
+    e_i^T``), which carry exactly the same sums: over equal numbers of frames of each
+    sense the phase lag of the tip's circle cancels, whereas the angle of a short
+    window inside one cycle carries it, and a circle excites both directions. A dither
+    run that stops before ``dither_frames`` is dropped.
 
     Parameters
     ----------
@@ -145,10 +150,23 @@ class MeasurementWindow:
         self._n = 0
 
     def _clear_dither(self) -> None:
-        self._s = 0j
-        self._p = 0.0
+        self._a = np.zeros((2, 2))
+        self._b = np.zeros((2, 2))
         self._d_travel = 0.0
         self._nd = 0
+
+    def _close_dither(self) -> list[WindowPair]:
+        b_vals, b_vecs = np.linalg.eigh(self._b)
+        pairs = []
+        if b_vals[0] > 1e-9 * b_vals[1] and np.all(np.isfinite(self._a)):
+            m = self._a @ np.linalg.inv(self._b)
+            share = self._d_travel / 2.0
+            gain = math.sqrt(abs(float(np.linalg.det(m))))
+            for b_i, e_i in zip(b_vals, b_vecs.T, strict=True):
+                c = math.sqrt(b_i) * e_i
+                pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain))
+        self._clear_dither()
+        return pairs
 
     def _close_moves(self) -> WindowPair:
         pair = WindowPair(self._c.copy(), self._v.copy(), self._travel, False, self._n)
@@ -164,15 +182,12 @@ class MeasurementWindow:
         if dithered:
             if self._n:
                 closed.append(self._close_moves())
-            self._s += _cplx(command_px).conjugate() * _cplx(flow_px)
-            self._p += travel * travel
+            self._a += np.outer(flow_px, command_px)
+            self._b += np.outer(command_px, command_px)
             self._d_travel += travel
             self._nd += 1
-            if self._nd >= self.dither_frames and self._p > 0.0:
-                root = math.sqrt(self._p)
-                equiv_c, equiv_v = np.array([root, 0.0]), _vec(self._s / root)
-                closed.append(WindowPair(equiv_c, equiv_v, self._d_travel, True, self._nd))
-                self._clear_dither()
+            if self._nd >= self.dither_frames:
+                closed += self._close_dither()
             return closed
         self._clear_dither()
         last, self._last_command = self._last_command, command_px.copy()
@@ -391,13 +406,13 @@ class CorrectionEstimator(ABC):
         """Travel that counts for forgetting, px: a dither window's by what reached the tip.
 
         The dither's command mostly crosses the dead band; its travel is scaled by
-        ``min(1, (|V| / |C|) / s_hat)``, the fraction of the commanded motion that moved
+        ``min(1, g_d / s_hat)`` (``g_d`` the dither map's gain, :class:`WindowPair`),
+        the fraction of the commanded motion that moved
         the tip, so a dither cycle forgets what a move of the same tip motion would.
         """
         if not pair.dithered:
             return pair.travel_px
-        gain = math.hypot(*pair.flow_px) / max(math.hypot(*pair.command_px), 1e-300)
-        return pair.travel_px * min(1.0, gain / max(self.scale, 1e-300))
+        return pair.travel_px * min(1.0, pair.gain / max(self.scale, 1e-300))
 
     def _m0(self) -> complex:
         return self.params.scale0 * cmath.exp(-1j * self.params.theta0_rad)
@@ -511,10 +526,12 @@ class AffineParams(CorrectionParams):
     travel_px : float
         ``L`` of the forgetting ``lambda = exp(-d / L)`` per window of travel ``d``.
     p0_per_px2 : float
-        Initial covariance ``P_0 = p_0 I`` (px^-2): the prior weighs ``1 / p_0`` px^2.
-    p_max_per_px2 : float
-        Bound on ``P``'s eigenvalues, so a direction that is never excited does not
-        wind up (its forgetting would otherwise grow ``P`` without limit).
+        Prior variance of the similarity part ``(a, b)`` of ``M`` (px^-2): the prior
+        weighs ``1 / p_0`` px^2 of command (1: the first measurement decides).
+    anisotropy_p0_per_px2 : float
+        Prior variance of the anisotropic part ``(c, d)`` (0.01: a 10 px command's
+        worth), so an anisotropy is learnt only where the commands explored more than
+        one direction.
     max_condition : float
         Bound on ``s_1 / s_2`` of ``M_hat`` (singular values raised to it).
     regularisation : float
@@ -523,28 +540,51 @@ class AffineParams(CorrectionParams):
 
     travel_px: float = Field(300.0, gt=0.0, allow_inf_nan=False)
     p0_per_px2: float = Field(1.0, gt=0.0, allow_inf_nan=False)
-    p_max_per_px2: float = Field(10.0, gt=0.0, allow_inf_nan=False)
+    anisotropy_p0_per_px2: float = Field(0.01, gt=0.0, allow_inf_nan=False)
     max_condition: float = Field(4.0, ge=1.0, le=1e6)
     regularisation: float = Field(0.02, ge=0.0, le=1.0)
+
+
+def _affine_regressor(c: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``H`` with ``M c = H theta`` for ``M = [[a + c', d' - b], [b + d', a - c']]``, (2, 4)."""
+    x, y = float(c[0]), float(c[1])
+    return np.array([[x, -y, x, y], [y, x, -y, x]])
+
+
+def _affine_matrix(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    a, b, c, d = theta
+    return np.array([[a + c, d - b], [b + d, a - c]])
+
+
+def _affine_params(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    return 0.5 * np.array(
+        [m[0, 0] + m[1, 1], m[1, 0] - m[0, 1], m[0, 0] - m[1, 1], m[0, 1] + m[1, 0]]
+    )
 
 
 class AffineEstimator(CorrectionEstimator):
     r"""Recursive least squares on ``V = M C`` with forgetting per px of travel.
 
+    ``M`` is parametrised as a similarity plus an anisotropic part,
+    :math:`M = egin{pmatrix} a + c & d - b \ b + d & a - c \end{pmatrix}`, so that
+    the prior (``M_0 = s_0 R(-theta_0)``, ``c = d = 0``) can hold the anisotropy
+    harder than the rotation and gain: a single approach excites one direction only.
     Per window (``C``, ``V`` summed command and flow, travel ``d``,
-    :math:`\lambda = e^{-d/L}`):
+    :math:`\lambda = e^{-d/L}`, ``M C = H theta``):
 
     .. math::
-        k = \frac{P C}{\lambda + C^\top P C}, \quad
-        M \leftarrow M + (V - M C)\,k^\top, \quad
-        P \leftarrow \frac{P - k C^\top P}{\lambda}
+        K = P H^\top (\lambda I + H P H^\top)^{-1}, \quad
+        \theta \leftarrow \theta + K (V - H\theta), \quad
+        P \leftarrow (P - K H P) / \lambda
 
-    then ``P``'s eigenvalues are clipped to ``p_max`` and ``M``'s singular values to
-    ``[scale_min, scale_max]`` and to at least ``s_1 / max_condition``. A dithered window
-    keeps the singular values and axes it had (``M = R_new S_old`` in polar form): the
-    dither teaches the rotation only. The controller sends
-    ``c = (M^T M + delta^2 I)^-1 M^T u``; :attr:`theta_hat_rad`, :attr:`scale` and
-    :attr:`anisotropy` come from the polar decomposition (:func:`polar_parts`).
+    then ``P`` is bounded by the prior covariance ``P_0`` (``P_0^{-1/2} P P_0^{-1/2}``
+    clipped to eigenvalues <= 1: an unexcited direction returns to its prior
+    uncertainty, it does not wind up), and ``M``'s singular values are clipped to
+    ``[scale_min, scale_max]`` and to at least ``s_1 / max_condition``. A dither
+    measurement's flows are first scaled by ``s_hat / g_d`` (:class:`WindowPair`): the
+    dither teaches the rotation and the anisotropy, the moves the gain. The controller
+    sends ``c = (M^T M + delta^2 I)^-1 M^T u``; :attr:`theta_hat_rad`, :attr:`scale`
+    and :attr:`anisotropy` come from the polar decomposition (:func:`polar_parts`).
     """
 
     params: AffineParams
@@ -553,20 +593,24 @@ class AffineEstimator(CorrectionEstimator):
         super().__init__(params or AffineParams())
 
     def _reset_state(self) -> None:
-        self._m = _similarity(self._m0())
-        self._p = self.params.p0_per_px2 * np.eye(2)
+        p = self.params
+        self._theta = _affine_params(_similarity(self._m0()))
+        self._p0_sqrt = np.sqrt(
+            np.array([p.p0_per_px2, p.p0_per_px2, p.anisotropy_p0_per_px2, p.anisotropy_p0_per_px2])
+        )
+        self._p = np.diag(self._p0_sqrt**2)
 
     @property
     def matrix(self) -> NDArray[np.float64]:
-        return self._m.copy()
+        return _affine_matrix(self._theta)
 
     @property
     def covariance(self) -> NDArray[np.float64]:
-        """RLS covariance ``P``, shape (2, 2), px^-2."""
+        """RLS covariance ``P`` of ``(a, b, c, d)``, shape (4, 4), px^-2."""
         return self._p.copy()
 
     def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
-        m = self._m
+        m = self.matrix
         d2 = self.params.regularisation**2
         return np.linalg.solve(m.T @ m + d2 * np.eye(2), m.T @ u)
 
@@ -579,21 +623,21 @@ class AffineEstimator(CorrectionEstimator):
 
     def _fuse(self, pair: WindowPair) -> bool:
         c, v = pair.command_px, pair.flow_px
+        if pair.dithered:  # the dither's map at the learned gain: rotation and shape only
+            v = v * (self.scale / pair.gain) if pair.gain > 0 else v
         lam = math.exp(-self._effective_travel(pair) / self.params.travel_px)
-        pc = self._p @ c
-        k = pc / (lam + float(c @ pc))
-        m = self._m + np.outer(v - self._m @ c, k)
-        p_new = (self._p - np.outer(k, pc)) / lam
-        if not (np.all(np.isfinite(m)) and np.all(np.isfinite(p_new))):
+        h = _affine_regressor(c)
+        ph = self._p @ h.T
+        gain = ph @ np.linalg.inv(lam * np.eye(2) + h @ ph)
+        theta = self._theta + gain @ (v - h @ self._theta)
+        p_new = (self._p - gain @ h @ self._p) / lam
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(p_new))):
             return False
-        w, q = np.linalg.eigh(0.5 * (p_new + p_new.T))
-        p_new = (q * np.clip(w, 1e-12, self.params.p_max_per_px2)) @ q.T
-        if pair.dithered:
-            phi_new = polar_parts(m)[0]
-            phi_old = polar_parts(self._m)[0]
-            m = _similarity(cmath.exp(1j * (phi_new - phi_old))) @ self._m
-        self._m = self._bound(m)
-        self._p = p_new
+        scaled = p_new / np.outer(self._p0_sqrt, self._p0_sqrt)
+        w, q = np.linalg.eigh(0.5 * (scaled + scaled.T))
+        scaled = (q * np.clip(w, 1e-12, 1.0)) @ q.T
+        self._p = scaled * np.outer(self._p0_sqrt, self._p0_sqrt)
+        self._theta = _affine_params(self._bound(_affine_matrix(theta)))
         return True
 
 

@@ -20,11 +20,14 @@ What is bounded is the tip's true motion, not the command: the backlash's dead b
 The amplitude adapts once per cycle from the tip's measured excursion ``E``, the
 radius of its circle at the dither's frequency in the integrated flow, by lock-in
 detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count). It
-grows by a fifth a cycle while ``E`` is below ``E* / 3`` (inside the dead band, where
-``E`` is tracking noise), by a Newton step ``(E* - E) / (2 s_hat)`` between (past the
-dead band the tip's radius grows as ``s_hat (A - r)``), and shrinks by a fifth above
-``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the tip's circle can
-overshoot by up to a fifth of ``A`` times the gain for one cycle;
+starts at ``E* / s_hat`` (the radius that gives ``E*`` without a dead band), grows by
+``min(A / 5, step_px)`` a cycle while ``E`` is below ``E* / 3`` (inside the dead band,
+where ``E`` is tracking noise), by a Newton step ``(E* - E) / (2 s_hat)`` between
+(past the dead band the tip's radius grows as ``s_hat (A - r)``), and shrinks by a
+fifth above ``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the tip's
+circle overshoots by at most ``s_hat step_px`` for one cycle; a dead band of ``2 r``
+px of command is reached after about ``r / step_px`` cycles (28 s for the presets'
+widest, once: the amplitude is kept from one run of the dither to the next);
 ``E*`` = ``target_px`` (0.6 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
@@ -51,8 +54,13 @@ class DitherParams(FrozenModel):
         ``N``, frames per cycle (30: 1 s at 30 fps).
     target_px : float
         ``E*``, the wanted radius of the tip's circle in the image, px.
-    start_px, min_px, max_px : float
-        Initial amplitude ``A`` and its bounds, px of command.
+    start_px : float or None
+        Initial amplitude ``A``, px of command; None: ``E* / s_hat`` when the dither
+        first runs.
+    min_px, max_px : float
+        Bounds on ``A``, px of command.
+    step_px : float
+        Largest growth of ``A`` per cycle, px of command.
     on_below_px : float
         The dither runs while the wanted step ``|u|`` (px/frame) is below this (0.25:
         within 5 px of the target at the default gain 0.05 per frame).
@@ -60,14 +68,16 @@ class DitherParams(FrozenModel):
 
     period_frames: int = Field(30, ge=4, le=10_000)
     target_px: float = Field(0.6, gt=0.0, le=10.0)
-    start_px: float = Field(2.0, gt=0.0, allow_inf_nan=False)
-    min_px: float = Field(0.5, gt=0.0, allow_inf_nan=False)
+    start_px: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    min_px: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     max_px: float = Field(40.0, gt=0.0, le=1000.0)
+    step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _ordered(self) -> DitherParams:
-        if not self.min_px <= self.start_px <= self.max_px:
+        start = self.min_px if self.start_px is None else self.start_px
+        if not self.min_px <= start <= self.max_px:
             raise ValueError("need min_px <= start_px <= max_px")
         return self
 
@@ -90,7 +100,7 @@ class Dither:
 
     def reset(self) -> None:
         """Amplitude back to ``start_px``, offset and cycle back to zero."""
-        self.amplitude_px = self.params.start_px
+        self.amplitude_px: float | None = self.params.start_px
         self.last_excursion_px: float | None = None
         self.active = False
         self._offset = np.zeros(2)
@@ -130,6 +140,9 @@ class Dither:
             self.active = False
             return step
         self.active = True
+        if self.amplitude_px is None:
+            prm = self.params
+            self.amplitude_px = min(max(prm.target_px / self._gain, prm.min_px), prm.max_px)
         self._k += 1
         new = self._offset_at(self._k)
         step = new - self._offset
@@ -159,18 +172,18 @@ class Dither:
         """Next amplitude from this cycle's excursion ``E`` (see the module docstring).
 
         Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
-        by a fifth per cycle; past it the tip's radius grows as ``s_hat (A - r)``, so a
-        Newton step ``(E* - E) / (2 s_hat)`` (at most a fifth of ``A``) closes half the
-        gap; above ``E*`` the amplitude shrinks by a fifth.
+        by ``min(A / 5, step_px)`` per cycle; past it the tip's radius grows as
+        ``s_hat (A - r)``, so a Newton step ``(E* - E) / (2 s_hat)`` (no larger) closes
+        half the gap; above ``E*`` the amplitude shrinks by a fifth.
         """
         prm = self.params
         a = self.amplitude_px
         if excursion_px > prm.target_px:
             a *= 0.8
         elif excursion_px < prm.target_px / 3.0:
-            a *= 1.2
+            a += min(0.2 * a, prm.step_px)
         else:
-            a += min(0.2 * a, 0.5 * (prm.target_px - excursion_px) / self._gain)
+            a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / self._gain)
         return min(max(a, prm.min_px), prm.max_px)
 
     @staticmethod
