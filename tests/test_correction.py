@@ -6,7 +6,6 @@ the dither's lock-in have known answers. Properties (hypothesis): no input, howe
 huge, tiny or non-finite, puts a NaN or inf in an estimate or a command.
 """
 
-import cmath
 import math
 
 import numpy as np
@@ -57,8 +56,10 @@ def test_affine_recovers_anisotropy_and_inverts():
     sym = axes @ np.diag([1.0, 0.5]) @ axes.T
     matrix = rotation_matrix(math.radians(-120.0)) @ sym
     est = make_estimator("affine", **OPEN_LOOP)
-    _feed(est, matrix, np.random.default_rng(4), n=400)  # the prior forgotten to exp(-5)
-    np.testing.assert_allclose(est.matrix, matrix, atol=1e-4)
+    # 800 frames, ~3000 px of travel: the priors (the anisotropy's weighs 100 px^2)
+    # are forgotten to exp(-10) of their weight
+    _feed(est, matrix, np.random.default_rng(4), n=800)
+    np.testing.assert_allclose(est.matrix, matrix, atol=1e-5)
     assert est.anisotropy == pytest.approx(2.0, rel=1e-3)
     assert est.scale == pytest.approx(math.sqrt(0.5), rel=1e-3)
     assert abs(wrap_angle(est.theta_hat_rad - math.radians(120.0))) < 1e-3
@@ -120,17 +121,21 @@ def test_window_sums_and_closes_at_reversal():
 
 
 def test_dither_window_is_least_squares_over_both_senses():
-    win = MeasurementWindow(frames=3, dither_frames=4)
-    m = 0.2 * cmath.exp(0.7j)
-    pairs = []
-    for k in range(4):
-        c = np.array([math.cos(k), math.sin(k)])
-        z = m * complex(*c)
-        pairs += win.add(c, np.array([z.real, z.imag]), True)
-    (pair,) = pairs
-    ratio = complex(*pair.flow_px) / complex(*pair.command_px)
-    assert ratio == pytest.approx(m)
-    assert pair.dithered and pair.frames == 4
+    win = MeasurementWindow(frames=3, dither_frames=6)
+    m = np.array([[0.2, -0.1], [0.05, 0.3]])
+    rng = np.random.default_rng(8)
+    pairs, commands = [], []
+    for _ in range(6):
+        c = rng.standard_normal(2)
+        commands.append(c)
+        pairs += win.add(c, m @ c + 0.01 * rng.standard_normal(2), True)
+    assert len(pairs) == 2 and all(p.dithered for p in pairs)
+    # the two equivalent pairs carry the sums B = sum c c^T and the fitted map
+    b = sum(np.outer(c, c) for c in commands)
+    np.testing.assert_allclose(sum(np.outer(p.command_px, p.command_px) for p in pairs), b)
+    fitted = sum(np.outer(p.flow_px, p.command_px) for p in pairs) @ np.linalg.inv(b)
+    np.testing.assert_allclose(fitted, m, atol=0.05)
+    assert pairs[0].gain == pytest.approx(math.sqrt(abs(np.linalg.det(fitted))))
 
 
 def test_settle_skips_travel_after_a_reversal():
