@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -17,6 +18,9 @@ except ImportError:  # pragma: no cover - depends on the installed typer
 
 from continuum_servo import __version__
 from continuum_servo.errors import InputError
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 app = typer.Typer(
     name="continuum-servo",
@@ -31,6 +35,20 @@ def fail(message: str) -> typer.Exit:
     """Print a one-line error on stderr and return the exit (status 2) to raise."""
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
+
+
+# Options shared by run, servo, replay and teleop (docs/integrations.md).
+_RERUN_OPTION = typer.Option(
+    False, "--rerun", help="Show the run in Rerun (spawn a viewer or connect to the open one)."
+)
+_RERUN_SAVE_OPTION = typer.Option(None, "--rerun-save", help="Save the Rerun view to FILE.rrd.")
+
+
+def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
+    """The Rerun options asked for (None for none); a bad --rerun-save exits 2 at once."""
+    from continuum_servo.export.rerun_view import rerun_options
+
+    return rerun_options(live, save)
 
 
 @app.callback()
@@ -61,6 +79,11 @@ def envs(
             typer.echo(f"  {key + ':':<12s}{value}")
 
 
+_PLANT_OPTION = typer.Option(
+    None, "--plant", help="Simulator plant: effects (default) or physics (docs/physics.md)."
+)
+
+
 @app.command()
 def snapshot(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
@@ -69,6 +92,7 @@ def snapshot(
     texture: Path | None = typer.Option(  # noqa: B008
         None, "--texture", help="Image file to use as the fixture texture."
     ),
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Write the simulated camera view at rest, as the controller sees it."""
     import cv2
@@ -79,7 +103,7 @@ def snapshot(
         raise InputError(f"--out: '{out}' must end in .png")
     if not out.parent.is_dir():
         raise InputError(f"--out: directory '{out.parent}' does not exist")
-    environment = load_environment(env)
+    environment = load_environment(env).with_plant(plant)
     if texture is not None:
         environment = environment.with_texture(texture)
     frame = SimulatedCatheter(environment, seed=seed).reset(seed=seed)
@@ -93,6 +117,11 @@ def _emit_json(event: dict) -> None:
     import json
 
     typer.echo(json.dumps(event, allow_nan=False))
+
+
+_KEY_OPTION = typer.Option(
+    None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
+)
 
 
 @app.command("fake-robot")
@@ -111,6 +140,8 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    key: Path | None = _KEY_OPTION,
+    plant: str | None = _PLANT_OPTION,
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
@@ -128,8 +159,55 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
+        emit=_emit_json,
+        plant=plant,
+    )
+
+
+@app.command("dynamixel-sim")
+def dynamixel_sim(
+    ids: str = typer.Option("1,2,3,4", "--ids", help="Servo ids on the bus, comma separated."),
+    mm_per_rev: float = typer.Option(6.0, "--mm-per-rev", help="Tendon travel per turn, mm."),
+    rig: Path | None = typer.Option(  # noqa: B008
+        None, "--rig", help="Rig TOML file: its [dynamixel] table maps motors to tendons."
+    ),
+    env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene, noise, power-on positions."),
+    seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
+    servo: bool = typer.Option(
+        False, "--servo", help="Also run the visual servo here, on the catheter's camera."
+    ),
+    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+) -> None:
+    """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
+    from continuum_servo.hardware.dynamixel import parse_ids
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.servo import load_rig
+
+    if not mm_per_rev > 0:
+        raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
+    serve_dynamixel_sim(
+        ids=parse_ids(ids, "--ids"),
+        mm_per_rev=mm_per_rev,
+        rig=load_rig(None if rig is None else str(rig)),
+        env=env,
+        seed=seed,
+        seconds=seconds,
+        servo_alpha=alpha if servo else None,
         emit=_emit_json,
     )
+
+
+@app.command()
+def keygen(
+    out: Path = typer.Option(..., "--out", help="Key file to create (never overwritten)."),  # noqa: B008
+) -> None:
+    """Write a new random key for an authenticated robot link (mode 0600; docs/hardware.md)."""
+    from continuum_servo.hardware.keys import write_new_key
+
+    path = write_new_key(out, field="--out")
+    typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
 @app.command()
@@ -157,6 +235,9 @@ def servo(
     max_age: float = typer.Option(
         0.5, "--max-age", help="Reject robot packets older than this, s (0: robot clock unsynced)."
     ),
+    key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.adaptation import make_estimator
@@ -164,8 +245,8 @@ def servo(
 
     if alpha is not None and estimator != "iir":
         raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
-    if max_age < 0:
-        raise InputError(f"--max-age: must be >= 0 s, got {max_age}")
+    if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
+        raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
     params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
     servo_session(
         camera=camera,
@@ -178,7 +259,9 @@ def servo(
         record=None if record is None else str(record),
         allow_remote=allow_remote,
         max_age_s=None if max_age == 0 else max_age,
+        key_file=None if key is None else str(key),
         verbose=verbose,
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
 
@@ -193,6 +276,8 @@ def replay(
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
@@ -200,10 +285,15 @@ def replay(
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
+    view_options = _rerun(rerun, rerun_save)
     recording = load_recording(directory)
     estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
+    if view_options is not None:
+        from continuum_servo.export.rerun_view import show_replay
+
+        show_replay(view_options, recording, result)
     typer.echo(f"replayed {len(recording)} frames from {directory}")
     for label, theta in result.theta_hat_rad.items():
         n_used = int(result.accepted[label].sum())
@@ -234,6 +324,9 @@ def teleop(
     record: Path | None = typer.Option(None, "--record", help="Record to this folder."),  # noqa: B008
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow a remote robot."),
+    key: Path | None = _KEY_OPTION,
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
     from continuum_servo.adaptation import make_estimator
@@ -268,8 +361,33 @@ def teleop(
         seconds=seconds,
         record=None if record is None else str(record),
         allow_remote=allow_remote,
+        key_file=None if key is None else str(key),
+        rerun=_rerun(rerun, rerun_save),
         emit=_emit_json,
     )
+
+
+@app.command()
+def export(
+    directory: Path = typer.Argument(  # noqa: B008
+        ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
+    ),
+    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    out: Path = typer.Option(  # noqa: B008
+        ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
+    ),
+    trial: str | None = typer.Option(None, "--trial", help="Trial id, in a folder of several."),
+    start_time: str | None = typer.Option(
+        None, "--start-time", help="Wall clock of t = 0: ISO 8601 or Unix s (older recordings)."
+    ),
+) -> None:
+    """Export a run for Foxglove / ROS 2 (rosbag2, mcap) or Rerun (docs/integrations.md)."""
+    from continuum_servo.export import export_run
+
+    counts = export_run(directory, fmt, out, trial=trial, start_time=start_time)
+    typer.echo(f"wrote {out} ({sum(counts.values())} {'rows' if fmt == 'rerun' else 'messages'})")
+    for name, count in counts.items():
+        typer.echo(f"  {name}: {count}")
 
 
 _OPTION_OF_FIELD = {
@@ -291,7 +409,8 @@ def _from_options(model: type, data: dict) -> object:
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else ""
         option = _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-        raise fail(f"{option}: {first.get('msg', 'invalid value')}") from None
+        message = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
+        raise fail(f"{option}: {message}") from None
 
 
 def _default_out() -> Path:
@@ -364,6 +483,9 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 
 
 @app.command()
@@ -388,6 +510,7 @@ def reproduce(
     ),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays, one FILE_<trial>.mp4 per trial."
     ),
@@ -395,6 +518,7 @@ def reproduce(
         None, "--resume", help="Rerun only the missing or interrupted trials of this folder."
     ),
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.experiments.study import (
@@ -421,6 +545,8 @@ def reproduce(
             "seconds": seconds,
             "texture": None if texture is None else str(texture),
             "faults": faults,
+            "plant": plant,
+            "target": target,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -439,6 +565,7 @@ def run(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
     faults: str | None = _FAULTS_OPTION,
+    plant: str | None = _PLANT_OPTION,
     out: Path | None = _OUT_OPTION,
     video: Path | None = typer.Option(  # noqa: B008
         None, "--video", help="Camera view with overlays (.mp4)."
@@ -446,7 +573,10 @@ def run(
     record: Path | None = typer.Option(  # noqa: B008
         None, "--record", help="Record frames, commands and timestamps for 'replay'."
     ),
+    rerun: bool = _RERUN_OPTION,
+    rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
@@ -461,8 +591,11 @@ def run(
         "seconds": seconds,
         "texture": None if texture is None else str(texture),
         "faults": faults,
+        "plant": plant,
+        "target": target,
     }
     spec = _from_options(TrialSpec, data)
+    view = _rerun(rerun, rerun_save)
     cfg = StudyConfig(
         envs=(env,),
         alphas=(alpha,),
@@ -470,10 +603,19 @@ def run(
         first_seed=seed,
         texture=spec.texture,
         faults=faults,
+        plant=spec.plant,
+        target=spec.target,
     )
     out_dir = out or _default_out()
     result = run_study(
-        cfg, out_dir, jobs=1, video=video, record=record, show_progress=progress, specs=[spec]
+        cfg,
+        out_dir,
+        jobs=1,
+        video=video,
+        record=record,
+        rerun=view,
+        show_progress=progress,
+        specs=[spec],
     )
     _report_study(result, out_dir)
 

@@ -46,6 +46,7 @@ __all__ = [
     "atomic_write_text",
     "finite_or_none",
     "markdown_table",
+    "motor_columns",
     "step_row",
     "trial_csv_columns",
 ]
@@ -80,6 +81,11 @@ def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
         Further columns appended after ``true_roll_deg`` (e.g. ``held``, ``reason``).
     """
     return [*BASE_COLUMNS, *(f"q{i}_mm" for i in range(n_tendons)), "true_roll_deg", *extra]
+
+
+def motor_columns(n_tendons: int) -> list[str]:
+    """Measured motor position columns ``q0_motor_mm .. q{n-1}_motor_mm`` (mm)."""
+    return [f"q{i}_motor_mm" for i in range(n_tendons)]
 
 
 @dataclass(frozen=True)
@@ -133,6 +139,7 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         ``theta_meas_deg``, ``flow_x_px``, ``flow_y_px``, ``cmd_x_px``, ``cmd_y_px``,
         ``q{i}_mm``, ``true_roll_deg``, ``held``, ``reason``, ``flow_valid``,
         ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``,
+        the simulated motors' positions ``q{i}_motor_mm`` (:func:`motor_columns`),
         ``scale_hat``, ``anisotropy_hat`` (the estimator's gain and anisotropy),
         ``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` (the polar parts of
         the probed true ``M``; empty without a probe).
@@ -164,6 +171,9 @@ def step_row(step: LoopStep, truth: FrameTruth | None = None) -> dict[str, Any]:
         "anisotropy_hat": _finite(out.anisotropy_hat),
         **_true_polar(truth),
     }
+    if truth is not None:
+        motors = (float(q) for q in truth.q_motor_mm)
+        row.update(zip(motor_columns(len(truth.q_motor_mm)), motors, strict=True))
     return row
 
 

@@ -31,7 +31,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -44,6 +44,9 @@ from continuum_servo.hardware.servo import Aim, RigConfig, ServoSummary, servo_s
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.sim import SimulatedCatheter, load_environment
 from continuum_servo.vision import FeatureTracker
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "KEY_DIRECTIONS",
@@ -355,13 +358,16 @@ def teleop_session(
     seconds: float | None = None,
     record: str | None = None,
     allow_remote: bool = False,
+    rerun: RerunOptions | None = None,
+    key_file: str | None = None,
     emit: Callable[[dict[str, Any]], None],
 ) -> ServoSummary:
     """What ``continuum-servo teleop`` does live: arrow keys drive the view.
 
     The servo session (:func:`~continuum_servo.hardware.servo.servo_session`: camera,
     link, holds, recording) runs with the keyboard operator's virtual target; ``q``
-    quits, space stops pushing (the controller then holds).
+    quits, space stops pushing (the controller then holds). ``rerun`` (RerunOptions)
+    shows every frame in Rerun.
     """
     if not speed_px > 0:
         raise InputError(f"--speed: must be > 0 px/frame, got {speed_px}")
@@ -379,7 +385,9 @@ def teleop_session(
             seconds=seconds,
             record=record,
             allow_remote=allow_remote,
+            key_file=key_file,
             aim=push_aim(operator.poll, rig.controller.gain_per_frame),
             stop=lambda: operator.quit,
+            rerun=rerun,
             emit=emit,
         )

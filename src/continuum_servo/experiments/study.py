@@ -5,7 +5,8 @@ Layout of an output folder (``continuum-servo reproduce`` or ``run``)::
     study.json            the study's configuration (to repeat or resume it)
     summary.json          {"trials": [...]} one record per trial (written atomically)
     summary.md            the same as a table
-    trials/<id>.csv       per-frame signals, written and flushed row by row
+    trials/<id>.csv       per-frame signals (the simulated motors' positions included),
+                          written and flushed row by row
     trials/<id>.json      the trial's record (atomically, at its end or interruption)
     fig_distance.png      pixel distance over time, one panel per env (paper's Fig. 5)
     fig_target_path.png   target path in the image, alpha 1 vs 0.95 in one-bend (Fig. 1)
@@ -29,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -51,8 +52,13 @@ from continuum_servo.logs import (
     atomic_write_json,
     atomic_write_text,
     markdown_table,
+    motor_columns,
     trial_csv_columns,
 )
+from continuum_servo.vision.patch import checked_target
+
+if TYPE_CHECKING:
+    from continuum_servo.export.rerun_view import RerunOptions
 
 __all__ = [
     "PAPER_ALPHAS",
@@ -86,6 +92,8 @@ EXTRA_CSV_COLUMNS = (
     "flow_valid",
     "flow_quality",
     "faults",
+    "true_target_x_px",
+    "true_target_y_px",
     *ESTIMATE_COLUMNS,
     *TRUTH_COLUMNS,
 )
@@ -106,6 +114,13 @@ class TrialSpec(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -131,6 +146,13 @@ class StudyConfig(FrozenModel):
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
     faults: str | None = None
+    plant: Literal["effects", "physics"] | None = None
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @field_validator("alphas")
     @classmethod
@@ -143,7 +165,13 @@ class StudyConfig(FrozenModel):
 
 def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
     """All trials of a study, in a stable order (env, estimator, alpha, seed)."""
-    common = {"seconds": cfg.seconds, "texture": cfg.texture, "faults": cfg.faults}
+    common = {
+        "seconds": cfg.seconds,
+        "texture": cfg.texture,
+        "faults": cfg.faults,
+        "target": cfg.target,
+        "plant": cfg.plant,
+    }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
@@ -176,14 +204,19 @@ def _trial_config(spec: TrialSpec) -> Any:
     from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
-    env = load_environment(spec.env)
+    env = load_environment(spec.env).with_plant(spec.plant)
     if spec.texture is not None:
         env = env.with_texture(spec.texture)
     if spec.faults is not None:
         from continuum_servo.sim import environment_with_faults, faults_from_spec
 
         env = environment_with_faults(env, faults_from_spec(spec.faults, env.faults))
-    kw: dict[str, Any] = {"env": env, "seconds": spec.seconds, "seed": spec.seed}
+    kw: dict[str, Any] = {
+        "env": env,
+        "seconds": spec.seconds,
+        "seed": spec.seed,
+        "target": spec.target,
+    }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha)
     elif spec.estimator in ("none", "kalman"):
@@ -212,7 +245,12 @@ def read_trial_series(
     with Path(csv_path).open(newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
     t = _column(rows, "t_s")
-    target = np.stack([_column(rows, "target_x_px"), _column(rows, "target_y_px")], axis=1)
+    # Verdicts and metrics from the true target (marker or patch point); logs written
+    # before the true position was logged fall back to the detected one.
+    prefix = "true_" if rows and "true_target_x_px" in rows[0] else ""
+    target = np.stack(
+        [_column(rows, f"{prefix}target_x_px"), _column(rows, f"{prefix}target_y_px")], axis=1
+    )
     target = target.reshape(-1, 2)
     centre = np.asarray(centre_px, dtype=np.float64)
     return TrialSeries(
@@ -283,6 +321,7 @@ def run_one_trial(
     video: str | Path | None = None,
     record: str | Path | None = None,
     progress: Callable[[int], None] | None = None,
+    rerun: RerunOptions | None = None,
 ) -> dict[str, Any]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
@@ -302,6 +341,8 @@ def run_one_trial(
         (:class:`~continuum_servo.recording.Recorder`), for ``replay``.
     progress : callable, optional
         Called with the number of frames done since its last call.
+    rerun : RerunOptions, optional
+        Show every frame in Rerun (:mod:`continuum_servo.export.rerun_view`).
 
     Returns
     -------
@@ -317,7 +358,8 @@ def run_one_trial(
     env = cfg.environment()
     cam = env.pinhole_camera
     csv_path = out / "trials" / f"{spec.trial_id}.csv"
-    columns = trial_csv_columns(env.section.n_tendons, EXTRA_CSV_COLUMNS)
+    motors = motor_columns(env.section.n_tendons)
+    columns = trial_csv_columns(env.section.n_tendons, (*EXTRA_CSV_COLUMNS, *motors))
     vw = (
         None
         if video is None
@@ -332,6 +374,7 @@ def run_one_trial(
             n_tendons=env.section.n_tendons,
             meta={"source": "simulator", **spec.model_dump()},
         )
+    view = None if rerun is None else rerun.open(start_unix_ns=time.time_ns(), name=spec.trial_id)
     pending = 0
     started = time.perf_counter()
     interrupted = False
@@ -366,7 +409,13 @@ def run_one_trial(
                     motion,
                     target,
                     true_roll_rad=None if roll is None else math.radians(roll),
+                    q_motor_mm=[row[c] for c in motors],
                 )
+            if view is not None:
+                from continuum_servo.export.rerun_view import sample_from_row
+
+                n = env.section.n_tendons
+                view.log(sample_from_row(row, n, frame, motion.points_curr))
             pending += 1
             if progress is not None and pending >= 30:
                 progress(pending)
@@ -382,6 +431,8 @@ def run_one_trial(
                 vw.close()
             if recorder is not None:
                 recorder.close()
+            if view is not None:
+                view.close()
     with _signals_ignored(interrupted):
         if progress is not None and pending:
             progress(pending)
@@ -515,9 +566,18 @@ def _worker(tasks: Any, results: Any, out_dir: str, video: str | None, single: b
 
 
 def validate_specs(specs: Sequence[TrialSpec]) -> None:
-    """Load every environment, texture and fault spec once, so bad input fails before any run."""
-    for spec in {(s.env, s.texture, s.faults): s for s in specs}.values():
+    """Load every environment, texture and fault spec once, so bad input fails before any run.
+
+    A patch target is also taken from each scene's first frame (a featureless patch or
+    one outside the image fails here, naming ``--target``).
+    """
+    from continuum_servo.experiments.trial import check_target
+
+    for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         _trial_config(spec)
+    patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
+    for spec in patches.values():
+        check_target(_trial_config(spec))
 
 
 class StudyResult(FrozenModel):
@@ -541,6 +601,7 @@ def run_study(
     resume: bool = False,
     video: str | Path | None = None,
     record: str | Path | None = None,
+    rerun: RerunOptions | None = None,
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
 ) -> StudyResult:
@@ -560,6 +621,8 @@ def run_study(
         ``<stem>_<trial id>.mp4`` per trial beside it.
     record : path, optional
         Record the frames of a single trial into this folder (``run --record``).
+    rerun : RerunOptions, optional
+        Show the frames of a single trial in Rerun (``run --rerun``, ``--rerun-save``).
     show_progress : bool
         A progress bar on the terminal (frames done over frames planned).
     specs : sequence of TrialSpec, optional
@@ -585,8 +648,10 @@ def run_study(
     skipped = [s.trial_id for s in specs if s not in todo]
     if record is not None and len(specs) != 1:
         raise InputError("--record: recording needs a single trial (use the 'run' command)")
+    if rerun is not None and len(specs) != 1:
+        raise InputError("--rerun: the live view needs a single trial (use the 'run' command)")
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    if record is not None:
+    if record is not None or rerun is not None:
         jobs = 1
     fps = 30.0
     total_frames = sum(round(s.seconds * fps) for s in todo)
@@ -606,6 +671,7 @@ def run_study(
                         video=_video_path(video, spec, single),
                         record=record,
                         progress=advance,
+                        rerun=rerun,
                     )
                 except KeyboardInterrupt:
                     interrupted = True

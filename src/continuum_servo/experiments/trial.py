@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
@@ -38,13 +38,14 @@ from continuum_servo.geometry import polar_parts
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
 from continuum_servo.logs import FrameTruth, step_row
-from continuum_servo.loop import LoopConfig, LoopStep, MarkerTarget, ServoLoop
+from continuum_servo.loop import LoopConfig, LoopStep, ServoLoop, make_target
 from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.sim.truth import probe_true_matrix
 from continuum_servo.vision import ImageMotion, TrackerConfig
+from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
-__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "run_trial"]
+__all__ = ["FrameCallback", "TrialConfig", "TrialRecord", "check_target", "run_trial"]
 
 FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, dict[str, Any]], None]
 """``on_frame(k, frame, motion, output, row)``, called after the controller's step on frame k.
@@ -52,9 +53,10 @@ FrameCallback = Callable[[int, NDArray[np.uint8], ImageMotion, ControlOutput, di
 ``row`` holds the frame's signals under the per-frame log's column names
 (:func:`continuum_servo.logs.trial_csv_columns`, plus ``held``, ``reason``,
 ``flow_valid``, ``flow_quality``, the ground truth ``true_target_x_px``,
-``true_target_y_px`` and ``faults``, the injected faults that struck the frame, joined
-by ``+``), in user units (degrees), None where there is no value. ``frame`` is what
-arrived (also when the safety gate rejected it), or a black frame when nothing did.
+``true_target_y_px``, the simulated motors' positions ``q0_motor_mm ..`` at the frame
+and ``faults``, the injected faults that struck the frame, joined by ``+``), in user
+units (degrees), None where there is no value. ``frame`` is what arrived (also when the
+safety gate rejected it), or a black frame when nothing did.
 """
 
 
@@ -100,6 +102,11 @@ class TrialConfig(FrozenModel):
     safety : SafetyConfig
         Frame gate and watchdog thresholds (:mod:`continuum_servo.safety`); default the
         :class:`~continuum_servo.loop.LoopConfig`'s (0.25 s watchdog on simulated time).
+    target : str
+        ``marker`` (the scene's marker) or a patch target ``patch:X,Y[,SIZE]`` /
+        ``patch:auto[,SIZE]`` (:mod:`continuum_servo.vision.patch`): the scene is then
+        rendered without its marker, and the true target is the fixture point under the
+        patch's centre in the first frame.
     truth_every_frames : int
         Probe the plant's small-signal ``M`` every this many frames (5: 6 Hz at 30 fps;
         0: never), :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
@@ -119,6 +126,12 @@ class TrialConfig(FrozenModel):
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
     truth_every_frames: int = Field(5, ge=0, le=30)
+    target: str = "marker"
+
+    @field_validator("target")
+    @classmethod
+    def _target_syntax(cls, v: str) -> str:
+        return checked_target(v)
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -129,8 +142,14 @@ class TrialConfig(FrozenModel):
         return self
 
     def environment(self) -> Environment:
-        """The :class:`Environment` (loading a preset or file; bad input: InputError)."""
-        return self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        """The :class:`Environment` (loading a preset or file; bad input: InputError).
+
+        With a patch target the scene has no marker (``scene.marker = "none"``).
+        """
+        env = self.env if isinstance(self.env, Environment) else load_environment(self.env)
+        if parse_target(self.target).is_patch:
+            env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
+        return env
 
     def make_estimator(self) -> OrientationEstimator:
         """The configured estimator (bad parameters: InputError naming the field)."""
@@ -284,6 +303,28 @@ def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
     )
 
 
+def check_target(config: TrialConfig) -> None:
+    """Take a patch target's template from the trial's first frame, so a bad one fails early.
+
+    Raises
+    ------
+    InputError
+        The patch leaves the image, is too small or featureless (naming ``--target``).
+    """
+    if not parse_target(config.target).is_patch:
+        return
+    env = config.environment()
+    frame = SimulatedCatheter(env, seed=config.seed).reset(seed=config.seed)
+    make_target(config.target, env.scene.marker, seed=config.seed).locate(frame, 0.0)
+
+
+def _patch_truth(target: object, sim: FaultyCatheter) -> None:
+    """Once a patch target has its template, make the fixture point under it the truth."""
+    if isinstance(target, PatchTracker) and target.centre_px is not None:
+        if not sim.sim.has_target_point:
+            sim.sim.set_target_point(target.centre_px, target.spec.size_px)
+
+
 def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> TrialRecord:
     """Run one closed-loop trial on rendered frames and record every frame.
 
@@ -311,7 +352,8 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
         estimator,
         camera=env.pinhole_camera,
     )
-    loop = ServoLoop(controller, MarkerTarget(env.scene.marker), config.loop)
+    target = make_target(config.target, env.scene.marker, seed=config.seed)
+    loop = ServoLoop(controller, target, config.loop)
     sim = FaultyCatheter(SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed)
     n_frames = max(1, round(config.seconds * env.camera.fps))
     steps: list[LoopStep] = []
@@ -326,12 +368,13 @@ def run_trial(config: TrialConfig, on_frame: FrameCallback | None = None) -> Tri
     for k in range(n_frames):
         step = loop.step(sim.t_s, delivery, q)
         q = step.q_setpoint_mm
+        _patch_truth(target, sim)
         if config.truth_every_frames and k % config.truth_every_frames == 0:
             jac = controller.jacobian.matrix(q, step.target_px)
             true_m = probe_true_matrix(sim.sim, jac)
         truth = FrameTruth(
             true_roll_rad=sim.true_roll_rad,
-            true_target_px=sim.marker_px(),
+            true_target_px=sim.target_px(),
             q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
             faults="+".join(sim.active),
             true_matrix=true_m,

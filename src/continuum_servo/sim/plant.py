@@ -20,9 +20,21 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.geometry import rotation_matrix, wrap_angle
-from continuum_servo.kinematics import TendonSection, bending_from_tendons
+from continuum_servo.kinematics import TendonSection, bending_from_tendons, tip_pose_from_bending
 
-__all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "motor_substep"]
+__all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "clip_setpoint", "motor_substep"]
+
+
+def clip_setpoint(
+    q_setpoint_mm: ArrayLike, n_tendons: int, q_limit_mm: float
+) -> NDArray[np.float64]:
+    """Check the shape ``(n_tendons,)`` and finiteness, and clip to ``+-q_limit_mm``."""
+    q = np.asarray(q_setpoint_mm, dtype=np.float64)
+    if q.shape != (n_tendons,):
+        raise ValueError(f"q_setpoint_mm must have shape ({n_tendons},), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("q_setpoint_mm must be finite")
+    return np.clip(q, -q_limit_mm, q_limit_mm)
 
 
 def motor_substep(
@@ -55,7 +67,8 @@ def motor_substep(
     """
     frac = 1.0 if tau_s == 0.0 else -math.expm1(-dt_s / tau_s)
     max_step = rate_limit_mm_s * dt_s
-    return q_mm + np.clip(frac * (target_mm - q_mm), -max_step, max_step)
+    # minimum(maximum()) is np.clip's own arithmetic without its per-call dispatch cost
+    return q_mm + np.minimum(np.maximum(frac * (target_mm - q_mm), -max_step), max_step)
 
 
 class PlayHysteresis:
@@ -111,8 +124,9 @@ class PlayHysteresis:
     def __call__(self, x_mm: NDArray[np.float64]) -> NDArray[np.float64]:
         """Advance with input ``x_mm`` (n,) and return the output (n,), mm."""
         x = x_mm[:, None]
-        np.clip(self._state, x - self.half_widths_mm, x + self.half_widths_mm, out=self._state)
-        return self._state.mean(axis=1)
+        np.maximum(self._state, x - self.half_widths_mm, out=self._state)
+        np.minimum(self._state, x + self.half_widths_mm, out=self._state)
+        return self._state.sum(axis=1) / self._state.shape[1]  # the mean, as np.mean does it
 
 
 class MotorHunting:
@@ -235,6 +249,7 @@ class TendonPlant:
         self.q_motor_mm = np.zeros(section.n_tendons)
         self.q_distal_mm = np.zeros(section.n_tendons)
         self.slack = np.zeros(section.n_tendons, dtype=bool)
+        self._any_slack = False
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon.
@@ -257,6 +272,7 @@ class TendonPlant:
         self.q_motor_mm = np.zeros(self.section.n_tendons)
         self.q_distal_mm = np.zeros(self.section.n_tendons)
         self.slack[:] = False
+        self._any_slack = False
 
     def set_slack(self, tendon: int) -> None:
         """Tendon ``tendon`` stops transmitting: its distal displacement stays where it is.
@@ -265,17 +281,11 @@ class TendonPlant:
         termination, so the motor turns on but the sheath's friction holds the distal end.
         """
         self.slack[tendon] = True
+        self._any_slack = True
 
     def clip_setpoint(self, q_setpoint_mm: ArrayLike) -> NDArray[np.float64]:
         """Check the shape and clip to the position limits, shape (n,)."""
-        q = np.asarray(q_setpoint_mm, dtype=np.float64)
-        if q.shape != (self.section.n_tendons,):
-            raise ValueError(
-                f"q_setpoint_mm must have shape ({self.section.n_tendons},), got {q.shape}"
-            )
-        if not np.all(np.isfinite(q)):
-            raise ValueError("q_setpoint_mm must be finite")
-        return np.clip(q, -self.q_limit_mm, self.q_limit_mm)
+        return clip_setpoint(q_setpoint_mm, self.section.n_tendons, self.q_limit_mm)
 
     @property
     def roll_rad(self) -> float:
@@ -287,6 +297,11 @@ class TendonPlant:
         """True bending vector ``R(psi) A^+ q_d``, shape (2,)."""
         b_model = bending_from_tendons(self.q_distal_mm, self.section)
         return rotation_matrix(self.roll_rad) @ b_model
+
+    @property
+    def tip2base(self) -> NDArray[np.float64]:
+        """Tip (camera) pose of the constant-curvature section, shape (4, 4), mm."""
+        return tip_pose_from_bending(self.bending_rad, self.section.length_mm)
 
     def advance(self, q_setpoint_mm: ArrayLike, duration_s: float, substeps: int) -> None:
         """Integrate ``duration_s`` in ``substeps`` equal sub-steps toward the set-point."""
@@ -306,5 +321,7 @@ class TendonPlant:
             # pre-sliding range, so the taut tendon passes it on as a spring would.
             q_tendon = q_tendon + self._hunting.advance(dt_s)
         q_distal = self.tendon_gains * q_tendon
-        self.q_distal_mm = np.where(self.slack, self.q_distal_mm, q_distal)
+        self.q_distal_mm = (
+            np.where(self.slack, self.q_distal_mm, q_distal) if self._any_slack else q_distal
+        )
         self.t_s += dt_s

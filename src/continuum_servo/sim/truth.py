@@ -30,7 +30,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.geometry import polar_parts
-from continuum_servo.kinematics import tip_pose_from_bending
 from continuum_servo.sim.catheter import SimulatedCatheter, project_from_pose
 from continuum_servo.sim.plant import TendonPlant
 
@@ -56,7 +55,7 @@ def probe_true_matrix(
     *,
     point_base_mm: ArrayLike | None = None,
     step_px: float = 2.0,
-) -> NDArray[np.float64]:
+) -> NDArray[np.float64] | None:
     """The plant's small-signal ``M`` (command px -> true image px) at its current state.
 
     Parameters
@@ -72,8 +71,12 @@ def probe_true_matrix(
 
     Returns
     -------
-    ndarray, shape (2, 2)
+    ndarray, shape (2, 2), or None
+        None for a plant other than :class:`~continuum_servo.sim.plant.TendonPlant`
+        (the physics plant is not probed).
     """
+    if not isinstance(sim._plant, TendonPlant):
+        return None
     jac = np.asarray(command_jacobian, dtype=np.float64)
     pinv = np.linalg.pinv(jac)
     point = sim.marker_base_mm if point_base_mm is None else np.asarray(point_base_mm, float)
@@ -83,8 +86,7 @@ def probe_true_matrix(
 
     def image_after(probe: TendonPlant, q: NDArray[np.float64]) -> NDArray[np.float64]:
         probe.substep(probe.clip_setpoint(q), 1.0)
-        pose = tip_pose_from_bending(probe.bending_rad, sim.section.length_mm)
-        return project_from_pose(pose, point, sim.camera)
+        return project_from_pose(probe.tip2base, point, sim.camera)
 
     m = np.zeros((2, 2))
     for j in range(2):
