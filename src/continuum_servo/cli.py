@@ -210,6 +210,39 @@ def keygen(
     typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
+# Estimator options shared by run, reproduce, servo, replay and teleop.
+_ESTIMATOR_HELP = "none, iir, kalman, vector, affine or auto (docs/method.md)."
+_ESTIMATOR_PARAM_OPTION = typer.Option(
+    None,
+    "--estimator-param",
+    help="Estimator parameter key=value (repeatable; dotted keys nest: dither.period_frames=20).",
+)
+_SAVE_ESTIMATE_OPTION = typer.Option(
+    None, "--save-estimate", help="Write the learned estimate to this JSON file on exit."
+)
+_LOAD_ESTIMATE_OPTION = typer.Option(
+    None, "--load-estimate", help="Start from an estimate saved with --save-estimate."
+)
+
+
+def _estimator_for_session(
+    name: str, alpha: float | None, items: list[str] | None, load: Path | None
+) -> tuple[object, dict]:
+    """The servo's or teleop's estimator and its meta, validated (InputError: exit 2)."""
+    from continuum_servo.estimate_file import build_estimator, load_estimate, parse_estimator_params
+
+    if alpha is not None and name != "iir":
+        raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {name!r}")
+    params = parse_estimator_params(items or [])
+    if "alpha" in params:
+        raise InputError("--estimator-param: give alpha with --alpha")
+    if name == "iir":
+        params["alpha"] = 0.95 if alpha is None else alpha
+    initial = None if load is None else load_estimate(load, name)
+    estimator = build_estimator(name, params, initial=initial)
+    return estimator, {"estimator": name, **params}
+
+
 @app.command()
 def servo(
     camera: str = typer.Option(
@@ -219,7 +252,10 @@ def servo(
         None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
+    save_estimate: Path | None = _SAVE_ESTIMATE_OPTION,
+    load_estimate: Path | None = _LOAD_ESTIMATE_OPTION,
     rig: Path | None = typer.Option(  # noqa: B008
         None, "--rig", help="TOML file with the rig's nominal model (docs/hardware.md)."
     ),
@@ -240,30 +276,32 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import make_estimator
+    from continuum_servo.estimate_file import save_estimate as write_estimate
     from continuum_servo.hardware.servo import load_rig, servo_session
 
-    if alpha is not None and estimator != "iir":
-        raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
+    est, meta = _estimator_for_session(estimator, alpha, estimator_param, load_estimate)
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": 0.95 if alpha is None else alpha}
-    servo_session(
-        camera=camera,
-        robot=robot,
-        rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
-        estimator_meta={"estimator": estimator, **params},
-        dry_run=dry_run,
-        seconds=seconds,
-        record=None if record is None else str(record),
-        allow_remote=allow_remote,
-        max_age_s=None if max_age == 0 else max_age,
-        key_file=None if key is None else str(key),
-        verbose=verbose,
-        rerun=_rerun(rerun, rerun_save),
-        emit=_emit_json,
-    )
+    try:
+        servo_session(
+            camera=camera,
+            robot=robot,
+            rig=load_rig(None if rig is None else str(rig)),
+            estimator=est,
+            estimator_meta=meta,
+            dry_run=dry_run,
+            seconds=seconds,
+            record=None if record is None else str(record),
+            allow_remote=allow_remote,
+            max_age_s=None if max_age == 0 else max_age,
+            key_file=None if key is None else str(key),
+            verbose=verbose,
+            rerun=_rerun(rerun, rerun_save),
+            emit=_emit_json,
+        )
+    finally:  # also after Ctrl-C: what was learnt is kept
+        if save_estimate is not None:
+            write_estimate(est, estimator, save_estimate)
 
 
 @app.command()
@@ -272,7 +310,8 @@ def replay(
     alpha: list[float] | None = typer.Option(  # noqa: B008
         None, "--alpha", help="IIR alpha to replay (repeatable, to compare)."
     ),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
@@ -282,12 +321,14 @@ def replay(
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
 
+    from continuum_servo.estimate_file import parse_estimator_params
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
     view_options = _rerun(rerun, rerun_save)
+    params = parse_estimator_params(estimator_param or [])
     recording = load_recording(directory)
-    estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
+    estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta, params=params)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
     if view_options is not None:
@@ -316,7 +357,10 @@ def teleop(
     ),
     robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
+    save_estimate: Path | None = _SAVE_ESTIMATE_OPTION,
+    load_estimate: Path | None = _LOAD_ESTIMATE_OPTION,
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
     look: bool = typer.Option(False, "--look", help="Arrows turn the view (content moves back)."),
     rig: Path | None = typer.Option(None, "--rig", help="Rig TOML file."),  # noqa: B008
@@ -328,8 +372,7 @@ def teleop(
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
-    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat)."""
-    from continuum_servo.adaptation import make_estimator
+    """Teleoperate in image directions (arrow keys), corrected by the estimator."""
     from continuum_servo.logs import markdown_table
 
     if measure:
@@ -343,28 +386,35 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
+    from continuum_servo.estimate_file import save_estimate as write_estimate
     from continuum_servo.hardware.servo import load_rig
     from continuum_servo.teleop import teleop_session
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
-    params = {"alpha": alpha} if estimator == "iir" else {}
-    teleop_session(
-        camera=camera,
-        robot=robot,
-        rig=load_rig(None if rig is None else str(rig)),
-        estimator=make_estimator(estimator, **params),
-        estimator_meta={"estimator": estimator, **params},
-        speed_px=speed,
-        look=look,
-        dry_run=dry_run,
-        seconds=seconds,
-        record=None if record is None else str(record),
-        allow_remote=allow_remote,
-        key_file=None if key is None else str(key),
-        rerun=_rerun(rerun, rerun_save),
-        emit=_emit_json,
+    est, meta = _estimator_for_session(
+        estimator, alpha if estimator == "iir" else None, estimator_param, load_estimate
     )
+    try:
+        teleop_session(
+            camera=camera,
+            robot=robot,
+            rig=load_rig(None if rig is None else str(rig)),
+            estimator=est,
+            estimator_meta=meta,
+            speed_px=speed,
+            look=look,
+            dry_run=dry_run,
+            seconds=seconds,
+            record=None if record is None else str(record),
+            allow_remote=allow_remote,
+            key_file=None if key is None else str(key),
+            rerun=_rerun(rerun, rerun_save),
+            emit=_emit_json,
+        )
+    finally:  # also after Ctrl-C: what was learnt is kept
+        if save_estimate is not None:
+            write_estimate(est, estimator, save_estimate)
 
 
 @app.command()
@@ -496,8 +546,10 @@ def reproduce(
     estimator: list[str] | None = typer.Option(  # noqa: B008
         None,
         "--estimator",
-        help="Add variants beside the paper's IIR: kalman, broyden (repeatable).",
+        help="Add variants beside the paper's IIR: kalman, broyden, vector, affine, auto "
+        "(repeatable).",
     ),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     env: list[str] | None = typer.Option(  # noqa: B008
         None, "--env", help="Environments (default: no-bend, one-bend, two-bend)."
     ),
@@ -521,6 +573,7 @@ def reproduce(
     target: str = _TARGET_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
+    from continuum_servo.estimate_file import build_estimator, parse_estimator_params
     from continuum_servo.experiments.study import (
         PAPER_ALPHAS,
         PAPER_ENVS,
@@ -529,9 +582,16 @@ def reproduce(
     )
 
     extra = tuple(estimator or ())
-    bad = [e for e in extra if e not in ("kalman", "broyden")]
+    variants = ("kalman", "broyden", "vector", "affine", "auto")
+    bad = [e for e in extra if e not in variants]
     if bad:
-        raise fail(f"--estimator: '{bad[0]}' is not one of kalman, broyden")
+        raise fail(f"--estimator: '{bad[0]}' is not one of {', '.join(variants)}")
+    params = parse_estimator_params(estimator_param or [])
+    takers = [e for e in extra if e != "broyden"]
+    if params and not takers:
+        raise InputError("--estimator-param: no --estimator here takes parameters")
+    for name in takers:  # every variant must accept every parameter
+        build_estimator(name, params)
     if resume is not None:
         cfg = StudyConfig()
         out_dir = resume
@@ -540,6 +600,7 @@ def reproduce(
             "envs": tuple(env or PAPER_ENVS),
             "alphas": tuple(alpha or PAPER_ALPHAS),
             "estimators": extra,
+            "estimator_params": params,
             "seeds": seeds,
             "first_seed": seed,
             "seconds": seconds,
@@ -560,7 +621,10 @@ def reproduce(
 def run(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha (1: no correction)."),
-    estimator: str = typer.Option("iir", "--estimator", help="iir, none, kalman or broyden."),
+    estimator: str = typer.Option(
+        "iir", "--estimator", help="iir, none, kalman, broyden, vector, affine or auto."
+    ),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
@@ -579,13 +643,23 @@ def run(
     target: str = _TARGET_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
+    from continuum_servo.estimate_file import build_estimator, parse_estimator_params
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
 
-    if estimator not in ("iir", "none", "kalman", "broyden"):
-        raise fail(f"--estimator: '{estimator}' is not one of iir, none, kalman, broyden")
+    names = ("iir", "none", "kalman", "broyden", "vector", "affine", "auto")
+    if estimator not in names:
+        raise fail(f"--estimator: '{estimator}' is not one of {', '.join(names)}")
+    params = parse_estimator_params(estimator_param or [])
+    if params and estimator == "broyden":
+        raise InputError("--estimator-param: 'broyden' takes no estimator parameters")
+    if "alpha" in params:
+        raise InputError("--estimator-param: give alpha with --alpha")
+    if estimator != "broyden":
+        build_estimator(estimator, {**params, **({"alpha": alpha} if estimator == "iir" else {})})
     data = {
         "env": env,
         "estimator": estimator,
+        "estimator_params": params,
         "alpha": alpha,
         "seed": seed,
         "seconds": seconds,

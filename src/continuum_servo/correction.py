@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, FiniteFloat, model_validator
 
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
@@ -536,9 +536,12 @@ class AffineParams(CorrectionParams):
         Bound on ``s_1 / s_2`` of ``M_hat`` (singular values raised to it).
     regularisation : float
         ``delta`` of the command ``c = (M^T M + delta^2 I)^-1 M^T u``.
+    matrix0 : 2 x 2 nested sequence of float, optional
+        Initial ``M_hat`` (a saved estimate); replaces ``theta0_rad`` and ``scale0``.
     """
 
     travel_px: float = Field(300.0, gt=0.0, allow_inf_nan=False)
+    matrix0: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
     p0_per_px2: float = Field(1.0, gt=0.0, allow_inf_nan=False)
     anisotropy_p0_per_px2: float = Field(0.01, gt=0.0, allow_inf_nan=False)
     max_condition: float = Field(4.0, ge=1.0, le=1e6)
@@ -594,7 +597,8 @@ class AffineEstimator(CorrectionEstimator):
 
     def _reset_state(self) -> None:
         p = self.params
-        self._theta = _affine_params(_similarity(self._m0()))
+        m0 = _similarity(self._m0()) if p.matrix0 is None else np.array(p.matrix0, float)
+        self._theta = _affine_params(self._bound(m0))
         self._p0_sqrt = np.sqrt(
             np.array([p.p0_per_px2, p.p0_per_px2, p.anisotropy_p0_per_px2, p.anisotropy_p0_per_px2])
         )

@@ -19,12 +19,14 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from continuum_servo.adaptation import IIRParams, OrientationEstimator, make_estimator
+from continuum_servo.adaptation import IIRParams, OrientationEstimator
 from continuum_servo.errors import InputError
+from continuum_servo.estimate_file import build_estimator
 from continuum_servo.logs import TrialCsvWriter
 from continuum_servo.recording import Recording
 from continuum_servo.vision.tracker import FeatureTracker, TrackerConfig
@@ -67,28 +69,39 @@ class ReplayResult:
 
 
 def estimators_for_replay(
-    name: str, alphas: Sequence[float], *, meta: Mapping[str, object] | None = None
+    name: str,
+    alphas: Sequence[float],
+    *,
+    meta: Mapping[str, object] | None = None,
+    params: Mapping[str, Any] | None = None,
 ) -> dict[str, OrientationEstimator]:
     """Estimators to compare, keyed by a label for the CSV and the plot.
 
     Parameters
     ----------
-    name : {"iir", "kalman", "none"}
+    name : {"iir", "kalman", "none", "vector", "affine", "auto"}
     alphas : sequence of float
         IIR weights to compare; empty: the recording's ``alpha`` from ``meta`` if it
         has one, else the IIR default. Only for ``iir``.
     meta : mapping, optional
         The recording's ``meta.json``.
+    params : mapping, optional
+        Further estimator parameters (``--estimator-param``); offline no command is
+        corrected, so the new estimators' dither never runs.
 
     Raises
     ------
     InputError
-        ``--alpha`` with another estimator, or an alpha outside [0, 1].
+        ``--alpha`` with another estimator, an alpha outside [0, 1], or a bad
+        parameter (naming ``--estimator-param`` and the field).
     """
+    extra = dict(params or {})
+    if "alpha" in extra:
+        raise InputError("--estimator-param: give alpha with --alpha")
     if name != "iir":
         if alphas:
             raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {name!r}")
-        return {name: make_estimator(name)}
+        return {name: build_estimator(name, extra)}
     if not alphas:
         recorded = (meta or {}).get("alpha")
         alphas = [float(recorded) if isinstance(recorded, int | float) else IIRParams().alpha]
@@ -96,7 +109,7 @@ def estimators_for_replay(
     for a in alphas:
         if not 0.0 <= a <= 1.0:
             raise InputError(f"--alpha: {a} not in [0, 1]")
-        out[f"iir_alpha{a:g}"] = make_estimator("iir", alpha=a)
+        out[f"iir_alpha{a:g}"] = build_estimator("iir", {**extra, "alpha": a})
     return out
 
 

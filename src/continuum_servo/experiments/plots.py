@@ -40,6 +40,9 @@ class TrialSeries:
         Minus the simulated roll (what theta_hat should reach).
     image_size_px : tuple of int
         ``(width, height)``.
+    true_rotation_correction_deg : ndarray, shape (T,), optional
+        Minus the rotation of the polar decomposition of the probed true ``M``
+        (NaN before a probe); None for logs without the probe.
     """
 
     env: str
@@ -52,6 +55,7 @@ class TrialSeries:
     theta_hat_deg: NDArray[np.float64]
     true_correction_deg: NDArray[np.float64]
     image_size_px: tuple[int, int] = (400, 380)
+    true_rotation_correction_deg: NDArray[np.float64] | None = None
 
     @property
     def label(self) -> str:

@@ -85,6 +85,8 @@ SUMMARY_COLUMNS = (
     "theta_hat_final_deg",
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
+    "true_rotation_correction_deg",
+    "theta_hat_error_final_deg",
 )
 EXTRA_CSV_COLUMNS = (
     "held",
@@ -103,13 +105,16 @@ class TrialSpec(FrozenModel):
     """One trial of a study.
 
     ``estimator`` is ``iir`` (the paper's filter; alpha 1 is no correction),
-    ``kalman`` (full Kalman filter with the model Jacobian) or ``broyden`` (model-less
-    Broyden Jacobian, no rotation estimate: the baseline).
+    ``kalman`` (full Kalman filter with the model Jacobian), ``broyden`` (model-less
+    Broyden Jacobian, no rotation estimate: the baseline), or one of the
+    gain-compensating ``vector``, ``affine``, ``auto`` (:mod:`continuum_servo.correction`);
+    ``estimator_params`` are the estimator's further parameters (``--estimator-param``).
     """
 
     env: str
-    estimator: Literal["iir", "none", "kalman", "broyden"] = "iir"
+    estimator: Literal["iir", "none", "kalman", "broyden", "vector", "affine", "auto"] = "iir"
     alpha: float = Field(0.95, ge=0.0, le=1.0)
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
     seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
@@ -140,7 +145,8 @@ class StudyConfig(FrozenModel):
 
     envs: tuple[str, ...] = PAPER_ENVS
     alphas: tuple[float, ...] = PAPER_ALPHAS
-    estimators: tuple[Literal["kalman", "broyden"], ...] = ()
+    estimators: tuple[Literal["kalman", "broyden", "vector", "affine", "auto"], ...] = ()
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
@@ -177,7 +183,14 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
             specs += [TrialSpec(env=env, alpha=a, seed=seed, **common) for a in cfg.alphas]
             specs += [
-                TrialSpec(env=env, estimator=e, alpha=1.0, seed=seed, **common)
+                TrialSpec(
+                    env=env,
+                    estimator=e,
+                    alpha=1.0,
+                    seed=seed,
+                    estimator_params=cfg.estimator_params if e != "broyden" else {},
+                    **common,
+                )
                 for e in cfg.estimators
             ]
     return specs
@@ -218,9 +231,9 @@ def _trial_config(spec: TrialSpec) -> Any:
         "target": spec.target,
     }
     if spec.estimator == "iir":
-        kw.update(estimator="iir", alpha=spec.alpha)
-    elif spec.estimator in ("none", "kalman"):
-        kw.update(estimator=spec.estimator)
+        kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)
+    elif spec.estimator in ("none", "kalman", "vector", "affine", "auto"):
+        kw.update(estimator=spec.estimator, estimator_params=spec.estimator_params)
     else:
         kw.update(estimator="none", jacobian="broyden")
     return TrialConfig(**kw)
@@ -264,7 +277,32 @@ def read_trial_series(
         theta_hat_deg=_column(rows, "theta_hat_deg"),
         true_correction_deg=np.degrees(wrap_angle(-np.radians(_column(rows, "true_roll_deg")))),
         image_size_px=size_px,
+        true_rotation_correction_deg=(
+            -_column(rows, "true_rotation_deg") if rows and "true_rotation_deg" in rows[0] else None
+        ),
     )
+
+
+def _final_truth_fields(series: TrialSeries) -> dict[str, float | None]:
+    """``true_rotation_correction_deg`` (last probe) and the signed final error against it.
+
+    The correction an estimator should reach is minus the rotation of the polar
+    decomposition ``M = R(phi) S`` of the plant's probed small-signal ``M``: the
+    rotation nearest to ``M``, what ``R(theta_hat)`` must undo whatever the gain and
+    anisotropy (docs/method.md). ``theta_hat_error_final_deg`` is
+    ``wrap(theta_hat - (-phi))`` at the last frame, in [-180, 180).
+    """
+    truth = series.true_rotation_correction_deg
+    finite = np.flatnonzero(np.isfinite(truth)) if truth is not None else np.zeros(0, int)
+    if finite.size == 0 or series.theta_hat_deg.size == 0:
+        return {"true_rotation_correction_deg": None, "theta_hat_error_final_deg": None}
+    assert truth is not None
+    target = float(wrap_angle(math.radians(float(truth[finite[-1]]))))
+    error = float(wrap_angle(math.radians(float(series.theta_hat_deg[-1])) - target))
+    return {
+        "true_rotation_correction_deg": math.degrees(target),
+        "theta_hat_error_final_deg": math.degrees(error),
+    }
 
 
 def trial_summary(
@@ -290,6 +328,7 @@ def trial_summary(
         "theta_hat_final_deg": float(series.theta_hat_deg[-1]) if n else None,
         "true_correction_deg": float(series.true_correction_deg[-1]) if n else None,
         "theta_hat_std_last_10s_deg": _circular_std_deg(theta[last10]) if n else None,
+        **_final_truth_fields(series),
         "csv": f"trials/{spec.trial_id}.csv",
     }
 
