@@ -1,0 +1,205 @@
+"""Issue 11's targets, measured: the new estimators beside the paper's IIR on the presets.
+
+Run: ``nice -n 10 python benchmarks/bench_learning.py [--seconds 70] [--seeds 3]
+[--jobs 2] [--json out.json]``. Runs single-target trials (``run_trial``) for the three
+presets x seeds x {IIR alpha 0.95, IIR alpha 0.75, vector, affine, auto}, plus ``auto``
+without its dither (the dither's cost in final distance) and a one-bend path whose roll
+creeps 0.5 deg/s (``roll_drift_deg_per_s``), and prints, against the simulator's probe
+of the true ``M`` (``theta_hat_error_final_deg``, docs/method.md):
+
+- per env and estimator: trials converged, median time to converge and its ratio to
+  IIR alpha 0.95's, the largest ``|theta_hat_error_final_deg|``, the time until the
+  error stays below 10 deg, and the estimate's std over the last 10 s;
+- the targets of the issue, each ``met`` or ``NOT met`` with its number;
+- per-frame against windowed (4 frames) angle-measurement error on the IIR 0.95 trials'
+  own commands and flows (the same data, two ways of measuring it).
+
+Nothing here is a timed test: the machine may be shared, and only simulated-time
+quantities are reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+from typing import Any
+
+import numpy as np
+
+from continuum_servo.experiments.outcome import classify_trial
+from continuum_servo.experiments.trial import TrialConfig, run_trial
+from continuum_servo.sim import load_environment
+
+ENVS = ("no-bend", "one-bend", "two-bend")
+ESTIMATORS: dict[str, dict[str, Any]] = {
+    "iir0.95": {"estimator": "iir", "alpha": 0.95},
+    "iir0.75": {"estimator": "iir", "alpha": 0.75},
+    "vector": {"estimator": "vector"},
+    "affine": {"estimator": "affine"},
+    "auto": {"estimator": "auto"},
+    "auto-nodither": {"estimator": "auto", "estimator_params": {"excitation": False}},
+}
+
+
+def _wrap_deg(a: np.ndarray) -> np.ndarray:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _angle_errors(command: np.ndarray, flow: np.ndarray, truth_deg: np.ndarray, window: int):
+    """Angle error of measurements ``arg(C / V)`` against ``-phi``, per frame or windowed."""
+    c = command[:-1, 0] + 1j * command[:-1, 1]  # c_{k-1} answered by v_k
+    v = flow[1:, 0] + 1j * flow[1:, 1]
+    truth = truth_deg[1:]
+    n = (len(c) // window) * window
+    cs, vs = c[:n].reshape(-1, window).sum(1), v[:n].reshape(-1, window).sum(1)
+    ts = truth[:n].reshape(-1, window)[:, -1]
+    keep = (np.abs(cs) > 0.5) & (np.abs(vs) > 0.5) & np.isfinite(ts)
+    meas = np.degrees(np.angle(cs[keep] / vs[keep]))
+    return _wrap_deg(meas - ts[keep])
+
+
+def _one(job: tuple[str, str, int, float]) -> dict[str, Any]:
+    label, env_name, seed, seconds = job
+    spec = dict(ESTIMATORS[label.removesuffix("@drift")])
+    env = load_environment(env_name)
+    if label.endswith("@drift"):
+        env = env.model_copy(update={"name": f"{env_name}-drift", "roll_drift_deg_per_s": 0.5})
+    rec = run_trial(TrialConfig(env=env, seconds=seconds, seed=seed, **spec))
+    out = classify_trial(rec.t_s, rec.target_px, rec.centre_px)
+    truth = -np.degrees(rec.true_rotation_rad)
+    err = _wrap_deg(np.degrees(rec.theta_hat_rad) - truth)
+    big = np.flatnonzero(~(np.abs(err) < 10.0))
+    learn_s = (
+        0.0 if big.size == 0 else (math.inf if big[-1] + 1 >= err.size else rec.t_s[big[-1] + 1])
+    )
+    last10 = rec.t_s >= rec.t_s[-1] - 10.0
+    th = rec.theta_hat_rad[last10]
+    mean = math.atan2(float(np.mean(np.sin(th))), float(np.mean(np.cos(th))))
+    row = {
+        "label": label,
+        "env": env_name,
+        "seed": seed,
+        "converged": out.converged,
+        "time_to_converge_s": out.time_to_converge_s,
+        "final_distance_px": float(rec.true_distance_px[-1]),
+        "mean_distance_last10_px": float(np.nanmean(rec.true_distance_px[last10])),
+        "theta_hat_error_final_deg": float(err[-1]),
+        "learn_s": float(learn_s),
+        "std_last10_deg": float(np.std(_wrap_deg(np.degrees(th - mean)))),
+    }
+    if label == "iir0.95":
+        for w in (1, 4):
+            e = _angle_errors(rec.command_px, rec.flow_px, truth, w)
+            row[f"meas_rms_w{w}_deg"] = float(np.sqrt(np.mean(e**2))) if e.size else None
+            row[f"meas_n_w{w}"] = int(e.size)
+    return row
+
+
+def _median(xs: list[float | None]) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.median(xs)) if xs else None
+
+
+def _report(rows: list[dict[str, Any]], seeds: int) -> None:
+    by = {}
+    for r in rows:
+        by.setdefault((r["env"], r["label"]), []).append(r)
+    print(f"{'env':9s} {'estimator':15s} conv  t_conv  ratio  |err|max  learn<10  std10")
+    for env in ENVS:
+        base = _median([r["time_to_converge_s"] for r in by.get((env, "iir0.95"), [])])
+        for label in ESTIMATORS:
+            rs = by.get((env, label), [])
+            if not rs:
+                continue
+            t = _median([r["time_to_converge_s"] for r in rs])
+            ratio = f"{t / base:5.2f}" if t is not None and base else "  -  "
+            tt = f"{t:6.2f}" if t is not None else "   -  "
+            print(
+                f"{env:9s} {label:15s} {sum(r['converged'] for r in rs)}/{len(rs)}  {tt}  {ratio}"
+                f"  {max(abs(r['theta_hat_error_final_deg']) for r in rs):7.1f}"
+                f"  {max(r['learn_s'] for r in rs):7.2f}"
+                f"  {max(r['std_last10_deg'] for r in rs):5.2f}"
+            )
+    print("\ntargets (issue 11):")
+    for label in ("auto", "affine"):
+        bent = [r for e in ("one-bend", "two-bend") for r in by.get((e, label), [])]
+        ok = len(bent) == 2 * seeds and all(r["converged"] for r in bent)
+        print(
+            f"  {label}: converged in all bent trials: {'met' if ok else 'NOT met'} "
+            f"({sum(r['converged'] for r in bent)}/{len(bent)})"
+        )
+        for env in ("one-bend", "two-bend"):
+            t = _median([r["time_to_converge_s"] for r in by.get((env, label), [])])
+            b = _median([r["time_to_converge_s"] for r in by.get((env, "iir0.95"), [])])
+            ratio = None if t is None or b is None else t / b
+            verdict = "met" if ratio is not None and ratio <= 0.6 else "NOT met"
+            print(f"  {label} {env}: median t_conv / IIR 0.95's <= 0.6: {verdict} ({ratio})")
+    auto = [r for e in ENVS for r in by.get((e, "auto"), [])]
+    worst = max((abs(r["theta_hat_error_final_deg"]) for r in auto), default=math.nan)
+    print(
+        f"  auto: |theta_hat_error_final_deg| <= 5 in every trial: "
+        f"{'met' if worst <= 5 else 'NOT met'} (max {worst:.1f})"
+    )
+    std = max((r["std_last10_deg"] for r in auto), default=math.nan)
+    print(
+        f"  auto: std over the last 10 s <= 1 deg: {'met' if std <= 1 else 'NOT met'}"
+        f" (max {std:.2f})"
+    )
+    a75 = [r for e in ENVS for r in by.get((e, "iir0.75"), [])]
+    print(
+        f"  auto learning (error stays < 10 deg) max {max(r['learn_s'] for r in auto):.2f} s "
+        f"vs IIR 0.75 max {max(r['learn_s'] for r in a75):.2f} s"
+    )
+    drift = [r for r in rows if r["label"] == "auto@drift"]
+    if drift:
+        worst = max(abs(r["theta_hat_error_final_deg"]) for r in drift)
+        print(
+            f"  auto, roll drift 0.5 deg/s (target task, not sequence): final error <= 5: "
+            f"{'met' if worst <= 5 else 'NOT met'} (max {worst:.1f})"
+        )
+    nod = [r for e in ENVS for r in by.get((e, "auto-nodither"), [])]
+    if nod:
+        on = np.mean([r["mean_distance_last10_px"] for r in auto])
+        off = np.mean([r["mean_distance_last10_px"] for r in nod])
+        print(
+            f"  dither cost: mean distance over the last 10 s {on:.2f} px with,"
+            f" {off:.2f} px without"
+        )
+    print("\nangle measurement error against the probe, IIR 0.95 trials (rms deg, count):")
+    for env in ENVS:
+        rs = by.get((env, "iir0.95"), [])
+        w1 = _median([r.get("meas_rms_w1_deg") for r in rs])
+        w4 = _median([r.get("meas_rms_w4_deg") for r in rs])
+        n1 = sum(r.get("meas_n_w1", 0) for r in rs)
+        n4 = sum(r.get("meas_n_w4", 0) for r in rs)
+        print(f"  {env:9s} per frame {w1:6.1f} ({n1})   windowed x4 {w4:6.1f} ({n4})")
+
+
+def main() -> None:
+    """Run the trials in ``--jobs`` processes and print the table and the targets."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=70.0)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    jobs = [
+        (lab, env, s, args.seconds) for env in ENVS for lab in ESTIMATORS for s in range(args.seeds)
+    ]
+    jobs += [
+        (f"{lab}@drift", "one-bend", s, args.seconds)
+        for lab in ("auto", "iir0.95")
+        for s in range(args.seeds)
+    ]
+    with mp.get_context("spawn").Pool(args.jobs) as pool:
+        rows = pool.map(_one, jobs, chunksize=1)
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh, indent=1)
+    _report(rows, args.seeds)
+
+
+if __name__ == "__main__":
+    main()
