@@ -62,17 +62,27 @@ def recording(tmp_path_factory):
     with Recorder(root, n_tendons=4, meta={"source": "synthetic"}) as rec:
         for k in range(K):
             meas = src["theta_meas_rad"][k]
-            rec.write(
-                src["t_s"][k],
+            seen, (tx, ty) = bool(src["seen"][k]), src["target_px"][k]
+            h, w = src["frames"][k].shape[:2]
+            rec.write_row(
                 src["frames"][k],
-                command_px=src["command_px"][k],
-                q_setpoint_mm=src["q_setpoint_mm"][k],
-                q_motor_mm=src["q_motor_mm"][k],
-                flow_px=None if k == 0 else src["flow_px"][k],
-                flow_valid=k > 0,
-                target_px=src["target_px"][k] if src["seen"][k] else None,
-                theta_hat_rad=src["theta_hat_rad"][k],
-                theta_meas_rad=None if np.isnan(meas) else meas,
+                {
+                    "t_s": src["t_s"][k],
+                    "cmd_x_px": src["command_px"][k][0],
+                    "cmd_y_px": src["command_px"][k][1],
+                    **{f"q{i}_mm": v for i, v in enumerate(src["q_setpoint_mm"][k])},
+                    **{f"q{i}_motor_mm": v for i, v in enumerate(src["q_motor_mm"][k])},
+                    "flow_x_px": None if k == 0 else src["flow_px"][k][0],
+                    "flow_y_px": None if k == 0 else src["flow_px"][k][1],
+                    "flow_valid": k > 0,
+                    "target_x_px": tx if seen else None,
+                    "target_y_px": ty if seen else None,
+                    "distance_px": math.hypot(tx - (w - 1) / 2, ty - (h - 1) / 2) if seen else None,
+                    "theta_hat_deg": math.degrees(src["theta_hat_rad"][k]),
+                    "theta_meas_deg": None if np.isnan(meas) else math.degrees(meas),
+                    "held": False,
+                    "reason": "",
+                },
             )
     meta = json.loads((root / "meta.json").read_text())
     meta["start_unix_ns"] = START_NS  # a known wall clock, to check the stamps exactly

@@ -140,6 +140,9 @@ def fake_robot(
     allow_remote: bool = typer.Option(
         False, "--allow-remote", help="Allow listening on a non-loopback address."
     ),
+    lockstep: bool = typer.Option(
+        False, "--lockstep", help="One frame per set-point, stamped with simulated time."
+    ),
     key: Path | None = _KEY_OPTION,
     plant: str | None = _PLANT_OPTION,
 ) -> None:
@@ -159,6 +162,7 @@ def fake_robot(
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
+        lockstep=lockstep,
         key_file=None if key is None else str(key),
         emit=_emit_json,
         plant=plant,
@@ -183,7 +187,7 @@ def dynamixel_sim(
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
     from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
-    from continuum_servo.hardware.servo import load_rig
+    from continuum_servo.hardware.rig import load_rig
 
     if not mm_per_rev > 0:
         raise InputError(f"--mm-per-rev: must be > 0, got {mm_per_rev}")
@@ -229,6 +233,7 @@ def _estimator_for_session(
     name: str, alpha: float | None, items: list[str] | None, load: Path | None
 ) -> tuple[object, dict]:
     """The servo's or teleop's estimator and its meta, validated (InputError: exit 2)."""
+    from continuum_servo.adaptation import DEFAULT_ALPHA
     from continuum_servo.estimate_file import build_estimator, load_estimate, parse_estimator_params
 
     if alpha is not None and name != "iir":
@@ -237,7 +242,7 @@ def _estimator_for_session(
     if "alpha" in params:
         raise InputError("--estimator-param: give alpha with --alpha")
     if name == "iir":
-        params["alpha"] = 0.95 if alpha is None else alpha
+        params["alpha"] = DEFAULT_ALPHA if alpha is None else alpha
         _estimator("iir", {"alpha": params["alpha"]})  # a bad alpha names --alpha
     initial = None if load is None else load_estimate(load, name)
     estimator = build_estimator(name, params, initial=initial)
@@ -277,8 +282,9 @@ def servo(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
+    from continuum_servo.app import servo_session
     from continuum_servo.estimate_file import save_estimate as write_estimate
-    from continuum_servo.hardware.servo import load_rig, servo_session
+    from continuum_servo.hardware.rig import load_rig
 
     est, meta = _estimator_for_session(estimator, alpha, estimator_param, load_estimate)
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
@@ -406,9 +412,9 @@ def teleop(
         columns += ["frames_used", "theta_hat_deg", "true_roll_deg"]
         typer.echo(markdown_table(rows, columns), nl=False)
         return
+    from continuum_servo.app import teleop_session
     from continuum_servo.estimate_file import save_estimate as write_estimate
-    from continuum_servo.hardware.servo import load_rig
-    from continuum_servo.teleop import teleop_session
+    from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
