@@ -34,6 +34,7 @@ from continuum_servo.adaptation import (
 )
 from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControllerConfig, ServoController
+from continuum_servo.correction import CORRECTION_NAMES
 from continuum_servo.geometry import polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
@@ -219,13 +220,13 @@ class TrialRecord:
         Wall-clock time spent in each stage: ``render`` (simulator step, rendering and
         fault injection), ``safety`` (frame gate and watchdog), ``detect`` (marker),
         ``track`` (KLT and image motion), ``control``.
-    scale_hat, anisotropy_hat : ndarray, shape (T,)
-        The estimator's learned gain and anisotropy (1 for the rotation estimators).
-    true_matrix : ndarray, shape (T, 2, 2)
-        The latest probe of the plant's small-signal ``M`` at frame k (NaN before the
-        first probe or without probes).
     image_size_px : tuple of int
         ``(width, height)`` of the camera.
+    scale_hat, anisotropy_hat : ndarray, shape (T,), or None
+        The estimator's learned gain and anisotropy (1 for the rotation estimators).
+    true_matrix : ndarray, shape (T, 2, 2), or None
+        The latest probe of the plant's small-signal ``M`` at frame k (NaN before the
+        first probe or without probes).
     """
 
     config: TrialConfig
@@ -250,10 +251,10 @@ class TrialRecord:
     faults: tuple[str, ...]
     wall_s: float
     stage_s: dict[str, float]
-    scale_hat: NDArray[np.float64]
-    anisotropy_hat: NDArray[np.float64]
-    true_matrix: NDArray[np.float64]
     image_size_px: tuple[int, int] = (400, 380)
+    scale_hat: NDArray[np.float64] | None = None
+    anisotropy_hat: NDArray[np.float64] | None = None
+    true_matrix: NDArray[np.float64] | None = None
 
     @property
     def env(self) -> str:
@@ -277,6 +278,8 @@ class TrialRecord:
             return f"alpha = {self.alpha:g}"
         if self.estimator == "none":
             return "none (alpha = 1)"
+        if self.estimator in CORRECTION_NAMES:  # no alpha: they correct gain too
+            return self.estimator
         return f"{self.estimator} (alpha = {self.alpha:g})"
 
     @property
@@ -296,7 +299,7 @@ class TrialRecord:
         The correction an estimator should reach is ``-phi`` (NaN before a probe).
         """
         out = np.full(self.n_frames, np.nan)
-        for k, m in enumerate(self.true_matrix):
+        for k, m in enumerate(() if self.true_matrix is None else self.true_matrix):
             if np.all(np.isfinite(m)):
                 out[k] = polar_parts(m)[0]
         return out
