@@ -472,6 +472,7 @@ _OPTION_OF_FIELD = {
     "estimators": "--estimator",
     "first_seed": "--seed",
     "seeds": "--seeds",
+    "dwell_s": "--dwell",
 }
 
 
@@ -559,6 +560,10 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TASK_OPTION = typer.Option(
+    "target", "--task", help="target (the paper's) or sequence (5 markers, docs/method.md)."
+)
+_DWELL_OPTION = typer.Option(10.0, "--dwell", help="Seconds on each target of a sequence.")
 _TARGET_OPTION = typer.Option(
     "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
 )
@@ -602,6 +607,8 @@ def reproduce(
     ),
     progress: bool = _PROGRESS_OPTION,
     target: str = _TARGET_OPTION,
+    task: str = _TASK_OPTION,
+    dwell: float = _DWELL_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
 ) -> None:
@@ -641,6 +648,8 @@ def reproduce(
             "faults": faults,
             "plant": plant,
             "target": target,
+            "task": task,
+            "dwell_s": dwell,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -679,6 +688,8 @@ def run(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
     target: str = _TARGET_OPTION,
+    task: str = _TASK_OPTION,
+    dwell: float = _DWELL_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.estimate_file import build_estimator, parse_estimator_params
@@ -692,6 +703,8 @@ def run(
         raise InputError("--estimator-param: 'broyden' takes no estimator parameters")
     if "alpha" in params:
         raise InputError("--estimator-param: give alpha with --alpha")
+    if estimator == "iir":
+        _estimator("iir", {"alpha": alpha})  # a bad alpha names --alpha
     if estimator != "broyden":
         build_estimator(estimator, {**params, **({"alpha": alpha} if estimator == "iir" else {})})
     data = {
@@ -705,6 +718,8 @@ def run(
         "faults": faults,
         "plant": plant,
         "target": target,
+        "task": task,
+        "dwell_s": dwell,
     }
     spec = _from_options(TrialSpec, data)
     view = _rerun(rerun, rerun_save)
@@ -717,6 +732,8 @@ def run(
         faults=faults,
         plant=spec.plant,
         target=spec.target,
+        task=spec.task,
+        dwell_s=spec.dwell_s,
     )
     out_dir = out or _default_out()
     result = run_study(

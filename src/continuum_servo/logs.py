@@ -64,8 +64,9 @@ BASE_COLUMNS = (
     "cmd_y_px",
 )
 
-ESTIMATE_COLUMNS = ("scale_hat", "anisotropy_hat")
-"""The estimator's learned gain and anisotropy (1 for the rotation estimators)."""
+ESTIMATE_COLUMNS = ("scale_hat", "anisotropy_hat", "target_index")
+"""The estimator's learned gain and anisotropy (1 for the rotation estimators), and the
+index of the task's active target (:mod:`continuum_servo.tasks`)."""
 TRUTH_COLUMNS = ("true_rotation_deg", "true_scale", "true_anisotropy")
 """The polar parts of the simulator's probed small-signal ``M`` (docs/method.md)."""
 
@@ -176,6 +177,7 @@ def step_row(
         "faults": None if truth is None else truth.faults,
         "scale_hat": _finite(out.scale_hat),
         "anisotropy_hat": _finite(out.anisotropy_hat),
+        "target_index": int(step.target.index),
         **_true_polar(truth),
     }
     motors = truth.q_motor_mm if q_motor_mm is None and truth is not None else q_motor_mm

@@ -61,6 +61,8 @@ class TrialSpec(FrozenModel):
     estimator: StudyEstimator = "iir"
     alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
     estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
@@ -83,7 +85,8 @@ class TrialSpec(FrozenModel):
         """File-name-safe identifier, e.g. ``one-bend_iir_a0.95_s0``."""
         env = Path(self.env).stem if self.env.endswith(".toml") else self.env
         alpha = f"_a{self.alpha:g}" if self.estimator == "iir" else ""
-        return f"{env}_{self.estimator}{alpha}_s{self.seed}"
+        task = "" if self.task == "target" else f"_{self.task}"
+        return f"{env}_{self.estimator}{alpha}{task}_s{self.seed}"
 
 
 class StudyConfig(FrozenModel):
@@ -93,6 +96,8 @@ class StudyConfig(FrozenModel):
     alphas: tuple[float, ...] = PAPER_ALPHAS
     estimators: tuple[ExtraEstimator, ...] = ()
     estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
@@ -123,6 +128,8 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "faults": cfg.faults,
         "target": cfg.target,
         "plant": cfg.plant,
+        "task": cfg.task,
+        "dwell_s": cfg.dwell_s,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
@@ -171,6 +178,8 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
         "seconds": spec.seconds,
         "seed": spec.seed,
         "target": spec.target,
+        "task": spec.task,
+        "dwell_s": spec.dwell_s,
     }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)

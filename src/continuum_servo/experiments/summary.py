@@ -24,6 +24,7 @@ from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.trial import TrialRecord
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text, markdown_table
+from continuum_servo.tasks import target_metrics
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -48,6 +49,8 @@ SUMMARY_COLUMNS = (
     "theta_hat_std_last_10s_deg",
     "true_rotation_correction_deg",
     "theta_hat_error_final_deg",
+    "task",
+    "path_efficiency_mean",
 )
 
 
@@ -91,7 +94,20 @@ def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str,
             _circular_std_deg(record.theta_hat_rad[last10]) if n else None
         ),
         **_final_truth_fields(record),
+        **_task_fields(spec, record),
         "csv": f"trials/{spec.trial_id}.csv",
+    }
+
+
+def _task_fields(spec: TrialSpec, record: TrialRecord) -> dict[str, Any]:
+    """``task``, ``targets`` and ``path_efficiency_mean`` (targets 2 onward, converged)."""
+    index = np.zeros(record.n_frames, int) if record.target_index is None else record.target_index
+    targets = target_metrics(record.t_s, record.true_target_px, record.centre_px, index)
+    later = [t["path_efficiency"] for t in targets[1:] if t["path_efficiency"] is not None]
+    return {
+        "task": spec.task,
+        "targets": targets,
+        "path_efficiency_mean": float(np.mean(later)) if later else None,
     }
 
 
@@ -177,6 +193,7 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
         scale_hat=_column(rows, "scale_hat"),
         anisotropy_hat=_column(rows, "anisotropy_hat"),
         true_matrix=_true_matrix_from_csv(rows),
+        target_index=np.nan_to_num(_column(rows, "target_index")).astype(np.int64),
         image_size_px=(camera.width_px, camera.height_px),
     )
 

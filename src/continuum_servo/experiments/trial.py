@@ -32,9 +32,10 @@ from continuum_servo.adaptation import (
     kalman_steady_state,
     make_estimator,
 )
-from continuum_servo.config import FrozenModel
+from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.correction import CORRECTION_NAMES
+from continuum_servo.errors import InputError
 from continuum_servo.geometry import polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
@@ -43,7 +44,9 @@ from continuum_servo.logs import FrameTruth
 from continuum_servo.loop import LoopConfig, LoopStep, ServoLoop, make_target
 from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
+from continuum_servo.sim.environment import SceneConfig
 from continuum_servo.sim.truth import probe_true_matrix
+from continuum_servo.tasks import SEQUENCE_LAYOUT_PX, SequenceTarget
 from continuum_servo.vision import TrackerConfig
 from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
@@ -117,6 +120,12 @@ class TrialConfig(FrozenModel):
         Probe the plant's small-signal ``M`` every this many frames (5: 6 Hz at 30 fps;
         0: never), :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
         for the logs only; it never reaches the controller.
+    task : {"target", "sequence"}
+        ``target``: the scene's marker (the paper's task); ``sequence``: five ArUco
+        markers (:data:`continuum_servo.tasks.SEQUENCE_LAYOUT_PX`), marker ``i`` the
+        target from ``i * dwell_s`` on (:class:`~continuum_servo.tasks.SequenceTarget`).
+    dwell_s : float
+        Time on each target of a sequence, s.
     """
 
     env: str | Environment = "one-bend"
@@ -133,6 +142,8 @@ class TrialConfig(FrozenModel):
     safety: SafetyConfig = LoopConfig().safety
     target: str = "marker"
     truth_every_frames: int = Field(5, ge=0, le=30)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
 
     @field_validator("target")
     @classmethod
@@ -145,6 +156,8 @@ class TrialConfig(FrozenModel):
             raise ValueError(f"alpha applies to estimator 'iir' only, not {self.estimator!r}")
         if "alpha" in self.estimator_params:
             raise ValueError("give alpha as the 'alpha' field, not in estimator_params")
+        if self.task == "sequence" and self.target != "marker":
+            raise ValueError("task 'sequence' runs on the scene's markers: target must be 'marker'")
         return self
 
     def environment(self) -> Environment:
@@ -155,6 +168,15 @@ class TrialConfig(FrozenModel):
         env = self.env if isinstance(self.env, Environment) else load_environment(self.env)
         if parse_target(self.target).is_patch:
             env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
+        if self.task == "sequence":
+            if env.scene.marker != "aruco":
+                raise InputError(f"--task sequence: needs ArUco markers, not {env.scene.marker!r}")
+            layout = {"marker_offset_px": SEQUENCE_LAYOUT_PX[0]}
+            layout["sequence_offsets_px"] = SEQUENCE_LAYOUT_PX[1:]
+            scene = model_from_mapping(
+                SceneConfig, {**env.scene.model_dump(), **layout}, "--task sequence"
+            )
+            env = env.model_copy(update={"scene": scene})
         return env
 
     def make_estimator(self) -> OrientationEstimator:
@@ -227,6 +249,8 @@ class TrialRecord:
     true_matrix : ndarray, shape (T, 2, 2), or None
         The latest probe of the plant's small-signal ``M`` at frame k (NaN before the
         first probe or without probes).
+    target_index : ndarray of int, shape (T,), or None
+        The active target of the task (0 for the single-target task).
     """
 
     config: TrialConfig
@@ -255,6 +279,7 @@ class TrialRecord:
     scale_hat: NDArray[np.float64] | None = None
     anisotropy_hat: NDArray[np.float64] | None = None
     true_matrix: NDArray[np.float64] | None = None
+    target_index: NDArray[np.int64] | None = None
 
     @property
     def env(self) -> str:
@@ -367,7 +392,10 @@ class Trial:
             self.estimator,
             camera=env.pinhole_camera,
         )
-        self.target = make_target(config.target, env.scene.marker, seed=config.seed)
+        self.target: Any = make_target(config.target, env.scene.marker, seed=config.seed)
+        if config.task == "sequence":
+            n_targets = 1 + len(env.scene.sequence_offsets_px)
+            self.target = SequenceTarget(n_targets, config.dwell_s, env.scene.marker_id)
         self.loop = ServoLoop(controller, self.target, config.loop)
         self.sim = FaultyCatheter(
             SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed
@@ -392,6 +420,8 @@ class Trial:
                 step = self.loop.step(sim.t_s, delivery, q)
                 q = step.q_setpoint_mm
                 _patch_truth(self.target, sim)
+                if isinstance(self.target, SequenceTarget):  # the truth follows the task
+                    sim.sim.set_target_marker(self.target.index_at(step.t_s))
                 if every and k % every == 0:
                     jac = self.loop.controller.jacobian.matrix(q, step.target_px)
                     true_m = probe_true_matrix(sim.sim, jac)
@@ -413,6 +443,10 @@ class Trial:
         finally:
             self.wall_s += clock() - start
         return self.record()
+
+    def _target_index(self, t_s: float) -> int:
+        """The task's active target at ``t_s`` (its schedule, also on held periods)."""
+        return self.target.index_at(t_s) if isinstance(self.target, SequenceTarget) else 0
 
     def frame_of(self, step: LoopStep) -> NDArray[np.uint8]:
         """The period's frame as a camera image: what arrived, or black if none did."""
@@ -453,12 +487,9 @@ class Trial:
             scale_hat=np.array([s.output.scale_hat for s in steps], dtype=np.float64),
             anisotropy_hat=np.array([s.output.anisotropy_hat for s in steps], dtype=np.float64),
             true_matrix=np.array(
-                [
-                    np.full((2, 2), np.nan) if t.true_matrix is None else t.true_matrix
-                    for t in truths
-                ],
-                dtype=np.float64,
+                [_nan_if_none(t.true_matrix, (2, 2)) for t in truths], dtype=np.float64
             ).reshape(-1, 2, 2),
+            target_index=np.array([self._target_index(s.t_s) for s in steps], dtype=np.int64),
             image_size_px=(camera.width_px, camera.height_px),
         )
 

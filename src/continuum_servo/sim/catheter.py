@@ -303,6 +303,15 @@ class SimulatedCatheter:
         mm_per_px = (self.plane_z_mm - self.tip2base[2, 3]) / self.camera.focal_px
         self._target = (point, float(size_px) * mm_per_px)
 
+    def set_target_marker(self, index: int) -> None:
+        """Make marker ``index`` of the scene the target: 0 the marker, ``k`` the k-th of
+        ``scene.sequence_offsets_px`` (the sequence task's active target)."""
+        if index == 0:
+            self._target = None
+            return
+        x, y = self.fixture.sequence_centres_mm[index - 1]
+        self._target = (np.array([x, y, self.plane_z_mm]), self.fixture.marker_size_mm)
+
     @property
     def has_target_point(self) -> bool:
         """Whether :meth:`set_target_point` chose the target (else it is the marker)."""

@@ -153,11 +153,18 @@ class SceneConfig(FrozenModel):
     marker_offset_px: tuple[float, float] | None = None
     marker_offset_min_px: float = Field(default=80.0, ge=0.0, le=1000.0)
     marker_offset_max_px: float = Field(default=130.0, ge=0.0, le=1000.0)
+    # Further ArUco markers (ids marker_id + 1, + 2, ...) at these offsets from the image
+    # centre in the view at rest: the sequence task's targets after the first.
+    sequence_offsets_px: tuple[tuple[float, float], ...] = ()
 
     @model_validator(mode="after")
     def _offset_range(self) -> SceneConfig:
         if self.marker_offset_max_px < self.marker_offset_min_px:
             raise ValueError("marker_offset_max_px must be >= marker_offset_min_px")
+        if self.sequence_offsets_px and self.marker != "aruco":
+            raise ValueError("sequence_offsets_px needs marker = 'aruco'")
+        if self.marker_id + len(self.sequence_offsets_px) > 49:
+            raise ValueError("marker_id + len(sequence_offsets_px) must be <= 49")
         return self
 
 

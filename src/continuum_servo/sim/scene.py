@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from continuum_servo.camera import PinholeCamera
+from continuum_servo.errors import InputError
 from continuum_servo.sim.environment import SceneConfig, read_texture
 
 __all__ = ["Fixture", "build_fixture", "generate_texture"]
@@ -43,12 +44,15 @@ class Fixture:
     marker_size_mm : float
         Side of the ArUco marker's black square as drawn (whole texels) or the dot's
         diameter, mm.
+    sequence_centres_mm : tuple of ndarray, shape (2,) each
+        Centres of the further ArUco markers (``scene.sequence_offsets_px``), mm.
     """
 
     texture: NDArray[np.uint8]
     px_per_mm: float
     marker_centre_mm: NDArray[np.float64]
     marker_size_mm: float
+    sequence_centres_mm: tuple[NDArray[np.float64], ...] = ()
 
     @property
     def centre_px(self) -> NDArray[np.float64]:
@@ -196,8 +200,16 @@ def build_fixture(scene: SceneConfig, camera: PinholeCamera, rng: np.random.Gene
         centre_tex, size_px = _draw_aruco(
             tex, centre_tex, scene.marker_size_mm * s, scene.marker_id
         )
-    marker_mm = (centre_tex - np.array([(w - 1) / 2.0, (h - 1) / 2.0])) / s
-    return Fixture(tex, s, marker_mm, size_px / s)
+    origin = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    marker_mm = (centre_tex - origin) / s
+    sequence = []
+    for i, offset in enumerate(scene.sequence_offsets_px, start=1):
+        at = origin + np.asarray(offset, float) * scene.fixture_distance_mm / camera.focal_px * s
+        if np.any(at - half < 0) or at[0] + half > w - 1 or at[1] + half > h - 1:
+            raise InputError(f"scene.sequence_offsets_px: marker {i} falls off the fixture")
+        centre, _ = _draw_aruco(tex, at, scene.marker_size_mm * s, scene.marker_id + i)
+        sequence.append((centre - origin) / s)
+    return Fixture(tex, s, marker_mm, size_px / s, tuple(sequence))
 
 
 def _draw_aruco(
