@@ -44,8 +44,11 @@ def test_jitter_between_samples_is_not_path():
     jitter = np.zeros((n, 2))
     jitter[1::5, 1] = 3.0  # off the samples taken every 5th frame
     assert path_efficiency(path + jitter, 0, n - 1) == pytest.approx(1.0)
-    # sampled every frame, the same jitter would count: 12 excursions of 6 px
-    assert path_efficiency(path + jitter, 0, n - 1, every=1) == pytest.approx(80 / (80 + 72))
+    # sampled every frame, the same jitter would count: each of the 12 excursions
+    # turns two steps of dx = 4/3 px into two of sqrt(dx^2 + 3^2)
+    dx = 80.0 / 60.0
+    length = 80.0 + 12 * (2 * math.hypot(dx, 3.0) - 2 * dx)
+    assert path_efficiency(path + jitter, 0, n - 1, every=1) == pytest.approx(80.0 / length)
 
 
 def test_target_metrics_of_a_synthetic_sequence():
@@ -54,7 +57,7 @@ def test_target_metrics_of_a_synthetic_sequence():
     index = np.repeat([0, 1], 30)
     path = np.empty((60, 2))
     path[:30] = CENTRE + np.outer(np.clip(1.0 - np.arange(30) / 20.0, 0, 1), [0.0, 50.0])
-    path[30:] = CENTRE + [100.0, 0.0]
+    path[30:] = CENTRE + np.array([100.0, 0.0])
     first, second = target_metrics(t, path, CENTRE, index)
     assert first["index"] == 0 and first["converged"] is True
     # within 10 px first at frame 16 (50 (1 - 16/20) = 10)
