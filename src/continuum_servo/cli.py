@@ -119,6 +119,9 @@ def _emit_json(event: dict) -> None:
     typer.echo(json.dumps(event, allow_nan=False))
 
 
+_TARGET_OPTION = typer.Option(
+    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
+)
 _KEY_OPTION = typer.Option(
     None, "--key", help="Pre-shared key file (authenticated link; needed off loopback)."
 )
@@ -255,7 +258,10 @@ def servo(
         ..., "--camera", help="Camera index, stream URL, video file, image folder, or 'robot'."
     ),
     robot: str | None = typer.Option(
-        None, "--robot", help="Robot URL: udp://127.0.0.1:9870 or serial:///dev/ttyUSB0?baud=N."
+        None,
+        "--robot",
+        help="Robot URL: udp://127.0.0.1:9870, serial:///dev/ttyUSB0?baud=N, or "
+        "dynamixel:///dev/ttyUSB0?ids=1,2,3,4&baud=N&mm_per_rev=X.",
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
     estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
@@ -280,6 +286,7 @@ def servo(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str = _TARGET_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
     from continuum_servo.app import servo_session
@@ -289,11 +296,16 @@ def servo(
     est, meta = _estimator_for_session(estimator, alpha, estimator_param, load_estimate)
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
+    from continuum_servo.loop import make_target
+
+    rig_config = load_rig(None if rig is None else str(rig))
     try:
         servo_session(
             camera=camera,
             robot=robot,
-            rig=load_rig(None if rig is None else str(rig)),
+            rig=rig_config,
+            target=make_target(target, rig_config.marker),
+            meta={"target": target},
             estimator=est,
             estimator_meta=meta,
             dry_run=dry_run,
@@ -377,7 +389,9 @@ def teleop(
     camera: str | None = typer.Option(
         None, "--camera", help="Camera index, URL, video, folder, or 'robot'."
     ),
-    robot: str | None = typer.Option(None, "--robot", help="Robot URL (udp:// or serial://)."),
+    robot: str | None = typer.Option(
+        None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
+    ),
     alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
     estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
     estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
@@ -393,8 +407,17 @@ def teleop(
     key: Path | None = _KEY_OPTION,
     rerun: bool = _RERUN_OPTION,
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
+    target: str | None = typer.Option(
+        None,
+        "--target",
+        help="Held while no arrow is: marker, patch:X,Y[,SIZE], patch:auto (key c: centre).",
+    ),
 ) -> None:
-    """Teleoperate in image directions (arrow keys), corrected by the estimator."""
+    """Teleoperate in image directions (arrow keys), corrected by the estimator.
+
+    Key c takes the patch at the image centre as the target: with no arrow held, the
+    servo keeps that feature at the centre (an arrow releases it).
+    """
     from continuum_servo.logs import markdown_table
 
     if measure:
@@ -436,6 +459,7 @@ def teleop(
             allow_remote=allow_remote,
             key_file=None if key is None else str(key),
             rerun=_rerun(rerun, rerun_save),
+            target=target,
             emit=_emit_json,
         )
     finally:  # also after Ctrl-C: what was learnt is kept
@@ -564,9 +588,6 @@ _TASK_OPTION = typer.Option(
     "target", "--task", help="target (the paper's) or sequence (5 markers, docs/method.md)."
 )
 _DWELL_OPTION = typer.Option(10.0, "--dwell", help="Seconds on each target of a sequence.")
-_TARGET_OPTION = typer.Option(
-    "marker", "--target", help="marker, patch:X,Y[,SIZE] or patch:auto (docs/vision.md)."
-)
 
 _ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
 _ADDRESS_OPTION = typer.Option(
