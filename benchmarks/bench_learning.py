@@ -31,6 +31,7 @@ import numpy as np
 from continuum_servo.experiments.outcome import classify_trial
 from continuum_servo.experiments.trial import TrialConfig, run_trial
 from continuum_servo.sim import load_environment
+from continuum_servo.tasks import target_metrics
 
 ENVS = ("no-bend", "one-bend", "two-bend")
 ESTIMATORS: dict[str, dict[str, Any]] = {
@@ -62,10 +63,13 @@ def _angle_errors(command: np.ndarray, flow: np.ndarray, truth_deg: np.ndarray, 
 
 def _one(job: tuple[str, str, int, float]) -> dict[str, Any]:
     label, env_name, seed, seconds = job
-    spec = dict(ESTIMATORS[label.removesuffix("@drift")])
+    base, _, variant = label.partition("@")
+    spec = dict(ESTIMATORS[base])
     env = load_environment(env_name)
-    if label.endswith("@drift"):
+    if variant == "drift":
         env = env.model_copy(update={"name": f"{env_name}-drift", "roll_drift_deg_per_s": 0.5})
+    if variant == "seq":  # five targets over the trial
+        spec.update(task="sequence", dwell_s=seconds / 5.0)
     rec = run_trial(TrialConfig(env=env, seconds=seconds, seed=seed, **spec))
     out = classify_trial(rec.t_s, rec.target_px, rec.centre_px)
     truth = -np.degrees(rec.true_rotation_rad)
@@ -89,6 +93,12 @@ def _one(job: tuple[str, str, int, float]) -> dict[str, Any]:
         "learn_s": float(learn_s),
         "std_last10_deg": float(np.std(_wrap_deg(np.degrees(th - mean)))),
     }
+    if variant == "seq":
+        targets = target_metrics(rec.t_s, rec.true_target_px, rec.centre_px, rec.target_index)
+        eff = [t["path_efficiency"] for t in targets[1:] if t["path_efficiency"] is not None]
+        row["targets"] = targets
+        row["path_efficiency_mean"] = float(np.mean(eff)) if eff else None
+        row["all_converged"] = all(t["converged"] for t in targets)
     if label == "iir0.95":
         for w in (1, 4):
             e = _angle_errors(rec.command_px, rec.flow_px, truth, w)
@@ -148,10 +158,9 @@ def _report(rows: list[dict[str, Any]], seeds: int) -> None:
         f" (max {std:.2f})"
     )
     a75 = [r for e in ENVS for r in by.get((e, "iir0.75"), [])]
-    print(
-        f"  auto learning (error stays < 10 deg) max {max(r['learn_s'] for r in auto):.2f} s "
-        f"vs IIR 0.75 max {max(r['learn_s'] for r in a75):.2f} s"
-    )
+    t_auto = max((r["learn_s"] for r in auto), default=math.nan)
+    t_75 = max((r["learn_s"] for r in a75), default=math.nan)
+    print(f"  auto learning (error stays < 10 deg) max {t_auto:.2f} s vs IIR 0.75 max {t_75:.2f} s")
     drift = [r for r in rows if r["label"] == "auto@drift"]
     if drift:
         worst = max(abs(r["theta_hat_error_final_deg"]) for r in drift)
@@ -167,9 +176,28 @@ def _report(rows: list[dict[str, Any]], seeds: int) -> None:
             f"  dither cost: mean distance over the last 10 s {on:.2f} px with,"
             f" {off:.2f} px without"
         )
+    seq = [r for r in rows if r["label"].endswith("@seq")]
+    if seq:
+        print("\nsequence task (5 targets): path_efficiency_mean per seed, all converged")
+        for env in ENVS:
+            for label in sorted({r["label"] for r in seq}):
+                rs = sorted(
+                    (r for r in seq if r["env"] == env and r["label"] == label),
+                    key=lambda r: r["seed"],
+                )
+                if rs:
+                    effs = [r["path_efficiency_mean"] for r in rs]
+                    ok = all(e is not None and e >= 0.9 for e in effs)
+                    shown = ["-" if e is None else f"{e:.3f}" for e in effs]
+                    print(
+                        f"  {env:9s} {label:14s} {shown} {[r['all_converged'] for r in rs]}"
+                        f"  >= 0.9: {'met' if ok else 'NOT met'}"
+                    )
     print("\nangle measurement error against the probe, IIR 0.95 trials (rms deg, count):")
     for env in ENVS:
         rs = by.get((env, "iir0.95"), [])
+        if not rs:
+            continue
         w1 = _median([r.get("meas_rms_w1_deg") for r in rs])
         w4 = _median([r.get("meas_rms_w4_deg") for r in rs])
         n1 = sum(r.get("meas_n_w1", 0) for r in rs)
@@ -183,21 +211,44 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=70.0)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=None, help="Rows so far, rewritten after each trial.")
+    ap.add_argument("--envs", default=",".join(ENVS))
+    ap.add_argument("--labels", default=",".join(ESTIMATORS), help="Study estimators.")
+    ap.add_argument("--sequence", default="", help="Estimators of the sequence task.")
+    ap.add_argument("--dwell", type=float, default=10.0, help="Sequence: s on each target.")
+    ap.add_argument("--drift", default="", help="Estimators on one-bend at 0.5 deg/s.")
+    ap.add_argument("--report", default=None, help="Only print the report of a --json file.")
     args = ap.parse_args()
+    if args.report:
+        with open(args.report, encoding="utf-8") as fh:
+            _report(json.load(fh), args.seeds)
+        return
+    seeds, envs = range(args.seeds), args.envs.split(",")
+
+    def names(text: str) -> list[str]:
+        return [x for x in text.split(",") if x]
+
     jobs = [
-        (lab, env, s, args.seconds) for env in ENVS for lab in ESTIMATORS for s in range(args.seeds)
+        (lab, env, s, args.seconds) for env in envs for s in seeds for lab in names(args.labels)
     ]
     jobs += [
-        (f"{lab}@drift", "one-bend", s, args.seconds)
-        for lab in ("auto", "iir0.95")
-        for s in range(args.seeds)
+        (f"{lab}@seq", env, s, 5 * args.dwell)
+        for lab in names(args.sequence)
+        for env in envs
+        for s in seeds
     ]
+    jobs += [
+        (f"{lab}@drift", "one-bend", s, args.seconds) for lab in names(args.drift) for s in seeds
+    ]
+    jobs.sort(key=lambda job: job[2])  # seed 0 of everything first: partial runs cover all
+    rows: list[dict[str, Any]] = []
     with mp.get_context("spawn").Pool(args.jobs) as pool:
-        rows = pool.map(_one, jobs, chunksize=1)
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(rows, fh, indent=1)
+        for row in pool.imap_unordered(_one, jobs):
+            rows.append(row)
+            print(json.dumps({k: row[k] for k in ("label", "env", "seed")}), flush=True)
+            if args.json:
+                with open(args.json, "w", encoding="utf-8") as fh:
+                    json.dump(rows, fh, indent=1)
     _report(rows, args.seeds)
 
 

@@ -122,10 +122,9 @@ def test_servo_saves_and_starts_from_the_estimate(tmp_path, capsys, frames_dir):
     assert saved["theta_hat_deg"] != 0.0  # it learnt something from the 20 frames
     code, out, _ = _cli([*base, "--load-estimate", str(path)], capsys)
     assert code == 0
-    first = json.loads(out.strip().splitlines()[0])
-    assert first["event"] == "step" and first["theta_hat_deg"] == pytest.approx(
-        saved["theta_hat_deg"]
-    )
+    events = [json.loads(line) for line in out.strip().splitlines()]
+    first = next(e for e in events if e["event"] == "step")
+    assert first["k"] == 0 and first["theta_hat_deg"] == pytest.approx(saved["theta_hat_deg"])
 
 
 @pytest.mark.parametrize(

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from continuum_servo.experiments.plots import plot_sequence_paths
 from continuum_servo.experiments.trial import TrialConfig, run_trial
 from continuum_servo.sim import Environment, FrictionConfig, SimulatedCatheter
 from continuum_servo.tasks import (
@@ -102,7 +103,7 @@ def test_sequence_scene_shows_every_marker_where_it_was_placed():
         np.testing.assert_allclose(sim.target_px(), fix.px, atol=0.5)
 
 
-def test_sequence_closed_loop_visits_all_targets():
+def test_sequence_closed_loop_visits_all_targets(tmp_path):
     rec = run_trial(
         TrialConfig(
             env=_ideal(120.0), estimator="vector", task="sequence", dwell_s=3.0, seconds=15.0
@@ -113,3 +114,5 @@ def test_sequence_closed_loop_visits_all_targets():
     assert all(t["converged"] for t in targets)
     # the later targets reuse the learnt correction: near-straight approaches
     assert min(t["path_efficiency"] for t in targets[1:]) > 0.85
+    figure = plot_sequence_paths([rec], tmp_path / "paths.png")
+    assert figure is not None and figure.stat().st_size > 5000

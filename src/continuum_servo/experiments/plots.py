@@ -26,7 +26,13 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["TrialSeries", "plot_distance", "plot_target_path", "plot_theta_hat"]
+__all__ = [
+    "TrialSeries",
+    "plot_distance",
+    "plot_sequence_paths",
+    "plot_target_path",
+    "plot_theta_hat",
+]
 
 
 class TrialSeries(Protocol):
@@ -156,6 +162,41 @@ def plot_theta_hat(series: Sequence[TrialSeries], path: str | Path) -> Path:
                 label="true correction (-roll)",
             )
         ax.legend(fontsize=8, loc="best")
+    return _save(fig, path)
+
+
+def plot_sequence_paths(
+    series: Sequence[Any], path: str | Path, *, max_panels: int = 4
+) -> Path | None:
+    """Sequence task: each target's true image path, one colour per target, a panel per trial.
+
+    ``series`` are trial records with a ``target_index`` (T,); trials of a single target
+    are left out. The path of target ``i`` runs from its activation to the end of its
+    dwell; each starts at a dot. Returns the PNG path, or None without a sequence trial.
+    """
+    chosen = [s for s in series if s.target_index is not None and int(np.max(s.target_index)) > 0][
+        :max_panels
+    ]
+    if not chosen:
+        return None
+    fig = _figure((4.2 * len(chosen), 4.2))
+    axes = np.atleast_1d(fig.subplots(1, len(chosen)))
+    for ax, s in zip(axes, chosen, strict=True):
+        w, h = s.image_size_px
+        for i in range(int(np.max(s.target_index)) + 1):
+            xy = s.true_target_px[s.target_index == i]
+            line = ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=f"target {i + 1}")
+            first = np.flatnonzero(np.isfinite(xy[:, 0]))
+            if first.size:
+                ax.plot(*xy[first[0]], "o", color=line[0].get_color(), ms=4)
+        ax.plot((w - 1) / 2, (h - 1) / 2, "k+", ms=12, mew=2)
+        ax.set_xlim(-10, w + 10)
+        ax.set_ylim(h + 10, -10)  # y down, as on screen
+        ax.set_aspect("equal")
+        ax.set_title(f"{s.env}, {s.label}, seed {s.seed}", fontsize=9)
+        ax.set_xlabel("x (px)")
+    axes[0].set_ylabel("y (px)")
+    axes[0].legend(fontsize=7, loc="lower left")
     return _save(fig, path)
 
 

@@ -19,7 +19,12 @@ from typing import Any
 import numpy as np
 
 from continuum_servo.experiments.outcome import classify_trial
-from continuum_servo.experiments.plots import plot_distance, plot_target_path, plot_theta_hat
+from continuum_servo.experiments.plots import (
+    plot_distance,
+    plot_sequence_paths,
+    plot_target_path,
+    plot_theta_hat,
+)
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.trial import TrialRecord
 from continuum_servo.geometry import wrap_angle
@@ -269,4 +274,7 @@ def make_figures(
     path = plot_target_path(series, out / "fig_target_path.png", env=env, alphas=pair)
     if path is not None:
         paths.append(path)
+    sequence = plot_sequence_paths(series, out / "fig_sequence_paths.png")
+    if sequence is not None:
+        paths.append(sequence)
     return paths
