@@ -20,7 +20,7 @@ from continuum_servo.sim.environment import PHYSICS, Environment
 from continuum_servo.sim.physics import mechanics as mech
 from continuum_servo.sim.physics.config import PhysicsConfig
 from continuum_servo.sim.physics.rod import RodArrays
-from continuum_servo.sim.physics.tube import Tube, build_tube, point_at
+from continuum_servo.sim.physics.tube import Tube, build_tube, piece_at, point_at
 from continuum_servo.sim.plant import MotorHunting, clip_setpoint, motor_substep
 
 __all__ = ["PhysicsPlant", "RodModel", "build_rod_model", "stable_step_s"]
@@ -72,6 +72,8 @@ class RodModel:
             PHYSICS.base_roll_deg if cfg.mount_roll_deg is None else cfg.mount_roll_deg
         )
         self.params = self._params(env, radius)
+        centres = np.cumsum(lengths) - 0.5 * lengths
+        self.hints = np.array([piece_at(self.tube.pieces, s) for s in centres[:n_shaft]])
 
     def _params(self, env: Environment, radius: float) -> NDArray[np.float64]:
         cfg = self.cfg
@@ -157,6 +159,7 @@ class RodModel:
             state,
             self.rod_tuple,
             self.tube.pieces,
+            self.hints,
             self.betas,
             self.params,
             q_start_m,
@@ -249,7 +252,7 @@ def stable_step_s(env: Environment) -> float:
     :math:`\ell \sqrt{\rho / (s_a E)}`; bending rotation of an element,
     :math:`\ell \sqrt{\rho s_J / E}`; shear rotation, :math:`a \sqrt{\rho s_J / (\alpha G)}`
     (``s_a`` the axial scale, ``s_J`` the inertia scale, ``a`` the radius); and the tip's
-    mass ``m`` on the ``n`` tendons' axial stiffness ``k``, :math:`2\sqrt{m / (n k)}`.
+    mass (and the section's base) on the tendons' axial stiffness and damping.
     """
     cfg = env.physics
     rho = cfg.density_kg_m3
@@ -268,10 +271,19 @@ def stable_step_s(env: Environment) -> float:
             ell * math.sqrt(rho * cfg.inertia_scale / e),
             a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
         )
-    # The tendons in parallel hold the tip's mass axially (camera head plus half an element).
-    tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho * math.pi * a**2 * ell
-    k_tendons = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
-    return min(out, 2.0 * math.sqrt(tip_m / k_tendons))
+    # The tendons in parallel (stiffness k, damping c) hold the tip's mass axially, and in
+    # coil routing the section's base (its two nodes in series); a damped explicit
+    # oscillator is stable for dt < (2 / w) (sqrt(1 + z^2) - z).
+    rho_a = rho * math.pi * a**2
+    tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho_a * ell
+    base_m = 4.0 / (1.0 / (0.5 * rho_a * (ell + cfg.shaft_element_mm * _MM)) + 1.0 / (rho_a * ell))
+    k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
+    c = env.robot.n_tendons * cfg.tendon_damping_n_s_per_m
+    for m in (tip_m, base_m):
+        w = math.sqrt(k / m)
+        z = c / (2.0 * m * w)
+        out = min(out, 2.0 / w * (math.sqrt(1.0 + z * z) - z))
+    return out
 
 
 def check_physics(env: Environment) -> None:
@@ -404,14 +416,18 @@ class PhysicsPlant:
         return float(wrap_angle(self.model.mount_roll_rad + self.shaft_roll_rad))
 
     @property
-    def bending_rad(self) -> NDArray[np.float64]:
-        """Tip tangent from the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+    def bending_tendon_rad(self) -> NDArray[np.float64]:
+        """Tip tangent from the section's base in the tendons' frame (d1, d2), shape (2,)."""
         q = self.state[2]
         d = q[:, :, self.model.n_shaft] @ q[2, :, -1]
         theta = math.acos(min(1.0, max(-1.0, d[2])))
         phi = math.atan2(d[1], d[0])
-        b = theta * np.array([math.cos(phi), math.sin(phi)])
-        return rotation_matrix(self.model.mount_roll_rad) @ b
+        return theta * np.array([math.cos(phi), math.sin(phi)])
+
+    @property
+    def bending_rad(self) -> NDArray[np.float64]:
+        """Tip tangent from the section's base, ``theta (cos phi, sin phi)`` (camera axes)."""
+        return rotation_matrix(self.model.mount_roll_rad) @ self.bending_tendon_rad
 
     @property
     def tip2base(self) -> NDArray[np.float64]:
