@@ -19,11 +19,17 @@ from typing import Any
 import numpy as np
 
 from continuum_servo.experiments.outcome import classify_trial
-from continuum_servo.experiments.plots import plot_distance, plot_target_path, plot_theta_hat
+from continuum_servo.experiments.plots import (
+    plot_distance,
+    plot_sequence_paths,
+    plot_target_path,
+    plot_theta_hat,
+)
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.trial import TrialRecord
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text, markdown_table
+from continuum_servo.tasks import target_metrics
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -46,6 +52,10 @@ SUMMARY_COLUMNS = (
     "theta_hat_final_deg",
     "true_correction_deg",
     "theta_hat_std_last_10s_deg",
+    "true_rotation_correction_deg",
+    "theta_hat_error_final_deg",
+    "task",
+    "path_efficiency_mean",
 )
 
 
@@ -88,8 +98,51 @@ def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str,
         "theta_hat_std_last_10s_deg": (
             _circular_std_deg(record.theta_hat_rad[last10]) if n else None
         ),
+        **_final_truth_fields(record),
+        **_task_fields(spec, record),
         "csv": f"trials/{spec.trial_id}.csv",
     }
+
+
+def _task_fields(spec: TrialSpec, record: TrialRecord) -> dict[str, Any]:
+    """``task``, ``targets`` and ``path_efficiency_mean`` (targets 2 onward, converged)."""
+    index = np.zeros(record.n_frames, int) if record.target_index is None else record.target_index
+    targets = target_metrics(record.t_s, record.true_target_px, record.centre_px, index)
+    later = [t["path_efficiency"] for t in targets[1:] if t["path_efficiency"] is not None]
+    return {
+        "task": spec.task,
+        "targets": targets,
+        "path_efficiency_mean": float(np.mean(later)) if later else None,
+    }
+
+
+def _final_truth_fields(record: TrialRecord) -> dict[str, float | None]:
+    """``true_rotation_correction_deg`` (last probe) and the signed final error against it.
+
+    The correction an estimator should reach is minus the rotation of the polar
+    decomposition ``M = R(phi) S`` of the plant's probed small-signal ``M``: the
+    rotation nearest to ``M``, what ``R(theta_hat)`` must undo whatever the gain and
+    anisotropy (docs/method.md). ``theta_hat_error_final_deg`` is
+    ``wrap(theta_hat - (-phi))`` at the last frame, in [-180, 180).
+    """
+    phi = record.true_rotation_rad
+    finite = np.flatnonzero(np.isfinite(phi))
+    if finite.size == 0 or record.n_frames == 0:
+        return {"true_rotation_correction_deg": None, "theta_hat_error_final_deg": None}
+    target = float(wrap_angle(-float(phi[finite[-1]])))
+    error = float(wrap_angle(float(record.theta_hat_rad[-1]) - target))
+    return {
+        "true_rotation_correction_deg": math.degrees(target),
+        "theta_hat_error_final_deg": math.degrees(error),
+    }
+
+
+def _true_matrix_from_csv(rows: list[dict[str, str]]) -> np.ndarray:
+    """The probed ``M`` per row, rebuilt as ``s R(phi)`` (its anisotropy is not kept)."""
+    phi = np.radians(_column(rows, "true_rotation_deg"))
+    scale = _column(rows, "true_scale")
+    c, s = scale * np.cos(phi), scale * np.sin(phi)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1).reshape(-1, 2, 2)
 
 
 def _column(rows: list[dict[str, str]], name: str) -> np.ndarray:
@@ -142,6 +195,10 @@ def read_trial_record(csv_path: str | Path, spec: TrialSpec) -> TrialRecord:
         faults=tuple(r.get("faults", "") for r in rows),
         wall_s=0.0,
         stage_s={},
+        scale_hat=_column(rows, "scale_hat"),
+        anisotropy_hat=_column(rows, "anisotropy_hat"),
+        true_matrix=_true_matrix_from_csv(rows),
+        target_index=np.nan_to_num(_column(rows, "target_index")).astype(np.int64),
         image_size_px=(camera.width_px, camera.height_px),
     )
 
@@ -217,4 +274,7 @@ def make_figures(
     path = plot_target_path(series, out / "fig_target_path.png", env=env, alphas=pair)
     if path is not None:
         paths.append(path)
+    sequence = plot_sequence_paths(series, out / "fig_sequence_paths.png")
+    if sequence is not None:
+        paths.append(sequence)
     return paths

@@ -1,0 +1,215 @@
+"""Persistent excitation: a small circular dither of the command once the target is reached.
+
+Near the set-point the controller's commands shrink to the size of the tip's jitter, so
+an estimator that learns from commands and flows stops learning, and a roll that creeps
+after convergence is never followed. :class:`Dither` adds, while the wanted step ``|u|``
+is below ``on_below_px``, a command offset that runs around a circle of radius ``A``
+centred on the set-point (it steps out to the circle when the dither starts and back
+when it stops):
+
+.. math:: d_n(\\varphi) = A\\,\\big(\\cos\\varphi,\\; \\sigma_n \\sin\\varphi\\big),
+          \\qquad \\varphi = 2\\pi k / N, \\quad \\sigma_n = (-1)^n
+
+(``N`` frames a cycle, ``k`` the frame in cycle ``n``). The sense ``sigma`` alternates
+from one cycle to the next: the tendons' backlash and the motors' lag make the tip's
+circle lag the command's by a phase ``phi``, which would read as a rotation of ``-phi``
+in the flow of one sense and ``+phi`` in the other, so over a pair of cycles it cancels.
+
+What is bounded is the tip's true motion, not the command: the backlash's dead band
+(5 to 28 px of command on the presets) has to be taken up before the tip moves at all.
+The amplitude adapts once per cycle from the tip's measured excursion ``E``, the
+radius of its circle at the dither's frequency in the integrated flow, by lock-in
+detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count). It
+starts at ``E* / s_hat`` (the radius that gives ``E*`` without a dead band), grows by
+``min(A / 5, step_px)`` a cycle while ``E`` is below ``E* / 3`` (inside the dead band,
+where ``E`` is tracking noise), by a Newton step ``(E* - E) / (2 s_hat)`` between
+(past the dead band the tip's radius grows as ``s_hat (A - r)``), and shrinks by a
+fifth above ``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the tip's
+circle overshoots by at most ``s_hat step_px`` for one cycle; a dead band of ``2 r``
+px of command is reached after about ``r / step_px`` cycles (28 s for the presets'
+widest, once: the amplitude is kept from one run of the dither to the next);
+``E*`` = ``target_px`` (0.6 px by default, so the tip's circle about where it rested
+stays within 1 px: measured in docs/method.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field, model_validator
+
+from continuum_servo.config import FrozenModel
+
+__all__ = ["Dither", "DitherParams"]
+
+
+class DitherParams(FrozenModel):
+    """Parameters of :class:`Dither`.
+
+    Parameters
+    ----------
+    period_frames : int
+        ``N``, frames per cycle (30: 1 s at 30 fps).
+    target_px : float
+        ``E*``, the wanted radius of the tip's circle in the image, px.
+    start_px : float or None
+        Initial amplitude ``A``, px of command; None: ``E* / s_hat`` when the dither
+        first runs.
+    min_px, max_px : float
+        Bounds on ``A``, px of command.
+    step_px : float
+        Largest growth of ``A`` per cycle, px of command.
+    on_below_px : float
+        The dither runs while the wanted step ``|u|`` (px/frame) is below this (0.25:
+        within 5 px of the target at the default gain 0.05 per frame).
+    """
+
+    period_frames: int = Field(30, ge=4, le=10_000)
+    target_px: float = Field(0.6, gt=0.0, le=10.0)
+    start_px: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    min_px: float = Field(0.2, gt=0.0, allow_inf_nan=False)
+    max_px: float = Field(40.0, gt=0.0, le=1000.0)
+    step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> DitherParams:
+        start = self.min_px if self.start_px is None else self.start_px
+        if not self.min_px <= start <= self.max_px:
+            raise ValueError("need min_px <= start_px <= max_px")
+        return self
+
+
+class Dither:
+    """Circular, sense-alternating dither of the command with an adaptive amplitude.
+
+    Call :meth:`offset_step` once per command (it returns the change of the dither
+    offset to add to this frame's command), and :meth:`observe` with the flow that
+    answers the previous command.
+
+    Parameters
+    ----------
+    params : DitherParams
+    """
+
+    def __init__(self, params: DitherParams | None = None) -> None:
+        self.params = params or DitherParams()
+        self.reset()
+
+    def reset(self) -> None:
+        """Amplitude back to ``start_px``, offset and cycle back to zero."""
+        self.amplitude_px: float | None = self.params.start_px
+        self.last_excursion_px: float | None = None
+        self.active = False
+        self._offset = np.zeros(2)
+        self._cycle = 0
+        self._gain = 1.0
+        self._start_cycle()
+
+    def _start_cycle(self) -> None:
+        self._k = 0
+        self._positions: list[NDArray[np.float64]] = [np.zeros(2)]
+
+    def _offset_at(self, k: int) -> NDArray[np.float64]:
+        phi = 2.0 * math.pi * k / self.params.period_frames
+        sense = 1.0 if self._cycle % 2 == 0 else -1.0
+        return self.amplitude_px * np.array([math.cos(phi), sense * math.sin(phi)])
+
+    def offset_step(self, u_px: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
+        """Change of the dither offset for this frame's command, shape (2,) px.
+
+        Parameters
+        ----------
+        u_px : array_like, shape (2,)
+            The wanted image step; the dither runs while ``|u| < on_below_px``. When it
+            stops, the step takes the offset back to zero.
+        gain : float
+            The estimator's learned gain ``s_hat`` (tip px per command px), which
+            limits how far one amplitude step can push the tip (:meth:`_adapted`).
+        """
+        self._gain = gain if math.isfinite(gain) and gain > 0 else 1.0
+        u = np.asarray(u_px, dtype=np.float64).reshape(2)
+        on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
+        if not on:
+            step = -self._offset
+            self._offset = np.zeros(2)
+            if self.active:  # interrupted: the next run starts a fresh cycle
+                self._start_cycle()
+            self.active = False
+            return step
+        self.active = True
+        if self.amplitude_px is None:
+            prm = self.params
+            self.amplitude_px = min(max(prm.target_px / self._gain, prm.min_px), prm.max_px)
+        self._k += 1
+        new = self._offset_at(self._k)
+        step = new - self._offset
+        self._offset = new
+        if self._k >= self.params.period_frames:
+            self._end_cycle()
+        return step
+
+    def observe(self, flow_px: ArrayLike) -> None:
+        """Integrate the flow answering the last dithered command (the tip's motion, px)."""
+        if not self.active:
+            return
+        v = np.asarray(flow_px, dtype=np.float64).reshape(2)
+        if np.all(np.isfinite(v)) and math.hypot(v[0], v[1]) < 1e3:
+            self._positions.append(self._positions[-1] + v)
+
+    def _end_cycle(self) -> None:
+        p = np.asarray(self._positions)
+        n = self.params.period_frames
+        if len(p) > n // 2:
+            self.last_excursion_px = self.excursion_px(p, n)
+            self.amplitude_px = self._adapted(self.last_excursion_px)
+        self._cycle += 1
+        self._start_cycle()
+
+    def _adapted(self, excursion_px: float) -> float:
+        """Next amplitude from this cycle's excursion ``E`` (see the module docstring).
+
+        Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
+        by ``min(A / 5, step_px)`` per cycle; past it the tip's radius grows as
+        ``s_hat (A - r)``, so a Newton step ``(E* - E) / (2 s_hat)`` (no larger) closes
+        half the gap; above ``E*`` the amplitude shrinks by a fifth.
+        """
+        prm = self.params
+        a = self.amplitude_px
+        if excursion_px > prm.target_px:
+            a *= 0.8
+        elif excursion_px < prm.target_px / 3.0:
+            a += min(0.2 * a, prm.step_px)
+        else:
+            a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / self._gain)
+        return min(max(a, prm.min_px), prm.max_px)
+
+    @staticmethod
+    def excursion_px(positions_px: ArrayLike, period_frames: int) -> float:
+        r"""Radius of the tip's circle at the dither's frequency, from integrated flow.
+
+        Lock-in detection: the positions ``p_k`` (k frames into the cycle), detrended
+        by the line from the first to the last, projected on the fundamental,
+
+        .. math:: a = \frac{2}{N} \sum_k (p_k - \ell_k)\, e^{-2\pi i k / N}, \qquad
+                  E = \sqrt{(|a_x|^2 + |a_y|^2) / 2}
+
+        so tracking noise and the tip's jitter average out (by ``sqrt(N)``) instead of
+        setting a floor, as the largest distance from the line would. A circle of
+        radius ``rho`` traced over ``N`` frames gives ``E = rho``.
+
+        Parameters
+        ----------
+        positions_px : array_like, shape (K, 2)
+            Integrated flow from the cycle's start, px.
+        period_frames : int
+            ``N``.
+        """
+        p = np.asarray(positions_px, dtype=np.float64)
+        s = np.linspace(0.0, 1.0, len(p))[:, None]
+        resid = p - (p[0] + s * (p[-1] - p[0]))
+        phase = np.exp(-2j * np.pi * np.arange(len(p)) / period_frames)
+        a = (2.0 / period_frames) * (phase @ resid)
+        return float(math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
