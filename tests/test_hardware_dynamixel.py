@@ -273,6 +273,22 @@ def test_servo_that_stops_answering_loses_the_robot(bus_factory):
     assert link.counters()["robot_lost"] == 1
 
 
+def test_servo_hardware_error_loses_the_robot_and_is_refused_at_start(bus_factory):
+    bus = bus_factory()
+    link = bus_factory.connect(bus, state_timeout_s=0.2)
+    link.poll()
+    bus.overload(2)  # the servo switches its torque off and flags every reply
+    start = time.monotonic()
+    while link.robot_alive():
+        link.poll()
+        assert time.monotonic() - start < 2.0
+    assert link.errors["read_hardware_alert"] > 0
+    assert not bus.servos[2].torque
+    link.close()
+    with pytest.raises(InputError, match=r"servo id 2 on .*: Hardware error occurred"):
+        bus_factory.connect(bus)
+
+
 def test_close_holds_and_release_switches_torque_off(bus_factory):
     bus = bus_factory()
     link = bus_factory.connect(bus)

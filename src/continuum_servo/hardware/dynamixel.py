@@ -10,8 +10,9 @@ positions per poll. The rules are the other links' (docs/hardware.md, "Dynamixel
   here, and the servos' profile velocity is set to the same rate, so the motors never
   move faster even if a goal jumps;
 - ``robot_alive()`` is false when no sync read succeeded for ``state_timeout_s`` (a
-  servo that stops answering, a cable pulled, CRC errors on every reply): the servo loop
-  then holds and the motors stay at their last goal;
+  servo that stops answering, a cable pulled, CRC errors on every reply, a servo
+  reporting a hardware error): the servo loop then holds and the motors stay at their
+  last goal;
 - :meth:`DynamixelLink.hold` sets every goal to the last present position;
 - on close (and on any error during start-up) the motors hold, then keep torque on
   (``on_exit = "hold"``, the default) or are released (``on_exit = "release"``).
@@ -50,10 +51,12 @@ from continuum_servo.hardware.protocol import State, StateFlags
 
 __all__ = [
     "ADDR_GOAL_POSITION",
+    "ADDR_HARDWARE_ERROR",
     "ADDR_OPERATING_MODE",
     "ADDR_PRESENT_POSITION",
     "ADDR_PROFILE_VELOCITY",
     "ADDR_TORQUE_ENABLE",
+    "ALERT_BIT",
     "EXTENDED_POSITION_MODE",
     "MAX_EXTENDED_TICKS",
     "TICKS_PER_REV",
@@ -74,10 +77,12 @@ __all__ = [
 ADDR_MODEL_NUMBER = 0  # 2 bytes
 ADDR_OPERATING_MODE = 11  # 1 byte, EEPROM: writable with torque off only
 ADDR_TORQUE_ENABLE = 64  # 1 byte
+ADDR_HARDWARE_ERROR = 70  # 1 byte, read-only: bit 5 overload, 2 overheating, 0 voltage
 ADDR_PROFILE_VELOCITY = 112  # 4 bytes, 0.229 rev/min per unit, 0 = unlimited
 ADDR_GOAL_POSITION = 116  # 4 bytes, signed
 ADDR_PRESENT_POSITION = 132  # 4 bytes, signed
 EXTENDED_POSITION_MODE = 4
+ALERT_BIT = 0x80  # status packet error byte: the servo has a hardware error
 TICKS_PER_REV = 4096
 MAX_EXTENDED_TICKS = 1_048_575  # +-256 turns in extended position mode
 PROFILE_VELOCITY_RPM = 0.229  # rev/min per profile-velocity unit
@@ -301,10 +306,6 @@ def profile_velocity_units(rate_limit_mm_s: float, mm_per_rev: float) -> int:
     return max(1, math.floor(60.0 * rate_limit_mm_s / mm_per_rev / PROFILE_VELOCITY_RPM))
 
 
-def _signed32(value: int) -> int:
-    return value - (1 << 32) if value >= 1 << 31 else value
-
-
 def _le32(value: int) -> list[int]:
     return list((int(value) & 0xFFFFFFFF).to_bytes(4, "little"))
 
@@ -379,10 +380,10 @@ class DynamixelBus:
                 break
         return (value[0] if value else None), result, error
 
-    def ping(self, motor_id: int) -> str | None:
-        """None if the servo answers, else why not (the SDK's words, one line)."""
+    def ping(self, motor_id: int) -> tuple[bool, str | None]:
+        """Whether the servo answers, and the problem it reports or why it does not."""
         _, result, error = self._exchange(lambda: self.packet.ping(self.port, motor_id))
-        return self._problem(result, error)
+        return result == self.sdk.COMM_SUCCESS, self._problem(result, error)
 
     def write(self, motor_id: int, address: int, size: Literal[1, 4], value: int) -> str | None:
         """Write and wait for the status packet; None on success, else the problem."""
@@ -414,15 +415,25 @@ class DynamixelBus:
         return None
 
     def read_positions(self) -> NDArray[np.int64] | str:
-        """Present positions (m,) ticks of :attr:`ids` by one sync read, or the failure reason."""
-        result = self.reader.txRxPacket()
+        """Present positions (m,) ticks of :attr:`ids` by one sync read, or the failure reason.
+
+        ``GroupSyncRead.txPacket`` sends the SYNC_READ; the replies are read with the
+        packet handler's ``readRx``, as ``GroupSyncRead.rxPacket`` does, but keeping
+        each reply's error byte: a servo whose alert bit is set (overload, overheating,
+        voltage: it has switched its own torque off) fails the read as
+        ``hardware_alert``.
+        """
+        result = self.reader.txPacket()
         if result != self.sdk.COMM_SUCCESS:
             return self.reason(result)
         values = []
-        for i in self.ids:
-            if not self.reader.isAvailable(i, ADDR_PRESENT_POSITION, 4):
-                return "rx_missing"
-            values.append(_signed32(self.reader.getData(i, ADDR_PRESENT_POSITION, 4)))
+        for motor_id in self.ids:
+            data, result, error = self.packet.readRx(self.port, motor_id, 4)
+            if result != self.sdk.COMM_SUCCESS:
+                return self.reason(result)
+            if error & ALERT_BIT:
+                return "hardware_alert"
+            values.append(int.from_bytes(bytes(data[:4]), "little", signed=True))
         return np.array(values, dtype=np.int64)
 
     def write_goals(self, ticks: ArrayLike) -> str | None:
@@ -702,12 +713,14 @@ def open_dynamixel_link(
     bus = DynamixelBus(url, option=option)
     try:
         for motor_id in url.ids:
-            problem = bus.ping(motor_id)
-            if problem is not None:
+            answered, problem = bus.ping(motor_id)
+            if not answered:
                 raise InputError(
                     f"{option}: servo id {motor_id} on {url.device} does not answer at "
                     f"{url.baud} baud: {problem}"
                 )
+            if problem is not None:
+                raise InputError(f"{option}: servo id {motor_id} on {url.device}: {problem}")
         try:
             motors, start = _start(bus, rig, url, rate_limit_mm_s)
         except RuntimeError as exc:

@@ -18,7 +18,9 @@ closed loop through the real bus.
 Faults: ``reply_crc_error_rate`` corrupts the CRC of that fraction of status packets,
 ``request_crc_error_rate`` flips a bit in that fraction of received instruction packets
 (a unicast instruction then gets a CRC-error status, a broadcast one is dropped), and
-:meth:`SimulatedServoBus.silence` makes a servo stop answering (and stop moving).
+:meth:`SimulatedServoBus.silence` makes a servo stop answering (and stop moving), and
+:meth:`SimulatedServoBus.overload` trips a servo's protection (torque off, the alert bit
+set in its status packets, Hardware Error Status 0x20).
 """
 
 from __future__ import annotations
@@ -40,10 +42,12 @@ from continuum_servo.adaptation import make_estimator
 from continuum_servo.errors import InputError
 from continuum_servo.hardware.dynamixel import (
     ADDR_GOAL_POSITION,
+    ADDR_HARDWARE_ERROR,
     ADDR_OPERATING_MODE,
     ADDR_PRESENT_POSITION,
     ADDR_PROFILE_VELOCITY,
     ADDR_TORQUE_ENABLE,
+    ALERT_BIT,
     EXTENDED_POSITION_MODE,
     MAX_EXTENDED_TICKS,
     PROFILE_VELOCITY_RPM,
@@ -282,6 +286,13 @@ class SimulatedServoBus:
         with self._lock:
             self.servos[motor_id].answering = False
 
+    def overload(self, motor_id: int) -> None:
+        """The servo's overload protection trips: torque off, the alert bit in its replies."""
+        with self._lock:
+            servo = self.servos[motor_id]
+            servo.table[ADDR_HARDWARE_ERROR] = 0x20
+            servo.table[ADDR_TORQUE_ENABLE] = 0
+
     # -- the plant ------------------------------------------------------------------------
     def present_ticks(self) -> NDArray[np.int64]:
         """Present positions (m,) ticks, in id order."""
@@ -435,6 +446,8 @@ class SimulatedServoBus:
                     servo.write(address, rest[k + 1 : k + 1 + size])
 
     def _reply(self, motor_id: int, error: int, params: bytes = b"") -> None:
+        if self.servos[motor_id].table[ADDR_HARDWARE_ERROR]:
+            error |= ALERT_BIT
         packet = status_packet(motor_id, error, params)
         if self.rng.random() < self.reply_crc_error_rate:
             packet = packet[:-1] + bytes([packet[-1] ^ 0xFF])
