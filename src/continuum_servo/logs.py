@@ -31,11 +31,15 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
+from continuum_servo.geometry import polar_parts
+
 if TYPE_CHECKING:
     from continuum_servo.loop import LoopStep
 
 __all__ = [
     "BASE_COLUMNS",
+    "ESTIMATE_COLUMNS",
+    "TRUTH_COLUMNS",
     "FrameTruth",
     "TrialCsvWriter",
     "atomic_write_json",
@@ -59,6 +63,12 @@ BASE_COLUMNS = (
     "cmd_x_px",
     "cmd_y_px",
 )
+
+ESTIMATE_COLUMNS = ("scale_hat", "anisotropy_hat", "target_index")
+"""The estimator's learned gain and anisotropy (1 for the rotation estimators), and the
+index of the task's active target (:mod:`continuum_servo.tasks`)."""
+TRUTH_COLUMNS = ("true_rotation_deg", "true_scale", "true_anisotropy")
+"""The polar parts of the simulator's probed small-signal ``M`` (docs/method.md)."""
 
 
 def trial_csv_columns(n_tendons: int, extra: Sequence[str] = ()) -> list[str]:
@@ -93,12 +103,16 @@ class FrameTruth:
         The motors' positions at the frame.
     faults : str
         Injected faults that struck the frame, joined by ``+`` ("" for none).
+    true_matrix : ndarray, shape (2, 2), or None
+        The plant's small-signal ``M`` from the latest probe
+        (:func:`continuum_servo.sim.truth.probe_true_matrix`), None if never probed.
     """
 
     true_roll_rad: float
     true_target_px: NDArray[np.float64] | None
     q_motor_mm: NDArray[np.float64]
     faults: str = ""
+    true_matrix: NDArray[np.float64] | None = None
 
 
 def _finite(value: float | None) -> float | None:
@@ -133,7 +147,10 @@ def step_row(
         ``theta_meas_deg``, ``flow_x_px``, ``flow_y_px``, ``cmd_x_px``, ``cmd_y_px``,
         ``q{i}_mm``, ``true_roll_deg``, ``held``, ``reason``, ``flow_valid``,
         ``flow_quality``, ``true_target_x_px``, ``true_target_y_px``, ``faults``,
-        and the simulated motors' positions ``q{i}_motor_mm`` (:func:`motor_columns`).
+        the simulated motors' positions ``q{i}_motor_mm`` (:func:`motor_columns`),
+        ``scale_hat``, ``anisotropy_hat`` (the estimator's gain and anisotropy),
+        ``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` (the polar parts of
+        the probed true ``M``; empty without a probe).
     """
     target = step.target_px
     out, motion = step.output, step.motion
@@ -158,11 +175,27 @@ def step_row(
         "true_target_x_px": None if true_target is None else float(true_target[0]),
         "true_target_y_px": None if true_target is None else float(true_target[1]),
         "faults": None if truth is None else truth.faults,
+        "scale_hat": _finite(out.scale_hat),
+        "anisotropy_hat": _finite(out.anisotropy_hat),
+        "target_index": int(step.target.index),
+        **_true_polar(truth),
     }
     motors = truth.q_motor_mm if q_motor_mm is None and truth is not None else q_motor_mm
     if motors is not None:
         row.update(zip(motor_columns(len(motors)), (float(q) for q in motors), strict=True))
     return row
+
+
+def _true_polar(truth: FrameTruth | None) -> dict[str, float | None]:
+    """``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` of the probed ``M``."""
+    if truth is None or truth.true_matrix is None:
+        return dict.fromkeys(TRUTH_COLUMNS)
+    phi, scale, aniso = polar_parts(truth.true_matrix)
+    return {
+        "true_rotation_deg": math.degrees(phi),
+        "true_scale": _finite(scale),
+        "true_anisotropy": _finite(aniso),
+    }
 
 
 def finite_or_none(value: Any) -> Any:
