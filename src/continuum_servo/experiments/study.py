@@ -55,6 +55,8 @@ from continuum_servo.experiments.summary import (
 )
 from continuum_servo.experiments.trial import Trial, TrialRecord
 from continuum_servo.logs import (
+    ESTIMATE_COLUMNS,
+    TRUTH_COLUMNS,
     TrialCsvWriter,
     atomic_write_json,
     motor_columns,
@@ -85,6 +87,8 @@ EXTRA_CSV_COLUMNS = (
     "faults",
     "true_target_x_px",
     "true_target_y_px",
+    *ESTIMATE_COLUMNS,
+    *TRUTH_COLUMNS,
 )
 
 

@@ -25,7 +25,34 @@ from continuum_servo.sim.scene import Fixture, build_fixture
 if TYPE_CHECKING:
     from continuum_servo.sim.physics.plant import PhysicsPlant
 
-__all__ = ["SimulatedCatheter"]
+__all__ = ["SimulatedCatheter", "project_from_pose"]
+
+
+def project_from_pose(
+    tip2base: NDArray[np.float64], points_base_mm: ArrayLike, camera: PinholeCamera
+) -> NDArray[np.float64]:
+    """Image position of base-frame points seen from a tip pose (distortion included).
+
+    Parameters
+    ----------
+    tip2base : ndarray, shape (4, 4)
+        Camera (tip) pose in the base frame, mm.
+    points_base_mm : array_like, shape (..., 3)
+    camera : PinholeCamera
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Pixels ``(x, y)``; NaN for points behind the camera.
+    """
+    p = np.asarray(points_base_mm, dtype=np.float64)
+    p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
+    z = p_cam[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
+    if camera.k1 != 0.0:
+        xy = distort_normalized(xy, camera.k1)
+    return camera.focal_px * xy + camera.centre_px
 
 
 class SimulatedCatheter:
@@ -229,15 +256,7 @@ class SimulatedCatheter:
         ndarray, shape (..., 2)
             Pixels ``(x, y)``; NaN for points behind the camera.
         """
-        pose = self.tip2base
-        p = np.asarray(points_base_mm, dtype=np.float64)
-        p_cam = (p - pose[:3, 3]) @ pose[:3, :3]
-        z = p_cam[..., 2:3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
-        if self.camera.k1 != 0.0:
-            xy = distort_normalized(xy, self.camera.k1)
-        return self.camera.focal_px * xy + self.camera.centre_px
+        return project_from_pose(self.tip2base, points_base_mm, self.camera)
 
     def marker_px(self) -> NDArray[np.float64] | None:
         """Marker centre in the image, shape (2,), or None when it is out of view."""
@@ -283,6 +302,15 @@ class SimulatedCatheter:
         point = self.fixture_point_mm(px)
         mm_per_px = (self.plane_z_mm - self.tip2base[2, 3]) / self.camera.focal_px
         self._target = (point, float(size_px) * mm_per_px)
+
+    def set_target_marker(self, index: int) -> None:
+        """Make marker ``index`` of the scene the target: 0 the marker, ``k`` the k-th of
+        ``scene.sequence_offsets_px`` (the sequence task's active target)."""
+        if index == 0:
+            self._target = None
+            return
+        x, y = self.fixture.sequence_centres_mm[index - 1]
+        self._target = (np.array([x, y, self.plane_z_mm]), self.fixture.marker_size_mm)
 
     @property
     def has_target_point(self) -> bool:
