@@ -1,10 +1,10 @@
 """Cost of the hardware path (target: a 30 fps loop spends well under 1 ms per frame on it).
 
 Run: ``python benchmarks/bench_hardware.py``. Prints per-operation times and rates for
-the wire protocol (encode + decode of a SETPOINT, a STATE), a 400 x 380 gray frame as
-FRAME chunks (raw and PNG: split + reassemble), and the loopback round trip
-SETPOINT -> STATE between a :class:`NetworkRobotLink` and a :class:`RobotReceiver` in
-one process (127.0.0.1 only). Ratios are against the 33.3 ms frame period.
+the wire protocol (encode + decode of a SETPOINT, with and without an HMAC tag, and of a
+STATE), a 400 x 380 gray frame as FRAME chunks (raw and PNG: split + reassemble), and
+the loopback round trip SETPOINT -> STATE between a :class:`NetworkRobotLink` and a
+:class:`RobotReceiver` in one process (127.0.0.1 only). Ratios are against the 33.3 ms frame period.
 """
 
 from __future__ import annotations
@@ -45,11 +45,18 @@ def _time(label: str, fn, n: int) -> float:
 
 def main() -> None:
     q = np.array([0.1, -0.2, 0.3, -0.4])
-    _time(
+    key = bytes(range(32))
+    plain = _time(
         "SETPOINT encode + decode",
         lambda: decode_packet(encode_packet(Setpoint(q), session=1, seq=2, t_s=3.0)),
         20_000,
     )
+    keyed = _time(
+        "SETPOINT encode + decode, HMAC-SHA256 tag",
+        lambda: decode_packet(encode_packet(Setpoint(q), session=1, seq=2, t_s=3.0, key=key), key),
+        20_000,
+    )
+    print(f"{'authentication cost (ratio, same run)':<46s} {keyed / plain:9.2f} x")
     state = State(q, q)
     _time(
         "STATE encode + decode",
@@ -79,7 +86,7 @@ def main() -> None:
     robot = RobotReceiver(Channel(server), n_tendons=4, q_limit_mm=2.0)
     link = NetworkRobotLink(Channel(UdpTransport.client(Endpoint("udp", host=host, port=port))))
     try:
-        accepted = link.channel.filter.accepted
+        accepted = link.channel.accepted
 
         def round_trip() -> None:
             states = accepted["STATE"]
