@@ -484,18 +484,16 @@ def test_teleop_cli_on_the_bus(bus_factory, marker_frames):
     ],
 )
 def test_servo_cli_bad_dynamixel_robot_exits_2_with_one_line(
-    bus_factory, marker_frames, robot, message
+    bus_factory, marker_frames, robot, message, capsys
 ):
     bus = bus_factory()
     bus.silence(3)
     robot = robot.replace("BUS", f"dynamixel://{bus.device}")
-    proc = subprocess.run(
-        [sys.executable, "-m", "continuum_servo.cli", "servo", "--camera", str(marker_frames),
-         "--robot", robot],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert proc.returncode == 2
-    assert proc.stderr.count("\n") == 1 and message in proc.stderr, proc.stderr
+    with pytest.raises(SystemExit) as info:
+        main(["servo", "--camera", str(marker_frames), "--robot", robot])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
     assert not any(s.torque for s in bus.servos.values())
 
 
@@ -504,3 +502,20 @@ def test_camera_robot_is_refused_on_a_dynamixel_bus(capsys):
         main(["servo", "--camera", "robot", "--robot", "dynamixel:///dev/ttyUSB0?ids=1"])
     assert info.value.code == 2
     assert "a Dynamixel bus has none" in capsys.readouterr().err
+
+
+def test_dynamixel_sim_servo_with_a_pair_drive_rig_file(tmp_path, capsys):
+    rig = tmp_path / "pair.toml"
+    rows = ", ".join(f"{{ id = {t.id}, sign = {t.sign}, drive = 'pair' }}" for t in PAIRS.tendons)
+    rig.write_text(f"[dynamixel]\ntendons = [{rows}]\n")
+    argv = ["dynamixel-sim", "--servo", "--rig", str(rig), "--ids", "1,2", "--seconds", "2"]
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--env", "one-bend"])
+    assert info.value.code == 0
+    _, servo, bus = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert servo["setpoints_sent"] > 0
+    assert bus["counts"]["sync_writes"] == servo["link"]["sent"]["SETPOINT"] + 2
+    assert len(bus["present_ticks"]) == 2  # two motors moved four tendons
+    q = np.array(bus["q_motor_mm"])
+    assert np.max(np.abs(q)) > 0.05
+    np.testing.assert_allclose(q[:2], -q[2:], atol=0.01)  # antagonists on one pulley
