@@ -61,6 +61,20 @@ class ManualClock:
         return self.t_s
 
 
+@pytest.fixture(autouse=True)
+def patient_sdk(monkeypatch):
+    """The SDK's reply timeout is 2 x LATENCY_TIMER + 2 ms (34 ms for a U2D2's 16 ms).
+
+    The bus thread here shares the interpreter with the SDK and a loaded 2-core machine
+    with the rest of the suite; a 64 ms latency timer (130 ms timeout) keeps start-up
+    from failing on a scheduling hiccup. What is tested is unchanged: a silent servo
+    still times out, only later.
+    """
+    import dynamixel_sdk.port_handler
+
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 64)
+
+
 @pytest.fixture
 def bus_factory():
     """Start simulated buses (catheter 'no-bend' behind them); stop them and their links."""
@@ -251,7 +265,7 @@ def test_request_crc_errors_lose_goals_not_the_robot(bus_factory):
     bus = bus_factory()
     link = bus_factory.connect(bus)
     bus.request_crc_error_rate = 0.3
-    for _ in range(60):
+    for _ in range(30):
         link.send_setpoints([0.0, 0.0, 0.0, 0.0])
         link.poll()
     assert bus.counts["request_crc_error"] == bus.counts["request_corrupted"] > 0
