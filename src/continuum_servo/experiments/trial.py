@@ -412,7 +412,7 @@ class Trial:
         q = np.zeros(self.env.section.n_tendons)
         start = clock()
         try:
-            delivery = sim.reset(seed=self.config.seed)
+            delivery = sim.reset_delivery(seed=self.config.seed)
             self.render_s += clock() - start
             every = self.config.truth_every_frames
             true_m: NDArray[np.float64] | None = None
@@ -438,7 +438,7 @@ class Trial:
                     on_frame(step, truth)
                 if k + 1 < self.n_frames:
                     t_render = clock()
-                    delivery = sim.step(q)
+                    delivery = sim.step_delivery(q)
                     self.render_s += clock() - t_render
         finally:
             self.wall_s += clock() - start
