@@ -172,3 +172,11 @@ def test_teleop_holds_its_target_option_on_a_terminal(patch_clip):
     steps = [e for e in map(json.loads, proc.stdout.splitlines()) if e["event"] == "step"]
     got = np.array([s["target_px"] for s in steps], dtype=float)
     np.testing.assert_allclose(got, truth, atol=1.0)  # no key pressed: the patch is held
+
+
+def test_teleop_bad_target_exits_2_before_the_terminal(patch_clip, capsys):
+    folder, _ = patch_clip
+    code, _, err = _cli(["teleop", "--camera", folder, "--dry-run", "--target", "patch:1"], capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --target: expected")
