@@ -533,3 +533,15 @@ def test_dynamixel_sim_servo_with_a_pair_drive_rig_file(tmp_path, capsys):
     q = np.array(bus["q_motor_mm"])
     assert np.max(np.abs(q)) > 0.05
     np.testing.assert_allclose(q[:2], -q[2:], atol=0.01)  # antagonists on one pulley
+
+
+def test_servo_cli_dry_run_never_moves_the_motors(bus_factory, marker_frames, capsys):
+    bus = bus_factory()
+    with pytest.raises(SystemExit) as info:
+        main(["servo", "--camera", str(marker_frames), "--robot", _robot_url(bus), "--dry-run"])
+    assert info.value.code == 0
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert summary["setpoints_sent"] == 0 and "SETPOINT" not in summary["link"]["sent"]
+    _wait_until(lambda: bus.counts["sync_writes"] == 2)  # start-up goals, hold at exit
+    goals = [bus.servos[i].get(ADDR_GOAL_POSITION, 4) for i in (1, 2, 3, 4)]
+    assert goals == [POWER_ON[i] for i in (1, 2, 3, 4)]  # where they were found
