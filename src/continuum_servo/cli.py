@@ -6,6 +6,7 @@ Every user error is printed as one line on stderr with exit status 2, never a tr
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,11 @@ except ImportError:  # pragma: no cover - depends on the installed typer
     from click.exceptions import ClickException as _ClickException
 
 from continuum_servo import __version__
+from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES, DEFAULT_ALPHA
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.specs import EXTRA_ESTIMATORS, STUDY_ESTIMATORS
+from continuum_servo.export import EXPORT_FORMATS
+from continuum_servo.hardware.protocol import FrameEncoding
 
 if TYPE_CHECKING:
     from continuum_servo.export.rerun_view import RerunOptions
@@ -49,6 +54,22 @@ def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
     from continuum_servo.export.rerun_view import rerun_options
 
     return rerun_options(live, save)
+
+
+def _listed(names: Sequence[str]) -> str:
+    """``a, b or c``: a library's own choices, for a help text."""
+    return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else "".join(names)
+
+
+def _choose(option: str, value: str, names: Sequence[str]) -> str:
+    """``value`` if it is one of the library's ``names``, else the CLI's one-line error."""
+    if value not in names:
+        raise fail(f"{option}: '{value}' is not one of {', '.join(names)}")
+    return value
+
+
+_ENCODINGS = tuple(e.name.lower() for e in FrameEncoding)
+_EXTRA_HELP = f"Add variants beside the paper's IIR: {', '.join(EXTRA_ESTIMATORS)} (repeatable)."
 
 
 @app.callback()
@@ -135,7 +156,9 @@ def fake_robot(
     env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated scene and noise."),
     state_only: bool = typer.Option(False, "--state-only", help="Stream STATE only, no frames."),
-    encoding: str = typer.Option("raw", "--encoding", help="Frame encoding: raw, png or jpeg."),
+    encoding: str = typer.Option(
+        "raw", "--encoding", help=f"Frame encoding: {_listed(_ENCODINGS)}."
+    ),
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     heartbeat_timeout: float = typer.Option(
         0.3, "--heartbeat-timeout", help="Hold after this long without a heartbeat, s."
@@ -151,17 +174,15 @@ def fake_robot(
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
-    from continuum_servo.hardware.protocol import FrameEncoding
 
-    encodings = {"png": FrameEncoding.PNG, "raw": FrameEncoding.RAW, "jpeg": FrameEncoding.JPEG}
-    if encoding not in encodings:
-        raise InputError(f"--encoding: expected one of png, raw, jpeg, got {encoding!r}")
+    if encoding not in _ENCODINGS:
+        raise InputError(f"--encoding: expected one of {', '.join(_ENCODINGS)}, got {encoding!r}")
     serve_fake_robot(
         listen,
         env=env,
         seed=seed,
         send_frames=not state_only,
-        encoding=encodings[encoding],
+        encoding=FrameEncoding[encoding.upper()],
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
@@ -185,7 +206,7 @@ def dynamixel_sim(
     servo: bool = typer.Option(
         False, "--servo", help="Also run the visual servo here, on the catheter's camera."
     ),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the servo (--servo)."),
 ) -> None:
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
@@ -217,6 +238,41 @@ def keygen(
     typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 
+# Estimator options shared by run, reproduce, servo, replay and teleop.
+_ESTIMATOR_HELP = f"{_listed(ALL_ESTIMATOR_NAMES)} (docs/method.md)."
+_ESTIMATOR_PARAM_OPTION = typer.Option(
+    None,
+    "--estimator-param",
+    help="Estimator parameter key=value (repeatable; dotted keys nest: dither.period_frames=20).",
+)
+_SAVE_ESTIMATE_OPTION = typer.Option(
+    None, "--save-estimate", help="Write the learned estimate to this JSON file on exit."
+)
+_LOAD_ESTIMATE_OPTION = typer.Option(
+    None, "--load-estimate", help="Start from an estimate saved with --save-estimate."
+)
+
+
+def _estimator_for_session(
+    name: str, alpha: float | None, items: list[str] | None, load: Path | None
+) -> tuple[object, dict]:
+    """The servo's or teleop's estimator and its meta, validated (InputError: exit 2)."""
+    from continuum_servo.adaptation import DEFAULT_ALPHA
+    from continuum_servo.estimate_file import build_estimator, load_estimate, parse_estimator_params
+
+    if alpha is not None and name != "iir":
+        raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {name!r}")
+    params = parse_estimator_params(items or [])
+    if "alpha" in params:
+        raise InputError("--estimator-param: give alpha with --alpha")
+    if name == "iir":
+        params["alpha"] = DEFAULT_ALPHA if alpha is None else alpha
+        _estimator("iir", {"alpha": params["alpha"]})  # a bad alpha names --alpha
+    initial = None if load is None else load_estimate(load, name)
+    estimator = build_estimator(name, params, initial=initial)
+    return estimator, {"estimator": name, **params}
+
+
 @app.command()
 def servo(
     camera: str = typer.Option(
@@ -229,7 +285,10 @@ def servo(
         "dynamixel:///dev/ttyUSB0?ids=1,2,3,4&baud=N&mm_per_rev=X.",
     ),
     alpha: float | None = typer.Option(None, "--alpha", help="IIR alpha (estimator iir)."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
+    save_estimate: Path | None = _SAVE_ESTIMATE_OPTION,
+    load_estimate: Path | None = _LOAD_ESTIMATE_OPTION,
     rig: Path | None = typer.Option(  # noqa: B008
         None, "--rig", help="TOML file with the rig's nominal model (docs/hardware.md)."
     ),
@@ -251,36 +310,38 @@ def servo(
     target: str = _TARGET_OPTION,
 ) -> None:
     """Run the visual servo on real frames against a robot link; JSON events on stdout."""
-    from continuum_servo.adaptation import DEFAULT_ALPHA
     from continuum_servo.app import servo_session
+    from continuum_servo.estimate_file import save_estimate as write_estimate
     from continuum_servo.hardware.rig import load_rig
 
-    if alpha is not None and estimator != "iir":
-        raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {estimator!r}")
+    est, meta = _estimator_for_session(estimator, alpha, estimator_param, load_estimate)
     if not max_age >= 0 or max_age == float("inf"):  # NaN fails every comparison
         raise InputError(f"--max-age: must be a finite number >= 0 s, got {max_age}")
-    params = {} if estimator != "iir" else {"alpha": DEFAULT_ALPHA if alpha is None else alpha}
     from continuum_servo.loop import make_target
 
     rig_config = load_rig(None if rig is None else str(rig))
-    servo_session(
-        camera=camera,
-        robot=robot,
-        rig=rig_config,
-        target=make_target(target, rig_config.marker),
-        meta={"target": target},
-        estimator=_estimator(estimator, params),
-        estimator_meta={"estimator": estimator, **params},
-        dry_run=dry_run,
-        seconds=seconds,
-        record=None if record is None else str(record),
-        allow_remote=allow_remote,
-        max_age_s=None if max_age == 0 else max_age,
-        key_file=None if key is None else str(key),
-        verbose=verbose,
-        rerun=_rerun(rerun, rerun_save),
-        emit=_emit_json,
-    )
+    try:
+        servo_session(
+            camera=camera,
+            robot=robot,
+            rig=rig_config,
+            target=make_target(target, rig_config.marker),
+            meta={"target": target},
+            estimator=est,
+            estimator_meta=meta,
+            dry_run=dry_run,
+            seconds=seconds,
+            record=None if record is None else str(record),
+            allow_remote=allow_remote,
+            max_age_s=None if max_age == 0 else max_age,
+            key_file=None if key is None else str(key),
+            verbose=verbose,
+            rerun=_rerun(rerun, rerun_save),
+            emit=_emit_json,
+        )
+    finally:  # also after Ctrl-C: what was learnt is kept
+        if save_estimate is not None:
+            write_estimate(est, estimator, save_estimate)
 
 
 def _estimator(name: str, params: dict) -> object:
@@ -304,7 +365,8 @@ def replay(
     alpha: list[float] | None = typer.Option(  # noqa: B008
         None, "--alpha", help="IIR alpha to replay (repeatable, to compare)."
     ),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     out: Path | None = typer.Option(  # noqa: B008
         None, "--out", help="Output folder (default: DIRECTORY/replay)."
     ),
@@ -314,12 +376,14 @@ def replay(
     """Re-run the estimators offline on a recording: theta_hat over time (CSV and PNG)."""
     import math
 
+    from continuum_servo.estimate_file import parse_estimator_params
     from continuum_servo.recording import load_recording
     from continuum_servo.replay import estimators_for_replay, replay_recording, write_replay
 
     view_options = _rerun(rerun, rerun_save)
+    params = parse_estimator_params(estimator_param or [])
     recording = load_recording(directory)
-    estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta)
+    estimators = estimators_for_replay(estimator, alpha or [], meta=recording.meta, params=params)
     result = replay_recording(recording, estimators)
     csv_path, png_path = write_replay(result, directory / "replay" if out is None else out)
     if view_options is not None:
@@ -349,8 +413,11 @@ def teleop(
     robot: str | None = typer.Option(
         None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
     ),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
-    estimator: str = typer.Option("iir", "--estimator", help="none, iir or kalman."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the correction."),
+    estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
+    save_estimate: Path | None = _SAVE_ESTIMATE_OPTION,
+    load_estimate: Path | None = _LOAD_ESTIMATE_OPTION,
     speed: float = typer.Option(3.0, "--speed", help="Push per frame, px."),
     look: bool = typer.Option(False, "--look", help="Arrows turn the view (content moves back)."),
     rig: Path | None = typer.Option(None, "--rig", help="Rig TOML file."),  # noqa: B008
@@ -367,7 +434,7 @@ def teleop(
         help="Held while no arrow is: marker, patch:X,Y[,SIZE], patch:auto (key c: centre).",
     ),
 ) -> None:
-    """Teleoperate in image directions (arrow keys), corrected by R(theta_hat).
+    """Teleoperate in image directions (arrow keys), corrected by the estimator.
 
     Key c takes the patch at the image centre as the target: with no arrow held, the
     servo keeps that feature at the centre (an arrow releases it).
@@ -390,28 +457,35 @@ def teleop(
         typer.echo(markdown_table(rows, columns), nl=False)
         return
     from continuum_servo.app import teleop_session
+    from continuum_servo.estimate_file import save_estimate as write_estimate
     from continuum_servo.hardware.rig import load_rig
 
     if camera is None:
         raise InputError("--camera: required (or --measure)")
-    params = {"alpha": alpha} if estimator == "iir" else {}
-    teleop_session(
-        camera=camera,
-        robot=robot,
-        rig=load_rig(None if rig is None else str(rig)),
-        estimator=_estimator(estimator, params),
-        estimator_meta={"estimator": estimator, **params},
-        speed_px=speed,
-        look=look,
-        dry_run=dry_run,
-        seconds=seconds,
-        record=None if record is None else str(record),
-        allow_remote=allow_remote,
-        key_file=None if key is None else str(key),
-        rerun=_rerun(rerun, rerun_save),
-        target=target,
-        emit=_emit_json,
+    est, meta = _estimator_for_session(
+        estimator, alpha if estimator == "iir" else None, estimator_param, load_estimate
     )
+    try:
+        teleop_session(
+            camera=camera,
+            robot=robot,
+            rig=load_rig(None if rig is None else str(rig)),
+            estimator=est,
+            estimator_meta=meta,
+            speed_px=speed,
+            look=look,
+            dry_run=dry_run,
+            seconds=seconds,
+            record=None if record is None else str(record),
+            allow_remote=allow_remote,
+            key_file=None if key is None else str(key),
+            rerun=_rerun(rerun, rerun_save),
+            target=target,
+            emit=_emit_json,
+        )
+    finally:  # also after Ctrl-C: what was learnt is kept
+        if save_estimate is not None:
+            write_estimate(est, estimator, save_estimate)
 
 
 @app.command()
@@ -419,7 +493,7 @@ def export(
     directory: Path = typer.Argument(  # noqa: B008
         ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
     ),
-    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    fmt: str = typer.Option(..., "--format", help=f"{_listed(EXPORT_FORMATS)}."),
     out: Path = typer.Option(  # noqa: B008
         ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
     ),
@@ -443,7 +517,18 @@ _OPTION_OF_FIELD = {
     "estimators": "--estimator",
     "first_seed": "--seed",
     "seeds": "--seeds",
+    "dwell_s": "--dwell",
 }
+
+
+def _option_of(field: str) -> str:
+    """The option that sets a library field (``first_seed`` -> ``--seed``)."""
+    return _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+
+
+def _user_message(exc: InputError) -> str:
+    """An InputError as the user reads it: a library field named by its option."""
+    return str(exc) if exc.field is None else f"{_option_of(exc.field)}: {exc.detail}"
 
 
 def _from_options(model: type, data: dict) -> object:
@@ -530,6 +615,10 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_TASK_OPTION = typer.Option(
+    "target", "--task", help="target (the paper's) or sequence (5 markers, docs/method.md)."
+)
+_DWELL_OPTION = typer.Option(10.0, "--dwell", help="Seconds on each target of a sequence.")
 
 _ENGINE_OPTION = typer.Option("local", "--engine", help="Where trials run: local or ray.")
 _ADDRESS_OPTION = typer.Option(
@@ -545,8 +634,9 @@ def reproduce(
     estimator: list[str] | None = typer.Option(  # noqa: B008
         None,
         "--estimator",
-        help="Add variants beside the paper's IIR: kalman, broyden (repeatable).",
+        help=_EXTRA_HELP,
     ),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     env: list[str] | None = typer.Option(  # noqa: B008
         None, "--env", help="Environments (default: no-bend, one-bend, two-bend)."
     ),
@@ -568,10 +658,13 @@ def reproduce(
     ),
     progress: bool = _PROGRESS_OPTION,
     target: str = _TARGET_OPTION,
+    task: str = _TASK_OPTION,
+    dwell: float = _DWELL_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
+    from continuum_servo.estimate_file import build_estimator, parse_estimator_params
     from continuum_servo.experiments.study import (
         PAPER_ALPHAS,
         PAPER_ENVS,
@@ -579,10 +672,13 @@ def reproduce(
         run_study,
     )
 
-    extra = tuple(estimator or ())
-    bad = [e for e in extra if e not in ("kalman", "broyden")]
-    if bad:
-        raise fail(f"--estimator: '{bad[0]}' is not one of kalman, broyden")
+    extra = tuple(_choose("--estimator", e, EXTRA_ESTIMATORS) for e in estimator or ())
+    params = parse_estimator_params(estimator_param or [])
+    takers = [e for e in extra if e != "broyden"]
+    if params and not takers:
+        raise InputError("--estimator-param: no --estimator here takes parameters")
+    for name in takers:  # every variant must accept every parameter
+        build_estimator(name, params)
     if resume is not None:
         cfg = StudyConfig()
         out_dir = resume
@@ -591,6 +687,7 @@ def reproduce(
             "envs": tuple(env or PAPER_ENVS),
             "alphas": tuple(alpha or PAPER_ALPHAS),
             "estimators": extra,
+            "estimator_params": params,
             "seeds": seeds,
             "first_seed": seed,
             "seconds": seconds,
@@ -598,6 +695,8 @@ def reproduce(
             "faults": faults,
             "plant": plant,
             "target": target,
+            "task": task,
+            "dwell_s": dwell,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -615,8 +714,9 @@ def reproduce(
 @app.command()
 def run(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha (1: no correction)."),
-    estimator: str = typer.Option("iir", "--estimator", help="iir, none, kalman or broyden."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha (1: no correction)."),
+    estimator: str = typer.Option("iir", "--estimator", help=f"{_listed(STUDY_ESTIMATORS)}."),
+    estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
     texture: Path | None = _TEXTURE_OPTION,
@@ -633,15 +733,27 @@ def run(
     rerun_save: Path | None = _RERUN_SAVE_OPTION,
     progress: bool = _PROGRESS_OPTION,
     target: str = _TARGET_OPTION,
+    task: str = _TASK_OPTION,
+    dwell: float = _DWELL_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
+    from continuum_servo.estimate_file import build_estimator, parse_estimator_params
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
 
-    if estimator not in ("iir", "none", "kalman", "broyden"):
-        raise fail(f"--estimator: '{estimator}' is not one of iir, none, kalman, broyden")
+    _choose("--estimator", estimator, STUDY_ESTIMATORS)
+    params = parse_estimator_params(estimator_param or [])
+    if params and estimator == "broyden":
+        raise InputError("--estimator-param: 'broyden' takes no estimator parameters")
+    if "alpha" in params:
+        raise InputError("--estimator-param: give alpha with --alpha")
+    if estimator == "iir":
+        _estimator("iir", {"alpha": alpha})  # a bad alpha names --alpha
+    if estimator != "broyden":
+        build_estimator(estimator, {**params, **({"alpha": alpha} if estimator == "iir" else {})})
     data = {
         "env": env,
         "estimator": estimator,
+        "estimator_params": params,
         "alpha": alpha,
         "seed": seed,
         "seconds": seconds,
@@ -649,6 +761,8 @@ def run(
         "faults": faults,
         "plant": plant,
         "target": target,
+        "task": task,
+        "dwell_s": dwell,
     }
     spec = _from_options(TrialSpec, data)
     view = _rerun(rerun, rerun_save)
@@ -661,6 +775,8 @@ def run(
         faults=faults,
         plant=spec.plant,
         target=spec.target,
+        task=spec.task,
+        dwell_s=spec.dwell_s,
     )
     out_dir = out or _default_out()
     result = run_study(
@@ -770,7 +886,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rc = app(args=argv, standalone_mode=False)
     except InputError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"error: {_user_message(exc)}", err=True)
         sys.exit(2)
     except _ClickException as exc:
         ctx = getattr(exc, "ctx", None)
