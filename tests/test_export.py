@@ -518,10 +518,15 @@ def test_servo_rerun_streams_to_a_viewer_on_loopback(image_folder, viewer_port, 
         argv = ["servo", "--camera", image_folder, "--dry-run", "--rerun"]
         code, _, err = _cli(argv, capsys)
         assert code == 0, err
+        # The server writes what it received in its own time: wait for the 12 frames.
+        deadline, rows = time.monotonic() + 30, Counter()
+        while rows["/camera/image"] < 12 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            if received.is_file():
+                rows, _ = _rrd_rows(received)  # no footer yet: read up to its last message
     finally:
         server.terminate()
         server.wait(timeout=10)
-    rows, _ = _rrd_rows(received)  # a file without its footer: read up to its last message
     assert rows["/camera/image"] == rows["/camera/image/command"] == 12
 
 
