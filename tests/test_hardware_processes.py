@@ -229,7 +229,9 @@ def test_bad_addresses_exit_2_with_one_line(processes):
 def test_second_controller_exits_2_and_the_first_runs_undisturbed(processes):
     """Issue 12's repro: a second servo on the same robot used to take the link over."""
     robot, address = _fake_robot(processes)
-    first = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "6")
+    # The first servo runs until it is told to stop, so that however long the second
+    # one takes to start on a loaded machine, the first still owns the link then.
+    first = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "600")
     robot.wait_event("resume", timeout_s=30)  # the first servo is commanding
     time.sleep(1.0)
     second = processes(
@@ -239,6 +241,8 @@ def test_second_controller_exits_2_and_the_first_runs_undisturbed(processes):
     err = second.proc.stderr.read().strip()
     assert err.startswith("error: --robot") and "in use by another controller" in err, err
     assert "\n" not in err
+    time.sleep(1.0)  # the first servo keeps control after the refusal
+    first.proc.send_signal(signal.SIGTERM)
     assert first.finish() == 0, first.stderr_tail()
     s = first.wait_event("summary")
     r = _stop(robot)
