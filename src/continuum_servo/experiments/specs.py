@@ -1,5 +1,8 @@
 """The study's grid: trial specifications, the study configuration and its file.
 
+This module is light (the CLI reads its choices at start-up): the trial machinery is
+imported where a spec becomes a trial.
+
 A :class:`TrialSpec` is one trial as the user names it (environment, estimator, alpha,
 seed, texture, faults); :func:`trial_config` turns it into the
 :class:`~continuum_servo.experiments.trial.TrialConfig` that runs. A :class:`StudyConfig`
@@ -11,15 +14,16 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import Field, field_validator
 
 from continuum_servo.adaptation import DEFAULT_ALPHA
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.trial import TrialConfig, check_target
-from continuum_servo.vision.patch import checked_target
+
+if TYPE_CHECKING:
+    from continuum_servo.experiments.trial import TrialConfig
 
 __all__ = [
     "EXTRA_ESTIMATORS",
@@ -38,9 +42,10 @@ __all__ = [
 
 PAPER_ENVS = ("no-bend", "one-bend", "two-bend")
 PAPER_ALPHAS = (1.0, 0.95, 0.75, 0.5)
-StudyEstimator = Literal["iir", "none", "kalman", "broyden"]
-"""What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden."""
-ExtraEstimator = Literal["kalman", "broyden"]
+StudyEstimator = Literal["iir", "none", "kalman", "broyden", "vector", "affine", "auto"]
+"""What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden, or
+one of the gain-compensating estimators (:mod:`continuum_servo.correction`)."""
+ExtraEstimator = Literal["kalman", "broyden", "vector", "affine", "auto"]
 """The variants a study may add beside the paper's IIR (``reproduce --estimator``)."""
 STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
 EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
@@ -50,13 +55,18 @@ class TrialSpec(FrozenModel):
     """One trial of a study.
 
     ``estimator`` is ``iir`` (the paper's filter; alpha 1 is no correction),
-    ``kalman`` (full Kalman filter with the model Jacobian) or ``broyden`` (model-less
-    Broyden Jacobian, no rotation estimate: the baseline).
+    ``kalman`` (full Kalman filter with the model Jacobian), ``broyden`` (model-less
+    Broyden Jacobian, no rotation estimate: the baseline), or one of the
+    gain-compensating ``vector``, ``affine``, ``auto`` (:mod:`continuum_servo.correction`);
+    ``estimator_params`` are the estimator's further parameters (``--estimator-param``).
     """
 
     env: str
     estimator: StudyEstimator = "iir"
     alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
@@ -67,6 +77,8 @@ class TrialSpec(FrozenModel):
     @field_validator("target")
     @classmethod
     def _target_syntax(cls, v: str) -> str:
+        from continuum_servo.vision.patch import checked_target
+
         return checked_target(v)
 
     @property
@@ -79,7 +91,8 @@ class TrialSpec(FrozenModel):
         """File-name-safe identifier, e.g. ``one-bend_iir_a0.95_s0``."""
         env = Path(self.env).stem if self.env.endswith(".toml") else self.env
         alpha = f"_a{self.alpha:g}" if self.estimator == "iir" else ""
-        return f"{env}_{self.estimator}{alpha}_s{self.seed}"
+        task = "" if self.task == "target" else f"_{self.task}"
+        return f"{env}_{self.estimator}{alpha}{task}_s{self.seed}"
 
 
 class StudyConfig(FrozenModel):
@@ -88,6 +101,9 @@ class StudyConfig(FrozenModel):
     envs: tuple[str, ...] = PAPER_ENVS
     alphas: tuple[float, ...] = PAPER_ALPHAS
     estimators: tuple[ExtraEstimator, ...] = ()
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
@@ -99,6 +115,8 @@ class StudyConfig(FrozenModel):
     @field_validator("target")
     @classmethod
     def _target_syntax(cls, v: str) -> str:
+        from continuum_servo.vision.patch import checked_target
+
         return checked_target(v)
 
     @field_validator("alphas")
@@ -118,13 +136,22 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "faults": cfg.faults,
         "target": cfg.target,
         "plant": cfg.plant,
+        "task": cfg.task,
+        "dwell_s": cfg.dwell_s,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
             specs += [TrialSpec(env=env, alpha=a, seed=seed, **common) for a in cfg.alphas]
             specs += [
-                TrialSpec(env=env, estimator=e, alpha=1.0, seed=seed, **common)
+                TrialSpec(
+                    env=env,
+                    estimator=e,
+                    alpha=1.0,
+                    seed=seed,
+                    estimator_params=cfg.estimator_params if e != "broyden" else {},
+                    **common,
+                )
                 for e in cfg.estimators
             ]
     return specs
@@ -134,7 +161,7 @@ def load_study(out_dir: str | Path) -> StudyConfig:
     """The :class:`StudyConfig` saved in ``out_dir/study.json`` (for ``--resume``)."""
     path = Path(out_dir) / "study.json"
     if not path.is_file():
-        raise InputError(f"--resume {out_dir}: no study.json there (not a results folder)")
+        raise InputError(f"{out_dir}: no study.json there (not a results folder)", field="resume")
 
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -145,6 +172,7 @@ def load_study(out_dir: str | Path) -> StudyConfig:
 
 def trial_config(spec: TrialSpec) -> TrialConfig:
     """The :class:`~continuum_servo.experiments.trial.TrialConfig` of a spec."""
+    from continuum_servo.experiments.trial import TrialConfig
     from continuum_servo.sim import load_environment
 
     env = load_environment(spec.env).with_plant(spec.plant)
@@ -159,11 +187,13 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
         "seconds": spec.seconds,
         "seed": spec.seed,
         "target": spec.target,
+        "task": spec.task,
+        "dwell_s": spec.dwell_s,
     }
     if spec.estimator == "iir":
-        kw.update(estimator="iir", alpha=spec.alpha)
-    elif spec.estimator in ("none", "kalman"):
-        kw.update(estimator=spec.estimator)
+        kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)
+    elif spec.estimator in ("none", "kalman", "vector", "affine", "auto"):
+        kw.update(estimator=spec.estimator, estimator_params=spec.estimator_params)
     else:
         kw.update(estimator="none", jacobian="broyden")
     return TrialConfig(**kw)
@@ -175,6 +205,8 @@ def validate_specs(specs: Sequence[TrialSpec]) -> None:
     A patch target is also taken from each scene's first frame (a featureless patch or
     one outside the image fails here, naming ``--target``).
     """
+    from continuum_servo.experiments.trial import check_target
+
     for spec in {(s.env, s.texture, s.faults, s.plant): s for s in specs}.values():
         trial_config(spec)
     patches = {(s.env, s.texture, s.target, s.seed): s for s in specs if s.target != "marker"}
