@@ -258,3 +258,27 @@ def test_probe_recovers_a_known_rotation_gain_and_anisotropy(tmp_path):
         assert m.rotation_deg == pytest.approx(30.0, abs=0.5)
         assert m.scale == pytest.approx(gain * math.sqrt(1.2 * 0.8), rel=0.02)
         assert m.anisotropy == pytest.approx(1.2 / 0.8, rel=0.02)
+
+
+def test_snapshot_with_plant_physics_renders_the_rod_tip_view(tmp_path):
+    import cv2
+
+    from continuum_servo.cli import main
+
+    out = tmp_path / "view.png"
+    with pytest.raises(SystemExit) as exc:
+        main(["snapshot", "--env", "one-bend", "--plant", "physics", "--out", str(out)])
+    assert exc.value.code == 0
+    view = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    effects = SimulatedCatheter(load_environment("one-bend"), seed=0).reset(seed=0)
+    assert view.shape == effects.shape and view.std() > 10  # a textured scene, in view
+
+
+def test_run_rejects_an_unknown_plant(capsys):
+    from continuum_servo.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--env", "no-bend", "--plant", "rigid", "--seconds", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plant" in err[0]
