@@ -170,3 +170,16 @@ def test_run_with_a_new_estimator_logs_gain_and_truth(tmp_path, capsys):
     expected = (summary["theta_hat_final_deg"] - last_truth + 180.0) % 360.0 - 180.0
     assert summary["true_rotation_correction_deg"] == pytest.approx(last_truth, abs=1e-3)
     assert summary["theta_hat_error_final_deg"] == pytest.approx(expected, abs=1e-3)
+
+
+def test_replay_runs_a_new_estimator_on_a_recording(tmp_path, capsys, frames_dir):
+    _record(tmp_path / "rec", frames_dir, capsys)
+    argv = ["replay", str(tmp_path / "rec"), "--estimator", "auto"]
+    code, out, _ = _cli([*argv, "--estimator-param", "window_frames=2"], capsys)
+    assert code == 0 and "auto: final theta_hat" in out
+    import csv
+
+    with (tmp_path / "rec" / "replay" / "replay.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert "theta_hat_deg_auto" in rows[0]
+    assert all(math.isfinite(float(r["theta_hat_deg_auto"])) for r in rows)
