@@ -6,6 +6,7 @@ Every user error is printed as one line on stderr with exit status 2, never a tr
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,11 @@ except ImportError:  # pragma: no cover - depends on the installed typer
     from click.exceptions import ClickException as _ClickException
 
 from continuum_servo import __version__
+from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES, DEFAULT_ALPHA
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.specs import EXTRA_ESTIMATORS, STUDY_ESTIMATORS
+from continuum_servo.export import EXPORT_FORMATS
+from continuum_servo.hardware.protocol import FrameEncoding
 
 if TYPE_CHECKING:
     from continuum_servo.export.rerun_view import RerunOptions
@@ -49,6 +54,22 @@ def _rerun(live: bool, save: Path | None) -> RerunOptions | None:
     from continuum_servo.export.rerun_view import rerun_options
 
     return rerun_options(live, save)
+
+
+def _listed(names: Sequence[str]) -> str:
+    """``a, b or c``: a library's own choices, for a help text."""
+    return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else "".join(names)
+
+
+def _choose(option: str, value: str, names: Sequence[str]) -> str:
+    """``value`` if it is one of the library's ``names``, else the CLI's one-line error."""
+    if value not in names:
+        raise fail(f"{option}: '{value}' is not one of {', '.join(names)}")
+    return value
+
+
+_ENCODINGS = tuple(e.name.lower() for e in FrameEncoding)
+_EXTRA_HELP = f"Add variants beside the paper's IIR: {', '.join(EXTRA_ESTIMATORS)} (repeatable)."
 
 
 @app.callback()
@@ -135,7 +156,9 @@ def fake_robot(
     env: str = typer.Option("no-bend", "--env", help="Simulator preset or environment TOML file."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated scene and noise."),
     state_only: bool = typer.Option(False, "--state-only", help="Stream STATE only, no frames."),
-    encoding: str = typer.Option("raw", "--encoding", help="Frame encoding: raw, png or jpeg."),
+    encoding: str = typer.Option(
+        "raw", "--encoding", help=f"Frame encoding: {_listed(_ENCODINGS)}."
+    ),
     seconds: float | None = typer.Option(None, "--seconds", help="Stop after this long."),
     heartbeat_timeout: float = typer.Option(
         0.3, "--heartbeat-timeout", help="Hold after this long without a heartbeat, s."
@@ -151,17 +174,15 @@ def fake_robot(
 ) -> None:
     """Simulate the catheter behind the robot protocol (docs/hardware.md); JSON events on stdout."""
     from continuum_servo.hardware.fake_robot import serve_fake_robot
-    from continuum_servo.hardware.protocol import FrameEncoding
 
-    encodings = {"png": FrameEncoding.PNG, "raw": FrameEncoding.RAW, "jpeg": FrameEncoding.JPEG}
-    if encoding not in encodings:
-        raise InputError(f"--encoding: expected one of png, raw, jpeg, got {encoding!r}")
+    if encoding not in _ENCODINGS:
+        raise InputError(f"--encoding: expected one of {', '.join(_ENCODINGS)}, got {encoding!r}")
     serve_fake_robot(
         listen,
         env=env,
         seed=seed,
         send_frames=not state_only,
-        encoding=encodings[encoding],
+        encoding=FrameEncoding[encoding.upper()],
         seconds=seconds,
         heartbeat_timeout_s=heartbeat_timeout,
         allow_remote=allow_remote,
@@ -185,7 +206,7 @@ def dynamixel_sim(
     servo: bool = typer.Option(
         False, "--servo", help="Also run the visual servo here, on the catheter's camera."
     ),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the servo (--servo)."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the servo (--servo)."),
 ) -> None:
     """Simulated Dynamixel servos on a pty, the catheter behind them; JSON events on stdout."""
     from continuum_servo.hardware.dynamixel import parse_ids
@@ -218,7 +239,7 @@ def keygen(
 
 
 # Estimator options shared by run, reproduce, servo, replay and teleop.
-_ESTIMATOR_HELP = "none, iir, kalman, vector, affine or auto (docs/method.md)."
+_ESTIMATOR_HELP = f"{_listed(ALL_ESTIMATOR_NAMES)} (docs/method.md)."
 _ESTIMATOR_PARAM_OPTION = typer.Option(
     None,
     "--estimator-param",
@@ -392,7 +413,7 @@ def teleop(
     robot: str | None = typer.Option(
         None, "--robot", help="Robot URL (udp://, serial:// or dynamixel://)."
     ),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha of the correction."),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha of the correction."),
     estimator: str = typer.Option("iir", "--estimator", help=_ESTIMATOR_HELP),
     estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     save_estimate: Path | None = _SAVE_ESTIMATE_OPTION,
@@ -472,7 +493,7 @@ def export(
     directory: Path = typer.Argument(  # noqa: B008
         ..., help="A recording (--record) or a trial folder (run/reproduce --out)."
     ),
-    fmt: str = typer.Option(..., "--format", help="rosbag2, mcap or rerun."),
+    fmt: str = typer.Option(..., "--format", help=f"{_listed(EXPORT_FORMATS)}."),
     out: Path = typer.Option(  # noqa: B008
         ..., "--out", help="New bag folder, .mcap file or .rrd file (never overwritten)."
     ),
@@ -498,6 +519,16 @@ _OPTION_OF_FIELD = {
     "seeds": "--seeds",
     "dwell_s": "--dwell",
 }
+
+
+def _option_of(field: str) -> str:
+    """The option that sets a library field (``first_seed`` -> ``--seed``)."""
+    return _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+
+
+def _user_message(exc: InputError) -> str:
+    """An InputError as the user reads it: a library field named by its option."""
+    return str(exc) if exc.field is None else f"{_option_of(exc.field)}: {exc.detail}"
 
 
 def _from_options(model: type, data: dict) -> object:
@@ -603,8 +634,7 @@ def reproduce(
     estimator: list[str] | None = typer.Option(  # noqa: B008
         None,
         "--estimator",
-        help="Add variants beside the paper's IIR: kalman, broyden, vector, affine, auto "
-        "(repeatable).",
+        help=_EXTRA_HELP,
     ),
     estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     env: list[str] | None = typer.Option(  # noqa: B008
@@ -642,11 +672,7 @@ def reproduce(
         run_study,
     )
 
-    extra = tuple(estimator or ())
-    variants = ("kalman", "broyden", "vector", "affine", "auto")
-    bad = [e for e in extra if e not in variants]
-    if bad:
-        raise fail(f"--estimator: '{bad[0]}' is not one of {', '.join(variants)}")
+    extra = tuple(_choose("--estimator", e, EXTRA_ESTIMATORS) for e in estimator or ())
     params = parse_estimator_params(estimator_param or [])
     takers = [e for e in extra if e != "broyden"]
     if params and not takers:
@@ -688,10 +714,8 @@ def reproduce(
 @app.command()
 def run(
     env: str = typer.Option(..., "--env", help="Preset name or environment TOML file."),
-    alpha: float = typer.Option(0.95, "--alpha", help="IIR alpha (1: no correction)."),
-    estimator: str = typer.Option(
-        "iir", "--estimator", help="iir, none, kalman, broyden, vector, affine or auto."
-    ),
+    alpha: float = typer.Option(DEFAULT_ALPHA, "--alpha", help="IIR alpha (1: no correction)."),
+    estimator: str = typer.Option("iir", "--estimator", help=f"{_listed(STUDY_ESTIMATORS)}."),
     estimator_param: list[str] | None = _ESTIMATOR_PARAM_OPTION,
     seconds: float = typer.Option(70.0, "--seconds", help="Length of the trial, s."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the scene and the noise."),
@@ -716,9 +740,7 @@ def run(
     from continuum_servo.estimate_file import build_estimator, parse_estimator_params
     from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study
 
-    names = ("iir", "none", "kalman", "broyden", "vector", "affine", "auto")
-    if estimator not in names:
-        raise fail(f"--estimator: '{estimator}' is not one of {', '.join(names)}")
+    _choose("--estimator", estimator, STUDY_ESTIMATORS)
     params = parse_estimator_params(estimator_param or [])
     if params and estimator == "broyden":
         raise InputError("--estimator-param: 'broyden' takes no estimator parameters")
@@ -864,7 +886,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rc = app(args=argv, standalone_mode=False)
     except InputError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"error: {_user_message(exc)}", err=True)
         sys.exit(2)
     except _ClickException as exc:
         ctx = getattr(exc, "ctx", None)
