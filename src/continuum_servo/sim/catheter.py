@@ -115,6 +115,7 @@ class SimulatedCatheter:
             self._plant = PhysicsPlant(env)
         self._seeds = np.random.default_rng(seed)
         self._fixture_cache: tuple[int, Fixture] | None = None
+        self._renderer_cache: tuple[int, EndoscopeRenderer] | None = None
         self._frames = 0
         self._poses: list[NDArray[np.float64]] = []
         self.reset(seed=seed)
@@ -140,7 +141,23 @@ class SimulatedCatheter:
             fixture = build_fixture(self.env.scene, self.camera, np.random.default_rng(scene_seq))
             self._fixture_cache = (seed, fixture)
         self.fixture = self._fixture_cache[1]
-        self._renderer = EndoscopeRenderer(
+        if self._renderer_cache is not None and self._renderer_cache[0] == seed:
+            self._renderer = self._renderer_cache[1]
+            self._renderer.rewind()  # as new: the same noise pool and draws
+        else:
+            self._renderer = self._new_renderer(noise_seq, flicker_seq)
+            self._renderer_cache = (seed, self._renderer)
+        self._plant.reset(np.random.default_rng(plant_seq))
+        self._target: tuple[NDArray[np.float64], float] | None = None  # None: the marker
+        self._frames = 0
+        pose = self.tip2base
+        self._poses = [pose]
+        return self._renderer.render([pose])
+
+    def _new_renderer(
+        self, noise_seq: np.random.SeedSequence, flicker_seq: np.random.SeedSequence
+    ) -> EndoscopeRenderer:
+        return EndoscopeRenderer(
             self.camera,
             self.fixture,
             plane_z_mm=self.plane_z_mm,
@@ -154,12 +171,6 @@ class SimulatedCatheter:
             flicker_rng=np.random.default_rng(flicker_seq),
             jpeg_quality=self.env.camera.jpeg_quality,
         )
-        self._plant.reset(np.random.default_rng(plant_seq))
-        self._target: tuple[NDArray[np.float64], float] | None = None  # None: the marker
-        self._frames = 0
-        pose = self.tip2base
-        self._poses = [pose]
-        return self._renderer.render([pose])
 
     def step(self, q_setpoint_mm: ArrayLike) -> NDArray[np.uint8]:
         """Command tendon set-points, advance one camera frame (``1 / fps`` s), return it.

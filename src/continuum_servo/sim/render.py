@@ -162,6 +162,17 @@ class EndoscopeRenderer:
             self._noise_pos = self._noise_neg = None
         self._warped = np.empty(self._shape, np.uint8)
         self._corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+        self._start = (self._rng.bit_generator.state, self._flicker_rng.bit_generator.state)
+
+    def rewind(self) -> None:
+        """Restart the per-frame draws (noise offsets, flicker) from where they began.
+
+        The renderer then gives exactly the frames a new one built with the same
+        generators would, without drawing its noise pool again (the costly part of
+        construction; :meth:`SimulatedCatheter.reset` with an unchanged seed uses it).
+        """
+        self._rng.bit_generator.state = self._start[0]
+        self._flicker_rng.bit_generator.state = self._start[1]
 
     def homography(self, tip2base: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H`` (3 x 3) from texture pixels to undistorted image pixels (module docstring)."""
