@@ -134,9 +134,9 @@ def test_replay_iir_follows_closed_form_on_recomputed_flow(tmp_path):
 def test_replay_estimator_choice_and_alpha_checks():
     assert list(estimators_for_replay("iir", [], meta={"alpha": 0.75})) == ["iir_alpha0.75"]
     assert list(estimators_for_replay("kalman", [])) == ["kalman"]
-    with pytest.raises(InputError, match="--alpha: only the 'iir' estimator"):
+    with pytest.raises(InputError, match=r"^alphas: only the 'iir' estimator"):
         estimators_for_replay("kalman", [0.9])
-    with pytest.raises(InputError, match=r"--alpha: 1.5 not in \[0, 1\]"):
+    with pytest.raises(InputError, match=r"^alphas: 1.5 not in \[0, 1\]"):
         estimators_for_replay("iir", [1.5])
 
 

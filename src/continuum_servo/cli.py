@@ -518,6 +518,9 @@ _OPTION_OF_FIELD = {
     "first_seed": "--seed",
     "seeds": "--seeds",
     "dwell_s": "--dwell",
+    "params": "--param",
+    "tasks": "--task",
+    "heartbeat_timeout_s": "--heartbeat-timeout",
 }
 
 

@@ -25,3 +25,11 @@ class InputError(ValueError):
         super().__init__(message if field is None else f"{field}: {message}")
         self.field = field
         self.detail = message
+
+    def __reduce__(self) -> tuple[type[InputError], tuple[str], dict[str, str | None]]:
+        # Pickled from a worker process with its field (ValueError's own pickling would
+        # rebuild it from the joined text, field lost).
+        return (type(self), (self.detail,), {"field": self.field})
+
+    def __setstate__(self, state: dict[str, str | None]) -> None:
+        self.__init__(self.detail, field=state["field"])

@@ -92,7 +92,7 @@ def estimators_for_replay(
     Raises
     ------
     InputError
-        ``--alpha`` with another estimator, an alpha outside [0, 1], or a bad
+        Field ``alphas`` with another estimator or an alpha outside [0, 1]; a bad
         parameter (naming ``--estimator-param`` and the field).
     """
     extra = dict(params or {})
@@ -100,7 +100,7 @@ def estimators_for_replay(
         raise InputError("--estimator-param: give alpha with --alpha")
     if name != "iir":
         if alphas:
-            raise InputError(f"--alpha: only the 'iir' estimator has alpha, not {name!r}")
+            raise InputError(f"only the 'iir' estimator has alpha, not {name!r}", field="alphas")
         return {name: build_estimator(name, extra)}
     if not alphas:
         recorded = (meta or {}).get("alpha")
@@ -108,7 +108,7 @@ def estimators_for_replay(
     out: dict[str, OrientationEstimator] = {}
     for a in alphas:
         if not 0.0 <= a <= 1.0:
-            raise InputError(f"--alpha: {a} not in [0, 1]")
+            raise InputError(f"{a} not in [0, 1]", field="alphas")
         out[f"iir_alpha{a:g}"] = build_estimator("iir", {**extra, "alpha": a})
     return out
 

@@ -237,12 +237,14 @@ def check_ray_address(address: str, *, timeout_s: float = 3.0) -> str:
     except ValueError:
         port = None
     if parts.scheme != "ray" or not parts.hostname or port is None:
-        raise InputError(f"--address: expected 'auto' or ray://HOST:PORT, got {address!r}")
+        raise InputError(f"expected 'auto' or ray://HOST:PORT, got {address!r}", field="address")
     try:
         with socket.create_connection((parts.hostname, port), timeout=timeout_s):
             pass
     except OSError as exc:
-        raise InputError(f"--address: {address} is unreachable ({exc.strerror or exc})") from None
+        raise InputError(
+            f"{address} is unreachable ({exc.strerror or exc})", field="address"
+        ) from None
     return address
 
 
@@ -272,7 +274,7 @@ class RayExecutor(Executor):
             try:
                 ray.init(address=address, log_to_driver=False)
             except (ConnectionError, RuntimeError) as exc:
-                raise InputError(f"--address: cannot join Ray at {address}: {exc}") from None
+                raise InputError(f"cannot join Ray at {address}: {exc}", field="address") from None
             self._owned = False
         else:
             ray = loopback_ray()
@@ -337,9 +339,9 @@ def _ray_call(fn: Callable[[Any], Any], item: Any) -> tuple[Any, str | None]:
 def make_executor(engine: str, *, jobs: int | None = None, address: str | None = None) -> Executor:
     """The executor of ``--engine`` (``local`` or ``ray``); bad input: InputError."""
     if engine not in ENGINES:
-        raise InputError(f"--engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+        raise InputError(f"expected one of {', '.join(ENGINES)}, got {engine!r}", field="engine")
     if address is not None and engine != "ray":
-        raise InputError("--address: applies to --engine ray only")
+        raise InputError("applies to --engine ray only", field="address")
     if engine == "local":
         return LocalExecutor(jobs)
     return RayExecutor(jobs, address=address)

@@ -319,17 +319,8 @@ class SweepDesign(FrozenModel):
         ]
 
 
-_OPTION_OF_FIELD = {
-    "params": "--param",
-    "estimators": "--estimator",
-    "alphas": "--alpha",
-    "tasks": "--task",
-    "first_seed": "--seed",
-}
-
-
 def design_from_options(data: dict[str, Any], source: str = "") -> SweepDesign:
-    """Validate design fields; an error names the option (or ``source``, a file) and field."""
+    """Validate design fields; an error names the field (and ``source``, a file, if given)."""
     from pydantic import ValidationError
 
     try:
@@ -338,12 +329,9 @@ def design_from_options(data: dict[str, Any], source: str = "") -> SweepDesign:
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else ""
         msg = "unknown key" if first.get("type") == "extra_forbidden" else first.get("msg", "")
-        where = (
-            f"{source}: field '{field}'"
-            if source
-            else _OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-        )
-        raise InputError(f"{where}: {msg}") from None
+        if source:
+            raise InputError(f"{source}: field '{field}': {msg}") from None
+        raise InputError(msg, field=field) from None
 
 
 def design_from_file(path: str | Path) -> dict[str, Any]:
@@ -376,7 +364,7 @@ def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
     grid = [n for n in names if not design.params[n].is_range]
     ranges = [n for n in names if design.params[n].is_range]
     if ranges and design.samples is None:
-        raise InputError(f"--samples: required to sample the range of {ranges[0]}")
+        raise InputError(f"required to sample the range of {ranges[0]}", field="samples")
     samples: list[dict[str, Any]] = [{}]
     if ranges:
         assert design.samples is not None
@@ -635,17 +623,18 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
     saved = out / "sweep.json"
     if resume:
         if not saved.is_file():
-            raise InputError(f"--resume: {out} holds no sweep.json (not a sweep folder)")
+            raise InputError(f"{out} holds no sweep.json (not a sweep folder)", field="resume")
         try:
             old = json.loads(saved.read_text(encoding="utf-8")).get("fingerprint")
         except (OSError, ValueError, AttributeError):
-            raise InputError(f"--resume: {saved} is unreadable") from None
+            raise InputError(f"{saved} is unreadable", field="resume") from None
         if old != fingerprint:
             raise InputError(
-                f"--resume: {out} holds a sweep of another design (use its design or a new --out)"
+                f"{out} holds a sweep of another design (use its design or a new --out)",
+                field="resume",
             )
     elif saved.exists():
-        raise InputError(f"--out: {out} already holds a sweep (add --resume to continue it)")
+        raise InputError(f"{out} already holds a sweep (add --resume to continue it)", field="out")
     else:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(
@@ -663,11 +652,11 @@ def load_design(out: str | Path) -> SweepDesign:
     """The design saved in ``out/sweep.json`` (``--resume`` without a design)."""
     path = Path(out) / "sweep.json"
     if not path.is_file():
-        raise InputError(f"--resume: {out} holds no sweep.json (not a sweep folder)")
+        raise InputError(f"{out} holds no sweep.json (not a sweep folder)", field="resume")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))["design"]
     except (OSError, ValueError, KeyError, TypeError):
-        raise InputError(f"--resume: {path} is unreadable") from None
+        raise InputError(f"{path} is unreadable", field="resume") from None
     return model_from_mapping(SweepDesign, data, str(path))
 
 

@@ -21,14 +21,20 @@ __all__ = ["EXPORT_FORMATS", "check_new_output", "export_run"]
 EXPORT_FORMATS = ("rosbag2", "mcap", "rerun")
 
 
-def check_new_output(out: Path, suffix: str | None = None, option: str = "--out") -> None:
-    """Refuse an output that exists (nothing is overwritten) or has no folder to go in."""
+def check_new_output(out: Path, suffix: str | None = None, field: str = "out") -> None:
+    """Refuse an output that exists (nothing is overwritten) or has no folder to go in.
+
+    Raises
+    ------
+    InputError
+        Naming ``field``, the library field that holds ``out``.
+    """
     if suffix is not None and out.suffix.lower() != suffix:
-        raise InputError(f"{option}: '{out}' must end in {suffix}")
+        raise InputError(f"'{out}' must end in {suffix}", field=field)
     if out.exists():
-        raise InputError(f"{option}: '{out}' exists (nothing overwritten)")
+        raise InputError(f"'{out}' exists (nothing overwritten)", field=field)
     if not out.parent.is_dir():
-        raise InputError(f"{option}: folder '{out.parent}' does not exist")
+        raise InputError(f"folder '{out.parent}' does not exist", field=field)
 
 
 def export_run(
@@ -57,7 +63,9 @@ def export_run(
         Messages (bags) or rows (Rerun) written per topic or entity.
     """
     if fmt not in EXPORT_FORMATS:
-        raise InputError(f"--format: expected one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+        raise InputError(
+            f"expected one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}", field="format"
+        )
     target = Path(out)
     suffix = {"mcap": ".mcap", "rerun": ".rrd"}.get(fmt)
     check_new_output(target, suffix)  # before reading anything

@@ -86,7 +86,7 @@ def _viewer_executable() -> str:
         pass
     found = shutil.which("rerun")
     if found is None:
-        raise InputError("--rerun: no Rerun viewer executable (pip install rerun-sdk)")
+        raise InputError("no Rerun viewer executable (pip install rerun-sdk)", field="rerun")
     return found
 
 
@@ -115,8 +115,9 @@ def ensure_viewer(timeout_s: float = 10.0) -> None:
         viewer.kill()  # started but never listened: do not leave it behind
     viewer.wait()
     raise InputError(
-        f"--rerun: no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
-        "started (no display?); use --rerun-save FILE.rrd"
+        f"no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
+        "started (no display?); use --rerun-save FILE.rrd",
+        field="rerun",
     )
 
 
@@ -299,7 +300,7 @@ class RerunOptions:
 
     def __post_init__(self) -> None:
         if self.save is not None:
-            check_new_output(Path(self.save), ".rrd", option="--rerun-save")
+            check_new_output(Path(self.save), ".rrd", field="rerun_save")
         if self.live:
             ensure_viewer()  # before the run starts: a missing viewer is a bad option
 

@@ -97,7 +97,7 @@ class RigLog:
             yield from self.recording.frames()
 
 
-def parse_start_time(text: str, option: str = "--start-time") -> int:
+def parse_start_time(text: str, field: str = "start_time") -> int:
     """ns since the Unix epoch from ISO 8601 (``2026-12-15T05:00:00Z``; UTC if no offset)
     or from Unix seconds (``1765774800.5``)."""
     try:
@@ -106,12 +106,14 @@ def parse_start_time(text: str, option: str = "--start-time") -> int:
         try:
             when = datetime.fromisoformat(text)
         except ValueError:
-            raise InputError(f"{option}: {text!r} is neither ISO 8601 nor Unix seconds") from None
+            raise InputError(
+                f"{text!r} is neither ISO 8601 nor Unix seconds", field=field
+            ) from None
         if when.tzinfo is None:
             when = when.replace(tzinfo=UTC)
         seconds = when.timestamp()
     if not math.isfinite(seconds) or seconds < 0:
-        raise InputError(f"{option}: {text!r} is not a time after 1970")
+        raise InputError(f"{text!r} is not a time after 1970", field=field)
     return round(seconds * 1e9)
 
 
@@ -156,7 +158,7 @@ def _trial_csv(directory: Path, trial: str | None) -> Path:
         path = directory / "trials" / f"{trial}.csv"
         if path not in logs:
             names = ", ".join(p.stem for p in logs) or "none"
-            raise InputError(f"--trial: no trial {trial!r} in {directory} (trials: {names})")
+            raise InputError(f"no trial {trial!r} in {directory} (trials: {names})", field="trial")
         return path
     if len(logs) != 1:
         names = ", ".join(p.stem for p in logs) or "none"
@@ -235,7 +237,7 @@ def load_rig_log(
         raise InputError(f"{root}: folder not found")
     if (root / "meta.json").is_file():
         if trial is not None:
-            raise InputError(f"--trial: {root} is a recording (one run), not a trial folder")
+            raise InputError(f"{root} is a recording (one run), not a trial folder", field="trial")
         return log_of_recording(load_recording(root), start_time)
     if (root / "study.json").is_file():
         return _from_trial_folder(root, trial, start_time)

@@ -500,13 +500,14 @@ def serve_dynamixel_sim(
         Receives the events.
     """
     if seconds is not None and not seconds > 0:
-        raise InputError(f"--seconds: must be > 0, got {seconds}")
+        raise InputError(f"must be > 0, got {seconds}", field="seconds")
     sim = SimulatedCatheter(load_environment(env), seed=seed)
     table = rig.dynamixel or default_rig(ids, sim.section.n_tendons)
     if {t.id for t in table.tendons} != set(ids) or len(table.tendons) != sim.section.n_tendons:
         raise InputError(
-            f"--rig: the [dynamixel] table does not drive {sim.section.n_tendons} tendons "
-            f"with ids {sorted(ids)}"
+            f"the [dynamixel] table does not drive {sim.section.n_tendons} tendons "
+            f"with ids {sorted(ids)}",
+            field="rig",
         )
     order = tuple(dict.fromkeys(t.id for t in table.tendons))
     power_on = np.random.default_rng(seed).integers(-TICKS_PER_REV, TICKS_PER_REV, len(order))

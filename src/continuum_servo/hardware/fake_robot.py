@@ -255,9 +255,9 @@ def serve_fake_robot(
         The summary (also emitted).
     """
     if seconds is not None and not seconds > 0:
-        raise InputError(f"--seconds: must be > 0, got {seconds}")
+        raise InputError(f"must be > 0, got {seconds}", field="seconds")
     if not heartbeat_timeout_s > 0:
-        raise InputError(f"--heartbeat-timeout: must be > 0 s, got {heartbeat_timeout_s}")
+        raise InputError(f"must be > 0 s, got {heartbeat_timeout_s}", field="heartbeat_timeout_s")
     endpoint = parse_endpoint(
         listen, option="--listen", allow_remote=allow_remote, allow_port_zero=True
     )

@@ -1,0 +1,140 @@
+"""Library errors name a field; the CLI prints the option that sets it (one line, exit 2).
+
+Each case calls the library (the error names the field, ``"<field>: ..."``) and then the
+command line (the same error, printed with the option, exactly as users read it).
+"""
+
+import pickle
+
+import pytest
+
+from continuum_servo.cli import _user_message, main
+from continuum_servo.errors import InputError
+
+
+def _cli_error(argv, capsys):
+    """The one stderr line of ``continuum-servo ARGV``, which must exit 2."""
+    with pytest.raises(SystemExit) as exit_:
+        main([str(a) for a in argv])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    return err.strip()
+
+
+def _library_error(call, field):
+    """The InputError of ``call()``, checked to name ``field`` and no option."""
+    with pytest.raises(InputError) as err:
+        call()
+    assert err.value.field == field
+    assert str(err.value) == f"{field}: {err.value.detail}"
+    assert "--" not in str(err.value).partition(":")[0]
+    return err.value
+
+
+def test_an_input_error_keeps_its_field_through_pickling():
+    # Worker processes send errors back pickled: the CLI must still find the field.
+    back = pickle.loads(pickle.dumps(InputError("bad", field="address")))
+    assert (back.field, back.detail, str(back)) == ("address", "bad", "address: bad")
+    assert _user_message(back) == "--address: bad"
+
+
+def test_fake_robot(capsys):
+    from continuum_servo.hardware.fake_robot import serve_fake_robot
+
+    def serve(**kw):
+        return lambda: serve_fake_robot("127.0.0.1:0", emit=lambda event: None, **kw)
+
+    _library_error(serve(seconds=0.0), "seconds")
+    _library_error(serve(heartbeat_timeout_s=-1.0), "heartbeat_timeout_s")
+    argv = ["fake-robot", "--listen", "127.0.0.1:0"]
+    assert _cli_error([*argv, "--seconds", "0"], capsys) == "error: --seconds: must be > 0, got 0.0"
+    assert (
+        _cli_error([*argv, "--heartbeat-timeout", "-1"], capsys)
+        == "error: --heartbeat-timeout: must be > 0 s, got -1.0"
+    )
+
+
+def test_dynamixel_sim(capsys):
+    from continuum_servo.hardware.dynamixel_sim import serve_dynamixel_sim
+    from continuum_servo.hardware.rig import load_rig
+
+    def serve():
+        serve_dynamixel_sim(
+            ids=(1, 2, 3, 4), mm_per_rev=6.0, rig=load_rig(None), seconds=-2.0, emit=print
+        )
+
+    _library_error(serve, "seconds")
+    assert (
+        _cli_error(["dynamixel-sim", "--seconds", "-2"], capsys)
+        == "error: --seconds: must be > 0, got -2.0"
+    )
+
+
+def test_executor(tmp_path, capsys):
+    from continuum_servo.experiments.executor import check_ray_address, make_executor
+
+    _library_error(lambda: make_executor("spark"), "engine")
+    _library_error(lambda: make_executor("local", address="auto"), "address")
+    _library_error(lambda: check_ray_address("http://127.0.0.1:1"), "address")
+    argv = ["sweep", "--env", "no-bend", "--param", "roll_deg=0", "--out", tmp_path / "o"]
+    assert (
+        _cli_error([*argv, "--engine", "spark"], capsys)
+        == "error: --engine: expected one of local, ray, got 'spark'"
+    )
+    assert (
+        _cli_error([*argv, "--engine", "ray", "--address", "http://127.0.0.1:1"], capsys)
+        == "error: --address: expected 'auto' or ray://HOST:PORT, got 'http://127.0.0.1:1'"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_sweep(tmp_path, capsys):
+    from continuum_servo.experiments.sweep import design_from_options, load_design
+
+    (tmp_path / "empty").mkdir()
+    _library_error(lambda: load_design(tmp_path / "empty"), "resume")
+    tasks = _library_error(lambda: design_from_options({"tasks": ("dance",)}), "tasks")
+    assert (
+        _cli_error(["sweep", "--resume", "--out", tmp_path / "empty"], capsys)
+        == f"error: --resume: {tmp_path / 'empty'} holds no sweep.json (not a sweep folder)"
+    )
+    argv = ["sweep", "--env", "no-bend", "--param", "roll_deg=0", "--task", "dance"]
+    assert _cli_error([*argv, "--out", tmp_path / "o"], capsys) == f"error: --task: {tasks.detail}"
+
+
+def test_replay():
+    from continuum_servo.replay import estimators_for_replay
+
+    other = _library_error(lambda: estimators_for_replay("kalman", [0.5]), "alphas")
+    assert _user_message(other) == "--alpha: only the 'iir' estimator has alpha, not 'kalman'"
+    outside = _library_error(lambda: estimators_for_replay("iir", [1.5]), "alphas")
+    assert _user_message(outside) == "--alpha: 1.5 not in [0, 1]"
+
+
+def test_export(tmp_path, capsys):
+    from continuum_servo.export import export_run
+    from continuum_servo.export.rerun_view import RerunOptions
+    from continuum_servo.export.source import parse_start_time
+
+    _library_error(lambda: export_run(tmp_path, "rosbag3", tmp_path / "x"), "format")
+    _library_error(lambda: export_run(tmp_path, "mcap", tmp_path / "x.bag"), "out")
+    _library_error(lambda: parse_start_time("soon"), "start_time")
+    keep = tmp_path / "keep.rrd"
+    keep.write_bytes(b"user data")
+    _library_error(lambda: RerunOptions(save=keep), "rerun_save")
+    argv = ["export", tmp_path, "--out", tmp_path / "x.mcap"]
+    assert (
+        _cli_error([*argv, "--format", "rosbag3"], capsys)
+        == "error: --format: expected one of rosbag2, mcap, rerun, got 'rosbag3'"
+    )
+    assert (
+        _cli_error(["export", tmp_path, "--format", "mcap", "--out", keep], capsys)
+        == f"error: --out: '{keep}' must end in .mcap"
+    )
+    run = ["run", "--env", "no-bend", "--seconds", "0.2", "--no-progress", "--rerun-save", keep]
+    assert (
+        _cli_error([*run, "--out", tmp_path / "res"], capsys)
+        == f"error: --rerun-save: '{keep}' exists (nothing overwritten)"
+    )
+    assert keep.read_bytes() == b"user data" and not (tmp_path / "res").exists()
