@@ -117,8 +117,10 @@ class TrialConfig(FrozenModel):
         rendered without its marker, and the true target is the fixture point under the
         patch's centre in the first frame.
     truth_every_frames : int
-        Probe the plant's small-signal ``M`` every this many frames (5: 6 Hz at 30 fps;
-        0: never), :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
+        Probe the plant's small-signal ``M`` every this many frames (30: 1 Hz at 30
+        fps, the rate the issue asks for at least; each probe costs about a frame's
+        tracking, so 6 Hz made it a tenth of a trial's time; 0: never),
+        :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
         for the logs only; it never reaches the controller.
     task : {"target", "sequence"}
         ``target``: the scene's marker (the paper's task); ``sequence``: five ArUco
@@ -141,7 +143,7 @@ class TrialConfig(FrozenModel):
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
     target: str = "marker"
-    truth_every_frames: int = Field(5, ge=0, le=30)
+    truth_every_frames: int = Field(30, ge=0, le=30)
     task: Literal["target", "sequence"] = "target"
     dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
 
