@@ -225,3 +225,16 @@ def test_vector_loop_broyden_learns_the_rolled_plant(psi_deg):
     ctrl = _controller("none", jacobian=BroydenJacobian(j0, eta=0.5))
     dist = _vector_loop(ctrl, psi_deg * DEG, frames=400)
     assert dist[-1] < 0.5
+
+
+def test_damped_pseudo_inverse_of_a_2_by_n_matrix_matches_its_svd_form():
+    """The closed-form 2 x 2 path agrees with V diag(s / (s^2 + l^2)) U^T (1e-12)."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n = int(rng.integers(2, 7))
+        j = rng.normal(0.0, 10.0 ** rng.uniform(-2, 3), (2, n))
+        lam = float(rng.choice([0.0, 0.1, 5.0]))
+        u, s, vt = np.linalg.svd(j, full_matrices=False)
+        expected = (vt.T * (s / (s * s + lam * lam))) @ u.T
+        got = damped_pseudo_inverse(j, lam)
+        np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())

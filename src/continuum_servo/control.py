@@ -146,9 +146,11 @@ def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]
     .. math:: J^+_\lambda = J^\top (J J^\top + \lambda^2 I)^{-1}
               = V\,\mathrm{diag}\!\left(\frac{\sigma_i}{\sigma_i^2 + \lambda^2}\right) U^\top
 
-    computed from the SVD, so ``lambda = 0`` gives the Moore-Penrose pseudo-inverse
-    even for a rank-deficient ``J``: singular values below ``1e-12 sigma_max`` (zero up
-    to rounding) map to zero, as in ``numpy.linalg.pinv``.
+    A 2 x n ``J`` whose ``J J^T`` is well conditioned (``det > 1e-12 tr^2``) takes the
+    first form with the closed-form 2 x 2 inverse; otherwise the SVD gives it, so
+    ``lambda = 0`` gives the Moore-Penrose pseudo-inverse even for a rank-deficient
+    ``J``: singular values below ``1e-12 sigma_max`` (zero up to rounding) map to zero,
+    as in ``numpy.linalg.pinv``.
 
     Parameters
     ----------
@@ -161,6 +163,12 @@ def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]
     ndarray, shape (n, m)
     """
     j = np.asarray(jac, dtype=np.float64)
+    if j.shape[0] == 2:  # the image Jacobian: a 2 x 2 inverse, a tenth of an SVD's cost
+        a, b, c = float(j[0] @ j[0]), float(j[0] @ j[1]), float(j[1] @ j[1])
+        if a * c - b * b > 1e-12 * (a + c) ** 2:  # well conditioned: no cut-off applies
+            l2 = float(damping) ** 2
+            ad, cd = a + l2, c + l2
+            return j.T @ (np.array([[cd, -b], [-b, ad]]) / (ad * cd - b * b))
     u, s, vt = np.linalg.svd(j, full_matrices=False)
     keep = s > 1e-12 * (s[0] if s.size else 0.0)
     inv = np.zeros_like(s)

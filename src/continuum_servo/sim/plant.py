@@ -250,6 +250,7 @@ class TendonPlant:
         self.q_distal_mm = np.zeros(section.n_tendons)
         self.slack = np.zeros(section.n_tendons, dtype=bool)
         self._any_slack = False
+        self._pose_cache: tuple[NDArray[np.float64], float, NDArray[np.float64]] | None = None
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """Straight section, motors at 0, friction centred, ``t = 0``, no slack tendon.
@@ -305,8 +306,17 @@ class TendonPlant:
 
     @property
     def tip2base(self) -> NDArray[np.float64]:
-        """Tip (camera) pose of the constant-curvature section, shape (4, 4), mm."""
-        return tip_pose_from_bending(self.bending_rad, self.section.length_mm)
+        """Tip (camera) pose of the constant-curvature section, shape (4, 4), mm (a copy).
+
+        Kept until the state moves: a frame asks for it several times (render, ground
+        truth, patch truth), and every sub-step or reset assigns a new ``q_distal_mm``.
+        """
+        key = (self.q_distal_mm, self.t_s)
+        cached = self._pose_cache
+        if cached is None or cached[0] is not key[0] or cached[1] != key[1]:
+            pose = tip_pose_from_bending(self.bending_rad, self.section.length_mm)
+            self._pose_cache = cached = (key[0], key[1], pose)
+        return cached[2].copy()
 
     def advance(self, q_setpoint_mm: ArrayLike, duration_s: float, substeps: int) -> None:
         """Integrate ``duration_s`` in ``substeps`` equal sub-steps toward the set-point."""
