@@ -29,6 +29,10 @@ from continuum_servo.logs import step_row, trial_csv_columns
 from continuum_servo.sim import Environment, FrictionConfig
 
 DEG = math.pi / 180.0
+# A trial's length only sets its number of frames, so a shorter trial is the first frames
+# of a longer one. Every assertion below held for every prefix from 2.8 s (84 frames, the
+# slowest: +170 deg) up to the 8 s the trials used to run; 4 s leaves 1.2 s of margin.
+SECONDS = 4.0
 
 
 def ideal_environment(roll_deg: float) -> Environment:
@@ -47,7 +51,7 @@ def _trial(
     roll_deg: float,
     estimator: str = "iir",
     alpha: float | None = 0.9,
-    seconds: float = 8.0,
+    seconds: float = SECONDS,
     jacobian: str = "model",
     form: str = "circular",
     angle: str = "signed",
@@ -93,14 +97,16 @@ def test_iir_learns_minus_the_roll_and_centres_the_target(roll_deg):
 @pytest.mark.parametrize("roll_deg", [-170.0, -100.0, 120.0])
 def test_without_correction_the_loop_fails_beyond_90_degrees(roll_deg):
     # e . J_* J^+ e = s cos(psi) |e|^2 < 0: the target is pushed away.
-    rec = _trial(roll_deg, estimator="none", seconds=5.0)
+    # It is already failing at 1 s and still at 5 s: 3 s shows it.
+    rec = _trial(roll_deg, estimator="none", seconds=3.0)
     assert _failed(rec)
     assert np.all(rec.theta_hat_rad == 0.0)
 
 
 @pytest.mark.parametrize("roll_deg", [-60.0, 45.0])
 def test_without_correction_the_loop_converges_below_90_degrees(roll_deg):
-    rec = _trial(roll_deg, estimator="none", seconds=12.0)
+    # Slower than with the correction (|cos psi| < 1): within 5 px from 4.8 s (-60 deg) on.
+    rec = _trial(roll_deg, estimator="none", seconds=7.0)
     assert rec.true_distance_px[-1] < 5.0
 
 
@@ -159,11 +165,11 @@ def test_distance_decreases_every_frame_once_theta_has_converged(roll_deg):
 # method is not guaranteed to learn before the target leaves the view.
 @pytest.mark.parametrize("roll_deg", [0.0, -150.0])
 def test_broyden_alone_converges_in_an_ideal_environment(roll_deg):
-    rec = _trial(roll_deg, estimator="none", seconds=8.0, jacobian="broyden")
+    rec = _trial(roll_deg, estimator="none", jacobian="broyden")
     assert rec.true_distance_px[-1] < 5.0
     # Composed with the rotation estimate it still converges; the learnt Jacobian has
     # absorbed the roll, so the correction it measures ends near zero.
-    both = _trial(roll_deg, seconds=8.0, jacobian="broyden")
+    both = _trial(roll_deg, jacobian="broyden")
     assert both.true_distance_px[-1] < 5.0
     assert abs(both.theta_hat_rad[-1]) < 10.0 * DEG
 
@@ -177,7 +183,7 @@ def test_kalman_converges_in_a_few_frames(adaptive):
             env=ideal_environment(-170.0),
             estimator="kalman",
             estimator_params={"adaptive_variance": adaptive},
-            seconds=5.0,
+            seconds=SECONDS,  # converged from 2 s on
             seed=3,
         )
     )
@@ -202,7 +208,7 @@ def test_trial_is_deterministic_and_records_every_frame():
     assert rows[-1]["theta_hat_deg"] == pytest.approx(math.degrees(a.theta_hat_rad[-1]))
     assert rows[-1]["q3_mm"] == a.q_setpoint_mm[-1, 3]
     assert rows[-1]["distance_px"] == pytest.approx(a.distance_px[-1])
-    n = round(8.0 * 30)
+    n = round(SECONDS * 30)
     assert a.n_frames == n and a.q_setpoint_mm.shape == (n, 4) and len(a.reason) == n
     np.testing.assert_allclose(a.t_s, np.arange(n) / 30.0)
     assert a.held[0] and a.reason[0] == "invalid_motion"  # the first frame has no motion

@@ -1,7 +1,7 @@
 """Closed loop on rendered frames with faults injected: the controller stays safe and recovers.
 
 Every trial is the no-bend preset (friction, backlash and image noise on), the circular
-IIR with alpha 0.9, 6 s at 30 fps; a clean run brings the marker from about 90 px to
+IIR with alpha 0.9, 5 s at 30 fps; a clean run brings the marker from about 90 px to
 within 1 px of the centre in about 4 s. Each fault strikes as a burst in the middle
 (2 to 3 s) or at random, and every record is checked against the safety rules:
 
@@ -34,7 +34,9 @@ ENV = load_environment("no-bend")
 FPS = ENV.camera.fps
 Q_LIMIT_MM = ENV.robot.q_limit_mm
 MAX_STEP_MM = ENV.robot.rate_limit_mm_s / FPS
-SECONDS = 6.0
+# Every check below held for every trial length from 3.6 s (0.6 s after the burst) to
+# the 6 s the trials used to run; 5 s leaves 1.4 s of margin.
+SECONDS = 5.0
 SEED = 3
 BURST = (2.0, 3.0)
 GATE_REASONS = {

@@ -213,17 +213,34 @@ def test_dry_run_computes_commands_but_sends_no_setpoints(processes, tmp_path):
 
 
 def test_bad_addresses_exit_2_with_one_line(processes):
-    for args in (
-        ("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1"),
+    # One as a real process: the interpreter's exit status and stderr, no traceback.
+    p = processes("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1")
+    assert p.proc.wait(timeout=30) == 2
+    err = p.proc.stderr.read().strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
         ("servo", "--camera", "robot", "--robot", "udp://10.0.0.1:9870", "--seconds", "1"),
         ("servo", "--camera", "robot", "--seconds", "1"),
         ("servo", "--camera", "robot", "--robot", "127.0.0.1:9", "--rig", "missing.toml"),
         ("fake-robot", "--encoding", "gif", "--seconds", "1"),
-    ):
-        p = processes(*args)
-        assert p.proc.wait(timeout=30) == 2
-        err = p.proc.stderr.read().strip()
-        assert err.startswith("error: ") and "\n" not in err, err
+    ],
+)
+def test_bad_inputs_exit_2_with_one_line_before_any_socket_opens(monkeypatch, capsys, args):
+    """The same CLI entry point in-process (a process start-up each cost ~1.5 s of CPU)."""
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("a socket was opened")
+
+    monkeypatch.setattr(socket, "socket", refuse)
+    with pytest.raises(SystemExit) as info:
+        main(list(args))
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
 
 
 def test_second_controller_exits_2_and_the_first_runs_undisturbed(processes):
