@@ -66,8 +66,9 @@ def _one(job: tuple[str, str, int, float]) -> dict[str, Any]:
     base, _, variant = label.partition("@")
     spec = dict(ESTIMATORS[base])
     env = load_environment(env_name)
-    if variant == "drift":
+    if variant == "drift":  # the drift target: 0.5 deg/s, sequence task, 10 s dwell
         env = env.model_copy(update={"name": f"{env_name}-drift", "roll_drift_deg_per_s": 0.5})
+        spec.update(task="sequence", dwell_s=10.0)
     if variant == "seq":  # five targets over the trial
         spec.update(task="sequence", dwell_s=seconds / 5.0)
     rec = run_trial(TrialConfig(env=env, seconds=seconds, seed=seed, **spec))
@@ -165,7 +166,7 @@ def _report(rows: list[dict[str, Any]], seeds: int) -> None:
     if drift:
         worst = max(abs(r["theta_hat_error_final_deg"]) for r in drift)
         print(
-            f"  auto, roll drift 0.5 deg/s (target task, not sequence): final error <= 5: "
+            f"  auto, roll drift 0.5 deg/s (sequence task): final error <= 5: "
             f"{'met' if worst <= 5 else 'NOT met'} (max {worst:.1f})"
         )
     nod = [r for e in ENVS for r in by.get((e, "auto-nodither"), [])]
@@ -216,7 +217,9 @@ def main() -> None:
     ap.add_argument("--labels", default=",".join(ESTIMATORS), help="Study estimators.")
     ap.add_argument("--sequence", default="", help="Estimators of the sequence task.")
     ap.add_argument("--dwell", type=float, default=10.0, help="Sequence: s on each target.")
-    ap.add_argument("--drift", default="", help="Estimators on one-bend at 0.5 deg/s.")
+    ap.add_argument(
+        "--drift", default="", help="Estimators on one-bend at 0.5 deg/s, sequence task."
+    )
     ap.add_argument("--report", default=None, help="Only print the report of a --json file.")
     args = ap.parse_args()
     if args.report:
