@@ -93,17 +93,17 @@ def test_spec_overrides_the_base_key_by_key():
         ("drop=0.1,drop=0.2", "drop"),
     ],
 )
-def test_bad_inline_values_name_the_option_and_field(spec, field):
+def test_bad_inline_values_name_the_field_and_key(spec, field):
     with pytest.raises(InputError) as err:
         faults_from_spec(spec)
     msg = str(err.value)
-    assert msg.startswith(f"--faults: field '{field}'")
+    assert msg.startswith(f"faults: field '{field}'")
     assert "\n" not in msg
 
 
 @pytest.mark.parametrize("spec", ["", "   ", "drop", "=0.1", "drop="])
 def test_malformed_inline_spec(spec):
-    with pytest.raises(InputError, match=r"^--faults: "):
+    with pytest.raises(InputError, match=r"^faults: "):
         faults_from_spec(spec)
 
 
@@ -129,11 +129,11 @@ def test_bad_toml_file_names_the_file_and_field(tmp_path):
     with pytest.raises(InputError) as err:
         faults_from_spec(str(path))
     assert str(err.value) == f"--faults {path}: field 'frezze': unknown key"
-    with pytest.raises(InputError, match=r"^--faults: .*missing.toml: file not found$"):
+    with pytest.raises(InputError, match=r"^faults: .*missing.toml: file not found$"):
         faults_from_spec(str(tmp_path / "missing.toml"))
     broken = tmp_path / "broken.toml"
     broken.write_text("drop = \n")
-    with pytest.raises(InputError, match=r"^--faults: .*broken.toml: invalid TOML"):
+    with pytest.raises(InputError, match=r"^faults: .*broken.toml: invalid TOML"):
         faults_from_spec(str(broken))
 
 
@@ -178,5 +178,5 @@ def test_cli_faults_on_an_environment_are_checked_against_its_robot():
     with pytest.raises(InputError) as err:
         environment_with_faults(three, faults_from_spec("slack=3@1"))
     assert str(err.value) == (
-        "--faults: field 'slack': tendon 3 does not exist (the robot has 3 tendons, 0 to 2)"
+        "faults: field 'slack': tendon 3 does not exist (the robot has 3 tendons, 0 to 2)"
     )

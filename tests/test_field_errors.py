@@ -138,3 +138,20 @@ def test_export(tmp_path, capsys):
         == f"error: --rerun-save: '{keep}' exists (nothing overwritten)"
     )
     assert keep.read_bytes() == b"user data" and not (tmp_path / "res").exists()
+
+
+def test_fault_spec(tmp_path, capsys):
+    from continuum_servo.sim import Environment, environment_with_faults, faults_from_spec
+
+    _library_error(lambda: faults_from_spec("dorp=0.1"), "faults")
+    _library_error(lambda: faults_from_spec(" "), "faults")
+    slack = faults_from_spec("slack=5@1")
+    missing = _library_error(lambda: environment_with_faults(Environment(), slack), "faults")
+    run = ["run", "--env", "no-bend", "--seconds", "0.2", "--no-progress", "--out", tmp_path / "o"]
+    assert (
+        _cli_error([*run, "--faults", "dorp=0.1"], capsys)
+        == "error: --faults: field 'dorp': unknown key"
+    )
+    cli = _cli_error([*run, "--faults", "slack=5@1"], capsys)
+    assert cli == f"error: --faults: {missing.detail}" and "tendon 5 does not exist" in cli
+    assert not (tmp_path / "o").exists()

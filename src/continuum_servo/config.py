@@ -28,6 +28,11 @@ class FrozenModel(BaseModel):
 
 def format_validation_error(source: str, err: ValidationError) -> str:
     """One line naming ``source`` and the first offending field of a pydantic error."""
+    return f"{source}: {_first_problem(err)}"
+
+
+def _first_problem(err: ValidationError) -> str:
+    """``field 'loc': msg`` of a pydantic error's first problem (and how many more)."""
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first.get("loc", ())) or "(top level)"
     msg = first.get("msg", "invalid value")
@@ -35,7 +40,7 @@ def format_validation_error(source: str, err: ValidationError) -> str:
         msg = "unknown key"
     more = len(err.errors()) - 1
     tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
-    return f"{source}: field '{loc}': {msg}{tail}"
+    return f"field '{loc}': {msg}{tail}"
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -58,9 +63,14 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(f"{p}: cannot read: {exc.strerror or exc}") from None
 
 
-def model_from_mapping(model: type[M], data: dict[str, Any], source: str) -> M:
-    """Validate ``data`` into ``model``; errors become one InputError line naming ``source``."""
+def model_from_mapping(
+    model: type[M], data: dict[str, Any], source: str = "", *, field: str | None = None
+) -> M:
+    """Validate ``data`` into ``model``; errors become one InputError line naming ``source``
+    (a file) or, for data a library caller gave, the library ``field`` that held it."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
+        if field is not None:
+            raise InputError(_first_problem(exc), field=field) from None
         raise InputError(format_validation_error(source, exc)) from None

@@ -214,7 +214,7 @@ def missing_slack_tendon(faults: FaultConfig, n_tendons: int) -> str | None:
 
 
 def environment_with_faults(
-    env: Environment, faults: FaultConfig, *, source: str = "--faults"
+    env: Environment, faults: FaultConfig, *, source: str | None = None
 ) -> Environment:
     """``env`` with its faults replaced by ``faults``, checked against its robot.
 
@@ -226,15 +226,17 @@ def environment_with_faults(
     env : Environment
     faults : FaultConfig
         E.g. ``faults_from_spec(spec, env.faults)``.
-    source : str
-        The input to name in an error.
+    source : str, optional
+        The input (a file) to name in an error; None: the field ``faults``.
 
     Raises
     ------
     InputError
-        ``"--faults: field 'slack': tendon 5 does not exist (...)"``.
+        ``"faults: field 'slack': tendon 5 does not exist (...)"`` (field ``faults``).
     """
     problem = missing_slack_tendon(faults, env.robot.n_tendons)
     if problem is not None:
-        raise InputError(f"{source}: field 'slack': {problem}")
+        if source is not None:
+            raise InputError(f"{source}: field 'slack': {problem}")
+        raise InputError(f"field 'slack': {problem}", field="faults")
     return env.model_copy(update={"faults": faults})

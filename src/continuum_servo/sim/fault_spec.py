@@ -67,9 +67,9 @@ def _parse_inline(spec: str) -> dict[str, str]:
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or not key or not value.strip():
-            raise InputError(f"--faults: expected key=value, got {item.strip()!r}")
+            raise InputError(f"expected key=value, got {item.strip()!r}", field="faults")
         if key in data:
-            raise InputError(f"--faults: field '{key}': given twice")
+            raise InputError(f"field '{key}': given twice", field="faults")
         data[key] = value.strip()
     return data
 
@@ -94,27 +94,29 @@ def faults_from_spec(spec: str, base: FaultConfig | None = None) -> FaultConfig:
     Raises
     ------
     InputError
-        One line naming ``--faults`` (and the file) and the field.
+        One line naming the field ``faults`` and the key (a file: ``--faults FILE``
+        and the key, the file's name as the user gave it).
     """
     from continuum_servo.sim.fault_config import FaultConfig  # it parses with this module
 
     text = spec.strip()
     if not text:
-        raise InputError("--faults: empty (give key=value pairs, a TOML file, or 'none')")
+        raise InputError("empty (give key=value pairs, a TOML file, or 'none')", field="faults")
     if text.lower() == "none":
         return FaultConfig()
     path = Path(text)
     if path.suffix == ".toml" or (path.is_file() and "=" not in text):
-        source = f"--faults {path}"
+        source, field = f"--faults {path}", None
         try:
             data: dict[str, Any] = load_toml(path)
         except InputError as exc:
-            raise InputError(f"--faults: {exc}") from None
+            raise InputError(str(exc), field="faults") from None
         if set(data) == {"faults"} and isinstance(data["faults"], dict):
             data = data["faults"]
     else:
-        source = "--faults"
+        source, field = "", "faults"
         data = _parse_inline(text)
-    model_from_mapping(FaultConfig, data, source)  # name the field as the user wrote it
+    # Check the keys as the user wrote them before merging (so the error names them).
+    model_from_mapping(FaultConfig, data, source, field=field)
     merged = (base or FaultConfig()).model_dump() | data
-    return model_from_mapping(FaultConfig, merged, source)
+    return model_from_mapping(FaultConfig, merged, source, field=field)
