@@ -144,9 +144,19 @@ def test_servo_drives_fake_robot_within_limits_and_records(processes, tmp_path):
     assert (tmp_path / "rec" / "replay" / "replay.png").stat().st_size > 1000
 
 
+def _resumed_after_robot_lost(events: list[dict]) -> bool:
+    """Whether the servo reported a hold for the lost robot, then a resume."""
+    kinds = [(e["event"], e.get("reason")) for e in list(events) if e["event"] != "step"]
+    if ("hold", "robot_lost") not in kinds:
+        return False
+    return ("resume", None) in kinds[kinds.index(("hold", "robot_lost")) :]
+
+
 def test_heartbeat_loss_makes_both_sides_hold(processes):
     robot, address = _fake_robot(processes)
-    servo = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "7")
+    # The servo runs until told to stop: the scenario, not a fixed duration, sets the
+    # test's length, and a loaded machine cannot end the run before the scenario does.
+    servo = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "600")
     robot.wait_event("resume", timeout_s=20)  # the servo is commanding
     time.sleep(0.5)
     servo.proc.send_signal(signal.SIGSTOP)  # the controller freezes: no heartbeats
@@ -165,15 +175,18 @@ def test_heartbeat_loss_makes_both_sides_hold(processes):
     robot.proc.send_signal(signal.SIGSTOP)  # the robot freezes: no STATE, no frames
     time.sleep(1.2)
     robot.proc.send_signal(signal.SIGCONT)
+    # The servo said so while it happened: a hold for the lost robot, then a resume.
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not _resumed_after_robot_lost(servo.events):
+        time.sleep(0.05)
+    time.sleep(0.5)  # a few frames under control again
+    servo.proc.send_signal(signal.SIGTERM)
     assert servo.finish() == 0, servo.stderr_tail()
     s = servo.wait_event("summary")
     r = _stop(robot)
+    assert _resumed_after_robot_lost(servo.events)
     assert s["holds"].get("robot_lost", 0) >= 1
     assert s["link"]["robot_lost"] >= 1
-    # The servo said so while it happened: a hold for the lost robot, then a resume.
-    kinds = [(e["event"], e.get("reason")) for e in servo.events if e["event"] != "step"]
-    lost = kinds.index(("hold", "robot_lost"))
-    assert ("resume", None) in kinds[lost:]
     # STATE and FRAME packets queued while the servo was stopped arrived too late.
     assert s["link"]["rejected"].get("stale", 0) >= 1
     assert r["holds"]["heartbeat_lost"] >= 1
@@ -281,8 +294,10 @@ def test_robot_restart_resumes_control_without_late_frames(processes):
     port = _free_udp_port()
     first = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
     first.wait_event("listening")
+    # Until told to stop (see the heartbeat test): a loaded machine cannot end the run
+    # before the new robot is up.
     servo = processes(
-        "servo", "--camera", "robot", "--robot", f"udp://127.0.0.1:{port}", "--seconds", "9"
+        "servo", "--camera", "robot", "--robot", f"udp://127.0.0.1:{port}", "--seconds", "600"
     )
     first.wait_event("resume", timeout_s=30)
     time.sleep(1.5)  # the old robot numbered ~45 frames: the new one's must not be "late"
@@ -292,6 +307,8 @@ def test_robot_restart_resumes_control_without_late_frames(processes):
     second = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
     second.wait_event("listening")
     resume = second.wait_event("resume", timeout_s=20)
+    time.sleep(3.0)  # twice the old robot's frames: none of the new ones may be "late"
+    servo.proc.send_signal(signal.SIGTERM)
     assert servo.finish() == 0, servo.stderr_tail()
     s = servo.wait_event("summary")
     _stop(second)
