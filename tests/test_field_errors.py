@@ -155,3 +155,27 @@ def test_fault_spec(tmp_path, capsys):
     cli = _cli_error([*run, "--faults", "slack=5@1"], capsys)
     assert cli == f"error: --faults: {missing.detail}" and "tendon 5 does not exist" in cli
     assert not (tmp_path / "o").exists()
+
+
+def test_transport_and_keys(tmp_path, capsys):
+    from continuum_servo.hardware.keys import load_key, write_new_key
+    from continuum_servo.hardware.transport import parse_endpoint
+
+    remote = _library_error(lambda: parse_endpoint("192.168.1.20:9870", field="listen"), "listen")
+    _library_error(lambda: parse_endpoint("nope"), "robot")
+    missing = _library_error(lambda: load_key(tmp_path / "none.key"), "key")
+    key = write_new_key(tmp_path / "robot.key")
+    exists = _library_error(lambda: write_new_key(key), "out")
+    # Each refused before a socket opens or a file is written.
+    assert _cli_error(["fake-robot", "--listen", "192.168.1.20:9870"], capsys) == (
+        "error: --listen: host '192.168.1.20' is not loopback; "
+        "pass --allow-remote to use a remote robot"
+    )
+    assert remote.detail.startswith("host '192.168.1.20' is not loopback")
+    argv = ["fake-robot", "--listen", "127.0.0.1:0", "--key", tmp_path / "none.key"]
+    assert _cli_error(argv, capsys) == f"error: --key: {missing.detail}"
+    assert _cli_error(["keygen", "--out", key], capsys) == f"error: --out: {exists.detail}"
+    assert (
+        _cli_error(["servo", "--camera", "robot", "--robot", "nope"], capsys)
+        == "error: --robot: 'nope': expected HOST:PORT (e.g. 127.0.0.1:9870)"
+    )

@@ -101,8 +101,9 @@ def test_parse_endpoint_accepts(text, expected):
 )
 def test_parse_endpoint_rejects_with_one_line(text, message):
     with pytest.raises(InputError, match=message) as info:
-        parse_endpoint(text, option="--robot")
-    assert "\n" not in str(info.value) and str(info.value).startswith("--robot")
+        parse_endpoint(text)
+    assert "\n" not in str(info.value) and info.value.field == "robot"
+    assert str(info.value).startswith("robot: ")
 
 
 def test_remote_host_only_when_allowed():

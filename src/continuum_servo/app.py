@@ -84,7 +84,7 @@ def _open_link(
             state_timeout_s=state_timeout_s,
         )
     else:
-        endpoint = parse_endpoint(robot, option="--robot", allow_remote=allow_remote)
+        endpoint = parse_endpoint(robot, field="robot", allow_remote=allow_remote)
         link = NetworkRobotLink(
             open_channel(endpoint, server=False, key_file=key_file, max_age_s=max_age_s),
             state_timeout_s=state_timeout_s,

@@ -234,7 +234,7 @@ def keygen(
     """Write a new random key for an authenticated robot link (mode 0600; docs/hardware.md)."""
     from continuum_servo.hardware.keys import write_new_key
 
-    path = write_new_key(out, field="--out")
+    path = write_new_key(out)
     typer.echo(f"wrote {path} (readable by its owner only); use it with --key on both ends")
 
 

@@ -259,7 +259,7 @@ def serve_fake_robot(
     if not heartbeat_timeout_s > 0:
         raise InputError(f"must be > 0 s, got {heartbeat_timeout_s}", field="heartbeat_timeout_s")
     endpoint = parse_endpoint(
-        listen, option="--listen", allow_remote=allow_remote, allow_port_zero=True
+        listen, field="listen", allow_remote=allow_remote, allow_port_zero=True
     )
     sim = SimulatedCatheter(load_environment(env).with_plant(plant), seed=seed)
     robot = open_fake_robot(

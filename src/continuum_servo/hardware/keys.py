@@ -29,7 +29,8 @@ def write_new_key(path: str | os.PathLike[str], *, field: str = "out") -> Path:
     path : path-like
         The key file to create.
     field : str
-        Name of the input, for error messages.
+        The library field that holds the path, for error messages (the CLI names its
+        option).
 
     Returns
     -------
@@ -46,9 +47,11 @@ def write_new_key(path: str | os.PathLike[str], *, field: str = "out") -> Path:
         # O_EXCL: an existing key (perhaps the one the robot uses) is never replaced.
         fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:
-        raise InputError(f"{field}: '{out}' exists; remove it first to replace the key") from None
+        raise InputError(
+            f"'{out}' exists; remove it first to replace the key", field=field
+        ) from None
     except OSError as exc:
-        raise InputError(f"{field}: cannot create '{out}': {exc.strerror or exc}") from None
+        raise InputError(f"cannot create '{out}': {exc.strerror or exc}", field=field) from None
     with os.fdopen(fd, "w") as fh:
         os.fchmod(fh.fileno(), 0o600)  # whatever the umask
         fh.write(secrets.token_hex(KEY_BYTES) + "\n")
@@ -62,7 +65,8 @@ def load_key(path: str | os.PathLike[str], *, field: str = "key") -> bytes:
     ----------
     path : path-like
     field : str
-        Name of the input, for error messages.
+        The library field that holds the path, for error messages (the CLI names its
+        option).
 
     Returns
     -------
@@ -81,16 +85,17 @@ def load_key(path: str | os.PathLike[str], *, field: str = "key") -> bytes:
         text = file.read_text(encoding="ascii").strip()
     except (OSError, UnicodeDecodeError) as exc:
         detail = getattr(exc, "strerror", None) or "not a text file"
-        raise InputError(f"{field}: cannot read '{file}': {detail}") from None
+        raise InputError(f"cannot read '{file}': {detail}", field=field) from None
     if os.name == "posix" and mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise InputError(
-            f"{field}: '{file}' is accessible by others (mode {stat.S_IMODE(mode):o}); "
-            f"run chmod 600 '{file}'"
+            f"'{file}' is accessible by others (mode {stat.S_IMODE(mode):o}); "
+            f"run chmod 600 '{file}'",
+            field=field,
         )
     try:
         key = bytes.fromhex(text)
     except ValueError:
-        raise InputError(f"{field}: '{file}' is not a hexadecimal key (use keygen)") from None
+        raise InputError(f"'{file}' is not a hexadecimal key (use keygen)", field=field) from None
     if len(key) < MIN_KEY_BYTES:
-        raise InputError(f"{field}: '{file}' holds {len(key)} bytes; at least {MIN_KEY_BYTES}")
+        raise InputError(f"'{file}' holds {len(key)} bytes; at least {MIN_KEY_BYTES}", field=field)
     return key

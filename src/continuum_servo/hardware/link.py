@@ -236,7 +236,7 @@ def open_channel(
             f"key: the link to {endpoint} leaves this machine and needs a key "
             "(--key FILE on both ends; make one with 'continuum-servo keygen --out FILE')"
         )
-    key = None if key_file is None else load_key(key_file, field="--key")
+    key = None if key_file is None else load_key(key_file)
     return Channel(open_transport(endpoint, server=server), max_age_s=max_age_s, key=key)
 
 

@@ -118,28 +118,28 @@ def _serial_is_local(device: str) -> bool:
     return False  # spy://, hwgrep:// and others may wrap a network URL
 
 
-def _parse_host_port(text: str, option: str, *, allow_port_zero: bool) -> tuple[str, int]:
+def _parse_host_port(text: str, field: str, *, allow_port_zero: bool) -> tuple[str, int]:
     if text.startswith("["):  # [IPv6]:port
         host, sep, rest = text[1:].partition("]")
         port_text = rest[1:] if rest.startswith(":") else ""
         if not sep or not rest.startswith(":"):
-            raise InputError(f"{option}: '{text}': expected [IPV6]:PORT")
+            raise InputError(f"'{text}': expected [IPV6]:PORT", field=field)
     else:
         host, sep, port_text = text.rpartition(":")
         if not sep:
             raise InputError(
-                f"{option}: '{text}': expected HOST:PORT (e.g. 127.0.0.1:{DEFAULT_PORT})"
+                f"'{text}': expected HOST:PORT (e.g. 127.0.0.1:{DEFAULT_PORT})", field=field
             )
     if not host:
-        raise InputError(f"{option}: '{text}': the host is missing (e.g. 127.0.0.1)")
+        raise InputError(f"'{text}': the host is missing (e.g. 127.0.0.1)", field=field)
     lowest = 0 if allow_port_zero else 1
     if not port_text.isdigit() or not lowest <= int(port_text) <= 65535:
-        raise InputError(f"{option}: '{text}': port must be an integer in [{lowest}, 65535]")
+        raise InputError(f"'{text}': port must be an integer in [{lowest}, 65535]", field=field)
     return host, int(port_text)
 
 
 def parse_endpoint(
-    text: str, *, option: str = "--robot", allow_remote: bool = False, allow_port_zero: bool = False
+    text: str, *, field: str = "robot", allow_remote: bool = False, allow_port_zero: bool = False
 ) -> Endpoint:
     """Parse ``udp://HOST:PORT``, ``HOST:PORT`` (UDP) or ``serial://DEVICE[?baud=N]``.
 
@@ -147,8 +147,8 @@ def parse_endpoint(
     ----------
     text : str
         The address as the user typed it.
-    option : str
-        Name of the option or field, for error messages.
+    field : str
+        The library field that holds ``text`` (``robot``, ``listen``), for error messages.
     allow_remote : bool
         Permit a non-loopback UDP host or a serial URL that may reach another machine.
         Without it only 127.0.0.0/8, ::1 and ``localhost``, local serial devices and
@@ -163,41 +163,46 @@ def parse_endpoint(
     Raises
     ------
     InputError
-        One line naming ``option`` and what is wrong.
+        One line naming ``field`` and what is wrong.
     """
     text = text.strip()
     if text.startswith("serial://"):
         rest = text[len("serial://") :]
         device, _, query = rest.partition("?")
         if not device:
-            raise InputError(f"{option}: '{text}': the serial device is missing")
+            raise InputError(f"'{text}': the serial device is missing", field=field)
         baud = DEFAULT_BAUD
         if query:
             fields = parse_qs(query, keep_blank_values=True)
             unknown = set(fields) - {"baud"}
             if unknown:
-                raise InputError(f"{option}: '{text}': unknown query field '{sorted(unknown)[0]}'")
+                raise InputError(
+                    f"'{text}': unknown query field '{sorted(unknown)[0]}'", field=field
+                )
             value = fields["baud"][-1]
             if not value.isdigit() or int(value) <= 0:
-                raise InputError(f"{option}: '{text}': field 'baud' must be a positive integer")
+                raise InputError(f"'{text}': field 'baud' must be a positive integer", field=field)
             baud = int(value)
         local = _serial_is_local(device)
         if not local and not allow_remote:
             raise InputError(
-                f"{option}: serial URL '{device}' may reach another machine; "
-                "pass --allow-remote to use it"
+                f"serial URL '{device}' may reach another machine; pass --allow-remote to use it",
+                field=field,
             )
         return Endpoint("serial", device=device, baud=baud, local=local)
     if "://" in text and not text.startswith("udp://"):
         scheme = text.split("://", 1)[0]
-        raise InputError(f"{option}: '{text}': scheme '{scheme}' unknown (use udp:// or serial://)")
+        raise InputError(
+            f"'{text}': scheme '{scheme}' unknown (use udp:// or serial://)", field=field
+        )
     host, port = _parse_host_port(
-        text.removeprefix("udp://"), option, allow_port_zero=allow_port_zero
+        text.removeprefix("udp://"), field, allow_port_zero=allow_port_zero
     )
     local = _is_loopback(host)
     if not allow_remote and not local:
         raise InputError(
-            f"{option}: host '{host}' is not loopback; pass --allow-remote to use a remote robot"
+            f"host '{host}' is not loopback; pass --allow-remote to use a remote robot",
+            field=field,
         )
     return Endpoint("udp", host=host, port=port, local=local)
 
