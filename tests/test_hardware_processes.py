@@ -144,9 +144,19 @@ def test_servo_drives_fake_robot_within_limits_and_records(processes, tmp_path):
     assert (tmp_path / "rec" / "replay" / "replay.png").stat().st_size > 1000
 
 
+def _resumed_after_robot_lost(events: list[dict]) -> bool:
+    """Whether the servo reported a hold for the lost robot, then a resume."""
+    kinds = [(e["event"], e.get("reason")) for e in list(events) if e["event"] != "step"]
+    if ("hold", "robot_lost") not in kinds:
+        return False
+    return ("resume", None) in kinds[kinds.index(("hold", "robot_lost")) :]
+
+
 def test_heartbeat_loss_makes_both_sides_hold(processes):
     robot, address = _fake_robot(processes)
-    servo = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "7")
+    # The servo runs until told to stop: the scenario, not a fixed duration, sets the
+    # test's length, and a loaded machine cannot end the run before the scenario does.
+    servo = processes("servo", "--camera", "robot", "--robot", address, "--seconds", "600")
     robot.wait_event("resume", timeout_s=20)  # the servo is commanding
     time.sleep(0.5)
     servo.proc.send_signal(signal.SIGSTOP)  # the controller freezes: no heartbeats
@@ -165,15 +175,18 @@ def test_heartbeat_loss_makes_both_sides_hold(processes):
     robot.proc.send_signal(signal.SIGSTOP)  # the robot freezes: no STATE, no frames
     time.sleep(1.2)
     robot.proc.send_signal(signal.SIGCONT)
+    # The servo said so while it happened: a hold for the lost robot, then a resume.
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not _resumed_after_robot_lost(servo.events):
+        time.sleep(0.05)
+    time.sleep(0.5)  # a few frames under control again
+    servo.proc.send_signal(signal.SIGTERM)
     assert servo.finish() == 0, servo.stderr_tail()
     s = servo.wait_event("summary")
     r = _stop(robot)
+    assert _resumed_after_robot_lost(servo.events)
     assert s["holds"].get("robot_lost", 0) >= 1
     assert s["link"]["robot_lost"] >= 1
-    # The servo said so while it happened: a hold for the lost robot, then a resume.
-    kinds = [(e["event"], e.get("reason")) for e in servo.events if e["event"] != "step"]
-    lost = kinds.index(("hold", "robot_lost"))
-    assert ("resume", None) in kinds[lost:]
     # STATE and FRAME packets queued while the servo was stopped arrived too late.
     assert s["link"]["rejected"].get("stale", 0) >= 1
     assert r["holds"]["heartbeat_lost"] >= 1
@@ -213,17 +226,34 @@ def test_dry_run_computes_commands_but_sends_no_setpoints(processes, tmp_path):
 
 
 def test_bad_addresses_exit_2_with_one_line(processes):
-    for args in (
-        ("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1"),
+    # One as a real process: the interpreter's exit status and stderr, no traceback.
+    p = processes("fake-robot", "--listen", "192.168.1.20:9870", "--seconds", "1")
+    assert p.proc.wait(timeout=30) == 2
+    err = p.proc.stderr.read().strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
         ("servo", "--camera", "robot", "--robot", "udp://10.0.0.1:9870", "--seconds", "1"),
         ("servo", "--camera", "robot", "--seconds", "1"),
         ("servo", "--camera", "robot", "--robot", "127.0.0.1:9", "--rig", "missing.toml"),
         ("fake-robot", "--encoding", "gif", "--seconds", "1"),
-    ):
-        p = processes(*args)
-        assert p.proc.wait(timeout=30) == 2
-        err = p.proc.stderr.read().strip()
-        assert err.startswith("error: ") and "\n" not in err, err
+    ],
+)
+def test_bad_inputs_exit_2_with_one_line_before_any_socket_opens(monkeypatch, capsys, args):
+    """The same CLI entry point in-process (a process start-up each cost ~1.5 s of CPU)."""
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("a socket was opened")
+
+    monkeypatch.setattr(socket, "socket", refuse)
+    with pytest.raises(SystemExit) as info:
+        main(list(args))
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
 
 
 def test_second_controller_exits_2_and_the_first_runs_undisturbed(processes):
@@ -264,8 +294,10 @@ def test_robot_restart_resumes_control_without_late_frames(processes):
     port = _free_udp_port()
     first = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
     first.wait_event("listening")
+    # Until told to stop (see the heartbeat test): a loaded machine cannot end the run
+    # before the new robot is up.
     servo = processes(
-        "servo", "--camera", "robot", "--robot", f"udp://127.0.0.1:{port}", "--seconds", "9"
+        "servo", "--camera", "robot", "--robot", f"udp://127.0.0.1:{port}", "--seconds", "600"
     )
     first.wait_event("resume", timeout_s=30)
     time.sleep(1.5)  # the old robot numbered ~45 frames: the new one's must not be "late"
@@ -275,6 +307,8 @@ def test_robot_restart_resumes_control_without_late_frames(processes):
     second = processes("fake-robot", "--listen", f"127.0.0.1:{port}", "--env", "no-bend")
     second.wait_event("listening")
     resume = second.wait_event("resume", timeout_s=20)
+    time.sleep(3.0)  # twice the old robot's frames: none of the new ones may be "late"
+    servo.proc.send_signal(signal.SIGTERM)
     assert servo.finish() == 0, servo.stderr_tail()
     s = servo.wait_event("summary")
     _stop(second)
