@@ -616,7 +616,14 @@ _OUT_OPTION = typer.Option(
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
 _TASK_OPTION = typer.Option(
-    "target", "--task", help="target (the paper's) or sequence (5 markers, docs/method.md)."
+    "target",
+    "--task",
+    help="target (the paper's), sequence (5 markers) or track (moving scene), docs/method.md.",
+)
+_MOTION_OPTION = typer.Option(
+    "sine:40:0.25:0",
+    "--motion",
+    help="Scene motion of --task track: sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG].",
 )
 _DWELL_OPTION = typer.Option(10.0, "--dwell", help="Seconds on each target of a sequence.")
 
@@ -660,6 +667,7 @@ def reproduce(
     target: str = _TARGET_OPTION,
     task: str = _TASK_OPTION,
     dwell: float = _DWELL_OPTION,
+    motion: str = _MOTION_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
 ) -> None:
@@ -697,6 +705,7 @@ def reproduce(
             "target": target,
             "task": task,
             "dwell_s": dwell,
+            "motion": motion,
         }
         cfg = _from_options(StudyConfig, data)
         out_dir = out or _default_out()
@@ -735,6 +744,7 @@ def run(
     target: str = _TARGET_OPTION,
     task: str = _TASK_OPTION,
     dwell: float = _DWELL_OPTION,
+    motion: str = _MOTION_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.estimate_file import build_estimator, parse_estimator_params
@@ -763,6 +773,7 @@ def run(
         "target": target,
         "task": task,
         "dwell_s": dwell,
+        "motion": motion,
     }
     spec = _from_options(TrialSpec, data)
     view = _rerun(rerun, rerun_save)
@@ -777,6 +788,7 @@ def run(
         target=spec.target,
         task=spec.task,
         dwell_s=spec.dwell_s,
+        motion=spec.motion,
     )
     out_dir = out or _default_out()
     result = run_study(

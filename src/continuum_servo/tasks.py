@@ -17,28 +17,45 @@ to the first frame within ``tol_px``:
           s = a, a + 5, a + 10, \\dots, e
 
 (1 for a straight approach, less for a curved one; None when it never converged).
+
+``--task track`` moves the scene as tissue moves with breathing or heartbeat: the
+fixture (texture and target together) shifts in its own plane by :class:`SineMotion`,
+``A sin(2 pi f t) (cos d, sin d)`` in image px at the view at rest (``--motion
+sine:A:F[:D]``, :func:`parse_motion`), so the image motion is ``M c`` plus the scene's
+own. Its metric (:func:`tracking_error_rms`) is the rms distance of the true target
+from the image centre after the first ``settle_s`` (5 s):
+
+.. math:: e_{rms} = \\sqrt{\\frac{1}{|K|} \\sum_{k \\in K} |p_k - c|^2}, \\qquad
+          K = \\{k : t_k \\ge t_0 + 5\\,\\mathrm{s}\\}
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from continuum_servo.errors import InputError
 from continuum_servo.vision.markers import ArucoMarkerDetector
 
 __all__ = [
+    "DEFAULT_MOTION",
     "SEQUENCE_LAYOUT_PX",
     "TASKS",
     "SequenceTarget",
+    "SineMotion",
+    "checked_motion",
+    "parse_motion",
     "path_efficiency",
     "target_metrics",
+    "tracking_error_rms",
 ]
 
-TASKS = ("target", "sequence")
+TASKS = ("target", "sequence", "track")
 """The tasks a trial runs (``--task``)."""
 
 # A regular pentagon of radius 100 px about the image centre, visited in order: every
@@ -178,3 +195,101 @@ def target_metrics(
             }
         )
     return out
+
+
+DEFAULT_MOTION = "sine:40:0.25:0"
+"""``--motion`` of the track task: 40 px at 0.25 Hz (a breath every 4 s) along image x."""
+_MOTION_OPTION = "--motion"
+
+
+@dataclass(frozen=True)
+class SineMotion:
+    r"""The scene's own motion, in image px at the view at rest.
+
+    .. math:: o(t) = A \sin(2 \pi f t)\,(\cos d, \sin d)
+
+    Attributes
+    ----------
+    amplitude_px : float
+        ``A``, px (at the view at rest: the fixture moves ``A D / f`` mm in its plane).
+    freq_hz : float
+        ``f``, Hz.
+    direction_deg : float
+        ``d``, degrees from image x toward image y (y down).
+    """
+
+    amplitude_px: float
+    freq_hz: float
+    direction_deg: float = 0.0
+
+    def offset_px(self, t_s: float) -> NDArray[np.float64]:
+        """``o(t)``, shape (2,), px."""
+        d = math.radians(self.direction_deg)
+        a = self.amplitude_px * math.sin(2.0 * math.pi * self.freq_hz * t_s)
+        return np.array([a * math.cos(d), a * math.sin(d)])
+
+
+def parse_motion(text: str) -> SineMotion:
+    """Parse ``sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG]`` (``--motion``).
+
+    Raises
+    ------
+    InputError
+        Not that form, a value not a finite number, a negative amplitude, a frequency
+        not positive or above 15 Hz (half the 30 fps frame rate), naming ``--motion``.
+    """
+    parts = str(text).strip().split(":")
+    if parts[0] != "sine" or len(parts) not in (3, 4):
+        raise InputError(
+            f"{_MOTION_OPTION}: expected sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG], got {text!r}"
+        )
+    try:
+        values = [float(v) for v in parts[1:]]
+    except ValueError:
+        raise InputError(f"{_MOTION_OPTION}: not a number in {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise InputError(f"{_MOTION_OPTION}: values must be finite, got {text!r}")
+    amplitude, freq = values[0], values[1]
+    if amplitude < 0.0:
+        raise InputError(f"{_MOTION_OPTION}: amplitude must be >= 0 px, got {amplitude:g}")
+    if not 0.0 < freq <= 15.0:
+        raise InputError(f"{_MOTION_OPTION}: frequency must be in (0, 15] Hz, got {freq:g}")
+    return SineMotion(amplitude, freq, values[2] if len(values) == 3 else 0.0)
+
+
+def checked_motion(text: str) -> str:
+    """``text`` if it parses as a ``--motion``, else ValueError (a pydantic field validator)."""
+    try:
+        parse_motion(text)
+    except InputError as exc:
+        raise ValueError(str(exc).removeprefix(f"{_MOTION_OPTION}: ")) from None
+    return text
+
+
+def tracking_error_rms(
+    t_s: ArrayLike, true_px: ArrayLike, centre_px: ArrayLike, *, settle_s: float = 5.0
+) -> float | None:
+    """Rms distance of the true target from the centre after ``settle_s`` (module docstring).
+
+    Parameters
+    ----------
+    t_s : array_like, shape (T,)
+    true_px : array_like, shape (T, 2)
+        The true target per frame, px; NaN where out of view.
+    centre_px : array_like, shape (2,)
+    settle_s : float
+        Frames before ``t_0 + settle_s`` do not count, s.
+
+    Returns
+    -------
+    float or None
+        The rms over the frames that count and see the target, px; None when none does.
+        (A trial's ``converged`` also asks that the target stays in view on all of them.)
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    p = np.asarray(true_px, dtype=np.float64).reshape(-1, 2)
+    if t.size == 0:
+        return None
+    dist = np.linalg.norm(p[t >= t[0] + settle_s] - np.asarray(centre_px, np.float64), axis=1)
+    dist = dist[np.isfinite(dist)]
+    return float(np.sqrt(np.mean(dist**2))) if dist.size else None

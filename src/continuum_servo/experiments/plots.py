@@ -12,6 +12,8 @@ The target is the true one (the marker, or a patch target's fixture point).
 - :func:`plot_target_path`: the target's path in pixel space for two alphas in one
   environment (the paper's Fig. 1: alpha 1 against 0.95 in one-bend).
 - :func:`plot_theta_hat`: theta_hat over time against the true correction.
+- :func:`plot_sequence_paths`: the sequence task's path per target.
+- :func:`plot_tracking_error`: the track task's error over time.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ __all__ = [
     "plot_sequence_paths",
     "plot_target_path",
     "plot_theta_hat",
+    "plot_tracking_error",
 ]
 
 
@@ -130,6 +133,33 @@ def plot_distance(series: Sequence[TrialSeries], path: str | Path, *, tol_px: fl
             )
             seen.add(s.label)
         ax.axhline(tol_px, color="0.4", ls=":", lw=0.8)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=8, loc="upper right")
+    return _save(fig, path)
+
+
+def plot_tracking_error(
+    series: Sequence[TrialSeries],
+    path: str | Path,
+    *,
+    tol_px: float = 10.0,
+    settle_s: float = 5.0,
+) -> Path:
+    """Track task: the true target's distance from the centre over time, a panel per env.
+
+    The dotted line is the 10 px tolerance of the rms error, the dashed one the end of the
+    first ``settle_s`` that the rms leaves out; returns the PNG path.
+    """
+    fig, axes, envs = _panels(series, "error (px)", "Tracking error, moving scene")
+    colours = _colours(series)
+    for ax, env in zip(axes, envs, strict=True):
+        seen: set[str] = set()
+        for s in (s for s in series if s.env == env):
+            label = None if s.label in seen else s.label
+            ax.plot(s.t_s, s.true_distance_px, color=colours[s.label], lw=1.0, label=label)
+            seen.add(s.label)
+        ax.axhline(tol_px, color="0.4", ls=":", lw=0.8)
+        ax.axvline(settle_s, color="0.4", ls="--", lw=0.8)
         ax.set_ylim(bottom=0)
         ax.legend(fontsize=8, loc="upper right")
     return _save(fig, path)

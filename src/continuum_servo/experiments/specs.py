@@ -65,8 +65,9 @@ class TrialSpec(FrozenModel):
     estimator: StudyEstimator = "iir"
     alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
     estimator_params: dict[str, Any] = Field(default_factory=dict)
-    task: Literal["target", "sequence"] = "target"
+    task: Literal["target", "sequence", "track"] = "target"
     dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
+    motion: str = "sine:40:0.25:0"
     seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
@@ -80,6 +81,13 @@ class TrialSpec(FrozenModel):
         from continuum_servo.vision.patch import checked_target
 
         return checked_target(v)
+
+    @field_validator("motion")
+    @classmethod
+    def _motion_syntax(cls, v: str) -> str:
+        from continuum_servo.tasks import checked_motion
+
+        return checked_motion(v)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -102,8 +110,9 @@ class StudyConfig(FrozenModel):
     alphas: tuple[float, ...] = PAPER_ALPHAS
     estimators: tuple[ExtraEstimator, ...] = ()
     estimator_params: dict[str, Any] = Field(default_factory=dict)
-    task: Literal["target", "sequence"] = "target"
+    task: Literal["target", "sequence", "track"] = "target"
     dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
+    motion: str = "sine:40:0.25:0"
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
@@ -118,6 +127,13 @@ class StudyConfig(FrozenModel):
         from continuum_servo.vision.patch import checked_target
 
         return checked_target(v)
+
+    @field_validator("motion")
+    @classmethod
+    def _motion_syntax(cls, v: str) -> str:
+        from continuum_servo.tasks import checked_motion
+
+        return checked_motion(v)
 
     @field_validator("alphas")
     @classmethod
@@ -138,6 +154,7 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "plant": cfg.plant,
         "task": cfg.task,
         "dwell_s": cfg.dwell_s,
+        "motion": cfg.motion,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
@@ -189,6 +206,7 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
         "target": spec.target,
         "task": spec.task,
         "dwell_s": spec.dwell_s,
+        "motion": spec.motion,
     }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)

@@ -24,12 +24,13 @@ from continuum_servo.experiments.plots import (
     plot_sequence_paths,
     plot_target_path,
     plot_theta_hat,
+    plot_tracking_error,
 )
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.trial import TrialRecord
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text, markdown_table
-from continuum_servo.tasks import target_metrics
+from continuum_servo.tasks import target_metrics, tracking_error_rms
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -56,6 +57,7 @@ SUMMARY_COLUMNS = (
     "theta_hat_error_final_deg",
     "task",
     "path_efficiency_mean",
+    "tracking_error_rms_px",
 )
 
 
@@ -78,6 +80,14 @@ def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str,
     patch target), not from what the detector reported.
     """
     out = classify_trial(record.t_s, record.true_target_px, record.centre_px)
+    task = _task_fields(spec, record)
+    verdict = {
+        "converged": out.converged,
+        "time_to_converge_s": out.time_to_converge_s,
+        "outcome": out.outcome,
+    }
+    if spec.task == "track":
+        verdict = _track_verdict(record, task, out.outcome)
     n = record.n_frames
     theta_deg = record.theta_hat_deg
     last10 = record.t_s >= record.t_s[-1] - 10.0 if n else np.zeros(0, dtype=bool)
@@ -89,9 +99,7 @@ def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str,
         "seed": spec.seed,
         "seconds": n / fps,
         "frames": n,
-        "converged": out.converged,
-        "time_to_converge_s": out.time_to_converge_s,
-        "outcome": out.outcome,
+        **verdict,
         "final_distance_px": out.final_distance_px,
         "theta_hat_final_deg": float(theta_deg[-1]) if n else None,
         "true_correction_deg": float(record.true_correction_deg[-1]) if n else None,
@@ -99,13 +107,33 @@ def trial_summary(spec: TrialSpec, record: TrialRecord, fps: float) -> dict[str,
             _circular_std_deg(record.theta_hat_rad[last10]) if n else None
         ),
         **_final_truth_fields(record),
-        **_task_fields(spec, record),
+        **task,
         "csv": f"trials/{spec.trial_id}.csv",
     }
 
 
+def _track_verdict(record: TrialRecord, task: Mapping[str, Any], outcome: str) -> dict[str, Any]:
+    """A track trial's ``converged``: ``tracking_error_rms_px`` at most 10 px, the target
+    in view on every frame after the first 5 s; ``time_to_converge_s`` its first arrival
+    within 10 px; ``outcome`` ``converged``, else the rules' verdict (``stalled`` for one
+    that held still near the centre, which a moving target does not make converged)."""
+    rms = task["tracking_error_rms_px"]
+    late = record.t_s >= record.t_s[0] + 5.0 if record.n_frames else np.zeros(0, bool)
+    in_view = bool(np.all(np.isfinite(record.true_target_px[late])))
+    converged = rms is not None and rms <= 10.0 and in_view
+    if converged:
+        return {
+            "converged": True,
+            "time_to_converge_s": task["targets"][0]["time_to_converge_s"],
+            "outcome": "converged",
+        }
+    fallback = "stalled" if outcome == "converged" else outcome
+    return {"converged": False, "time_to_converge_s": None, "outcome": fallback}
+
+
 def _task_fields(spec: TrialSpec, record: TrialRecord) -> dict[str, Any]:
-    """``task``, ``targets`` and ``path_efficiency_mean`` (targets 2 onward, converged)."""
+    """``task``, ``targets``, ``path_efficiency_mean`` (targets 2 onward, converged) and
+    ``tracking_error_rms_px`` (task track: after the first 5 s; None for the others)."""
     index = np.zeros(record.n_frames, int) if record.target_index is None else record.target_index
     targets = target_metrics(record.t_s, record.true_target_px, record.centre_px, index)
     later = [t["path_efficiency"] for t in targets[1:] if t["path_efficiency"] is not None]
@@ -113,6 +141,11 @@ def _task_fields(spec: TrialSpec, record: TrialRecord) -> dict[str, Any]:
         "task": spec.task,
         "targets": targets,
         "path_efficiency_mean": float(np.mean(later)) if later else None,
+        "tracking_error_rms_px": (
+            tracking_error_rms(record.t_s, record.true_target_px, record.centre_px)
+            if spec.task == "track"
+            else None
+        ),
     }
 
 
@@ -251,6 +284,7 @@ def make_figures(
     """
     out = Path(out_dir)
     series: list[TrialRecord] = []
+    used: list[TrialSpec] = []
     for spec in specs:
         record = records.get(spec.trial_id)
         csv_path = out / "trials" / f"{spec.trial_id}.csv"
@@ -258,6 +292,7 @@ def make_figures(
             record = read_trial_record(csv_path, spec)
         if record is not None and record.n_frames:
             series.append(record)
+            used.append(spec)
     if not series:
         return []
     paths = [
@@ -277,4 +312,7 @@ def make_figures(
     sequence = plot_sequence_paths(series, out / "fig_sequence_paths.png")
     if sequence is not None:
         paths.append(sequence)
+    track = [s for s, spec in zip(series, used, strict=True) if spec.task == "track"]
+    if track:
+        paths.append(plot_tracking_error(track, out / "fig_tracking_error.png"))
     return paths

@@ -46,7 +46,13 @@ from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.sim.environment import SceneConfig
 from continuum_servo.sim.truth import probe_true_matrix
-from continuum_servo.tasks import SEQUENCE_LAYOUT_PX, SequenceTarget
+from continuum_servo.tasks import (
+    DEFAULT_MOTION,
+    SEQUENCE_LAYOUT_PX,
+    SequenceTarget,
+    checked_motion,
+    parse_motion,
+)
 from continuum_servo.vision import TrackerConfig
 from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
 
@@ -122,12 +128,16 @@ class TrialConfig(FrozenModel):
         tracking, so 6 Hz made it a tenth of a trial's time; 0: never),
         :func:`continuum_servo.sim.truth.probe_true_matrix`. Ground truth
         for the logs only; it never reaches the controller.
-    task : {"target", "sequence"}
+    task : {"target", "sequence", "track"}
         ``target``: the scene's marker (the paper's task); ``sequence``: five ArUco
         markers (:data:`continuum_servo.tasks.SEQUENCE_LAYOUT_PX`), marker ``i`` the
-        target from ``i * dwell_s`` on (:class:`~continuum_servo.tasks.SequenceTarget`).
+        target from ``i * dwell_s`` on (:class:`~continuum_servo.tasks.SequenceTarget`);
+        ``track``: the scene's target, with the whole fixture moving by ``motion``.
     dwell_s : float
         Time on each target of a sequence, s.
+    motion : str
+        The track task's scene motion, ``sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG]``
+        (:func:`continuum_servo.tasks.parse_motion`); the other tasks ignore it.
     """
 
     env: str | Environment = "one-bend"
@@ -144,13 +154,19 @@ class TrialConfig(FrozenModel):
     safety: SafetyConfig = LoopConfig().safety
     target: str = "marker"
     truth_every_frames: int = Field(30, ge=0, le=30)
-    task: Literal["target", "sequence"] = "target"
+    task: Literal["target", "sequence", "track"] = "target"
     dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
+    motion: str = DEFAULT_MOTION
 
     @field_validator("target")
     @classmethod
     def _target_syntax(cls, v: str) -> str:
         return checked_target(v)
+
+    @field_validator("motion")
+    @classmethod
+    def _motion_syntax(cls, v: str) -> str:
+        return checked_motion(v)
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -399,8 +415,9 @@ class Trial:
             n_targets = 1 + len(env.scene.sequence_offsets_px)
             self.target = SequenceTarget(n_targets, config.dwell_s, env.scene.marker_id)
         self.loop = ServoLoop(controller, self.target, config.loop)
+        motion = parse_motion(config.motion).offset_px if config.task == "track" else None
         self.sim = FaultyCatheter(
-            SimulatedCatheter(env, seed=config.seed), env.faults, seed=config.seed
+            SimulatedCatheter(env, seed=config.seed, motion=motion), env.faults, seed=config.seed
         )
         self.n_frames = max(1, round(config.seconds * env.camera.fps))
         self.steps: list[LoopStep] = []

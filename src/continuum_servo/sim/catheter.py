@@ -6,6 +6,7 @@ The controller sees only frames and sends only tendon set-points; everything els
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -66,6 +67,12 @@ class SimulatedCatheter:
         Seed of the generator behind every random draw (texture, marker placement,
         sensor noise and LED flicker, per-tendon backlash factors and motor hunting).
         The constructor resets with it.
+    motion : callable, optional
+        ``motion(t_s) -> (2,)``: the scene's own motion in image px at the view at rest
+        (:class:`continuum_servo.tasks.SineMotion`, the track task). The fixture, texture
+        and target together, shifts in its plane by ``o(t) D / f`` mm (``D`` the fixture
+        distance, ``f`` the focal length; at rest the camera's x and y are the plane's),
+        taken at each frame's time (one shift over a blurred frame's exposure).
 
     Notes
     -----
@@ -82,8 +89,15 @@ class SimulatedCatheter:
     >>> frame = sim.step(np.zeros(sim.section.n_tendons))
     """
 
-    def __init__(self, env: Environment, seed: int | None = 0) -> None:
+    def __init__(
+        self,
+        env: Environment,
+        seed: int | None = 0,
+        motion: Callable[[float], NDArray[np.float64]] | None = None,
+    ) -> None:
         self.env = env
+        self.motion = motion
+        self.shift_mm = np.zeros(2)
         self.effects = env.effects
         self.camera: PinholeCamera = env.pinhole_camera
         self.section: TendonSection = env.section
@@ -150,9 +164,18 @@ class SimulatedCatheter:
         self._plant.reset(np.random.default_rng(plant_seq))
         self._target: tuple[NDArray[np.float64], float] | None = None  # None: the marker
         self._frames = 0
+        self._move_scene()
         pose = self.tip2base
         self._poses = [pose]
         return self._renderer.render([pose])
+
+    def _move_scene(self) -> None:
+        """Shift the fixture to where the scene's motion has it at :attr:`t_s`."""
+        if self.motion is None:
+            return
+        offset_px = np.asarray(self.motion(self.t_s), dtype=np.float64)
+        self.shift_mm = offset_px * self.fixture_distance_mm / self.camera.focal_px
+        self._renderer.shift_mm = self.shift_mm
 
     def _new_renderer(
         self, noise_seq: np.random.SeedSequence, flicker_seq: np.random.SeedSequence
@@ -205,6 +228,7 @@ class SimulatedCatheter:
             if i in keep:
                 poses.append(self.tip2base)
         self._frames += 1
+        self._move_scene()
         if not poses:
             poses = [self.tip2base]
         self._poses = poses
@@ -251,8 +275,8 @@ class SimulatedCatheter:
 
     @property
     def marker_base_mm(self) -> NDArray[np.float64]:
-        """Marker centre in the base frame, shape (3,), mm."""
-        x, y = self.fixture.marker_centre_mm
+        """Marker centre in the base frame, shape (3,), mm (where the scene's motion has it)."""
+        x, y = self.fixture.marker_centre_mm + self.shift_mm
         return np.array([x, y, self.plane_z_mm])
 
     def project_px(self, points_base_mm: ArrayLike) -> NDArray[np.float64]:
@@ -311,6 +335,7 @@ class SimulatedCatheter:
         the occlusion fault covers.
         """
         point = self.fixture_point_mm(px)
+        point[:2] -= self.shift_mm  # kept in the fixture's own frame: it moves with it
         mm_per_px = (self.plane_z_mm - self.tip2base[2, 3]) / self.camera.focal_px
         self._target = (point, float(size_px) * mm_per_px)
 
@@ -331,7 +356,11 @@ class SimulatedCatheter:
     @property
     def target_base_mm(self) -> NDArray[np.float64]:
         """The target in the base frame, shape (3,), mm: the marker unless a point was set."""
-        return self.marker_base_mm if self._target is None else self._target[0].copy()
+        if self._target is None:
+            return self.marker_base_mm
+        point = self._target[0].copy()
+        point[:2] += self.shift_mm
+        return point
 
     @property
     def target_size_mm(self) -> float:

@@ -163,6 +163,8 @@ class EndoscopeRenderer:
         self._warped = np.empty(self._shape, np.uint8)
         self._corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
         self._start = (self._rng.bit_generator.state, self._flicker_rng.bit_generator.state)
+        # The fixture's shift in its own plane, (X, Y) mm: the track task's scene motion.
+        self.shift_mm = np.zeros(2)
 
     def rewind(self) -> None:
         """Restart the per-frame draws (noise offsets, flicker) from where they began.
@@ -175,10 +177,14 @@ class EndoscopeRenderer:
         self._flicker_rng.bit_generator.state = self._start[1]
 
     def homography(self, tip2base: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``H`` (3 x 3) from texture pixels to undistorted image pixels (module docstring)."""
+        """``H`` (3 x 3) from texture pixels to undistorted image pixels (module docstring).
+
+        The fixture shifted by :attr:`shift_mm` in its plane adds it to ``M``'s last column.
+        """
         rot = tip2base[:3, :3]
         t = tip2base[:3, 3]
         plane = self._plane_from_tex.copy()
+        plane[:2, 2] += self.shift_mm
         plane[:, 2] -= t
         return self._k @ rot.T @ plane
 
