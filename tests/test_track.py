@@ -41,7 +41,7 @@ def test_motion_spec_parses(text, expected):
      "sine:40:0", "sine:40:16", "sine:nan:0.25", "sine:40:0.25:inf"],
 )  # fmt: skip
 def test_bad_motion_specs_name_the_option(text):
-    with pytest.raises(InputError, match="^--motion: ") as info:
+    with pytest.raises(InputError, match=r"^--motion: ") as info:
         parse_motion(text)
     assert "\n" not in str(info.value)
 
