@@ -116,7 +116,7 @@ def test_track_closed_loop_through_run(tmp_path, capsys):
     t = np.array([float(r["t_s"]) for r in rows])
     xy = np.array([[float(r["true_target_x_px"]), float(r["true_target_y_px"])] for r in rows])
     rms = record["tracking_error_rms_px"]
-    assert rms == pytest.approx(tracking_error_rms(t, xy, CENTRE))
+    assert rms == pytest.approx(tracking_error_rms(t, xy, CENTRE), abs=0.01)  # CSV rounding
     # the loop follows: well below the 14.1 px rms (A / sqrt 2) of a tip that held still
     # on the target's mean position, and within the 10 px that make a track trial converge
     assert rms < 10.0 and record["converged"] and record["outcome"] == "converged"
