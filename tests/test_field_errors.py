@@ -179,3 +179,23 @@ def test_transport_and_keys(tmp_path, capsys):
         _cli_error(["servo", "--camera", "robot", "--robot", "nope"], capsys)
         == "error: --robot: 'nope': expected HOST:PORT (e.g. 127.0.0.1:9870)"
     )
+
+
+def test_dynamixel(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    from continuum_servo.hardware.dynamixel import open_dynamixel_link, parse_dynamixel_url
+
+    _library_error(lambda: parse_dynamixel_url("dynamixel:///dev/x?mm_per_rev=6"), "robot")
+    url = f"dynamixel://{tmp_path / 'ttyUSB9'}?ids=1,1&mm_per_rev=6"
+    repeated = _library_error(lambda: parse_dynamixel_url(url), "robot")
+    limits = {"n_tendons": 4, "q_limit_mm": 1.0, "rate_limit_mm_s": 4.0}
+    missing = url.replace("1,1", "1,2,3,4")
+    absent = _library_error(lambda: open_dynamixel_link(missing, None, **limits), "robot")
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    argv = ["servo", "--camera", tmp_path / "frames", "--seconds", "1", "--robot"]
+    assert _cli_error([*argv, url], capsys) == f"error: --robot: {repeated.detail}"
+    assert repeated.detail == f"'{url}': field 'ids' repeats an id: '1,1'"
+    assert _cli_error([*argv, missing], capsys) == f"error: --robot: {absent.detail}"

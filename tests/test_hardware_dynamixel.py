@@ -144,7 +144,8 @@ def test_parse_url_and_its_errors():
     ]:
         with pytest.raises(InputError, match=field) as info:
             parse_dynamixel_url(text)
-        assert str(info.value).startswith("--robot: ") and "\n" not in str(info.value)
+        assert str(info.value).startswith("robot: ") and info.value.field == "robot"
+        assert "\n" not in str(info.value)
 
 
 def test_motor_map_unit_conversion_and_pair_least_squares():

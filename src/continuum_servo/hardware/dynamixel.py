@@ -117,28 +117,29 @@ class DynamixelUrl:
         )
 
 
-def _query_fields(text: str, query: str, option: str) -> dict[str, str]:
+def _query_fields(text: str, query: str, field: str) -> dict[str, str]:
     fields: dict[str, str] = {}
     for part in filter(None, query.split("&")):
         key, sep, value = part.partition("=")
         if not sep or key not in {"ids", "baud", "mm_per_rev"}:
-            raise InputError(f"{option}: '{text}': unknown query field '{key}'")
+            raise InputError(f"'{text}': unknown query field '{key}'", field=field)
         fields[key] = value
     return fields
 
 
-def parse_ids(text: str, source: str) -> tuple[int, ...]:
-    """``"1,2,3,4"`` -> ``(1, 2, 3, 4)``: distinct servo ids in [0, 252]; errors name ``source``."""
+def parse_ids(text: str, source: str, *, field: str | None = None) -> tuple[int, ...]:
+    """``"1,2,3,4"`` -> ``(1, 2, 3, 4)``: distinct servo ids in [0, 252]; errors name ``source``
+    (and the library ``field`` that holds it, if any)."""
     parts = text.split(",")
     if not all(p.strip().isdigit() and int(p) <= 252 for p in parts):
-        raise InputError(f"{source} must be integers in [0, 252], got '{text}'")
+        raise InputError(f"{source} must be integers in [0, 252], got '{text}'", field=field)
     ids = tuple(int(p) for p in parts)
     if len(set(ids)) != len(ids):
-        raise InputError(f"{source} repeats an id: '{text}'")
+        raise InputError(f"{source} repeats an id: '{text}'", field=field)
     return ids
 
 
-def parse_dynamixel_url(text: str, *, option: str = "--robot") -> DynamixelUrl:
+def parse_dynamixel_url(text: str, *, field: str = "robot") -> DynamixelUrl:
     """Parse ``dynamixel://DEVICE?ids=1,2,3,4&baud=1000000&mm_per_rev=6.28``.
 
     ``ids`` and ``mm_per_rev`` are required, ``baud`` defaults to 57600.
@@ -146,28 +147,29 @@ def parse_dynamixel_url(text: str, *, option: str = "--robot") -> DynamixelUrl:
     Raises
     ------
     InputError
-        One line naming ``option`` and the field.
+        One line naming ``field`` (the library field that holds ``text``) and the URL's
+        query field.
     """
     text = text.strip()
     if not text.startswith("dynamixel://"):
-        raise InputError(f"{option}: '{text}': expected dynamixel://DEVICE?ids=...")
+        raise InputError(f"'{text}': expected dynamixel://DEVICE?ids=...", field=field)
     device, _, query = text[len("dynamixel://") :].partition("?")
     if not device:
-        raise InputError(f"{option}: '{text}': the serial device is missing")
-    fields = _query_fields(text, query, option)
+        raise InputError(f"'{text}': the serial device is missing", field=field)
+    fields = _query_fields(text, query, field)
     if "ids" not in fields or "mm_per_rev" not in fields:
         missing = "ids" if "ids" not in fields else "mm_per_rev"
-        raise InputError(f"{option}: '{text}': field '{missing}' is required")
-    ids = parse_ids(fields["ids"], f"{option}: '{text}': field 'ids'")
+        raise InputError(f"'{text}': field '{missing}' is required", field=field)
+    ids = parse_ids(fields["ids"], f"'{text}': field 'ids'", field=field)
     baud_text = fields.get("baud", str(DEFAULT_BAUD))
     if not baud_text.isdigit() or int(baud_text) <= 0:
-        raise InputError(f"{option}: '{text}': field 'baud' must be a positive integer")
+        raise InputError(f"'{text}': field 'baud' must be a positive integer", field=field)
     try:
         mm_per_rev = float(fields["mm_per_rev"])
     except ValueError:
         mm_per_rev = math.nan
     if not (math.isfinite(mm_per_rev) and mm_per_rev > 0):
-        raise InputError(f"{option}: '{text}': field 'mm_per_rev' must be a number > 0")
+        raise InputError(f"'{text}': field 'mm_per_rev' must be a number > 0", field=field)
     return DynamixelUrl(device, ids, int(baud_text), mm_per_rev)
 
 
@@ -238,8 +240,9 @@ def default_rig(ids: Sequence[int], n_tendons: int) -> DynamixelRig:
     """Tendon ``i`` on motor ``ids[i]``, sign +1, zero at start (the rig file's default)."""
     if len(ids) != n_tendons:
         raise InputError(
-            f"--robot: {len(ids)} ids for {n_tendons} tendons; give a [dynamixel] table in "
-            "the rig file for a pair drive"
+            f"{len(ids)} ids for {n_tendons} tendons; give a [dynamixel] table in "
+            "the rig file for a pair drive",
+            field="robot",
         )
     return DynamixelRig(tendons=tuple(TendonMotor(id=i) for i in ids))
 
@@ -325,12 +328,13 @@ class DynamixelBus:
 
     TRIES = 3
 
-    def __init__(self, url: DynamixelUrl, *, option: str = "--robot") -> None:
+    def __init__(self, url: DynamixelUrl, *, field: str = "robot") -> None:
         try:
             import dynamixel_sdk as sdk
         except ImportError:
             raise InputError(
-                f"{option}: dynamixel needs dynamixel-sdk: pip install 'continuum-servo[dynamixel]'"
+                "dynamixel needs dynamixel-sdk: pip install 'continuum-servo[dynamixel]'",
+                field=field,
             ) from None
         self.sdk = sdk
         self.url = url
@@ -341,10 +345,10 @@ class DynamixelBus:
             # pyserial nests the OS error in its message; its errno is the useful part.
             errno = exc.errno if isinstance(exc.errno, int) else None
             detail = os.strerror(errno) if errno else "not a serial port"
-            raise InputError(f"{option}: cannot open '{url.device}': {detail}") from None
+            raise InputError(f"cannot open '{url.device}': {detail}", field=field) from None
         if not self.port.setBaudRate(url.baud):
             self.port.closePort()
-            raise InputError(f"{option}: baud {url.baud} is not supported by dynamixel-sdk")
+            raise InputError(f"baud {url.baud} is not supported by dynamixel-sdk", field=field)
         self.packet = sdk.PacketHandler(2.0)
         self.reader = sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
         self.writer = sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
@@ -674,7 +678,7 @@ def open_dynamixel_link(
     q_limit_mm: float,
     rate_limit_mm_s: float,
     state_timeout_s: float = 0.5,
-    option: str = "--robot",
+    field: str = "robot",
 ) -> DynamixelLink:
     """Open the bus, check every servo answers, home, enable torque: a ready link.
 
@@ -691,8 +695,8 @@ def open_dynamixel_link(
         The controller's limits (the rig's ``[controller]``), enforced again here.
     state_timeout_s : float
         See :class:`DynamixelLink`.
-    option : str
-        Named in error messages.
+    field : str
+        The library field that holds ``url``, named in error messages.
 
     Raises
     ------
@@ -702,31 +706,33 @@ def open_dynamixel_link(
         are then released again, as they were found).
     """
     if isinstance(url, str):
-        url = parse_dynamixel_url(url, option=option)
+        url = parse_dynamixel_url(url, field=field)
     rig = default_rig(url.ids, n_tendons) if rig is None else rig
     used = {t.id for t in rig.tendons}
     if len(rig.tendons) != n_tendons or used != set(url.ids):
         raise InputError(
-            f"{option}: the rig's [dynamixel] table has {len(rig.tendons)} tendons on ids "
-            f"{sorted(used)}; expected {n_tendons} tendons on ids {sorted(url.ids)}"
+            f"the rig's [dynamixel] table has {len(rig.tendons)} tendons on ids "
+            f"{sorted(used)}; expected {n_tendons} tendons on ids {sorted(url.ids)}",
+            field=field,
         )
-    bus = DynamixelBus(url, option=option)
+    bus = DynamixelBus(url, field=field)
     try:
         for motor_id in url.ids:
             answered, problem = bus.ping(motor_id)
             if not answered:
                 raise InputError(
-                    f"{option}: servo id {motor_id} on {url.device} does not answer at "
-                    f"{url.baud} baud: {problem}"
+                    f"servo id {motor_id} on {url.device} does not answer at "
+                    f"{url.baud} baud: {problem}",
+                    field=field,
                 )
             if problem is not None:
-                raise InputError(f"{option}: servo id {motor_id} on {url.device}: {problem}")
+                raise InputError(f"servo id {motor_id} on {url.device}: {problem}", field=field)
         try:
             motors, start = _start(bus, rig, url, rate_limit_mm_s)
         except RuntimeError as exc:
             for motor_id in url.ids:
                 bus.write(motor_id, ADDR_TORQUE_ENABLE, 1, 0)
-            raise InputError(f"{option}: {url.device}: {exc}") from None
+            raise InputError(f"{url.device}: {exc}", field=field) from None
     except BaseException:
         bus.close()
         raise
