@@ -190,6 +190,8 @@ def _controller(kind: str) -> ServoController:
     q_start,
     st.lists(st.tuples(maybe_target, maybe_motion), min_size=1, max_size=25),
 )
+# Found by hypothesis: a target 4.7e39 px away made J J^T overflow the closed-form inverse.
+@example("model", [0.0] * 4, [((0.0, 4.6888215059625653e39), Motion((0.0, 0.0), True, 0.0))])
 def test_controller_commands_are_finite_and_within_limits(kind, q0, steps):
     ctrl = _controller(kind)
     q = np.array(q0)

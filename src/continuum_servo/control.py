@@ -165,7 +165,9 @@ def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]
     j = np.asarray(jac, dtype=np.float64)
     if j.shape[0] == 2:  # the image Jacobian: a 2 x 2 inverse, a tenth of an SVD's cost
         a, b, c = float(j[0] @ j[0]), float(j[0] @ j[1]), float(j[1] @ j[1])
-        if a * c - b * b > 1e-12 * (a + c) ** 2:  # well conditioned: no cut-off applies
+        # (a + c) * (a + c), not ** 2: a float's ** raises OverflowError where * gives inf
+        # (and inf or NaN here sends a huge J to the SVD).
+        if a * c - b * b > 1e-12 * (a + c) * (a + c):  # well conditioned: no cut-off
             l2 = float(damping) ** 2
             ad, cd = a + l2, c + l2
             return j.T @ (np.array([[cd, -b], [-b, ad]]) / (ad * cd - b * b))
