@@ -121,3 +121,17 @@ def test_track_closed_loop_through_run(tmp_path, capsys):
     # on the target's mean position, and within the 10 px that make a track trial converge
     assert rms < 10.0 and record["converged"] and record["outcome"] == "converged"
     assert (out / "fig_tracking_error.png").stat().st_size > 5000
+
+
+def test_gym_track_task_moves_the_scene():
+    from continuum_servo.gym import ContinuumServoEnv
+
+    gym_env = ContinuumServoEnv(env="no-bend", task="track", action="image")
+    _, info = gym_env.reset(seed=0)
+    rest = np.asarray(info["true_target_px"], dtype=np.float64)
+    for _ in range(30):  # 1 s without a command: the scene's motion alone, 40 sin(pi / 2)
+        _, _, _, _, info = gym_env.step(np.zeros(2, dtype=np.float32))
+    moved = np.asarray(info["true_target_px"], dtype=np.float64) - rest
+    np.testing.assert_allclose(
+        moved, [40.0 * math.sin(2 * math.pi * 0.25 * info["t_s"]), 0.0], atol=2.0
+    )

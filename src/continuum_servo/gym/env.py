@@ -53,6 +53,7 @@ from continuum_servo.sim import (
     faults_from_spec,
     load_environment,
 )
+from continuum_servo.tasks import DEFAULT_MOTION, parse_motion
 
 __all__ = ["ACTIONS", "OBSERVATIONS", "ContinuumServoEnv"]
 
@@ -69,7 +70,8 @@ class ContinuumServoEnv(gymnasium.Env):
     env : str
         Simulator preset or environment TOML file.
     task : str
-        One of the study's tasks (``"target"``: centre the marker).
+        One of the study's tasks (``"target"``: centre the marker; ``"track"``: the same
+        with the scene moving by :data:`continuum_servo.tasks.DEFAULT_MOTION`).
     observation : {"features", "image"}
     action : {"image", "tendons"}
     faults : str, optional
@@ -156,7 +158,9 @@ class ContinuumServoEnv(gymnasium.Env):
         sim_seed = int(self.np_random.integers(0, 2**31 - 1))
         env = self.environment
         if self._sim is None:  # one simulator: it keeps the last seed's scene
-            self._sim = FaultyCatheter(SimulatedCatheter(env, seed=sim_seed), env.faults, sim_seed)
+            motion = parse_motion(DEFAULT_MOTION).offset_px if self.task == "track" else None
+            sim = SimulatedCatheter(env, seed=sim_seed, motion=motion)
+            self._sim = FaultyCatheter(sim, env.faults, sim_seed)
         self._loop = ServoLoop(_PolicySlot(self.centre_px), make_target("marker", env.scene.marker))
         self._q = np.zeros(env.section.n_tendons)
         self._command = np.zeros(2)
