@@ -199,3 +199,27 @@ def test_dynamixel(tmp_path, capsys):
     assert _cli_error([*argv, url], capsys) == f"error: --robot: {repeated.detail}"
     assert repeated.detail == f"'{url}': field 'ids' repeats an id: '1,1'"
     assert _cli_error([*argv, missing], capsys) == f"error: --robot: {absent.detail}"
+
+
+def test_recording_and_estimate_file(tmp_path, capsys):
+    from continuum_servo.estimate_file import build_estimator, parse_estimator_params
+    from continuum_servo.recording import Recorder
+
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "mine.txt").write_text("user data")
+    taken = _library_error(lambda: Recorder(full, n_tendons=4), "record")
+    twice = _library_error(lambda: parse_estimator_params(["a=1", "a=2"]), "estimator_param")
+    magic = _library_error(lambda: build_estimator("magic", {}), "estimator")
+    assert magic.detail.startswith("'magic' is not one of ")
+    bad = _library_error(lambda: build_estimator("vector", {"travel_px": -1}), "estimator_param")
+    run = ["run", "--env", "no-bend", "--seconds", "0.2", "--no-progress", "--out", tmp_path / "o"]
+    assert _cli_error([*run, "--record", full], capsys) == f"error: --record: {taken.detail}"
+    assert (full / "mine.txt").read_text() == "user data"
+    params = ["--estimator-param", "a=1", "--estimator-param", "a=2"]
+    assert _cli_error([*run, *params], capsys) == f"error: --estimator-param: {twice.detail}"
+    # (the list of names is the library's own; only its first words are pinned here)
+    cli = _cli_error([*run, "--estimator", "magic"], capsys)
+    assert cli.startswith("error: --estimator: 'magic' is not one of ")
+    vector = ["--estimator", "vector", "--estimator-param", "travel_px=-1"]
+    assert _cli_error([*run, *vector], capsys) == f"error: --estimator-param: {bad.detail}"

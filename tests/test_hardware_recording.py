@@ -83,7 +83,7 @@ def test_recording_round_trip(tmp_path):
 
 def test_recorder_refuses_non_empty_folder(tmp_path):
     (tmp_path / "x.txt").write_text("keep me")
-    with pytest.raises(InputError, match=r"--record: folder .* is not empty"):
+    with pytest.raises(InputError, match=r"^record: folder .* is not empty"):
         Recorder(tmp_path, n_tendons=4)
 
 

@@ -54,28 +54,29 @@ def _value(text: str) -> Any:
         return text
 
 
-def parse_estimator_params(items: Sequence[str], option: str = "--estimator-param") -> dict:
+def parse_estimator_params(items: Sequence[str], field: str = "estimator_param") -> dict:
     """``["key=value", "dither.period_frames=20"]`` -> ``{"key": v, "dither": {...}}``.
 
     Raises
     ------
     InputError
-        An item without ``=``, an empty key, or a key given twice.
+        An item without ``=``, an empty key, or a key given twice (naming ``field``,
+        the library field that holds ``items``).
     """
     params: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         key = key.strip()
         if not sep or not key or any(not part for part in key.split(".")):
-            raise InputError(f"{option}: expected key=value, got {item!r}")
+            raise InputError(f"expected key=value, got {item!r}", field=field)
         *parents, leaf = key.split(".")
         node = params
         for part in parents:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise InputError(f"{option}: '{key}' sets a field inside a value")
+                raise InputError(f"'{key}' sets a field inside a value", field=field)
         if leaf in node:
-            raise InputError(f"{option}: '{key}' given twice")
+            raise InputError(f"'{key}' given twice", field=field)
         node[leaf] = _value(text.strip())
     return params
 
@@ -85,7 +86,7 @@ def build_estimator(
     params: dict[str, Any],
     *,
     initial: dict[str, Any] | None = None,
-    option: str = "--estimator-param",
+    field: str = "estimator_param",
 ) -> Any:
     """Make the estimator; any bad name or parameter is an InputError naming the field.
 
@@ -96,9 +97,14 @@ def build_estimator(
         From :func:`parse_estimator_params` (the user's; they win over ``initial``).
     initial : dict, optional
         From :func:`load_estimate`; its ``scale0`` is clipped to the gain bounds.
+    field : str
+        The library field that holds ``params``, named in a parameter's error (a bad
+        ``name``: the field ``estimator``).
     """
     if name not in ALL_ESTIMATOR_NAMES:
-        raise InputError(f"--estimator: '{name}' is not one of {', '.join(ALL_ESTIMATOR_NAMES)}")
+        raise InputError(
+            f"'{name}' is not one of {', '.join(ALL_ESTIMATOR_NAMES)}", field="estimator"
+        )
     merged = {**(initial or {}), **params}
     if "scale0" in (initial or {}) and "scale0" not in params:
         fields = CorrectionParams.model_fields
@@ -109,7 +115,7 @@ def build_estimator(
     try:
         return make_estimator(name, **merged)
     except InputError as exc:
-        raise InputError(f"{option}: {exc}") from None
+        raise InputError(str(exc), field=field) from None
 
 
 def save_estimate(estimator: Any, name: str, path: str | Path) -> None:

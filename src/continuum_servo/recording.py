@@ -68,8 +68,9 @@ class Recorder:
         Extra JSON-serializable entries for ``meta.json`` (source, estimator, alpha...).
     overwrite : bool
         Allow a non-empty folder (its old files are left, ``samples.csv`` replaced).
-    option : str
-        Name of the option for error messages (``--record``).
+    field : str
+        The library field that holds ``directory``, for error messages (``record``: the
+        CLI prints its option, ``--record``).
 
     Examples
     --------
@@ -84,19 +85,19 @@ class Recorder:
         n_tendons: int,
         meta: Mapping[str, Any] | None = None,
         overwrite: bool = False,
-        option: str = "--record",
+        field: str = "record",
     ) -> None:
         self.directory = Path(directory)
         if self.directory.exists() and not self.directory.is_dir():
-            raise InputError(f"{option}: '{self.directory}' exists and is not a folder")
+            raise InputError(f"'{self.directory}' exists and is not a folder", field=field)
         if self.directory.is_dir() and any(self.directory.iterdir()) and not overwrite:
-            raise InputError(f"{option}: folder '{self.directory}' is not empty")
+            raise InputError(f"folder '{self.directory}' is not empty", field=field)
         self.frames_dir = self.directory / "frames"
         try:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(
-                f"{option}: cannot create '{self.directory}': {exc.strerror}"
+                f"cannot create '{self.directory}': {exc.strerror}", field=field
             ) from None
         self.n_tendons = n_tendons
         self.meta: dict[str, Any] = {
