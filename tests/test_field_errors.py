@@ -223,3 +223,23 @@ def test_recording_and_estimate_file(tmp_path, capsys):
     assert cli.startswith("error: --estimator: 'magic' is not one of ")
     vector = ["--estimator", "vector", "--estimator-param", "travel_px=-1"]
     assert _cli_error([*run, *vector], capsys) == f"error: --estimator-param: {bad.detail}"
+
+
+def test_environment(tmp_path, capsys):
+    from continuum_servo.sim import Environment
+
+    plant = _library_error(lambda: Environment().with_plant("bogus"), "plant")
+    texture = _library_error(lambda: Environment().with_texture(tmp_path / "no.png"), "texture")
+    argv = ["fake-robot", "--listen", "127.0.0.1:0", "--plant", "bogus"]
+    assert _cli_error(argv, capsys) == f"error: --plant: {plant.detail}"
+    argv = [
+        "snapshot",
+        "--env",
+        "no-bend",
+        "--texture",
+        tmp_path / "no.png",
+        "--out",
+        tmp_path / "s.png",
+    ]
+    assert _cli_error(argv, capsys) == f"error: --texture: {texture.detail}"
+    assert not (tmp_path / "s.png").exists()

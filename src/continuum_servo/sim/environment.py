@@ -347,23 +347,24 @@ class Environment(FrozenModel):
         """The bending section the plant uses; also the controller's nominal model."""
         return self.robot.section
 
-    def with_plant(self, plant: str | None, *, source: str = "--plant") -> Environment:
+    def with_plant(self, plant: str | None, *, source: str | None = None) -> Environment:
         """A copy simulated by ``plant`` (``effects`` or ``physics``; None: unchanged).
 
         The physics plant's tube, bore and step are checked here, before any trial starts
-        (InputError naming ``source`` and the field).
+        (InputError naming ``source``, or else the field ``plant``).
         """
         if plant is None:
             return self
         if plant not in ("effects", "physics"):
-            raise InputError(f"{source}: '{plant}' is not one of effects, physics")
+            raise _bad_input(f"'{plant}' is not one of effects, physics", source, "plant")
         env = self.model_copy(update={"plant": plant})
         if plant == "physics":
             check_physics_input(env, source=source)
         return env
 
-    def with_texture(self, texture: str | Path, *, source: str = "--texture") -> Environment:
-        """A copy that renders ``texture`` (an image file); unreadable: InputError naming it."""
+    def with_texture(self, texture: str | Path, *, source: str | None = None) -> Environment:
+        """A copy that renders ``texture`` (an image file); unreadable: InputError naming it
+        and ``source`` (or else the field ``texture``)."""
         path = str(texture)
         read_texture(path, source=source)
         return self.model_copy(update={"scene": self.scene.model_copy(update={"texture": path})})
@@ -433,32 +434,41 @@ def _given(value: float | None, default: float) -> float:
     return default if value is None else value
 
 
-def check_physics_input(env: Environment, *, source: str) -> None:
-    """Build the physics plant's rod and tube once; bad input: InputError naming ``source``.
+def _bad_input(detail: str, source: str | None, field: str) -> InputError:
+    """The error naming ``source`` (a file, as the user wrote it) or else the library field."""
+    return InputError(detail, field=field) if source is None else InputError(f"{source}: {detail}")
+
+
+def check_physics_input(env: Environment, *, source: str | None = None) -> None:
+    """Build the physics plant's rod and tube once; bad input: InputError naming ``source``
+    (or else the field ``plant``).
 
     Needs the ``physics`` extra (numba); without it the InputError says so.
     """
     try:
         from continuum_servo.sim.physics.plant import build_rod_model
     except ImportError as exc:
-        raise InputError(
-            f"{source}: plant 'physics' needs the physics extra "
-            f"(pip install 'continuum-servo[physics]'): {exc}"
+        raise _bad_input(
+            "plant 'physics' needs the physics extra "
+            f"(pip install 'continuum-servo[physics]'): {exc}",
+            source,
+            "plant",
         ) from None
     try:
         build_rod_model(env)
     except InputError as exc:
-        raise InputError(f"{source}: {exc}") from None
+        raise _bad_input(str(exc), source, "plant") from None
 
 
-def read_texture(path: str | Path, *, source: str) -> NDArray[np.uint8]:
-    """Read a texture image (BGR, uint8); unreadable: InputError naming ``source`` and it."""
+def read_texture(path: str | Path, *, source: str | None = None) -> NDArray[np.uint8]:
+    """Read a texture image (BGR, uint8); unreadable: InputError naming it and ``source``
+    (or else the field ``texture``)."""
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"{source}: texture '{p}' not found")
+        raise _bad_input(f"texture '{p}' not found", source, "texture")
     image = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if image is None:
-        raise InputError(f"{source}: texture '{p}' is not a readable image")
+        raise _bad_input(f"texture '{p}' is not a readable image", source, "texture")
     return image
 
 
