@@ -159,7 +159,7 @@ def test_texture_paths_resolve_next_to_the_file_and_are_checked(tmp_path: Path):
     (tmp_path / "env2.toml").write_text('[scene]\ntexture = "notimage.png"\n')
     with pytest.raises(InputError, match=r"env2.toml: field 'scene.texture'.*notimage.png"):
         load_environment(tmp_path / "env2.toml")
-    with pytest.raises(InputError, match=r"--texture: texture '.*missing.png' not found"):
+    with pytest.raises(InputError, match=r"^texture: texture '.*missing.png' not found"):
         PRESETS["one-bend"].with_texture(tmp_path / "missing.png")
 
 
