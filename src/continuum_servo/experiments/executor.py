@@ -280,6 +280,7 @@ class RayExecutor(Executor):
                 self._owned = False
             else:
                 context = ray.init(
+                    address="local",  # a new Ray of our own, never one found on the machine
                     num_cpus=max(1, jobs or os.cpu_count() or 1),
                     include_dashboard=False,
                     log_to_driver=False,
