@@ -9,10 +9,10 @@ r"""What a sweep says: success rates, regions of convergence, figures.
   ``[-180, -165), ..., [165, 180)``; a bin counts when it holds at least 20 trials, and
   the region is the longest run of adjacent counting bins (around the circle) whose
   success rate is at least 90 %. A bin with fewer trials ends a run: it was not measured.
-- Maps: for each estimator, the two swept parameters (roll excluded when others are
-  swept, as it has its own figure) whose binned success rates differ most across their
-  ranges (the spread ``max - min`` of the rates of bins holding at least 3 trials), and
-  the success rate over the grid of both.
+- Maps: for each estimator, the two swept parameters whose binned success rates differ
+  most across their ranges (the spread ``max - min`` of the rates of the parameter's 5
+  equal-width bins, or of its values when it has at most 5, over bins holding at least 3
+  trials), and the success rate over the grid of both.
 
 Estimators are labelled ``iir_a0.95`` (the IIR filter with its alpha) or by name.
 """
@@ -165,8 +165,8 @@ def _spread(rows: Sequence[Mapping[str, Any]], name: str) -> float:
 
 def map_parameters(rows: Sequence[Mapping[str, Any]], swept: Sequence[str]) -> list[str]:
     """The two swept parameters of the maps (module docstring), best first."""
-    names = [n for n in swept if n != "roll_deg"] if len(swept) > 2 else list(swept)
-    ranked = sorted(names, key=lambda n: (-_spread(rows, n), list(swept).index(n)))
+    names = list(swept)
+    ranked = sorted(names, key=lambda n: (-_spread(rows, n), names.index(n)))
     return ranked[:2]
 
 
@@ -235,29 +235,22 @@ def _figure(**kw: Any) -> Any:
 
 
 def _plot_success_vs_roll(per_label: Mapping[str, list[dict]], path: Path) -> Path:
+    """Success rate per roll bin, a line per estimator, its Wilson 95 % band shaded."""
     fig = _figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.add_subplot()
-    for j, (label, bins) in enumerate(per_label.items()):
-        shift = (j - (len(per_label) - 1) / 2) * 1.2  # side by side, so the bars show
-        x = [b["low_deg"] + ROLL_BIN_DEG / 2 + shift for b in bins if b["n"]]
-        rate = np.array([b["rate"] for b in bins if b["n"]])
-        ci = np.array([b["ci"] for b in bins if b["n"]]).reshape(-1, 2)
-        ax.errorbar(
-            x,
-            100 * rate,
-            yerr=100 * np.abs(ci.T - rate),
-            marker="o",
-            ms=3,
-            capsize=2,
-            lw=1,
-            label=label,
-        )
+    for label, bins in per_label.items():
+        used = [b for b in bins if b["n"]]
+        x = np.array([b["low_deg"] + ROLL_BIN_DEG / 2 for b in used])
+        rate = 100 * np.array([b["rate"] for b in used], dtype=float)
+        ci = 100 * np.array([b["ci"] for b in used], dtype=float).reshape(-1, 2)
+        (line,) = ax.plot(x, rate, marker="o", ms=3, lw=1.2, label=label)
+        ax.fill_between(x, ci[:, 0], ci[:, 1], color=line.get_color(), alpha=0.12, lw=0)
     ax.set_xlim(-180, 180)
     ax.set_xticks(range(-180, 181, 45))
     ax.set_ylim(-2, 102)
-    ax.set_xlabel("roll (deg), 15 deg bins")
-    ax.set_ylabel("success rate (%), Wilson 95 %")
-    ax.legend(fontsize=8, ncols=2)
+    ax.set_xlabel(f"roll (deg), centres of {ROLL_BIN_DEG:g} deg bins")
+    ax.set_ylabel("success rate (%), Wilson 95 % band")
+    ax.legend(fontsize=8, ncols=3, loc="lower center")
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
     return path
@@ -294,7 +287,7 @@ def _plot_map(
         ax.set_yticks(range(len(cats_y)), [Path(c).stem for c in cats_y])
     ax.set_xlabel(px)
     ax.set_ylabel(py)
-    ax.set_title(f"{label}: the two parameters whose success rates differ most", fontsize=9)
+    ax.set_title(f"{label}: success over the two parameters whose rates differ most", fontsize=9)
     ax.legend(fontsize=7, loc="upper right")
     fig.savefig(path, dpi=110)
     return path
