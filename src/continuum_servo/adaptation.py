@@ -40,10 +40,16 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from continuum_servo.config import FrozenModel, model_from_mapping
+from continuum_servo.correction import (
+    CORRECTION_NAMES,
+    CorrectionEstimator,
+    make_correction_estimator,
+)
 from continuum_servo.errors import InputError
 from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
+    "ALL_ESTIMATOR_NAMES",
     "DEFAULT_ALPHA",
     "ESTIMATOR_NAMES",
     "IIREstimator",
@@ -218,6 +224,16 @@ class OrientationEstimator(ABC):
     def last_measurement_rad(self) -> float | None:
         """The last accepted measurement ``theta_meas``, rad; None before the first."""
         return self._last_measurement_rad
+
+    @property
+    def scale(self) -> float:
+        """Learned gain: 1, these filters correct the rotation only."""
+        return 1.0
+
+    @property
+    def anisotropy(self) -> float:
+        """Learned anisotropy: 1, these filters correct the rotation only."""
+        return 1.0
 
     def update(
         self,
@@ -410,21 +426,26 @@ _REGISTRY: dict[str, tuple[type[MeasurementParams], type[OrientationEstimator]]]
     "kalman": (KalmanParams, KalmanEstimator),
 }
 ESTIMATOR_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+"""The rotation estimators (the paper's filters)."""
+ALL_ESTIMATOR_NAMES: tuple[str, ...] = (*ESTIMATOR_NAMES, *CORRECTION_NAMES)
+"""Every estimator :func:`make_estimator` builds, the gain-compensating ones last."""
 
 
-def make_estimator(name: str, **params: Any) -> OrientationEstimator:
-    """Build an orientation estimator by name.
+def make_estimator(name: str, **params: Any) -> OrientationEstimator | CorrectionEstimator:
+    """Build an estimator by name.
 
     Parameters
     ----------
-    name : {"none", "iir", "kalman"}
+    name : {"none", "iir", "kalman", "vector", "affine", "auto"}
+        The last three learn gain too (:mod:`continuum_servo.correction`).
     **params
-        Fields of :class:`MeasurementParams`, :class:`IIRParams` or
-        :class:`KalmanParams` respectively, e.g. ``alpha=0.95``.
+        Fields of :class:`MeasurementParams`, :class:`IIRParams`,
+        :class:`KalmanParams` or the correction estimators' parameter models
+        respectively, e.g. ``alpha=0.95``.
 
     Returns
     -------
-    OrientationEstimator
+    OrientationEstimator or CorrectionEstimator
 
     Raises
     ------
@@ -432,10 +453,12 @@ def make_estimator(name: str, **params: Any) -> OrientationEstimator:
         One line naming the estimator and the field for an unknown name, an unknown
         parameter or an out-of-range value.
     """
+    if name in CORRECTION_NAMES:
+        return make_correction_estimator(name, **params)
     try:
         params_model, cls = _REGISTRY[name]
     except KeyError:
         raise InputError(
-            f"estimator: unknown name {name!r} (expected one of {', '.join(ESTIMATOR_NAMES)})"
+            f"estimator: unknown name {name!r} (expected one of {', '.join(ALL_ESTIMATOR_NAMES)})"
         ) from None
     return cls(model_from_mapping(params_model, params, f"estimator {name!r}"))

@@ -38,9 +38,10 @@ __all__ = [
 
 PAPER_ENVS = ("no-bend", "one-bend", "two-bend")
 PAPER_ALPHAS = (1.0, 0.95, 0.75, 0.5)
-StudyEstimator = Literal["iir", "none", "kalman", "broyden"]
-"""What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden."""
-ExtraEstimator = Literal["kalman", "broyden"]
+StudyEstimator = Literal["iir", "none", "kalman", "broyden", "vector", "affine", "auto"]
+"""What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden, or
+one of the gain-compensating estimators (:mod:`continuum_servo.correction`)."""
+ExtraEstimator = Literal["kalman", "broyden", "vector", "affine", "auto"]
 """The variants a study may add beside the paper's IIR (``reproduce --estimator``)."""
 STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
 EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
@@ -50,13 +51,18 @@ class TrialSpec(FrozenModel):
     """One trial of a study.
 
     ``estimator`` is ``iir`` (the paper's filter; alpha 1 is no correction),
-    ``kalman`` (full Kalman filter with the model Jacobian) or ``broyden`` (model-less
-    Broyden Jacobian, no rotation estimate: the baseline).
+    ``kalman`` (full Kalman filter with the model Jacobian), ``broyden`` (model-less
+    Broyden Jacobian, no rotation estimate: the baseline), or one of the
+    gain-compensating ``vector``, ``affine``, ``auto`` (:mod:`continuum_servo.correction`);
+    ``estimator_params`` are the estimator's further parameters (``--estimator-param``).
     """
 
     env: str
     estimator: StudyEstimator = "iir"
     alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
     texture: str | None = None
@@ -79,7 +85,8 @@ class TrialSpec(FrozenModel):
         """File-name-safe identifier, e.g. ``one-bend_iir_a0.95_s0``."""
         env = Path(self.env).stem if self.env.endswith(".toml") else self.env
         alpha = f"_a{self.alpha:g}" if self.estimator == "iir" else ""
-        return f"{env}_{self.estimator}{alpha}_s{self.seed}"
+        task = "" if self.task == "target" else f"_{self.task}"
+        return f"{env}_{self.estimator}{alpha}{task}_s{self.seed}"
 
 
 class StudyConfig(FrozenModel):
@@ -88,6 +95,9 @@ class StudyConfig(FrozenModel):
     envs: tuple[str, ...] = PAPER_ENVS
     alphas: tuple[float, ...] = PAPER_ALPHAS
     estimators: tuple[ExtraEstimator, ...] = ()
+    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    task: Literal["target", "sequence"] = "target"
+    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(70.0, gt=0.0, le=3600.0)
@@ -118,13 +128,22 @@ def trial_specs(cfg: StudyConfig) -> list[TrialSpec]:
         "faults": cfg.faults,
         "target": cfg.target,
         "plant": cfg.plant,
+        "task": cfg.task,
+        "dwell_s": cfg.dwell_s,
     }
     specs: list[TrialSpec] = []
     for env in cfg.envs:
         for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
             specs += [TrialSpec(env=env, alpha=a, seed=seed, **common) for a in cfg.alphas]
             specs += [
-                TrialSpec(env=env, estimator=e, alpha=1.0, seed=seed, **common)
+                TrialSpec(
+                    env=env,
+                    estimator=e,
+                    alpha=1.0,
+                    seed=seed,
+                    estimator_params=cfg.estimator_params if e != "broyden" else {},
+                    **common,
+                )
                 for e in cfg.estimators
             ]
     return specs
@@ -159,11 +178,13 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
         "seconds": spec.seconds,
         "seed": spec.seed,
         "target": spec.target,
+        "task": spec.task,
+        "dwell_s": spec.dwell_s,
     }
     if spec.estimator == "iir":
-        kw.update(estimator="iir", alpha=spec.alpha)
-    elif spec.estimator in ("none", "kalman"):
-        kw.update(estimator=spec.estimator)
+        kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)
+    elif spec.estimator in ("none", "kalman", "vector", "affine", "auto"):
+        kw.update(estimator=spec.estimator, estimator_params=spec.estimator_params)
     else:
         kw.update(estimator="none", jacobian="broyden")
     return TrialConfig(**kw)
