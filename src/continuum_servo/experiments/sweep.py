@@ -47,7 +47,7 @@ from continuum_servo.errors import InputError
 from continuum_servo.experiments.executor import Executor
 from continuum_servo.experiments.logs import atomic_write_json, atomic_write_text
 from continuum_servo.experiments.pool import Interrupted, sigterm_raises
-from continuum_servo.experiments.specs import TrialSpec, trial_config
+from continuum_servo.experiments.specs import STUDY_ESTIMATORS, TrialSpec, trial_config
 from continuum_servo.experiments.study import _progress
 from continuum_servo.experiments.summary import trial_summary
 from continuum_servo.geometry import wrap_angle
@@ -71,13 +71,10 @@ __all__ = [
     "sweep_trials",
 ]
 
-ESTIMATOR_CHOICES: tuple[str, ...] = typing.get_args(TrialSpec.model_fields["estimator"].annotation)
+ESTIMATOR_CHOICES: tuple[str, ...] = STUDY_ESTIMATORS
 """The study's estimators (``iir`` with its alphas, ``none`` = alpha 1, and the others)."""
-_task_field = TrialSpec.model_fields.get("task")
-TASK_CHOICES: tuple[str, ...] = (
-    typing.get_args(_task_field.annotation) if _task_field is not None else ("target",)
-)
-"""The study's tasks (``target``: the paper's single target)."""
+TASK_CHOICES: tuple[str, ...] = typing.get_args(TrialSpec.model_fields["task"].annotation)
+"""The study's tasks (``target``: the paper's single target; ``sequence``, ...)."""
 
 
 @dataclass(frozen=True)
@@ -424,14 +421,13 @@ class SweepTrial(FrozenModel):
 
     def spec(self) -> TrialSpec:
         """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
-        task = {"task": self.task} if _task_field is not None else {}  # the study's tasks
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
             alpha=self.alpha,
+            task=self.task,
             seed=self.seed,
             seconds=self.seconds,
-            **task,
         )
 
 

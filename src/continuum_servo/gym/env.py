@@ -43,7 +43,6 @@ from continuum_servo.control import (
     damped_pseudo_inverse,
     limit_step,
 )
-from continuum_servo.experiments.sweep import TASK_CHOICES
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.loop import ServoLoop, make_target
 from continuum_servo.sim import (
@@ -54,8 +53,9 @@ from continuum_servo.sim import (
     load_environment,
 )
 
-__all__ = ["ACTIONS", "OBSERVATIONS", "ContinuumServoEnv"]
+__all__ = ["ACTIONS", "OBSERVATIONS", "TASKS", "ContinuumServoEnv"]
 
+TASKS = ("target",)  # the study's single-target task (reward: distance to the marker)
 OBSERVATIONS = ("features", "image")
 ACTIONS = ("image", "tendons")
 N_FEATURES = 9
@@ -68,8 +68,8 @@ class ContinuumServoEnv(gymnasium.Env):
     ----------
     env : str
         Simulator preset or environment TOML file.
-    task : str
-        One of the study's tasks (``"target"``: centre the marker).
+    task : {"target"}
+        Centre the marker (the study's single-target task).
     observation : {"features", "image"}
     action : {"image", "tendons"}
     faults : str, optional
@@ -98,7 +98,7 @@ class ContinuumServoEnv(gymnasium.Env):
         render_mode: str | None = None,
     ) -> None:
         for name, value, choices in (
-            ("task", task, TASK_CHOICES),
+            ("task", task, TASKS),
             ("observation", observation, OBSERVATIONS),
             ("action", action, ACTIONS),
         ):
