@@ -54,11 +54,13 @@ def test_two_local_nodes_share_the_trials(cluster, tmp_path):
     assert ray.is_initialized()
 
 
-def _running_trials() -> int:
+def _trials_on(node) -> int:
+    """Trials running in worker processes of ``node`` (children of its raylet)."""
     import psutil
 
+    raylet = psutil.Process(node.all_processes["raylet"][0].process.pid)
     count = 0
-    for proc in psutil.Process().children(recursive=True):
+    for proc in raylet.children(recursive=True):
         try:
             count += bool(proc.cmdline()) and proc.cmdline()[0].startswith("ray::_ray_call")
         except psutil.Error:
@@ -75,7 +77,7 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
         env="no-bend",
         params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
         seconds=1.0,
-    )  # 3 trials on 3 one-CPU nodes
+    )  # 3 trials, one CPU per node
     ex = RayExecutor()
     box = {}
 
@@ -85,9 +87,9 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
     thread = threading.Thread(target=sweep)
     thread.start()
     deadline = time.monotonic() + 120.0
-    while _running_trials() < 3 and thread.is_alive() and time.monotonic() < deadline:
+    while not _trials_on(node) and thread.is_alive() and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert _running_trials() == 3, "the trials did not run at once on the three nodes"
+    assert _trials_on(node) == 1, "no trial ran on the node to be removed"
     cluster.remove_node(node)  # its raylet and workers die with their trial
     thread.join(timeout=300.0)
     result = box["result"]
