@@ -43,7 +43,6 @@ from continuum_servo.control import (
     damped_pseudo_inverse,
     limit_step,
 )
-from continuum_servo.experiments.sweep import TASK_CHOICES
 from continuum_servo.jacobians import ModelJacobian
 from continuum_servo.loop import ServoLoop, make_target
 from continuum_servo.sim import (
@@ -55,8 +54,9 @@ from continuum_servo.sim import (
 )
 from continuum_servo.tasks import DEFAULT_MOTION, parse_motion
 
-__all__ = ["ACTIONS", "OBSERVATIONS", "ContinuumServoEnv"]
+__all__ = ["ACTIONS", "OBSERVATIONS", "TASKS", "ContinuumServoEnv"]
 
+TASKS = ("target", "track")  # one marker to centre (sequence: several, not here)
 OBSERVATIONS = ("features", "image")
 ACTIONS = ("image", "tendons")
 N_FEATURES = 9
@@ -69,9 +69,9 @@ class ContinuumServoEnv(gymnasium.Env):
     ----------
     env : str
         Simulator preset or environment TOML file.
-    task : str
-        One of the study's tasks (``"target"``: centre the marker; ``"track"``: the same
-        with the scene moving by :data:`continuum_servo.tasks.DEFAULT_MOTION`).
+    task : {"target", "track"}
+        ``"target"``: centre the marker; ``"track"``: the same with the scene moving by
+        :data:`continuum_servo.tasks.DEFAULT_MOTION`.
     observation : {"features", "image"}
     action : {"image", "tendons"}
     faults : str, optional
@@ -100,7 +100,7 @@ class ContinuumServoEnv(gymnasium.Env):
         render_mode: str | None = None,
     ) -> None:
         for name, value, choices in (
-            ("task", task, TASK_CHOICES),
+            ("task", task, TASKS),
             ("observation", observation, OBSERVATIONS),
             ("action", action, ACTIONS),
         ):
