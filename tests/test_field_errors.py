@@ -110,6 +110,10 @@ def test_replay():
     assert _user_message(other) == "--alpha: only the 'iir' estimator has alpha, not 'kalman'"
     outside = _library_error(lambda: estimators_for_replay("iir", [1.5]), "alphas")
     assert _user_message(outside) == "--alpha: 1.5 not in [0, 1]"
+    both = _library_error(
+        lambda: estimators_for_replay("iir", [], params={"alpha": 1}), "estimator_param"
+    )
+    assert _user_message(both) == "--estimator-param: give alpha with --alpha"
 
 
 def test_export(tmp_path, capsys):

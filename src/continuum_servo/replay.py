@@ -97,7 +97,7 @@ def estimators_for_replay(
     """
     extra = dict(params or {})
     if "alpha" in extra:
-        raise InputError("--estimator-param: give alpha with --alpha")
+        raise InputError("give alpha with --alpha", field="estimator_param")
     if name != "iir":
         if alphas:
             raise InputError(f"only the 'iir' estimator has alpha, not {name!r}", field="alphas")
