@@ -127,7 +127,7 @@ def test_centre_key_on_a_featureless_centre_reports_and_keeps_control():
     target = OperatorTarget(lambda: None, 0.05, centre=lambda: True, on_error=errors.append)
     fix = target.locate(sim.reset(seed=0), 0.0)
     assert fix.px is None and target.hold is None
-    assert len(errors) == 1 and errors[0].startswith("--target: ") and "featureless" in errors[0]
+    assert len(errors) == 1 and errors[0].startswith("target: ") and "featureless" in errors[0]
 
 
 def test_centre_key_on_a_terminal_takes_the_centre_patch(patch_clip, monkeypatch):

@@ -40,10 +40,10 @@ def test_motion_spec_parses(text, expected):
     ["", "sine", "sine:40", "cosine:40:0.25", "sine:40:0.25:0:1", "sine:a:0.25", "sine:-1:0.25",
      "sine:40:0", "sine:40:16", "sine:nan:0.25", "sine:40:0.25:inf"],
 )  # fmt: skip
-def test_bad_motion_specs_name_the_option(text):
-    with pytest.raises(InputError, match=r"^--motion: ") as info:
+def test_bad_motion_specs_name_the_field(text):
+    with pytest.raises(InputError, match=r"^motion: ") as info:
         parse_motion(text)
-    assert "\n" not in str(info.value)
+    assert "\n" not in str(info.value) and info.value.field == "motion"
 
 
 def test_bad_motion_exits_2_with_one_line_at_the_cli(capsys, tmp_path):

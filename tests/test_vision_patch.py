@@ -151,27 +151,28 @@ def test_parse_target(text: str, expected: TargetSpec) -> None:
 
 @pytest.mark.parametrize("text", ["patch", "patch:1", "patch:1,2,3,4", "dot", "patch:auto,x"])
 def test_parse_target_rejects_malformed(text: str) -> None:
-    with pytest.raises(InputError, match=r"^--target: expected"):
+    with pytest.raises(InputError, match=r"^target: expected"):
         parse_target(text)
 
 
 def test_bad_patches_name_target() -> None:
     frame = cv2.warpAffine(_photo("camera"), np.float64([[1, 0, -300], [0, 1, -300]]), (W, H))
-    with pytest.raises(InputError, match=r"^--target: patch size 8 px is too small"):
+    with pytest.raises(InputError, match=r"^target: patch size 8 px is too small") as err:
         parse_target("patch:200,190,8")
-    with pytest.raises(InputError, match=r"^--target: .* not inside the 400 x 380 image"):
+    assert err.value.field == "target"  # the library names its field; the CLI, --target
+    with pytest.raises(InputError, match=r"^target: .* not inside the 400 x 380 image"):
         PatchTracker(parse_target("patch:390,190")).locate(frame, 0.0)
     flat = np.clip(120 + np.random.default_rng(0).normal(0, 3, (H, W)), 0, 255).astype(np.uint8)
-    with pytest.raises(InputError, match=r"^--target: patch at \(200, 190\) is featureless"):
+    with pytest.raises(InputError, match=r"^target: patch at \(200, 190\) is featureless"):
         PatchTracker(parse_target("patch:200,190")).locate(flat, 0.0)
-    with pytest.raises(InputError, match=r"^--target: patch:auto found no textured patch"):
+    with pytest.raises(InputError, match=r"^target: patch:auto found no textured patch"):
         PatchTracker(parse_target("patch:auto")).locate(flat, 0.0)
 
 
 def test_make_target_picks_the_provider() -> None:
     assert isinstance(make_target("marker", "dot"), MarkerTarget)
     assert isinstance(make_target("patch:auto,32", seed=3), PatchTracker)
-    with pytest.raises(InputError, match=r"^--target"):
+    with pytest.raises(InputError, match=r"^target"):
         make_target("patch:")
 
 

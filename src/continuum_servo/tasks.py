@@ -199,7 +199,7 @@ def target_metrics(
 
 DEFAULT_MOTION = "sine:40:0.25:0"
 """``--motion`` of the track task: 40 px at 0.25 Hz (a breath every 4 s) along image x."""
-_MOTION_OPTION = "--motion"
+_MOTION_FIELD = "motion"  # the library field; the CLI names it --motion
 
 
 @dataclass(frozen=True)
@@ -236,24 +236,26 @@ def parse_motion(text: str) -> SineMotion:
     ------
     InputError
         Not that form, a value not a finite number, a negative amplitude, a frequency
-        not positive or above 15 Hz (half the 30 fps frame rate), naming ``--motion``.
+        not positive or above 15 Hz (half the 30 fps frame rate), naming the field
+        ``motion`` (the CLI prints ``--motion``).
     """
     parts = str(text).strip().split(":")
     if parts[0] != "sine" or len(parts) not in (3, 4):
         raise InputError(
-            f"{_MOTION_OPTION}: expected sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG], got {text!r}"
+            f"expected sine:AMPLITUDE_PX:FREQ_HZ[:DIRECTION_DEG], got {text!r}",
+            field=_MOTION_FIELD,
         )
     try:
         values = [float(v) for v in parts[1:]]
     except ValueError:
-        raise InputError(f"{_MOTION_OPTION}: not a number in {text!r}") from None
+        raise InputError(f"not a number in {text!r}", field=_MOTION_FIELD) from None
     if not all(math.isfinite(v) for v in values):
-        raise InputError(f"{_MOTION_OPTION}: values must be finite, got {text!r}")
+        raise InputError(f"values must be finite, got {text!r}", field=_MOTION_FIELD)
     amplitude, freq = values[0], values[1]
     if amplitude < 0.0:
-        raise InputError(f"{_MOTION_OPTION}: amplitude must be >= 0 px, got {amplitude:g}")
+        raise InputError(f"amplitude must be >= 0 px, got {amplitude:g}", field=_MOTION_FIELD)
     if not 0.0 < freq <= 15.0:
-        raise InputError(f"{_MOTION_OPTION}: frequency must be in (0, 15] Hz, got {freq:g}")
+        raise InputError(f"frequency must be in (0, 15] Hz, got {freq:g}", field=_MOTION_FIELD)
     return SineMotion(amplitude, freq, values[2] if len(values) == 3 else 0.0)
 
 
@@ -262,7 +264,7 @@ def checked_motion(text: str) -> str:
     try:
         parse_motion(text)
     except InputError as exc:
-        raise ValueError(str(exc).removeprefix(f"{_MOTION_OPTION}: ")) from None
+        raise ValueError(exc.detail) from None
     return text
 
 

@@ -53,7 +53,7 @@ __all__ = [
     "pick_patch",
 ]
 
-_OPTION = "--target"
+_FIELD = "target"  # the library field; the CLI names it --target
 _NUMBER = r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)"
 _PATCH = re.compile(rf"^patch:({_NUMBER}),({_NUMBER})(?:,([0-9]+))?$")
 
@@ -87,13 +87,14 @@ class TargetSpec:
         return f"patch:{where},{self.size_px}"
 
 
-def parse_target(text: str, option: str = _OPTION) -> TargetSpec:
+def parse_target(text: str, field: str = _FIELD) -> TargetSpec:
     """Parse ``marker``, ``patch:X,Y[,SIZE]`` or ``patch:auto[,SIZE]`` (SIZE px, default 48).
 
     Raises
     ------
     InputError
-        Anything else, or a size below ``PatchConfig.min_size_px``: one line naming ``option``.
+        Anything else, or a size below ``PatchConfig.min_size_px``: one line naming
+        ``field`` (the CLI prints its option, ``--target``).
     """
     s = text.strip().replace(" ", "")
     if s == "marker":
@@ -102,14 +103,15 @@ def parse_target(text: str, option: str = _OPTION) -> TargetSpec:
     m = _PATCH.match(s)
     if auto is None and m is None:
         raise InputError(
-            f"{option}: expected 'marker', 'patch:X,Y[,SIZE]' or 'patch:auto[,SIZE]', got {text!r}"
+            f"expected 'marker', 'patch:X,Y[,SIZE]' or 'patch:auto[,SIZE]', got {text!r}",
+            field=field,
         )
     size_text = auto.group(1) if auto is not None else m.group(3)  # type: ignore[union-attr]
     size = 48 if size_text is None else int(size_text)
     if size < PatchConfig().min_size_px:
         raise InputError(
-            f"{option}: patch size {size} px is too small to track "
-            f"(at least {PatchConfig().min_size_px} px)"
+            f"patch size {size} px is too small to track (at least {PatchConfig().min_size_px} px)",
+            field=field,
         )
     if auto is not None:
         return TargetSpec("patch", None, size)
@@ -122,7 +124,7 @@ def checked_target(text: str) -> str:
     try:
         parse_target(text)
     except InputError as exc:
-        raise ValueError(str(exc).removeprefix(f"{_OPTION}: ")) from None
+        raise ValueError(exc.detail) from None
     return text
 
 
@@ -244,8 +246,11 @@ def pick_patch(
         ):
             best, best_score = c, score
     if best is None:
-        raise InputError(f"{_OPTION}: patch:auto found no textured patch {cfg.auto_min_px:g} to "
-                         f"{cfg.auto_max_px:g} px from the centre")  # fmt: skip
+        raise InputError(
+            f"patch:auto found no textured patch {cfg.auto_min_px:g} to "
+            f"{cfg.auto_max_px:g} px from the centre",
+            field=_FIELD,
+        )
     return best
 
 
@@ -369,8 +374,11 @@ class PatchTracker:
         self.spec = spec
         self.cfg = config or PatchConfig()
         if spec.size_px < self.cfg.min_size_px:
-            raise InputError(f"{_OPTION}: patch size {spec.size_px} px is too small to track "
-                             f"(at least {self.cfg.min_size_px} px)")  # fmt: skip
+            raise InputError(
+                f"patch size {spec.size_px} px is too small to track "
+                f"(at least {self.cfg.min_size_px} px)",
+                field=_FIELD,
+            )
         self._rng = np.random.default_rng(seed)
         self.centre_px: tuple[float, float] | None = spec.centre_px
         self.affine: NDArray[np.float64] | None = None
@@ -430,16 +438,18 @@ class PatchTracker:
         c = self.centre_px
         if _outside(c, size + 2 * cfg.margin_px, w, h):
             raise InputError(
-                f"{_OPTION}: patch {size} px at ({c[0]:g}, {c[1]:g}) is not inside the "
-                f"{w} x {h} image (keep {cfg.margin_px} px of context around it)"
+                f"patch {size} px at ({c[0]:g}, {c[1]:g}) is not inside the "
+                f"{w} x {h} image (keep {cfg.margin_px} px of context around it)",
+                field=_FIELD,
             )
         pts = _template_corners(gray, c, size, cfg)
         texture = patch_texture_eigenvalue(gray, c, size)
         if texture < cfg.min_texture or len(pts) < cfg.min_points:
             raise InputError(
-                f"{_OPTION}: patch at ({c[0]:g}, {c[1]:g}) is featureless (texture eigenvalue "
+                f"patch at ({c[0]:g}, {c[1]:g}) is featureless (texture eigenvalue "
                 f"{texture:.2g}, at least {cfg.min_texture:g}; {len(pts)} corners, "
-                f"at least {cfg.min_points})"
+                f"at least {cfg.min_points})",
+                field=_FIELD,
             )
         side = size + 2 * cfg.margin_px
         self._set_template(cv2.getRectSubPix(gray, (side, side), c), pts)
