@@ -327,7 +327,7 @@ def test_authenticated_link_end_to_end_and_unkeyed_servo_rejected(processes, tmp
     with pytest.raises(SystemExit) as info:
         main(["keygen", "--out", str(key)])
     assert info.value.code == 0
-    robot, address = _fake_robot(processes, "--state-only", "--key", str(key))
+    robot, address = _fake_robot(processes, "--key", str(key))
     assert robot.wait_event("listening")["authenticated"] is True
     unkeyed = processes(
         "servo", "--camera", "robot", "--robot", address, "--dry-run", "--seconds", "1"
@@ -335,22 +335,16 @@ def test_authenticated_link_end_to_end_and_unkeyed_servo_rejected(processes, tmp
     assert unkeyed.finish() == 0, unkeyed.stderr_tail()
     u = unkeyed.wait_event("summary")
     assert u["link"]["accepted"] == {} and u["link"]["rejected"] == {}  # robot never answered
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    import cv2
-
-    from continuum_servo.sim import SimulatedCatheter, load_environment
-
-    frame = SimulatedCatheter(load_environment("no-bend"), seed=1).reset(seed=1)
-    for k in range(5):
-        assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
+    # The keyed servo's frames come over the link itself, so it runs for its 3 s whatever
+    # the machine's speed (a folder of frames could end before the first STATE arrived).
     keyed = processes(
-        "servo", "--camera", str(folder), "--robot", address, "--key", str(key),
-        "--dry-run", "--seconds", "20",
+        "servo", "--camera", "robot", "--robot", address, "--key", str(key),
+        "--dry-run", "--seconds", "3",
     )  # fmt: skip
     assert keyed.finish() == 0, keyed.stderr_tail()
     k = keyed.wait_event("summary")
     r = _stop(robot)
     assert k["link"]["accepted"].get("STATE", 0) >= 1 and k["link"]["rejected"] == {}
+    assert k["frames"] >= 30  # keyed FRAME chunks fit a packet with their tag
     assert r["rejected"]["auth"] >= 1  # every packet of the unkeyed servo
     assert r["accepted"].get("HEARTBEAT", 0) >= 1  # the keyed one's

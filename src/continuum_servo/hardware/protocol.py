@@ -518,7 +518,12 @@ def frame_chunks(
     frame_id: int,
     capture_t_s: float,
     encoding: FrameEncoding = FrameEncoding.RAW,
-    max_chunk_bytes: int = MAX_PACKET_BYTES - HEADER.size - _FRAME_HEAD.size - _CRC.size,
+    # room for the authentication tag too: a keyed link's FRAME packets must fit as well
+    max_chunk_bytes: int = MAX_PACKET_BYTES
+    - HEADER.size
+    - _FRAME_HEAD.size
+    - _CRC.size
+    - TAG_BYTES,
     jpeg_quality: int = 95,
 ) -> list[FrameChunk]:
     """Split a camera frame into FRAME chunks that each fit one packet.
