@@ -76,8 +76,8 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
     design = SweepDesign(
         env="no-bend",
         params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
-        seconds=1.0,
-    )  # 3 trials, one CPU per node
+        seconds=10.0,
+    )  # 3 trials, one CPU per node; long enough that each node has one before any ends
     ex = RayExecutor()
     box = {}
 
