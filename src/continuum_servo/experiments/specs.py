@@ -51,6 +51,20 @@ STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
 EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
 
 
+def _target_syntax(v: str) -> str:
+    """A ``--target`` that parses (the validator TrialSpec and StudyConfig share)."""
+    from continuum_servo.vision.patch import checked_target
+
+    return checked_target(v)
+
+
+def _motion_syntax(v: str) -> str:
+    """A ``--motion`` that parses (the validator TrialSpec and StudyConfig share)."""
+    from continuum_servo.tasks import checked_motion
+
+    return checked_motion(v)
+
+
 class TrialSpec(FrozenModel):
     """One trial of a study.
 
@@ -75,19 +89,8 @@ class TrialSpec(FrozenModel):
     plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
-    @field_validator("target")
-    @classmethod
-    def _target_syntax(cls, v: str) -> str:
-        from continuum_servo.vision.patch import checked_target
-
-        return checked_target(v)
-
-    @field_validator("motion")
-    @classmethod
-    def _motion_syntax(cls, v: str) -> str:
-        from continuum_servo.tasks import checked_motion
-
-        return checked_motion(v)
+    _target_syntax = field_validator("target")(_target_syntax)
+    _motion_syntax = field_validator("motion")(_motion_syntax)
 
     @property
     def effective_alpha(self) -> float | None:
@@ -121,19 +124,8 @@ class StudyConfig(FrozenModel):
     plant: Literal["effects", "physics"] | None = None
     target: str = "marker"
 
-    @field_validator("target")
-    @classmethod
-    def _target_syntax(cls, v: str) -> str:
-        from continuum_servo.vision.patch import checked_target
-
-        return checked_target(v)
-
-    @field_validator("motion")
-    @classmethod
-    def _motion_syntax(cls, v: str) -> str:
-        from continuum_servo.tasks import checked_motion
-
-        return checked_motion(v)
+    _target_syntax = field_validator("target")(_target_syntax)
+    _motion_syntax = field_validator("motion")(_motion_syntax)
 
     @field_validator("alphas")
     @classmethod
