@@ -161,9 +161,16 @@ def test_fault_spec(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_transport_and_keys(tmp_path, capsys):
+def test_transport_and_keys(tmp_path, capsys, monkeypatch):
+    import socket
+
     from continuum_servo.hardware.keys import load_key, write_new_key
     from continuum_servo.hardware.transport import parse_endpoint
+
+    def no_socket(*args, **kwargs):
+        raise AssertionError("a socket was opened")
+
+    monkeypatch.setattr(socket, "socket", no_socket)  # every refusal comes before one
 
     remote = _library_error(lambda: parse_endpoint("192.168.1.20:9870", field="listen"), "listen")
     _library_error(lambda: parse_endpoint("nope"), "robot")
