@@ -316,7 +316,7 @@ class CorrectionEstimator(ABC):
         c = self._undo(u)
         self._dithered_last = False
         if self.dither is not None:
-            step = self.dither.offset_step(u, self.scale)
+            step = self.dither.offset_step(u, self.scale, self.matrix)
             self._dithered_last = self.dither.active
             c = c + step
         return c
@@ -373,7 +373,10 @@ class CorrectionEstimator(ABC):
         if math.hypot(c[0], c[1]) == 0.0:
             return False  # the loop held: this flow answers no command
         accepted = False
-        for pair in self._window.add(c, v, dithered):
+        closed = self._window.add(c, v, dithered)
+        if self.dither is not None and not self.dither.engaged:
+            closed = [w for w in closed if not w.dithered]  # still inside a dead band
+        for pair in self._grouped(closed):
             big = math.hypot(*pair.command_px) > p.min_command_px
             if big and math.hypot(*pair.flow_px) > p.min_flow_px and self._fuse(pair):
                 self._last_measurement_rad = float(
@@ -383,6 +386,10 @@ class CorrectionEstimator(ABC):
                 )
                 accepted = True
         return accepted
+
+    def _grouped(self, pairs: list[WindowPair]) -> list[WindowPair]:
+        """The closed windows as this estimator fuses them (all of them, by default)."""
+        return pairs
 
     @abstractmethod
     def _fuse(self, pair: WindowPair) -> bool:
@@ -674,6 +681,7 @@ class AutoParams(CorrectionParams):
     q_min_per_frame: float = Field(1e-10, gt=0.0, allow_inf_nan=False)
     q_max_per_frame: float = Field(1e-2, gt=0.0, allow_inf_nan=False)
     memory: int = Field(50, ge=2, le=100_000)
+    q_step: float = Field(0.5, gt=0.0, le=10.0)
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
@@ -726,6 +734,7 @@ class AutoEstimator(CorrectionEstimator):
         self._psi, self._log_gain = cmath.phase(m0), math.log(abs(m0))
         self._var_psi, self._var_gain = p.p0_rad2, p.gain_p0
         self._r = p.r0_px2
+        self._r_dither = p.r0_px2
         self._log_q = math.log(p.q0_per_frame)
         self._rho = 0.0
         self._prev_innov: float | None = None
@@ -742,10 +751,35 @@ class AutoEstimator(CorrectionEstimator):
     @property
     def noise(self) -> dict[str, float]:
         """Tuned noises ``r_px2``, ``q_per_px`` and the angle's variance ``p_rad2``."""
-        return {"r_px2": self._r, "q_per_frame": math.exp(self._log_q), "p_rad2": self._var_psi}
+        return {
+            "r_px2": self._r,
+            "r_dither_px2": self._r_dither,
+            "q_per_frame": math.exp(self._log_q),
+            "p_rad2": self._var_psi,
+        }
 
     def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
         return _vec(_cplx(u) / self.m_hat)
+
+    def _grouped(self, pairs: list[WindowPair]) -> list[WindowPair]:
+        """A dither measurement's two equivalent pairs as one: their Procrustes ratio.
+
+        ``m_d = sum conj(C_i) V_i / sum |C_i|^2``, handed over as ``C = sqrt(sum |C_i|^2)``,
+        ``V = m_d C``: both pairs come from one fitted map, so their angle errors are
+        one error, which the whiteness test would read as a drift if fused twice.
+        """
+        moves = [p for p in pairs if not p.dithered]
+        dither = [p for p in pairs if p.dithered]
+        if not dither:
+            return moves
+        cc = sum(float(p.command_px @ p.command_px) for p in dither)
+        cv = sum(_cplx(p.command_px).conjugate() * _cplx(p.flow_px) for p in dither)
+        if not (cc > 0.0 and math.isfinite(cc) and cmath.isfinite(cv)):
+            return moves
+        c = math.sqrt(cc)
+        travel, frames = sum(p.travel_px for p in dither), sum(p.frames for p in dither)
+        merged = WindowPair(np.array([c, 0.0]), _vec(cv / c), travel, True, frames, dither[0].gain)
+        return [*moves, merged]
 
     def _fuse(self, pair: WindowPair) -> bool:
         prm = self.params
@@ -755,7 +789,8 @@ class AutoEstimator(CorrectionEstimator):
             return False
         ratio = v / c
         q_d = math.exp(self._log_q) * pair.frames
-        r_meas = self._r / v2
+        r_noise = self._r_dither if pair.dithered else self._r
+        r_meas = r_noise / v2
         # angle
         p_prior = self._var_psi + q_d
         innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
@@ -766,12 +801,17 @@ class AutoEstimator(CorrectionEstimator):
         if not all(math.isfinite(x) for x in (psi, var_psi, resid)):
             return False
         w = 1.0 / prm.memory
-        self._r = max((1 - w) * self._r + w * v2 * (resid * resid + var_psi), 1e-12)
+        r_new = max((1 - w) * r_noise + w * v2 * (resid * resid + var_psi), 1e-12)
+        if pair.dithered:  # each kind of measurement has its own noise
+            self._r_dither = r_new
+        else:
+            self._r = r_new
         norm = innov / math.sqrt(p_prior + r_meas)
         if self._prev_innov is not None:
-            self._rho = (1 - w) * self._rho + w * max(min(norm * self._prev_innov, 3.0), -3.0)
+            product = max(min(norm * self._prev_innov, 3.0), -3.0)
+            self._rho = (1 - w) * self._rho + w * product
             lo, hi = math.log(prm.q_min_per_frame), math.log(prm.q_max_per_frame)
-            self._log_q = min(max(self._log_q + self._rho, lo), hi)
+            self._log_q = min(max(self._log_q + prm.q_step * product, lo), hi)
         self._prev_innov = norm
         self._psi, self._var_psi = psi, var_psi
         # log-gain, from windows without dither

@@ -28,7 +28,7 @@ fifth above ``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the
 circle overshoots by at most ``s_hat step_px`` for one cycle; a dead band of ``2 r``
 px of command is reached after about ``r / step_px`` cycles (28 s for the presets'
 widest, once: the amplitude is kept from one run of the dither to the next);
-``E*`` = ``target_px`` (0.6 px by default, so the tip's circle about where it rested
+``E*`` = ``target_px`` (0.5 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
 
@@ -42,7 +42,7 @@ from pydantic import Field, model_validator
 
 from continuum_servo.config import FrozenModel
 
-__all__ = ["Dither", "DitherParams"]
+__all__ = ["Dither", "DitherParams", "fundamental_px"]
 
 
 class DitherParams(FrozenModel):
@@ -67,7 +67,7 @@ class DitherParams(FrozenModel):
     """
 
     period_frames: int = Field(30, ge=4, le=10_000)
-    target_px: float = Field(0.6, gt=0.0, le=10.0)
+    target_px: float = Field(0.5, gt=0.0, le=10.0)
     start_px: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     min_px: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     max_px: float = Field(40.0, gt=0.0, le=1000.0)
@@ -100,13 +100,28 @@ class Dither:
 
     def reset(self) -> None:
         """Amplitude back to ``start_px``, offset and cycle back to zero."""
-        self.amplitude_px: float | None = self.params.start_px
+        start = self.params.start_px
+        self.amplitude_px: NDArray[np.float64] | None = (
+            None if start is None else np.full(2, float(start))
+        )
         self.last_excursion_px: float | None = None
+        self.last_axis_excursion_px: NDArray[np.float64] | None = None
         self.active = False
         self._offset = np.zeros(2)
         self._cycle = 0
-        self._gain = 1.0
+        self._matrix = np.eye(2)
         self._start_cycle()
+
+    @property
+    def engaged(self) -> bool:
+        """Whether the last cycle moved the tip along both axes (past both dead bands).
+
+        True when each axis's excursion was at least ``E* / 3``: below that it is
+        tracking noise, and a dither measurement of a circle that one pair's dead band
+        still swallows is a noisy, biased line, not a map.
+        """
+        e = self.last_axis_excursion_px
+        return e is not None and bool(np.min(e) >= self.params.target_px / 3.0)
 
     def _start_cycle(self) -> None:
         self._k = 0
@@ -117,7 +132,9 @@ class Dither:
         sense = 1.0 if self._cycle % 2 == 0 else -1.0
         return self.amplitude_px * np.array([math.cos(phi), sense * math.sin(phi)])
 
-    def offset_step(self, u_px: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
+    def offset_step(
+        self, u_px: ArrayLike, gain: float = 1.0, matrix: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
         """Change of the dither offset for this frame's command, shape (2,) px.
 
         Parameters
@@ -128,8 +145,15 @@ class Dither:
         gain : float
             The estimator's learned gain ``s_hat`` (tip px per command px), which
             limits how far one amplitude step can push the tip (:meth:`_adapted`).
+        matrix : array_like, shape (2, 2), optional
+            The estimator's ``M_hat`` (None: ``gain I``): it takes the tip's circle back
+            to the command axes, so that each axis's amplitude is adapted to its own
+            dead band (:meth:`_end_cycle`).
         """
-        self._gain = gain if math.isfinite(gain) and gain > 0 else 1.0
+        g = gain if math.isfinite(gain) and gain > 0 else 1.0
+        m = g * np.eye(2) if matrix is None else np.asarray(matrix, dtype=np.float64)
+        ok = m.shape == (2, 2) and bool(np.all(np.isfinite(m)))
+        self._matrix = m if ok and abs(float(np.linalg.det(m))) > 1e-12 else g * np.eye(2)
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
         if not on:
@@ -142,7 +166,8 @@ class Dither:
         self.active = True
         if self.amplitude_px is None:
             prm = self.params
-            self.amplitude_px = min(max(prm.target_px / self._gain, prm.min_px), prm.max_px)
+            gains = np.linalg.norm(self._matrix, axis=0)
+            self.amplitude_px = np.clip(prm.target_px / gains, prm.min_px, prm.max_px)
         self._k += 1
         new = self._offset_at(self._k)
         step = new - self._offset
@@ -160,43 +185,57 @@ class Dither:
             self._positions.append(self._positions[-1] + v)
 
     def _end_cycle(self) -> None:
+        """Adapt each axis's amplitude to the tip's response to that axis.
+
+        The tip's fundamental ``a_P`` is taken back to the command axes,
+        ``b = M_hat^-1 a_P``, and axis ``j``'s excursion is
+        ``E_j = |b_j| |M_hat e_j|``: each tendon pair takes up its own dead band, so
+        one radius for both would leave the pair with the wider band unexcited.
+        """
         p = np.asarray(self._positions)
         n = self.params.period_frames
         if len(p) > n // 2:
             self.last_excursion_px = self.excursion_px(p, n)
-            self.amplitude_px = self._adapted(self.last_excursion_px)
+            b = np.linalg.solve(self._matrix, fundamental_px(p, n))
+            gains = np.linalg.norm(self._matrix, axis=0)
+            self.last_axis_excursion_px = np.abs(b) * gains
+            self.amplitude_px = np.array(
+                [
+                    self._adapted(float(a), float(e), float(g))
+                    for a, e, g in zip(
+                        self.amplitude_px, self.last_axis_excursion_px, gains, strict=True
+                    )
+                ]
+            )
         self._cycle += 1
         self._start_cycle()
 
-    def _adapted(self, excursion_px: float) -> float:
-        """Next amplitude from this cycle's excursion ``E`` (see the module docstring).
+    def _adapted(self, amplitude_px: float, excursion_px: float, gain: float) -> float:
+        """One axis's next amplitude from its excursion ``E`` (see the module docstring).
 
         Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
         by ``min(A / 5, step_px)`` per cycle; past it the tip's radius grows as
-        ``s_hat (A - r)``, so a Newton step ``(E* - E) / (2 s_hat)`` (no larger) closes
-        half the gap; above ``E*`` the amplitude shrinks by a fifth.
+        ``s (A - r)``, so a Newton step ``(E* - E) / (2 s)`` (no larger) closes half the
+        gap; above ``E*`` a Newton step ``(E* - E) / s`` back, at most half of ``A``
+        (``s`` the axis's learned gain).
         """
         prm = self.params
-        a = self.amplitude_px
+        a = amplitude_px
         if excursion_px > prm.target_px:
-            a *= 0.8
+            a -= min(0.5 * a, (excursion_px - prm.target_px) / gain)
         elif excursion_px < prm.target_px / 3.0:
             a += min(0.2 * a, prm.step_px)
         else:
-            a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / self._gain)
+            a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / gain)
         return min(max(a, prm.min_px), prm.max_px)
 
     @staticmethod
     def excursion_px(positions_px: ArrayLike, period_frames: int) -> float:
         r"""Radius of the tip's circle at the dither's frequency, from integrated flow.
 
-        Lock-in detection: the positions ``p_k`` (k frames into the cycle), detrended
-        by the line from the first to the last, projected on the fundamental,
-
-        .. math:: a = \frac{2}{N} \sum_k (p_k - \ell_k)\, e^{-2\pi i k / N}, \qquad
-                  E = \sqrt{(|a_x|^2 + |a_y|^2) / 2}
-
-        so tracking noise and the tip's jitter average out (by ``sqrt(N)``) instead of
+        Lock-in detection (:func:`fundamental_px`): the positions, detrended, projected
+        on the fundamental ``a``, and :math:`E = \sqrt{(|a_x|^2 + |a_y|^2) / 2}`, so
+        tracking noise and the tip's jitter average out (by ``sqrt(N)``) instead of
         setting a floor, as the largest distance from the line would. A circle of
         radius ``rho`` traced over ``N`` frames gives ``E = rho``.
 
@@ -207,9 +246,37 @@ class Dither:
         period_frames : int
             ``N``.
         """
-        p = np.asarray(positions_px, dtype=np.float64)
-        s = np.linspace(0.0, 1.0, len(p))[:, None]
-        resid = p - (p[0] + s * (p[-1] - p[0]))
-        phase = np.exp(-2j * np.pi * np.arange(len(p)) / period_frames)
-        a = (2.0 / period_frames) * (phase @ resid)
+        a = fundamental_px(positions_px, period_frames)
         return float(math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
+
+
+def fundamental_px(positions_px: ArrayLike, period_frames: int) -> NDArray[np.complex128]:
+    r"""Complex amplitude of a path's component at one cycle per ``N`` frames.
+
+    The positions ``p_k`` (``k`` frames into the cycle), detrended by the line from the
+    first to the last (a slow approach does not count), projected on the fundamental:
+
+    .. math:: a = \frac{2}{N} \sum_k (p_k - \ell_k)\, e^{-2\pi i k / N}
+
+    so that ``p_k = Re(a e^{2 pi i k / N})`` for a pure cycle. Measured in positions,
+    not per-frame flows: the tip's jitter is white in position, so it differences into
+    the flows at twice its variance while the dither's flow is ``2 pi / N`` of its
+    excursion.
+
+    Parameters
+    ----------
+    positions_px : array_like, shape (K, 2)
+        A path, px (integrated flow or command), ``K`` about ``N + 1``.
+    period_frames : int
+        ``N``.
+
+    Returns
+    -------
+    ndarray of complex, shape (2,)
+        ``(a_x, a_y)``, px.
+    """
+    p = np.asarray(positions_px, dtype=np.float64)
+    s = np.linspace(0.0, 1.0, len(p))[:, None]
+    resid = p - (p[0] + s * (p[-1] - p[0]))
+    phase = np.exp(-2j * np.pi * np.arange(len(p)) / period_frames)
+    return (2.0 / period_frames) * (phase @ resid)
