@@ -187,6 +187,59 @@ def test_dither_keeps_the_tip_within_one_px_past_any_dead_band(dead_band_px):
     assert np.max(np.linalg.norm(last - rest, axis=1)) >= prm.target_px / 3.0
 
 
+def test_dither_takes_up_each_axis_dead_band_separately():
+    # x's dead band 6 px, y's 26 px of command: one radius for both would leave y still
+    gain, prm = 0.7, DitherParams(period_frames=30)
+    dither, play = Dither(prm), PlayHysteresis(2, 16.0, 0.0)
+    play.set_tendon_scale([6.0 / 16.0, 26.0 / 16.0])
+    command, tip, flow, tips = np.zeros(2), np.zeros(2), np.zeros(2), []
+    for _ in range(90 * prm.period_frames):
+        dither.observe(flow)
+        command = command + dither.offset_step([0.0, 0.0], gain)
+        new_tip = gain * play(command)
+        flow, tip = new_tip - tip, new_tip
+        tips.append(tip)
+    last = np.array(tips[-20 * prm.period_frames :])
+    span = last.max(axis=0) - last.min(axis=0)
+    assert np.all(span >= prm.target_px / 3.0)  # both axes move the tip
+    assert np.max(np.linalg.norm(last - last.mean(axis=0), axis=1)) <= 1.0
+    assert dither.engaged
+    assert dither.amplitude_px[1] > dither.amplitude_px[0] + 5.0  # y needs ~10 px more
+
+
+@pytest.mark.parametrize("name", CORRECTION_NAMES)
+def test_dither_measurements_wait_until_both_axes_are_engaged(name):
+    # the tip never leaves the dead band, only the tracker's noise moves: the dither runs
+    # and grows, but nothing is learnt from its noise
+    est, rng = make_estimator(name, theta0_rad=0.3), np.random.default_rng(5)
+    for _ in range(300):
+        c = est.correct([0.0, 0.0])
+        est.update(command_px=c, flow_px=0.05 * rng.standard_normal(2))
+        assert not est.dither.engaged
+    assert est.theta_hat_rad == pytest.approx(0.3)
+
+
+def test_dither_map_keeps_the_plants_directions_not_the_dead_bands_lengths():
+    # M_d = M D: D, diagonal in the command axes, is the dead bands' engagement of each
+    # pair; the map handed on is M's own up to a gain, so its polar rotation is M's
+    m = 0.6 * rotation_matrix(1.2) @ np.array([[1.3, 0.2], [0.2, 0.8]])
+    est = make_estimator("affine", matrix0=m.tolist())
+    win = MeasurementWindow(frames=4, dither_frames=4)
+    md = m @ np.diag([0.05, 0.4])
+    rng = np.random.default_rng(2)
+    pairs = []
+    for _ in range(4):
+        c = rng.standard_normal(2)
+        pairs += win.add(c, md @ c, True)
+    out = est._dither_directions(pairs)
+    c = np.array([w.command_px for w in out]).T
+    v = np.array([w.flow_px for w in out]).T
+    fitted = v @ np.linalg.inv(c)
+    assert polar_parts(fitted)[0] == pytest.approx(polar_parts(m)[0], abs=1e-9)
+    assert polar_parts(md)[0] != pytest.approx(polar_parts(m)[0], abs=0.05)  # raw: biased
+    assert polar_parts(fitted)[1] == pytest.approx(polar_parts(md)[1])  # raw map's gain
+
+
 @pytest.mark.parametrize("name", CORRECTION_NAMES)
 def test_bad_parameters_name_the_field(name):
     with pytest.raises(InputError, match="window_frames"):

@@ -224,6 +224,13 @@ class CorrectionParams(FrozenModel):
     min_flow_px : float
         ... and its summed flow ``|V|`` exceeds this (0: least squares needs no flow
         gate, and one would bias the gain up by dropping the frames friction ate).
+    min_gain : float
+        A window of moves whose flow is shorter than ``min_gain |M_hat C|`` is not used:
+        the dead band ate most of it (the first frames after a start or a reversal move
+        the tip by 0.01 to 0.05 of the command on the presets, and the small moves that
+        re-centre a drifting target 0.3 of the learned gain), and what it shows is the
+        backlash's take-up, in which the tendon pairs re-engage one after the other and
+        the motion is bent, not the engaged map the correction has to undo.
     min_quality : float
         Frames whose tracking quality is below this are not used.
     max_motion_px : float
@@ -248,6 +255,7 @@ class CorrectionParams(FrozenModel):
     settle_px: float = Field(0.0, ge=0.0, le=1e4)
     min_command_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
     min_flow_px: float = Field(0.0, ge=0.0, allow_inf_nan=False)
+    min_gain: float = Field(0.4, ge=0.0, le=1.0)
     min_quality: float = Field(0.0, ge=0.0, le=1.0)
     max_motion_px: float = Field(1000.0, gt=0.0, le=1e6)
     theta0_rad: float = Field(0.0, allow_inf_nan=False)
@@ -376,9 +384,17 @@ class CorrectionEstimator(ABC):
         closed = self._window.add(c, v, dithered)
         if self.dither is not None and not self.dither.engaged:
             closed = [w for w in closed if not w.dithered]  # still inside a dead band
+        closed = self._dither_directions(closed)
         for pair in self._grouped(closed):
-            big = math.hypot(*pair.command_px) > p.min_command_px
-            if big and math.hypot(*pair.flow_px) > p.min_flow_px and self._fuse(pair):
+            c_len, v_len = math.hypot(*pair.command_px), math.hypot(*pair.flow_px)
+            expected = float(np.linalg.norm(self.matrix @ pair.command_px))
+            eaten = not pair.dithered and v_len < p.min_gain * expected
+            if (
+                c_len > p.min_command_px
+                and v_len > p.min_flow_px
+                and not eaten
+                and self._fuse(pair)
+            ):
                 self._last_measurement_rad = float(
                     wrap_angle(cmath.phase(_cplx(pair.command_px) / _cplx(pair.flow_px)))
                     if np.any(pair.flow_px)
@@ -390,6 +406,38 @@ class CorrectionEstimator(ABC):
     def _grouped(self, pairs: list[WindowPair]) -> list[WindowPair]:
         """The closed windows as this estimator fuses them (all of them, by default)."""
         return pairs
+
+    def _dither_directions(self, pairs: list[WindowPair]) -> list[WindowPair]:
+        r"""A dither measurement's map with its column lengths taken from ``M_hat``.
+
+        Over both senses the dither's fitted map is ``M_d = M D`` with ``D`` diagonal in
+        the command axes (the tendon pairs'): each pair's dead band scales its own
+        response by the real part of its describing function and leaves its direction.
+        The columns' directions are therefore the plant's, their lengths the dead
+        bands': the map handed on is
+        :math:`M_d\,\mathrm{diag}(g_d |\hat M e_j| / (\hat s |M_d e_j|))`, the raw
+        map's gain ``g_d`` with ``M_hat``'s shape. A measurement whose column is zero or
+        not finite is dropped.
+        """
+        dither = [w for w in pairs if w.dithered]
+        if not dither:
+            return pairs
+        moves = [w for w in pairs if not w.dithered]
+        if len(dither) != 2:
+            return moves
+        c = np.array([w.command_px for w in dither]).T
+        v = np.array([w.flow_px for w in dither]).T
+        with np.errstate(all="ignore"):
+            m_d = v @ np.linalg.pinv(c)
+            norms = np.linalg.norm(m_d, axis=0)
+            shape = np.linalg.norm(self.matrix, axis=0) / max(self.scale, 1e-300)
+            m = m_d * (dither[0].gain * shape / norms)
+        if not (np.all(norms > 0) and np.all(np.isfinite(m))):
+            return moves
+        return moves + [
+            WindowPair(w.command_px, m @ w.command_px, w.travel_px, True, w.frames, w.gain)
+            for w in dither
+        ]
 
     @abstractmethod
     def _fuse(self, pair: WindowPair) -> bool:
@@ -735,9 +783,11 @@ class AutoEstimator(CorrectionEstimator):
         self._var_psi, self._var_gain = p.p0_rad2, p.gain_p0
         self._r = p.r0_px2
         self._r_dither = p.r0_px2
-        self._log_q = math.log(p.q0_per_frame)
+        # per kind of measurement (key: dithered): the approach's windows and the
+        # dither's see the roll through different errors, so each has its own q
+        self._log_q = {False: math.log(p.q0_per_frame), True: math.log(p.q0_per_frame)}
         self._rho = 0.0
-        self._prev_innov: float | None = None
+        self._prev_innov: dict[bool, float | None] = {False: None, True: None}
 
     @property
     def m_hat(self) -> complex:
@@ -754,7 +804,8 @@ class AutoEstimator(CorrectionEstimator):
         return {
             "r_px2": self._r,
             "r_dither_px2": self._r_dither,
-            "q_per_frame": math.exp(self._log_q),
+            "q_per_frame": math.exp(self._log_q[False]),
+            "q_dither_per_frame": math.exp(self._log_q[True]),
             "p_rad2": self._var_psi,
         }
 
@@ -788,7 +839,8 @@ class AutoEstimator(CorrectionEstimator):
         if not (v2 > 0.0 and math.isfinite(v2) and abs(c) > 0.0):
             return False
         ratio = v / c
-        q_d = math.exp(self._log_q) * pair.frames
+        kind = pair.dithered
+        q_d = math.exp(self._log_q[kind]) * pair.frames
         r_noise = self._r_dither if pair.dithered else self._r
         r_meas = r_noise / v2
         # angle
@@ -807,12 +859,13 @@ class AutoEstimator(CorrectionEstimator):
         else:
             self._r = r_new
         norm = innov / math.sqrt(p_prior + r_meas)
-        if self._prev_innov is not None:
-            product = max(min(norm * self._prev_innov, 3.0), -3.0)
+        prev = self._prev_innov[kind]
+        if prev is not None:
+            product = max(min(norm * prev, 3.0), -3.0)
             self._rho = (1 - w) * self._rho + w * product
             lo, hi = math.log(prm.q_min_per_frame), math.log(prm.q_max_per_frame)
-            self._log_q = min(max(self._log_q + prm.q_step * product, lo), hi)
-        self._prev_innov = norm
+            self._log_q[kind] = min(max(self._log_q[kind] + prm.q_step * product, lo), hi)
+        self._prev_innov[kind] = norm
         self._psi, self._var_psi = psi, var_psi
         # log-gain, from windows without dither
         if not pair.dithered:
