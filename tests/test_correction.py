@@ -78,7 +78,8 @@ def test_affine_condition_number_bounded():
 
 @pytest.mark.parametrize("name", ["vector", "auto"])
 def test_gain_bounded(name):
-    est = make_estimator(name, scale_min=0.4, scale_max=2.5, **OPEN_LOOP)
+    # min_gain 0: a 0.05 plant would otherwise read as a dead band and teach nothing
+    est = make_estimator(name, scale_min=0.4, scale_max=2.5, min_gain=0.0, **OPEN_LOOP)
     _feed(est, 0.05 * np.eye(2), np.random.default_rng(6))
     assert est.scale == pytest.approx(0.4)
     assert np.linalg.norm(est.correct([1.0, 0.0])) == pytest.approx(2.5)

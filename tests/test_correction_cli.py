@@ -114,6 +114,9 @@ def test_saved_estimate_round_trips_into_every_estimator(tmp_path):
 def test_servo_saves_and_starts_from_the_estimate(tmp_path, capsys, frames_dir):
     path = tmp_path / "est.json"
     base = ["servo", "--camera", str(frames_dir), "--dry-run", "--estimator", "vector"]
+    # a dry run moves nothing: the frames' motion answers no command, so the windows
+    # would all read as eaten by a dead band (min_gain); 0 lets it learn from them
+    base += ["--estimator-param", "min_gain=0"]
     code, out, _ = _cli([*base, "--save-estimate", str(path)], capsys)
     assert code == 0
     saved = json.loads(path.read_text())

@@ -106,6 +106,8 @@ class Dither:
         )
         self.last_excursion_px: float | None = None
         self.last_axis_excursion_px: NDArray[np.float64] | None = None
+        self.last_noise_px: float | None = None
+        self._recent: list[tuple[NDArray[np.float64], float]] = []
         self.active = False
         self._offset = np.zeros(2)
         self._cycle = 0
@@ -114,14 +116,20 @@ class Dither:
 
     @property
     def engaged(self) -> bool:
-        """Whether the last cycle moved the tip along both axes (past both dead bands).
+        """Whether the last two cycles moved the tip along both axes (past both dead bands).
 
-        True when each axis's excursion was at least ``E* / 3``: below that it is
-        tracking noise, and a dither measurement of a circle that one pair's dead band
-        still swallows is a noisy, biased line, not a map.
+        True when each axis's excursion, averaged over the last two cycles (the span of
+        one dither measurement), was at least ``E* / 3`` and three times the lock-in's
+        noise floor over two cycles, ``n / sqrt 2`` with ``n = 2 sigma / sqrt(N)``
+        (``sigma`` the rms of a cycle's path about its line and fundamental: the
+        jitter): below that it is tracking noise, and a dither measurement of a circle
+        that one pair's dead band still swallows is a noisy, biased line, not a map.
         """
-        e = self.last_axis_excursion_px
-        return e is not None and bool(np.min(e) >= self.params.target_px / 3.0)
+        if len(self._recent) < 2:
+            return False
+        e = np.mean([r[0] for r in self._recent], axis=0)
+        floor = 3.0 * float(np.mean([r[1] for r in self._recent])) / math.sqrt(2.0)
+        return bool(np.min(e) >= max(self.params.target_px / 3.0, floor))
 
     def _start_cycle(self) -> None:
         self._k = 0
@@ -196,9 +204,12 @@ class Dither:
         n = self.params.period_frames
         if len(p) > n // 2:
             self.last_excursion_px = self.excursion_px(p, n)
-            b = np.linalg.solve(self._matrix, fundamental_px(p, n))
+            a = fundamental_px(p, n)
+            self.last_noise_px = _lock_in_noise_px(p, a, n)
+            b = np.linalg.solve(self._matrix, a)
             gains = np.linalg.norm(self._matrix, axis=0)
             self.last_axis_excursion_px = np.abs(b) * gains
+            self._recent = [*self._recent[-1:], (self.last_axis_excursion_px, self.last_noise_px)]
             self.amplitude_px = np.array(
                 [
                     self._adapted(float(a), float(e), float(g))
@@ -248,6 +259,20 @@ class Dither:
         """
         a = fundamental_px(positions_px, period_frames)
         return float(math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
+
+
+def _lock_in_noise_px(p: NDArray[np.float64], a: NDArray[np.complex128], n: int) -> float:
+    """Noise floor ``2 sigma / sqrt(N)`` of one axis's lock-in amplitude, px.
+
+    ``sigma`` is the rms per axis of the path ``p`` (shape (K, 2)) about its line and
+    its fundamental ``a``: white noise of that rms gives ``|a_j|`` an rms of ``2 sigma /
+    sqrt(N)``.
+    """
+    s = np.linspace(0.0, 1.0, len(p))[:, None]
+    resid = p - (p[0] + s * (p[-1] - p[0]))
+    resid = resid - np.real(np.outer(np.exp(2j * np.pi * np.arange(len(p)) / n), a))
+    sigma = float(np.sqrt(np.mean(resid**2)))
+    return 2.0 * sigma / math.sqrt(n)
 
 
 def fundamental_px(positions_px: ArrayLike, period_frames: int) -> NDArray[np.complex128]:
