@@ -33,9 +33,24 @@ def ideal_environment(roll_deg: float, *, gain: float = 1.0, anisotropy: float =
     )
 
 
+# A trial's length only sets its number of frames: a shorter trial is, bit for bit, the
+# first frames of a longer one. Each test's trials run the shortest length from which
+# every one of its assertions held at every longer prefix up to 10 s (measured), plus a
+# margin: converged and learnt from 5.0 s on, the dither's 3 s tail from 6.6 s (8 s:
+# 1.4 s margin), the affine-vs-IIR pace under half gain from 7.2 s (9 s), the
+# anisotropy from 3.0 s (4.5 s).
+SECONDS = 8.0
+HALF_GAIN_SECONDS = 9.0
+ANISOTROPY_SECONDS = 4.5
+
+
 @cache
 def _trial(
-    estimator: str, roll_deg: float, gain: float = 1.0, anisotropy: float = 0.0
+    estimator: str,
+    roll_deg: float,
+    gain: float = 1.0,
+    anisotropy: float = 0.0,
+    seconds: float = SECONDS,
 ) -> TrialRecord:
     env = ideal_environment(roll_deg, gain=gain, anisotropy=anisotropy)
     return run_trial(
@@ -43,7 +58,7 @@ def _trial(
             env=env,
             estimator=estimator,
             alpha=0.95 if estimator == "iir" else None,
-            seconds=10.0,
+            seconds=seconds,
             seed=int(abs(roll_deg)) + 17,
         )
     )
@@ -82,8 +97,8 @@ def test_converges_and_learns_the_true_correction(estimator, roll_deg):
 
 @pytest.mark.parametrize("roll_deg", [-60.0, 140.0])
 def test_affine_undoes_a_gain_of_one_half(roll_deg):
-    rec = _trial("affine", roll_deg, gain=0.5)
-    iir = _trial("iir", roll_deg, gain=0.5)
+    rec = _trial("affine", roll_deg, gain=0.5, seconds=HALF_GAIN_SECONDS)
+    iir = _trial("iir", roll_deg, gain=0.5, seconds=HALF_GAIN_SECONDS)
     scale, _ = _true_polar(rec)
     assert scale == pytest.approx(0.5, rel=0.1)  # the probe sees the capstan gain
     assert rec.scale_hat[-1] == pytest.approx(scale, rel=0.1)
@@ -98,7 +113,7 @@ def test_affine_undoes_a_gain_of_one_half(roll_deg):
 @pytest.mark.parametrize("roll_deg", [-60.0, 140.0])
 def test_affine_learns_an_anisotropy_of_two(roll_deg):
     # tendon gains 1 + a cos 2 beta with a = 1/3: the pairs differ by 2:1
-    rec = _trial("affine", roll_deg, anisotropy=1.0 / 3.0)
+    rec = _trial("affine", roll_deg, anisotropy=1.0 / 3.0, seconds=ANISOTROPY_SECONDS)
     _, aniso = _true_polar(rec)
     assert aniso == pytest.approx(2.0, rel=0.1)
     assert rec.anisotropy_hat[-1] > 1.5
