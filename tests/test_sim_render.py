@@ -10,7 +10,8 @@ import pytest
 from continuum_servo.geometry import signed_angle
 from continuum_servo.kinematics import image_jacobian, tendons_from_bending
 from continuum_servo.sim import PRESETS, Environment, SimulatedCatheter, load_environment
-from continuum_servo.sim.render import distort_normalized, undistort_normalized
+from continuum_servo.sim.render import _standard_normals, distort_normalized, undistort_normalized
+from continuum_servo.sim.scene import build_fixture
 
 NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0}
 F_PX = 200.0 / math.tan(math.radians(50.0))  # focal length of the 400 px wide, 100 deg camera
@@ -125,6 +126,31 @@ def test_same_seed_and_commands_give_identical_frames():
     # reset without a seed continues the constructor's generator, reproducibly
     a, b = SimulatedCatheter(env, seed=3), SimulatedCatheter(env, seed=3)
     assert np.array_equal(a.reset(), b.reset())
+
+
+def test_per_process_caches_give_what_a_fresh_build_gives(tmp_path: Path):
+    """Fixtures and noise draws are kept per process; a hit equals the uncached build."""
+    env = load_environment("one-bend")
+    first, second = SimulatedCatheter(env, seed=21), SimulatedCatheter(env, seed=21)
+    assert second.fixture is first.fixture and not first.fixture.texture.flags.writeable
+    scene_seq = np.random.SeedSequence(21).spawn(4)[0]
+    fresh = build_fixture(env.scene, env.pinhole_camera, np.random.default_rng(scene_seq))
+    assert np.array_equal(first.fixture.texture, fresh.texture)
+    np.testing.assert_array_equal(first.fixture.marker_centre_mm, fresh.marker_centre_mm)
+    # a hit leaves the generator where the draw would have: the same pool, the same future
+    n = 1000
+    _standard_normals(np.random.default_rng(8), n)
+    hit, fresh_rng = np.random.default_rng(8), np.random.default_rng(8)
+    assert np.array_equal(2.5 * _standard_normals(hit, n), fresh_rng.normal(0.0, 2.5, n))
+    assert hit.bit_generator.state == fresh_rng.bit_generator.state
+    # an image texture rewritten in place is read again
+    path = tmp_path / "tex.png"
+    cv2.imwrite(str(path), np.full((64, 64), 90, np.uint8))
+    textured = env.with_texture(path)
+    before = SimulatedCatheter(textured, seed=0).fixture.texture
+    cv2.imwrite(str(path), np.full((64, 64), 160, np.uint8))
+    after = SimulatedCatheter(textured, seed=0).fixture.texture
+    assert before[5, 5] == 90 and after[5, 5] == 160
 
 
 def test_marker_is_off_centre_and_sized_like_the_paper_view():

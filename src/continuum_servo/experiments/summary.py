@@ -28,7 +28,7 @@ from continuum_servo.experiments.plots import (
 )
 from continuum_servo.experiments.specs import TrialSpec, trial_config
 from continuum_servo.experiments.trial import TrialRecord
-from continuum_servo.geometry import wrap_angle
+from continuum_servo.geometry import polar_parts, wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text, markdown_table
 from continuum_servo.tasks import target_metrics, tracking_error_rms
 
@@ -158,11 +158,12 @@ def _final_truth_fields(record: TrialRecord) -> dict[str, float | None]:
     anisotropy (docs/method.md). ``theta_hat_error_final_deg`` is
     ``wrap(theta_hat - (-phi))`` at the last frame, in [-180, 180).
     """
-    phi = record.true_rotation_rad
-    finite = np.flatnonzero(np.isfinite(phi))
-    if finite.size == 0 or record.n_frames == 0:
+    m = record.true_matrix
+    # only the last probe counts: one polar decomposition, not one per frame
+    finite = np.flatnonzero(np.all(np.isfinite(m), axis=(1, 2))) if m is not None else ()
+    if len(finite) == 0 or record.n_frames == 0:
         return {"true_rotation_correction_deg": None, "theta_hat_error_final_deg": None}
-    target = float(wrap_angle(-float(phi[finite[-1]])))
+    target = float(wrap_angle(-polar_parts(m[finite[-1]])[0]))
     error = float(wrap_angle(float(record.theta_hat_rad[-1]) - target))
     return {
         "true_rotation_correction_deg": math.degrees(target),

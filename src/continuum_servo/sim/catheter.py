@@ -21,7 +21,7 @@ from continuum_servo.sim.render import (
     distort_normalized,
     undistort_normalized,
 )
-from continuum_servo.sim.scene import Fixture, build_fixture
+from continuum_servo.sim.scene import Fixture, cached_fixture
 
 if TYPE_CHECKING:
     from continuum_servo.sim.physics.plant import PhysicsPlant
@@ -152,8 +152,7 @@ class SimulatedCatheter:
         # Children 0 and 1 are those of spawn(2): the later streams changed no scene or noise.
         scene_seq, noise_seq, plant_seq, flicker_seq = np.random.SeedSequence(seed).spawn(4)
         if self._fixture_cache is None or self._fixture_cache[0] != seed:
-            fixture = build_fixture(self.env.scene, self.camera, np.random.default_rng(scene_seq))
-            self._fixture_cache = (seed, fixture)
+            self._fixture_cache = (seed, cached_fixture(self.env.scene, self.camera, scene_seq))
         self.fixture = self._fixture_cache[1]
         if self._renderer_cache is not None and self._renderer_cache[0] == seed:
             self._renderer = self._renderer_cache[1]

@@ -38,6 +38,10 @@ Rays that miss the plane (beyond its horizon, at large bending) see the dark tub
 
 from __future__ import annotations
 
+import functools
+from collections import OrderedDict
+from typing import Any
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +53,9 @@ __all__ = ["EndoscopeRenderer", "distort_normalized", "undistort_normalized"]
 
 _NOISE_POOL_FRAMES = 8
 _MAX_LIGHT_GAIN = 4.0
+# Noise draws kept per process (_standard_normals): 8 frames of 400 x 380 are 9.7 MB each.
+_NORMALS_CACHE_SIZE = 2
+_NORMALS: OrderedDict[tuple[Any, ...], tuple[NDArray[np.float64], dict[str, Any]]] = OrderedDict()
 
 
 def distort_normalized(xy: NDArray[np.float64], k1: float) -> NDArray[np.float64]:
@@ -77,6 +84,57 @@ def undistort_normalized(
     with np.errstate(invalid="ignore", divide="ignore"):
         scale = np.where(r_d > 0, r_u / np.where(r_d > 0, r_d, 1.0), 1.0)
     return xy_d * scale[..., None]
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_maps(
+    camera: PinholeCamera, falloff_power: float, channels: int
+) -> tuple[NDArray[np.float64] | None, NDArray[np.float32] | None, NDArray[np.uint8]]:
+    """Per-pixel maps of a camera, computed once per process (read-only).
+
+    Returns the undistorted normalized coordinates of every pixel ``(H, W, 2)`` and the
+    same as float32 rays ``(H W, 1, 2)`` (both None without distortion), and the
+    fall-off ``round(255 cos^p alpha)`` as uint8, ``(H, W)`` or ``(H, W, channels)``.
+    """
+    w, h = camera.width_px, camera.height_px
+    grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).astype(np.float64)
+    xy_d = (grid - camera.centre_px) / camera.focal_px
+    xy_u = rays_u = None
+    if camera.k1 != 0.0:
+        xy_u = undistort_normalized(xy_d, camera.k1)
+        rays = np.nan_to_num(xy_u, nan=0.0).astype(np.float32)
+        rays_u = np.ascontiguousarray(rays.reshape(-1, 1, 2))
+    xy = xy_d if xy_u is None else xy_u
+    cos_alpha = np.nan_to_num(1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1)))
+    falloff = np.round(255.0 * cos_alpha**falloff_power).astype(np.uint8)
+    if channels > 1:
+        falloff = np.repeat(falloff[..., None], channels, 2)
+    for a in (xy_u, rays_u, falloff):
+        if a is not None:
+            a.flags.writeable = False
+    return xy_u, rays_u, falloff
+
+
+def _standard_normals(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
+    """``rng.standard_normal(n)`` (read-only), drawn once per process per generator state.
+
+    A hit sets ``rng`` to the state the draw leaves, so the generator goes on exactly as
+    if it had drawn. ``noise_std * z`` is bit for bit ``rng.normal(0.0, noise_std, n)``
+    (NumPy computes ``loc + scale * z``), the costly part of a renderer's construction.
+    """
+    state = rng.bit_generator.state
+    key = (repr(state), n)
+    if key in _NORMALS:
+        _NORMALS.move_to_end(key)
+        z, after = _NORMALS[key]
+        rng.bit_generator.state = after
+        return z
+    z = rng.standard_normal(n)
+    z.flags.writeable = False
+    _NORMALS[key] = (z, rng.bit_generator.state)
+    while len(_NORMALS) > _NORMALS_CACHE_SIZE:
+        _NORMALS.popitem(last=False)
+    return z
 
 
 class EndoscopeRenderer:
@@ -143,19 +201,11 @@ class EndoscopeRenderer:
         channels = fixture.texture.shape[2] if fixture.texture.ndim == 3 else 1
         self._shape = (h, w) if channels == 1 else (h, w, channels)
         self._border = (border_level,) * channels if channels > 1 else border_level
-        grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).astype(np.float64)
-        xy_d = (grid - camera.centre_px) / camera.focal_px
-        self._xy_u = undistort_normalized(xy_d, camera.k1) if camera.k1 != 0.0 else None
-        if self._xy_u is not None:
-            rays = np.nan_to_num(self._xy_u, nan=0.0).astype(np.float32)
-            self._rays_u = np.ascontiguousarray(rays.reshape(-1, 1, 2))
-        xy = xy_d if self._xy_u is None else self._xy_u
-        cos_alpha = np.nan_to_num(1.0 / np.sqrt(1.0 + np.sum(xy * xy, axis=-1)))
-        falloff = np.round(255.0 * cos_alpha**falloff_power).astype(np.uint8)
-        self._falloff = falloff if channels == 1 else np.repeat(falloff[..., None], channels, 2)
+        self._xy_u, self._rays_u, self._falloff = _pixel_maps(camera, falloff_power, channels)
         self._frame_len = int(np.prod(self._shape))
         if noise_std > 0:
-            noise = np.rint(rng.normal(0.0, noise_std, _NOISE_POOL_FRAMES * self._frame_len))
+            z = _standard_normals(rng, _NOISE_POOL_FRAMES * self._frame_len)
+            noise = np.rint(noise_std * z)
             self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
             self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
         else:

@@ -10,8 +10,12 @@ texture does the same: a faint paper grain with dark printed shapes scattered ov
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -21,12 +25,15 @@ from continuum_servo.camera import PinholeCamera
 from continuum_servo.errors import InputError
 from continuum_servo.sim.environment import SceneConfig, read_texture
 
-__all__ = ["Fixture", "build_fixture", "generate_texture"]
+__all__ = ["Fixture", "build_fixture", "cached_fixture", "generate_texture"]
 
 _ARUCO_DICT = cv2.aruco.DICT_4X4_50
 _ARUCO_MODULES = 6  # 4 x 4 data bits plus a one-module black border
 _DOT_BGR = (40, 40, 210)  # a red dot on a beige fixture
 _FEATURES_PER_MM2 = 0.03
+# Fixtures kept per process (cached_fixture): a grey 2048 x 2048 texture is 4 MB, a BGR 12.
+_FIXTURE_CACHE_SIZE = 4
+_FIXTURES: OrderedDict[tuple[Any, ...], Fixture] = OrderedDict()
 
 
 @dataclass(frozen=True)
@@ -235,3 +242,45 @@ def _draw_dot(
     cv2.circle(tex, (int(c[0]), int(c[1])), round(radius_px * (1 << shift)), _DOT_BGR, -1,
                cv2.LINE_AA, shift)  # fmt: skip
     return c / float(1 << shift), 2.0 * radius_px
+
+
+def cached_fixture(
+    scene: SceneConfig, camera: PinholeCamera, seed: np.random.SeedSequence
+) -> Fixture:
+    """:func:`build_fixture` from ``default_rng(seed)``, built once per process per input.
+
+    Sweeps and studies run many trials of one scene and seed in a worker process, and
+    the texture is most of a trial's set-up (about 60 ms of 2048 x 2048 texels): the
+    last few fixtures are kept, keyed by the scene, the camera, the seed sequence and,
+    for an image texture, a digest of the file's bytes, so an edited file is read again.
+    The cached texture is read-only (every trial shares it).
+
+    Raises
+    ------
+    InputError
+        The texture cannot be read.
+    """
+    key = _fixture_key(scene, camera, seed)
+    if key is not None and key in _FIXTURES:
+        _FIXTURES.move_to_end(key)
+        return _FIXTURES[key]
+    fixture = build_fixture(scene, camera, np.random.default_rng(seed))
+    fixture.texture.flags.writeable = False
+    if key is not None:
+        _FIXTURES[key] = fixture
+        while len(_FIXTURES) > _FIXTURE_CACHE_SIZE:
+            _FIXTURES.popitem(last=False)
+    return fixture
+
+
+def _fixture_key(
+    scene: SceneConfig, camera: PinholeCamera, seed: np.random.SeedSequence
+) -> tuple[Any, ...] | None:
+    """What a fixture depends on; None (not cached) for an image file that cannot be read."""
+    content = b""
+    if scene.texture != "generated":
+        try:  # the file's digest: an image rewritten in place is read again
+            content = hashlib.blake2b(Path(scene.texture).read_bytes(), digest_size=16).digest()
+        except OSError:
+            return None
+    return (scene, camera, seed.entropy, seed.spawn_key, seed.pool_size, content)
