@@ -140,6 +140,11 @@ class ControlOutput:
     anisotropy_hat: float = 1.0
 
 
+def _finite(a: NDArray[np.float64]) -> bool:
+    """Whether every element of a small float array is finite (a quarter of np.all's cost)."""
+    return all(map(math.isfinite, a.ravel().tolist()))
+
+
 def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]:
     r"""Damped least-squares inverse of an m x n matrix.
 
@@ -189,10 +194,11 @@ def limit_step(
     """
     dq = np.asarray(dq_mm, dtype=np.float64).copy()
     max_dq = config.rate_limit_mm_s * config.dt_s
-    peak = float(np.max(np.abs(dq))) if dq.size else 0.0
+    peak = float(np.abs(dq).max()) if dq.size else 0.0
     if peak > max_dq:
         dq *= max_dq / peak
-    q_new = np.clip(q_now_mm + dq, -config.q_limit_mm, config.q_limit_mm)
+    # minimum(maximum()) is np.clip's arithmetic without its dispatch
+    q_new = np.minimum(np.maximum(q_now_mm + dq, -config.q_limit_mm), config.q_limit_mm)
     return q_new, q_new - q_now_mm
 
 
@@ -238,7 +244,7 @@ class ServoController:
             raise ValueError("ServoController needs centre_px or camera (exactly one)")
         centre = camera.centre_px if camera is not None else centre_px
         self.centre_px = np.asarray(centre, dtype=np.float64).reshape(2)
-        if not np.all(np.isfinite(self.centre_px)):
+        if not np.isfinite(self.centre_px).all():
             raise ValueError(f"centre_px must be finite, got {self.centre_px}")
         self.config = config
         self.jacobian = jacobian
@@ -276,7 +282,7 @@ class ServoController:
         q_now = np.asarray(q_setpoint_now_mm, dtype=np.float64).reshape(-1)
         n = q_now.shape[0]
         theta = self.estimator.theta_hat_rad
-        if not np.all(np.isfinite(q_now)):
+        if not _finite(q_now):
             # There is no finite position to hold at, and guessing one could move the tip.
             raise ValueError(f"q_setpoint_now_mm must be finite, got {q_now}")
         reason = self._usable(target_px, motion)
@@ -303,14 +309,14 @@ class ServoController:
         error = self.centre_px - target
         u = saturate(cfg.gain_per_frame * error, cfg.max_step_px)
         jac = np.asarray(self.jacobian.matrix(q_now, target), dtype=np.float64)
-        if jac.shape != (2, n) or not np.all(np.isfinite(jac)):
+        if jac.shape != (2, n) or not _finite(jac):
             return self._hold(q_now, theta, "non_finite", target)
         dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ self.estimator.correct(u)
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
         q_new, dq = limit_step(q_now, dq, cfg)
         command = jac @ dq
-        if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(command))):
+        if not (_finite(q_new) and _finite(command)):
             return self._hold(q_now, theta, "non_finite", target)
         self._prev_command_px = command
         self._prev_dq_mm = dq
@@ -343,7 +349,7 @@ class ServoController:
             )
         if not bool(motion.valid):
             return "invalid_motion"
-        if not (np.all(np.isfinite(target)) and np.all(np.isfinite(flow))):
+        if not (_finite(target) and _finite(flow)):
             return "non_finite"
         if not math.isfinite(float(motion.quality)):
             return "non_finite"
@@ -360,7 +366,7 @@ class ServoController:
         error = np.zeros(2)
         if target_px is not None:
             target = np.asarray(target_px, dtype=np.float64).reshape(-1)
-            if target.shape == (2,) and np.all(np.isfinite(target)):
+            if target.shape == (2,) and _finite(target):
                 error = self.centre_px - target
         # Nothing was sent, so the next interval's flow answers no command.
         self._prev_command_px = np.zeros(2)

@@ -40,6 +40,10 @@ def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64] | float:
     float or ndarray
         Wrapped angle(s), same shape as the input; a Python float for scalar input.
     """
+    if isinstance(angle_rad, float | int):
+        # Python's float % is np.mod's floor modulo, bit for bit, without array overhead
+        w = (angle_rad + math.pi) % _TWO_PI - math.pi
+        return float(w - _TWO_PI if w >= math.pi else w)
     a = np.asarray(angle_rad, dtype=np.float64)
     wrapped = np.mod(a + math.pi, _TWO_PI) - math.pi
     # np.mod can return exactly 2*pi for tiny negative inputs through rounding.

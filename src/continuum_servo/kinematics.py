@@ -175,8 +175,17 @@ def _smooth_terms(theta: float) -> tuple[float, float, float, float, float]:
     return s, a, c3, ds, da
 
 
-def _hat(w: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+def _hat_planar(bx: float, by: float) -> NDArray[np.float64]:
+    """``[w]_x``, the cross-product matrix of the bending axis ``w = (-b_y, b_x, 0)``."""
+    return np.array([[0.0, -0.0, bx], [0.0, 0.0, by], [-bx, -by, 0.0]])
+
+
+# Constants of the per-frame pose and twist (built once, never written).
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_DW_DB = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 0.0]])  # d(omega)/d(b)
+for _const in (_EYE3, _LAST_ROW, _DW_DB):
+    _const.flags.writeable = False
 
 
 def tip_pose_from_bending(bending_rad: ArrayLike, length_mm: float) -> NDArray[np.float64]:
@@ -208,10 +217,10 @@ def tip_pose_from_bending(bending_rad: ArrayLike, length_mm: float) -> NDArray[n
     bx, by = np.asarray(bending_rad, dtype=np.float64)
     theta = math.hypot(bx, by)
     s, a, _, _, _ = _smooth_terms(theta)
-    w = np.array([-by, bx, 0.0])
-    wx = _hat(w)
-    pose = np.eye(4)
-    pose[:3, :3] = np.eye(3) + s * wx + a * (wx @ wx)
+    wx = _hat_planar(bx, by)
+    pose = np.empty((4, 4))
+    pose[3] = _LAST_ROW
+    pose[:3, :3] = _EYE3 + s * wx + a * (wx @ wx)
     pose[:3, 3] = length_mm * np.array([a * bx, a * by, s])
     return pose
 
@@ -237,12 +246,11 @@ def tip_twist_jacobian(bending_rad: ArrayLike, length_mm: float) -> NDArray[np.f
             [ds * bx, ds * by],
         ]
     )
-    w = np.array([-by, bx, 0.0])
-    wx = _hat(w)
-    rot = np.eye(3) + s * wx + a * (wx @ wx)
-    jr = np.eye(3) - a * wx + c3 * (wx @ wx)
-    dw_db = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 0.0]])
-    return np.vstack([rot.T @ dp, jr @ dw_db])
+    wx = _hat_planar(bx, by)
+    wx2 = wx @ wx
+    rot = _EYE3 + s * wx + a * wx2
+    jr = _EYE3 - a * wx + c3 * wx2
+    return np.concatenate([rot.T @ dp, jr @ _DW_DB])
 
 
 def project_point(

@@ -73,6 +73,7 @@ GateReason = Literal[
 # Every 4th row: the statistics cost some 20 us on a 400 x 380 frame and still average
 # over ~38 000 pixels.
 _ROW_STRIDE = 4
+_DIGEST_ROW_STRIDE = 8
 
 
 class SafetyConfig(FrozenModel):
@@ -157,7 +158,9 @@ class FrameGate:
         if exposure is not None:
             return exposure
         frame = np.ascontiguousarray(frame)
-        digest = zlib.crc32(frame.data)
+        # A digest of every 8th row finds the candidates (a sixth of a whole frame's crc32);
+        # the full comparison decides, so the verdict is exact.
+        digest = zlib.crc32(np.ascontiguousarray(frame[::_DIGEST_ROW_STRIDE]).data)
         if any(d == digest and np.array_equal(f, frame) for d, f in self._recent):
             return "duplicate_frame"
         self._shape = frame.shape
@@ -171,7 +174,8 @@ def _exposure_reason(frame: NDArray[np.uint8], config: SafetyConfig) -> GateReas
     rows = frame[::_ROW_STRIDE]
     if rows.ndim == 3:
         rows = cv2.cvtColor(np.ascontiguousarray(rows), cv2.COLOR_BGR2GRAY)
-    if np.count_nonzero(rows == 255) >= config.max_saturated_fraction * rows.size:
+    saturated = cv2.minMaxLoc(rows)[1] >= 255 and np.count_nonzero(rows == 255)  # 0 if none
+    if saturated >= config.max_saturated_fraction * rows.size:
         return "saturated_frame"
     _, std = cv2.meanStdDev(rows)
     if float(std[0, 0]) < config.min_contrast:

@@ -49,8 +49,8 @@ def project_from_pose(
     p = np.asarray(points_base_mm, dtype=np.float64)
     p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
     z = p_cam[..., 2:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = np.where(z > 1e-9, p_cam[..., :2] / z, np.nan)
+    # divided only in front of the camera (no warnings to silence), NaN behind it
+    xy = np.divide(p_cam[..., :2], z, out=np.full(p_cam[..., :2].shape, np.nan), where=z > 1e-9)
     if camera.k1 != 0.0:
         xy = distort_normalized(xy, camera.k1)
     return camera.focal_px * xy + camera.centre_px
@@ -222,10 +222,18 @@ class SimulatedCatheter:
             picks = np.linspace(n_sub - n_exposed, n_sub - 1, cam.blur_samples)
             keep = {int(i) for i in picks.round()}
         poses = []
-        for i in range(n_sub):
-            self._plant.substep(target, dt)
-            if i in keep:
+        if isinstance(self._plant, TendonPlant):
+            done = 0  # runs of sub-steps up to each pose the exposure keeps
+            for i in sorted(keep):
+                self._plant.substeps(target, dt, i + 1 - done)
                 poses.append(self.tip2base)
+                done = i + 1
+            self._plant.substeps(target, dt, n_sub - done)
+        else:
+            for i in range(n_sub):
+                self._plant.substep(target, dt)
+                if i in keep:
+                    poses.append(self.tip2base)
         self._frames += 1
         self._move_scene()
         if not poses:
@@ -371,7 +379,7 @@ class SimulatedCatheter:
         return self._in_view(self.project_px(self.target_base_mm))
 
     def _in_view(self, px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        if not np.all(np.isfinite(px)):
+        if not np.isfinite(px).all():
             return None
         w, h = self.camera.width_px, self.camera.height_px
         if not (-0.5 <= px[0] <= w - 0.5 and -0.5 <= px[1] <= h - 0.5):

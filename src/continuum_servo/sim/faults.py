@@ -111,6 +111,8 @@ class FaultyCatheter:
         self.env = sim.env
         self.counts: dict[str, int] = {}
         self.active: tuple[str, ...] = ()
+        # the faults that can strike at all: the others cost nothing per frame
+        self._live = tuple(k for k in CAMERA_FAULTS if getattr(faults, k).enabled)
         self.reset_delivery(seed)
 
     # -- episode ----------------------------------------------------------------------
@@ -203,7 +205,7 @@ class FaultyCatheter:
 
     def _deliver(self, frame: NDArray[np.uint8]) -> Delivery | None:
         t = self.sim.t_s
-        active = [kind for kind in CAMERA_FAULTS if self._strikes(kind, t)]
+        active = [kind for kind in self._live if self._strikes(kind, t)]
         frame = self._corrupt(frame, active)
         stamp = t
         if self.faults.jitter_s > 0.0:

@@ -14,6 +14,7 @@ Chain per physics sub-step (docs/simulator.md, "Plant"):
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -32,7 +33,7 @@ def clip_setpoint(
     q = np.asarray(q_setpoint_mm, dtype=np.float64)
     if q.shape != (n_tendons,):
         raise ValueError(f"q_setpoint_mm must have shape ({n_tendons},), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         raise ValueError("q_setpoint_mm must be finite")
     return np.clip(q, -q_limit_mm, q_limit_mm)
 
@@ -121,12 +122,31 @@ class PlayHysteresis:
         """Return every element to the centred state (input and output 0)."""
         self._state[:] = 0.0
 
+    def follow(self, x_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Advance through the inputs ``x_mm`` (T, n) in turn; the output after the last, (n,).
+
+        The same element updates as ``T`` calls, with the bounds of all steps at once.
+        """
+        x = x_mm[:, :, None]
+        lows, highs = x - self.half_widths_mm, x + self.half_widths_mm
+        for low, high in zip(lows, highs, strict=True):
+            np.maximum(self._state, low, out=self._state)
+            np.minimum(self._state, high, out=self._state)
+        return np.add.reduce(self._state, axis=1) / self._state.shape[1]
+
+    def copy(self) -> PlayHysteresis:
+        """An independent copy (its own element states; the widths are never written)."""
+        twin = copy.copy(self)
+        twin._state = self._state.copy()
+        return twin
+
     def __call__(self, x_mm: NDArray[np.float64]) -> NDArray[np.float64]:
         """Advance with input ``x_mm`` (n,) and return the output (n,), mm."""
         x = x_mm[:, None]
         np.maximum(self._state, x - self.half_widths_mm, out=self._state)
         np.minimum(self._state, x + self.half_widths_mm, out=self._state)
-        return self._state.sum(axis=1) / self._state.shape[1]  # the mean, as np.mean does it
+        # the mean, as np.mean does it (add.reduce is what .sum calls)
+        return np.add.reduce(self._state, axis=1) / self._state.shape[1]
 
 
 class MotorHunting:
@@ -169,18 +189,22 @@ class MotorHunting:
         self._coeffs: tuple[float, float, float] | None = None
         self.h_mm = sigma_mm * rng.standard_normal(n_tendons)
 
-    def advance(self, dt_s: float) -> NDArray[np.float64]:
-        """Advance ``dt_s`` and return the hunting offsets, shape (n,), mm."""
+    def advance(self, dt_s: float, steps: int = 1) -> NDArray[np.float64]:
+        """Advance ``steps`` times ``dt_s``; return the hunting offsets, shape (n,), mm."""
         if self._coeffs is None or self._coeffs[0] != dt_s:
             a = math.exp(-dt_s / self.tau_s)
             b = self.sigma_mm * math.sqrt(-math.expm1(-2.0 * dt_s / self.tau_s))
             self._coeffs = (dt_s, a, b)
         _, a, b = self._coeffs
-        if self._next == len(self._draws):
-            self._draws = self._rng.standard_normal((self._BLOCK, self.h_mm.shape[0]))
-            self._next = 0
-        self.h_mm = a * self.h_mm + b * self._draws[self._next]
-        self._next += 1
+        h = self.h_mm.tolist()
+        for _ in range(steps):  # on floats: the same products and sums as on arrays
+            if self._next == len(self._draws):
+                self._draws = self._rng.standard_normal((self._BLOCK, len(h)))
+                self._next = 0
+            xi = self._draws[self._next].tolist()
+            h = [a * hi + b * x for hi, x in zip(h, xi, strict=True)]
+            self._next += 1
+        self.h_mm = np.array(h)
         return self.h_mm
 
 
@@ -325,6 +349,32 @@ class TendonPlant:
         for _ in range(substeps):
             self.substep(target, dt)
 
+    def substeps(self, target_mm: NDArray[np.float64], dt_s: float, count: int) -> None:
+        """``count`` sub-steps toward ``target_mm``: exactly ``count`` :meth:`substep` calls.
+
+        The motors and the hunting advance on floats and the play operator on its
+        element states sub-step by sub-step, in the same operations; the distal
+        displacement, which no sub-step reads, is formed once at the end. A camera
+        frame's ten sub-steps cost about a third of ten calls.
+        """
+        if count <= 0:
+            return
+        frac = 1.0 if self.motor_tau_s == 0.0 else -math.expm1(-dt_s / self.motor_tau_s)
+        max_step = self.rate_limit_mm_s * dt_s
+        lo = -max_step
+        q = self.q_motor_mm.tolist()
+        goal = target_mm.tolist()
+        path = []
+        for _ in range(count):  # motor_substep's arithmetic, element by element
+            q = [x + min(max(frac * (g - x), lo), max_step) for x, g in zip(q, goal, strict=True)]
+            path.append(q)
+            self.t_s += dt_s
+        self.q_motor_mm = np.array(q)
+        q_tendon = self._friction.follow(np.array(path))
+        if self._hunting is not None:
+            q_tendon = q_tendon + self._hunting.advance(dt_s, count)
+        self._set_distal(self.tendon_gains * q_tendon)
+
     def substep(self, target_mm: NDArray[np.float64], dt_s: float) -> None:
         """One physics sub-step toward an already clipped set-point ``target_mm`` (n,)."""
         self.q_motor_mm = motor_substep(
@@ -335,8 +385,11 @@ class TendonPlant:
             # The hunting bypasses the play: it is far smaller than the tendon's elastic
             # pre-sliding range, so the taut tendon passes it on as a spring would.
             q_tendon = q_tendon + self._hunting.advance(dt_s)
-        q_distal = self.tendon_gains * q_tendon
+        self._set_distal(self.tendon_gains * q_tendon)
+        self.t_s += dt_s
+
+    def _set_distal(self, q_distal: NDArray[np.float64]) -> None:
+        """The new distal displacements; a slack tendon's stays where it was."""
         self.q_distal_mm = (
             np.where(self.slack, self.q_distal_mm, q_distal) if self._any_slack else q_distal
         )
-        self.t_s += dt_s

@@ -320,7 +320,7 @@ class EndoscopeRenderer:
         line = tip2base[2, :3] @ self._k_inv  # (a, b, c): a x + b y + c > 0 meets the plane
         corners = self._corners
         side = corners @ line[:2] + line[2]
-        if np.all(side > 0):
+        if (side > 0).all():
             return
         polygon = _clip_polygon(corners, line)
         if len(polygon) >= 3:

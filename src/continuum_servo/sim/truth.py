@@ -39,7 +39,7 @@ __all__ = ["polar_summary", "probe_true_matrix"]
 def _probe_copy(plant: TendonPlant) -> TendonPlant:
     """A copy that follows set-points at once, without hunting or roll creep."""
     probe = copy.copy(plant)
-    probe._friction = copy.deepcopy(plant._friction)
+    probe._friction = plant._friction.copy()
     probe._hunting = None
     probe.roll_rad0 = plant.roll_rad
     probe.roll_drift_rad_per_s = 0.0

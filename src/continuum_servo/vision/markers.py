@@ -15,6 +15,7 @@ falls back to the whole frame, which keeps a 30 fps loop cheap.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, Protocol
 
 import cv2
@@ -49,8 +50,8 @@ def _roi(
     """Window ``(x0, y0, x1, y1)`` of half-side ``half_px`` around ``hint``, clipped, or None."""
     if hint is None:
         return None
-    hx, hy = np.asarray(hint, dtype=np.float64).reshape(2)
-    if not (np.isfinite(hx) and np.isfinite(hy)):
+    hx, hy = (float(v) for v in np.asarray(hint, dtype=np.float64).reshape(2))
+    if not (math.isfinite(hx) and math.isfinite(hy)):
         return None
     h, w = shape[:2]
     x0, y0 = max(0, round(hx) - half_px), max(0, round(hy) - half_px)

@@ -203,9 +203,9 @@ def fit_median(
     vp = zp[k:] - zp[: n - k]
     vq = zq[k:] - zq[: n - k]
     keep = np.abs(vp) >= _MIN_PAIR_BASELINE_PX
-    if np.any(keep):
+    if keep.any():
         ratio = vq[keep] / vp[keep]  # s e^{i phi} for each pair
-        rotation = float(_median(np.angle(ratio)))
+        rotation = float(_median(np.arctan2(ratio.imag, ratio.real)))  # np.angle's own
         scale = float(np.exp(_median(np.log(np.maximum(np.abs(ratio), 1e-12)))))
     else:  # all tracks within a few px of each other: no rotation information
         rotation, scale = 0.0, 1.0
