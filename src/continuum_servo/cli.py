@@ -833,6 +833,10 @@ def sweep(
     jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel trials."),
     out: Path | None = _OUT_OPTION,
     resume: bool = typer.Option(False, "--resume", help="Continue the sweep in --out."),
+    only_estimator: list[str] | None = typer.Option(  # noqa: B008
+        None, "--only-estimator", help="Run only this estimator's trials now (repeatable)."
+    ),
+    plant: str | None = _PLANT_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
     progress: bool = _PROGRESS_OPTION,
@@ -861,6 +865,7 @@ def sweep(
         "seconds": seconds,
         "seeds": seeds,
         "first_seed": seed,
+        "plant": plant,
     }
     data.update({k: v for k, v in given.items() if v is not None})
     nothing_given = sweep_file is None and not param and all(v is None for v in given.values())
@@ -870,7 +875,14 @@ def sweep(
         design = design_from_options(data, "" if sweep_file is None else str(sweep_file))
     out_dir = out or _default_out()
     with make_executor(engine, jobs=jobs, address=address) as executor:
-        result = run_sweep(design, out_dir, executor, resume=resume, show_progress=progress)
+        result = run_sweep(
+            design,
+            out_dir,
+            executor,
+            resume=resume,
+            only_estimators=only_estimator,
+            show_progress=progress,
+        )
     n = len(result.rows)
     conv = sum(bool(r["converged"]) for r in result.rows)
     per = result.wall_s / result.ran if result.ran else 0.0

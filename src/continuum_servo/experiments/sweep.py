@@ -12,6 +12,10 @@ The points come from parameter specifications (``--param`` or a TOML file):
   holds exactly one point, in an independent random order per parameter.
 
 Grid values and the hypercube's points are crossed (every grid point with every sample).
+Trials are numbered in the design's ``order``: ``"point"`` (each environment point with
+every estimator in turn) or ``"estimator"`` (every trial of the first estimator variant,
+then the next; within one, sample by sample, each sample with every grid point), so
+that a sweep cut short holds whole estimators, each with its grid points balanced.
 Every trial runs :func:`~continuum_servo.experiments.trial.run_trial` in the environment
 ``env`` with the parameters set, and gives one row of the table (:data:`RESULT_COLUMNS`).
 
@@ -37,7 +41,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -269,6 +273,8 @@ class SweepDesign(FrozenModel):
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(15.0, gt=0.0, le=3600.0)
+    order: Literal["point", "estimator"] = "point"
+    plant: Literal["effects", "physics"] | None = None
 
     @field_validator("params")
     @classmethod
@@ -376,11 +382,10 @@ def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
                 point[name] = _typed(name, spec.low + float(u) * (spec.high - spec.low))
             samples.append(point)
     grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
-    return [
-        {**dict(zip(grid, combo, strict=True)), **s}
-        for combo in itertools.product(*grids)
-        for s in samples
-    ]
+    combos = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grids)]
+    if design.order == "estimator":  # sample-major: a cut-short sweep stays grid-balanced
+        return [{**c, **s} for s in samples for c in combos]
+    return [{**c, **s} for c in combos for s in samples]
 
 
 def _typed(name: str, value: float | str) -> Any:
@@ -406,9 +411,10 @@ class SweepTrial(FrozenModel):
     task: str = "target"
     seed: int = 0
     seconds: float = 15.0
+    plant: Literal["effects", "physics"] | None = None
 
     def spec(self) -> TrialSpec:
-        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
+        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration, plant)."""
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
@@ -416,22 +422,30 @@ class SweepTrial(FrozenModel):
             task=self.task,
             seed=self.seed,
             seconds=self.seconds,
+            plant=self.plant,
         )
 
 
 def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
-    """All trials of a design in a stable order (point, estimator, alpha, task, seed)."""
+    """All trials of a design in a stable order.
+
+    ``order="point"``: point, estimator, alpha, task, seed; ``order="estimator"``:
+    estimator, alpha, point (sample-major, :func:`sweep_points`), task, seed.
+    """
     variants = [
         (e, a) for e in design.estimators for a in (design.alphas if e == "iir" else (1.0,))
     ]
     env = design.env
     if env.endswith(".toml"):
         env = str(Path(env).resolve())  # workers may start elsewhere
+    points = sweep_points(design)
+    if design.order == "estimator":
+        combos = ((p, v) for v in variants for p in points)
+    else:
+        combos = ((p, v) for p in points for v in variants)
     trials = []
-    for point in sweep_points(design):
-        for (estimator, alpha), task, k in itertools.product(
-            variants, design.tasks, range(design.seeds)
-        ):
+    for point, (estimator, alpha) in combos:
+        for task, k in itertools.product(design.tasks, range(design.seeds)):
             trials.append(
                 SweepTrial(
                     trial_id=f"{len(trials):06d}",
@@ -442,13 +456,17 @@ def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
                     task=task,
                     seed=design.first_seed + k,
                     seconds=design.seconds,
+                    plant=design.plant,
                 )
             )
     return trials
 
 
-def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
-    """``env`` (preset or file) with the point's parameters set; bad value: InputError."""
+def environment_for(
+    env: str, point: Mapping[str, Any], plant: str | None = None
+) -> Environment:
+    """``env`` (preset or file) with the point's parameters set, simulated by ``plant``
+    (None: the environment's own); bad value: InputError."""
     base = load_environment(env)
     data = base.model_dump()
     texture = None
@@ -466,7 +484,7 @@ def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
     out = model_from_mapping(Environment, data, "--param")
     if texture is not None and texture != "generated":
         out = out.with_texture(Path(texture).resolve(), source="--param texture")
-    return out
+    return out.with_plant(plant, source="--plant")
 
 
 def _set(data: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
@@ -486,7 +504,7 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     from continuum_servo.experiments.trial import run_trial
 
     started = time.perf_counter()
-    env = environment_for(trial.env, trial.point)
+    env = environment_for(trial.env, trial.point, trial.plant)
     spec = trial.spec()
     cfg = trial_config(spec).model_copy(update={"env": env})
     record = run_trial(cfg)
@@ -519,8 +537,13 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
 
 
 def design_fingerprint(trials: Sequence[SweepTrial]) -> str:
-    """SHA-256 of the trials' canonical JSON: two designs with the same trials match."""
-    blob = json.dumps([t.model_dump(mode="json") for t in trials], sort_keys=True)
+    """SHA-256 of the trials' canonical JSON: two designs with the same trials match.
+
+    A trial without a ``plant`` is written without the key, as before the plant existed,
+    so that folders of those sweeps still resume.
+    """
+    dumps = [t.model_dump(mode="json", exclude={"plant"} if t.plant is None else None) for t in trials]
+    blob = json.dumps(dumps, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -614,7 +637,7 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
     """Trials of the design, every environment checked, the folder checked or created."""
     trials = sweep_trials(design)
     for point in {json.dumps(t.point, sort_keys=True): t.point for t in trials}.values():
-        environment_for(trials[0].env, point)
+        environment_for(trials[0].env, point, design.plant)
     fingerprint = design_fingerprint(trials)
     saved = out / "sweep.json"
     if resume:
@@ -662,6 +685,7 @@ def run_sweep(
     executor: Executor,
     *,
     resume: bool = False,
+    only_estimators: Sequence[str] | None = None,
     show_progress: bool = True,
     report: bool = True,
 ) -> SweepResult:
@@ -676,6 +700,10 @@ def run_sweep(
         Where the trials run (:func:`~continuum_servo.experiments.executor.make_executor`).
     resume : bool
         Run only the trials without a row.
+    only_estimators : sequence of str, optional
+        Run only the trials of these estimators of the design now (``--only-estimator``:
+        e.g. one estimator first; the others' trials stay without a row for a later
+        ``--resume``). None: every trial.
     show_progress : bool
         A progress bar over the trials' frames.
     report : bool
@@ -689,9 +717,17 @@ def run_sweep(
         written either way.
     """
     out = Path(out_dir)
+    for name in only_estimators or ():
+        if name not in design.estimators:
+            raise InputError(
+                f"{name!r} is not an estimator of the design ({', '.join(design.estimators)})",
+                field="only-estimator",
+            )
     trials = _prepare(design, out, resume)
     done = {k: v for k, v in read_rows(out).items() if k in {t.trial_id for t in trials}}
     todo = [t for t in trials if t.trial_id not in done]
+    if only_estimators:
+        todo = [t for t in todo if t.estimator in only_estimators]
     log = _RowLog(out / "rows.jsonl", set(done))
     started = time.perf_counter()
     errors: dict[str, str] = {}
