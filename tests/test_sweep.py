@@ -14,18 +14,22 @@ from continuum_servo.experiments.sweep import (
     PARAMETERS,
     RESULT_COLUMNS,
     SweepDesign,
+    design_fingerprint,
     design_from_file,
     environment_for,
     latin_hypercube,
     parse_param,
     sweep_points,
+    sweep_trial_config,
     sweep_trials,
 )
 from continuum_servo.experiments.sweep_report import (
+    estimator_label,
     region_of_convergence,
     roll_bins,
     wilson_interval,
 )
+from continuum_servo.sim import load_environment
 
 
 def test_grids_are_half_open_for_angles_and_closed_otherwise():
@@ -255,3 +259,94 @@ def test_sigterm_keeps_the_rows_and_resume_finishes_without_duplicates(tmp_path)
     ids = [json.loads(line)["trial_id"] for line in rows.read_text().splitlines()]
     assert sorted(ids) == [f"{i:06d}" for i in range(4)]
     assert rows.read_text().startswith("".join(json.dumps(r) + "\n" for r in kept))
+
+
+def test_estimator_order_holds_whole_variants_each_balanced_over_the_grid():
+    design = SweepDesign(
+        params={
+            "roll_deg": parse_param("roll_deg=-180:180:90")[1],
+            "mu": parse_param("mu=0.1:0.3")[1],
+        },
+        samples=3,
+        estimators=("iir", "kalman"),
+        alphas=(0.95, 0.5),
+        order="estimator",
+    )
+    trials = sweep_trials(design)
+    point_major = sweep_trials(design.model_copy(update={"order": "point"}))
+    key = lambda t: (t.estimator, t.alpha, json.dumps(t.point, sort_keys=True))  # noqa: E731
+    assert sorted(map(key, trials)) == sorted(map(key, point_major))  # same trials
+    # Variant by variant, in the design's order: 4 rolls x 3 samples each.
+    variants = [(t.estimator, t.alpha) for t in trials]
+    assert variants == [("iir", 0.95)] * 12 + [("iir", 0.5)] * 12 + [("kalman", 1.0)] * 12
+    # Within a variant, sample by sample: every run of 4 trials covers the roll grid once.
+    for start in range(0, len(trials), 4):
+        block = trials[start : start + 4]
+        assert [t.point["roll_deg"] for t in block] == [-180.0, -90.0, 0.0, 90.0]
+        assert len({t.point["mu"] for t in block}) == 1
+
+
+def test_plant_reaches_every_trial_and_its_environment():
+    design = SweepDesign(
+        params={"roll_deg": parse_param("roll_deg=0,90")[1]}, plant="physics", seconds=1.0
+    )
+    trials = sweep_trials(design)
+    assert {t.plant for t in trials} == {"physics"}
+    spec, cfg = sweep_trial_config(trials[1])
+    assert spec.plant == "physics" and cfg.env.plant == "physics"
+    assert PARAMETERS["roll_deg"].effective(cfg.env) == pytest.approx(90.0)
+    assert (
+        sweep_trial_config(sweep_trials(design.model_copy(update={"plant": None}))[0])[1].env.plant
+        == load_environment("one-bend").plant
+    )
+    # A design's fingerprint names its plant: a physics sweep never resumes an effects one.
+    effects = design.model_copy(update={"plant": "effects"})
+    fingerprints = {design_fingerprint(sweep_trials(d)) for d in (design, effects)}
+    assert len(fingerprints) == 2
+
+
+def test_sweep_on_the_effects_plant_is_the_default_sweep(tmp_path, capsys):
+    assert load_environment("no-bend").plant == "effects"
+    plain, effects = tmp_path / "plain", tmp_path / "effects"
+    assert _sweep(tmp_path, "--out", str(plain)) == 0
+    assert _sweep(tmp_path, "--out", str(effects), "--plant", "effects") == 0
+    assert json.loads((effects / "sweep.json").read_text())["design"]["plant"] == "effects"
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    tables = [pq.read_table(d / "sweep.parquet").to_pylist() for d in (plain, effects)]
+    assert drop(tables[0]) == drop(tables[1])
+    assert _sweep(tmp_path, "--out", str(tmp_path / "bad"), "--plant", "rubber") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --plant") and "\n" not in err
+    assert not (tmp_path / "bad" / "rows.jsonl").exists()
+
+
+def test_new_estimators_run_in_a_sweep_selected_by_name_or_label(tmp_path, capsys):
+    out = tmp_path / "new"
+    extra = ["--estimator", "iir", "--alpha", "0.95", "--alpha", "0.5"]
+    for name in ("vector", "affine", "auto"):
+        extra += ["--estimator", name]
+    # 2 rolls x (iir 0.95, iir 0.5, vector, affine, auto) = 10 trials; run 3 of them.
+    args = ["--out", str(out), *extra, "--only-estimator", "iir_a0.5", "--only-estimator"]
+    assert _sweep(tmp_path, *args, "auto", "--max-trials", "3") == 0
+    rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
+    assert sorted((r["estimator"], r["alpha"]) for r in rows) == [
+        ("auto", None),
+        ("iir", 0.5),
+        ("iir", 0.5),
+    ]
+    capsys.readouterr()
+    resume = ["--out", str(out), *extra, "--resume"]
+    assert _sweep(tmp_path, *resume, "--only-estimator", "magic") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --only-estimator: 'magic'") and "\n" not in err
+    assert _sweep(tmp_path, *resume, "--max-trials", "0") == 2
+    assert capsys.readouterr().err.startswith("error: --max-trials")
+    assert _sweep(tmp_path, *resume) == 0
+    table = pq.read_table(out / "sweep.parquet").to_pylist()
+    assert len(table) == 10 and len({r["trial_id"] for r in table}) == 10
+    labels = {"iir_a0.95", "iir_a0.5", "vector", "affine", "auto"}
+    assert {estimator_label(r) for r in table} == labels
+    assert all(r["alpha"] is None for r in table if r["estimator"] != "iir")
+    summary = (out / "summary.md").read_text()
+    for label in labels:
+        assert f"| {label} | 2 |" in summary, label

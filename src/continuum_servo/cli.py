@@ -836,6 +836,9 @@ def sweep(
     only_estimator: list[str] | None = typer.Option(  # noqa: B008
         None, "--only-estimator", help="Run only this estimator's trials now (repeatable)."
     ),
+    max_trials: int | None = typer.Option(
+        None, "--max-trials", help="Run at most N of the missing trials now."
+    ),
     plant: str | None = _PLANT_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
@@ -881,6 +884,7 @@ def sweep(
             executor,
             resume=resume,
             only_estimators=only_estimator,
+            max_trials=max_trials,
             show_progress=progress,
         )
     n = len(result.rows)

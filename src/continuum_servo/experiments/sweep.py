@@ -57,6 +57,9 @@ from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text
 from continuum_servo.sim import Environment, load_environment
 
+if typing.TYPE_CHECKING:
+    from continuum_servo.experiments.trial import TrialConfig
+
 __all__ = [
     "ESTIMATOR_CHOICES",
     "PARAMETERS",
@@ -72,6 +75,7 @@ __all__ = [
     "run_sweep",
     "run_sweep_trial",
     "sweep_points",
+    "sweep_trial_config",
     "sweep_trials",
 ]
 
@@ -462,9 +466,7 @@ def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
     return trials
 
 
-def environment_for(
-    env: str, point: Mapping[str, Any], plant: str | None = None
-) -> Environment:
+def environment_for(env: str, point: Mapping[str, Any], plant: str | None = None) -> Environment:
     """``env`` (preset or file) with the point's parameters set, simulated by ``plant``
     (None: the environment's own); bad value: InputError."""
     base = load_environment(env)
@@ -493,6 +495,14 @@ def _set(data: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
     data[path[-1]] = value
 
 
+def sweep_trial_config(trial: SweepTrial) -> tuple[TrialSpec, TrialConfig]:
+    """The study's spec of a sweep trial and the config that runs it: the spec's, in the
+    environment with the point's parameters and the trial's plant."""
+    env = environment_for(trial.env, trial.point, trial.plant)
+    spec = trial.spec()
+    return spec, trial_config(spec).model_copy(update={"env": env})
+
+
 def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     """Run one sweep trial and return its row (:data:`RESULT_COLUMNS`).
 
@@ -504,9 +514,8 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     from continuum_servo.experiments.trial import run_trial
 
     started = time.perf_counter()
-    env = environment_for(trial.env, trial.point, trial.plant)
-    spec = trial.spec()
-    cfg = trial_config(spec).model_copy(update={"env": env})
+    spec, cfg = sweep_trial_config(trial)
+    env = cfg.env
     record = run_trial(cfg)
     summary = trial_summary(spec, record, env.camera.fps)
     error = summary.get("theta_hat_error_final_deg")
@@ -542,7 +551,9 @@ def design_fingerprint(trials: Sequence[SweepTrial]) -> str:
     A trial without a ``plant`` is written without the key, as before the plant existed,
     so that folders of those sweeps still resume.
     """
-    dumps = [t.model_dump(mode="json", exclude={"plant"} if t.plant is None else None) for t in trials]
+    dumps = [
+        t.model_dump(mode="json", exclude={"plant"} if t.plant is None else None) for t in trials
+    ]
     blob = json.dumps(dumps, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -679,6 +690,19 @@ def load_design(out: str | Path) -> SweepDesign:
     return model_from_mapping(SweepDesign, data, str(path))
 
 
+def _only(trials: Sequence[SweepTrial], names: Sequence[str]) -> list[SweepTrial]:
+    """The trials ``--only-estimator`` picks (by name or label); an unknown one: InputError."""
+    from continuum_servo.experiments.sweep_report import estimator_label
+
+    labels = [estimator_label({"estimator": t.estimator, "alpha": t.alpha}) for t in trials]
+    known = {t.estimator for t in trials} | set(labels)
+    for name in names:
+        if name not in known:
+            listed = ", ".join(sorted(known))
+            raise InputError(f"{name!r} is not in the design ({listed})", field="only-estimator")
+    return [t for t, lb in zip(trials, labels, strict=True) if t.estimator in names or lb in names]
+
+
 def run_sweep(
     design: SweepDesign,
     out_dir: str | Path,
@@ -686,6 +710,7 @@ def run_sweep(
     *,
     resume: bool = False,
     only_estimators: Sequence[str] | None = None,
+    max_trials: int | None = None,
     show_progress: bool = True,
     report: bool = True,
 ) -> SweepResult:
@@ -701,9 +726,12 @@ def run_sweep(
     resume : bool
         Run only the trials without a row.
     only_estimators : sequence of str, optional
-        Run only the trials of these estimators of the design now (``--only-estimator``:
-        e.g. one estimator first; the others' trials stay without a row for a later
-        ``--resume``). None: every trial.
+        Run only the trials of these estimators of the design now (``--only-estimator``),
+        each a name (``iir``: every alpha) or a variant's label (``iir_a0.95``); the
+        others' trials stay without a row for a later ``--resume``. None: every trial.
+    max_trials : int, optional
+        Run at most this many of the trials without a row now, the first in the design's
+        order (``--max-trials``). None: all.
     show_progress : bool
         A progress bar over the trials' frames.
     report : bool
@@ -717,17 +745,15 @@ def run_sweep(
         written either way.
     """
     out = Path(out_dir)
-    for name in only_estimators or ():
-        if name not in design.estimators:
-            raise InputError(
-                f"{name!r} is not an estimator of the design ({', '.join(design.estimators)})",
-                field="only-estimator",
-            )
+    if max_trials is not None and max_trials < 1:
+        raise InputError(f"must be >= 1, got {max_trials}", field="max-trials")
+    keep = None  # checked before the folder is touched
+    if only_estimators:
+        keep = {t.trial_id for t in _only(sweep_trials(design), only_estimators)}
     trials = _prepare(design, out, resume)
     done = {k: v for k, v in read_rows(out).items() if k in {t.trial_id for t in trials}}
-    todo = [t for t in trials if t.trial_id not in done]
-    if only_estimators:
-        todo = [t for t in todo if t.estimator in only_estimators]
+    todo = [t for t in trials if t.trial_id not in done and (keep is None or t.trial_id in keep)]
+    todo = todo[:max_trials]
     log = _RowLog(out / "rows.jsonl", set(done))
     started = time.perf_counter()
     errors: dict[str, str] = {}
