@@ -1,5 +1,10 @@
-"""A local multi-node Ray (head and a second node, both on 127.0.0.1) runs a sweep."""
+"""A local multi-node Ray (head and a second node, both on 127.0.0.1) runs a sweep, also
+from another process through Ray Client (``--address ray://127.0.0.1:PORT``)."""
 
+import json
+import os
+import socket
+import subprocess
 import sys
 import time
 
@@ -16,11 +21,21 @@ def _node_of(x: int) -> tuple[int, str]:
     return x, ray.get_runtime_context().get_node_id()
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+CLIENT_PORT = _free_port()
+
+
 @pytest.fixture(scope="module")
 def cluster():
     from ray.cluster_utils import Cluster
 
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    head = {"num_cpus": 1, "include_dashboard": False, "ray_client_server_port": CLIENT_PORT}
+    c = Cluster(initialize_head=True, head_node_args=head)
     c.add_node(num_cpus=1)
     ray.init(address=c.address, log_to_driver=False)
     c.wait_for_nodes()
@@ -95,3 +110,34 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
     result = box["result"]
     assert not result.errors
     assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
+
+
+def _cli_sweep(out, *extra):
+    args = [sys.executable, "-m", "continuum_servo.cli", "sweep", "--env", "no-bend"]
+    args += ["--param", "roll_deg=-90:90:90", "--estimator", "iir", "--estimator", "kalman"]
+    args += ["--seconds", "1", "--no-progress", "--out", str(out), *extra]
+    return subprocess.run(args, capture_output=True, text=True, timeout=600, env=dict(os.environ))
+
+
+def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_path):
+    import psutil
+
+    listening = {
+        c.laddr.ip
+        for c in psutil.net_connections(kind="inet")
+        if c.status == psutil.CONN_LISTEN and c.laddr.port == CLIENT_PORT
+    }
+    assert listening and all(ip.removeprefix("::ffff:").startswith("127.") for ip in listening)
+    address = f"ray://127.0.0.1:{CLIENT_PORT}"
+    client = _cli_sweep(tmp_path / "client", "--engine", "ray", "--address", address)
+    assert client.returncode == 0, client.stderr
+    assert "engine ray" in client.stdout and "2 worker(s)" in client.stdout  # the cluster's CPUs
+    local = _cli_sweep(tmp_path / "local", "--jobs", "1")
+    assert local.returncode == 0, local.stderr
+
+    def table(out):
+        rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
+        return sorted(({k: v for k, v in r.items() if k != "wall_s"} for r in rows), key=str)
+
+    assert len(table(tmp_path / "client")) == 4  # 2 rolls x (iir, kalman)
+    assert table(tmp_path / "client") == table(tmp_path / "local")
