@@ -185,8 +185,11 @@ def test_overlay_video_round_trip(tmp_path):
 
 
 def test_overlay_video_bad_name(tmp_path):
+    from continuum_servo.cli import _user_message
     from continuum_servo.errors import InputError
     from continuum_servo.experiments.video import OverlayVideoWriter
 
-    with pytest.raises(InputError, match="--video"):
+    with pytest.raises(InputError) as err:
         OverlayVideoWriter(tmp_path / "v.gif", 30, (400, 380))
+    assert (err.value.field, err.value.value) == ("video", str(tmp_path / "v.gif"))
+    assert _user_message(err.value) == f"--video {tmp_path / 'v.gif'}: {err.value.detail}"

@@ -5,6 +5,7 @@ Every bad value is one InputError line naming the input (file or option) and the
 
 import pytest
 
+from continuum_servo.cli import _user_message
 from continuum_servo.errors import InputError
 from continuum_servo.sim import (
     Environment,
@@ -128,7 +129,9 @@ def test_bad_toml_file_names_the_file_and_field(tmp_path):
     path.write_text("drop = 0.1\nfrezze = 0.2\n")
     with pytest.raises(InputError) as err:
         faults_from_spec(str(path))
-    assert str(err.value) == f"--faults {path}: field 'frezze': unknown key"
+    # the library names the field faults, the CLI its option (cli._user_message)
+    assert str(err.value) == f"faults {path}: field 'frezze': unknown key"
+    assert _user_message(err.value) == f"--faults {path}: field 'frezze': unknown key"
     with pytest.raises(InputError, match=r"^faults: .*missing.toml: file not found$"):
         faults_from_spec(str(tmp_path / "missing.toml"))
     broken = tmp_path / "broken.toml"

@@ -1,15 +1,23 @@
 """Library errors name a field; the CLI prints the option that sets it (one line, exit 2).
 
-Each case calls the library (the error names the field, ``"<field>: ..."``) and then the
-command line (the same error, printed with the option, exactly as users read it).
+Each case calls the library (the error names the field, ``"<field>: ..."`` or ``"<field>
+<value>: ..."``, and mentions fields, never options) and then the command line (the same
+error, printed with the options, exactly as users read it). A scan of the library's source
+keeps option names out of its messages.
 """
 
+import ast
 import pickle
+import re
+from pathlib import Path
 
 import pytest
 
+import continuum_servo
 from continuum_servo.cli import _user_message, main
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
+
+_OPTION = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
 
 def _cli_error(argv, capsys):
@@ -27,8 +35,9 @@ def _library_error(call, field):
     with pytest.raises(InputError) as err:
         call()
     assert err.value.field == field
-    assert str(err.value) == f"{field}: {err.value.detail}"
-    assert "--" not in str(err.value).partition(":")[0]
+    value = err.value.value
+    assert str(err.value) == f"{field}{'' if value is None else f' {value}'}: {err.value.detail}"
+    assert not _OPTION.search(str(err.value)), str(err.value)
     return err.value
 
 
@@ -37,6 +46,59 @@ def test_an_input_error_keeps_its_field_through_pickling():
     back = pickle.loads(pickle.dumps(InputError("bad", field="address")))
     assert (back.field, back.detail, str(back)) == ("address", "bad", "address: bad")
     assert _user_message(back) == "--address: bad"
+    said = InputError(f"use {mention('first_seed')} 3", field="video", value="a b.gif")
+    back = pickle.loads(pickle.dumps(said))
+    assert (back.field, back.value, back.detail) == ("video", "a b.gif", "use first_seed 3")
+    assert str(back) == "video a b.gif: use first_seed 3"
+    assert _user_message(back) == "--video a b.gif: use --seed 3"  # the CLI's option map
+    with pytest.raises(TypeError):
+        InputError("bad", value="x")  # a value without its field
+
+
+# Option-looking text in the library that is not one of its messages, each with why.
+_NOT_MESSAGES = {
+    ("export/rerun_view.py", "--bind"): "the Rerun viewer's own command line",
+    ("export/rerun_view.py", "--port"): "the Rerun viewer's own command line",
+    # A logging record: the logging module prints it as it is, the CLI does not see it.
+    ("export/rerun_view.py", "--rerun"): "a warning logged while closing a live view",
+    # Report documents written for the person who ran the command, telling them the next.
+    ("experiments/summary.py", "--resume"): "summary.md's line on the trials not run",
+    ("experiments/sweep_report.py", "--resume"): "the sweep report's line on missing rows",
+}
+
+
+def _option_strings(path: Path) -> list[tuple[int, str]]:
+    """(line, option) of every string constant in ``path`` that is not a docstring."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    docs = {
+        id(node.value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)
+    }
+    return [
+        (node.lineno, option)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs
+        for option in _OPTION.findall(node.value)
+    ]
+
+
+def test_no_library_message_names_a_cli_option():
+    # Below the CLI and the application layer, messages name fields (errors.mention and
+    # InputError's field/value); only cli.py and app.py spell options.
+    root = Path(continuum_servo.__file__).parent
+    found, allowed = [], set()
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel in ("cli.py", "app.py"):
+            continue
+        for line, option in _option_strings(path):
+            if (rel, option) in _NOT_MESSAGES:
+                allowed.add((rel, option))
+            else:
+                found.append(f"{rel}:{line}: {option}")
+    assert found == []
+    assert allowed == set(_NOT_MESSAGES)  # no stale exemption
 
 
 def test_fake_robot(capsys):
@@ -254,3 +316,104 @@ def test_environment(tmp_path, capsys):
     ]
     assert _cli_error(argv, capsys) == f"error: --texture: {texture.detail}"
     assert not (tmp_path / "s.png").exists()
+
+
+def test_fields_with_the_value_given(tmp_path, capsys):
+    # "<field> <value>: ..." in the library, "--option value: ..." at the CLI.
+    import cv2
+    import numpy as np
+
+    from continuum_servo.estimate_file import load_estimate
+    from continuum_servo.experiments.sweep import environment_for, parse_param
+    from continuum_servo.experiments.trial import TrialConfig
+    from continuum_servo.experiments.video import OverlayVideoWriter
+    from continuum_servo.sim import faults_from_spec
+
+    gif, none, bad = tmp_path / "v.gif", tmp_path / "none.json", tmp_path / "bad.toml"
+    bad.write_text("drop = 0.1\nfrezze = 0.2\n")
+    dot = tmp_path / "dot.toml"
+    dot.write_text('[scene]\nmarker = "dot"\n')
+    video = _library_error(lambda: OverlayVideoWriter(gif, 30, (8, 8)), "video")
+    estimate = _library_error(lambda: load_estimate(none, "iir"), "load_estimate")
+    faults = _library_error(lambda: faults_from_spec(str(bad)), "faults")
+    task = _library_error(lambda: TrialConfig(env=str(dot), task="sequence").environment(), "task")
+    grid = _library_error(lambda: parse_param("mu=a:b"), "params")
+    mu = _library_error(lambda: environment_for("no-bend", {"mu": 5.0}), "params")
+    assert [e.value for e in (video, estimate, faults, task, grid, mu)] == [
+        str(gif),
+        str(none),
+        str(bad),
+        "sequence",
+        "mu=a:b",
+        "mu",
+    ]
+    run = ["run", "--env", "no-bend", "--seconds", "0.2", "--no-progress", "--out", tmp_path / "o"]
+    assert _cli_error([*run, "--video", gif], capsys) == (
+        f"error: --video {gif}: expected a .mp4 or .avi file name"
+    )
+    assert _cli_error([*run, "--faults", bad], capsys) == (
+        f"error: --faults {bad}: field 'frezze': unknown key"
+    )
+    run[2] = dot
+    assert _cli_error([*run, "--task", "sequence"], capsys) == (
+        "error: --task sequence: needs ArUco markers, not 'dot'"
+    )
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    servo = ["servo", "--camera", tmp_path / "frames", "--seconds", "1", "--load-estimate", none]
+    assert _cli_error(servo, capsys) == f"error: --load-estimate {none}: file not found"
+    sweep = ["sweep", "--env", "no-bend", "--out", tmp_path / "s", "--param"]
+    assert _cli_error([*sweep, "mu=a:b"], capsys) == "error: --param mu=a:b: 'a' is not a number"
+    assert _cli_error([*sweep, "mu=5"], capsys) == f"error: --param mu: {mu.detail}"
+    assert mu.detail.startswith("field 'friction.mu': ")
+
+
+def test_fields_mentioned_in_a_message(tmp_path, capsys, monkeypatch):
+    # A field inside the sentence is its name in the library, its option at the CLI.
+    import socket
+
+    from continuum_servo.experiments.executor import make_executor
+    from continuum_servo.export import export_run
+    from continuum_servo.hardware.link import open_channel
+    from continuum_servo.hardware.transport import parse_endpoint
+
+    two = tmp_path / "two"
+    (two / "trials").mkdir(parents=True)
+    (two / "study.json").write_text("{}")
+    for name in ("a", "b"):
+        (two / "trials" / f"{name}.csv").write_text("t_s\n")
+    with pytest.raises(InputError) as trials:
+        export_run(two, "mcap", tmp_path / "x.mcap")
+    assert str(trials.value) == f"{two}: 2 trials, pick one with trial (a, b)"
+    address = _library_error(lambda: make_executor("local", address="auto"), "address")
+    assert address.detail == "applies to engine ray only"
+    remote = parse_endpoint("192.168.1.20:9870", allow_remote=True)
+    monkeypatch.setattr(socket, "socket", lambda *a, **k: pytest.fail("a socket was opened"))
+    with pytest.raises(InputError) as key:
+        open_channel(remote, server=True)
+    assert str(key.value).endswith(
+        "needs a key (key FILE on both ends; make one with 'continuum-servo keygen out FILE')"
+    )
+    assert _cli_error(
+        ["export", two, "--format", "mcap", "--out", tmp_path / "x.mcap"], capsys
+    ) == (f"error: {two}: 2 trials, pick one with --trial (a, b)")
+    argv = ["sweep", "--env", "no-bend", "--param", "roll_deg=0"]
+    assert _cli_error([*argv, "--address", "auto", "--out", tmp_path / "s"], capsys) == (
+        "error: --address: applies to --engine ray only"
+    )
+    assert _cli_error(
+        ["fake-robot", "--listen", "192.168.1.20:9870", "--allow-remote"], capsys
+    ) == (
+        "error: key: the link to udp://192.168.1.20:9870 leaves this machine and needs a key "
+        "(--key FILE on both ends; make one with 'continuum-servo keygen --out FILE')"
+    )
+    held = tmp_path / "held"
+    held.mkdir()
+    (held / "sweep.json").write_text("{}")
+    assert _cli_error([*argv, "--out", held], capsys) == (
+        f"error: --out: {held} already holds a sweep (add --resume to continue it)"
+    )
+    (held / "sweep.json").write_text('{"fingerprint": "another"}')
+    assert _cli_error([*argv, "--resume", "--out", held], capsys) == (
+        f"error: --resume: {held} holds a sweep of another design (use its design or a new --out)"
+    )

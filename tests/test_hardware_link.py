@@ -95,8 +95,8 @@ def test_parse_endpoint_accepts(text, expected):
         ("serial://", "device is missing"),
         ("serial:///dev/ttyS0?baud=fast", "baud"),
         ("serial:///dev/ttyS0?parity=N", "unknown query field 'parity'"),
-        ("udp://192.168.1.20:9870", "--allow-remote"),
-        ("udp://example.org:9870", "--allow-remote"),
+        ("udp://192.168.1.20:9870", "pass allow_remote"),  # the CLI: --allow-remote
+        ("udp://example.org:9870", "pass allow_remote"),
     ],
 )
 def test_parse_endpoint_rejects_with_one_line(text, message):

@@ -334,7 +334,7 @@ def test_keygen_writes_an_owner_only_key_and_refuses_to_overwrite(tmp_path):
     ],
 )
 def test_serial_urls_that_may_leave_the_machine_need_allow_remote(url):
-    with pytest.raises(InputError, match="--allow-remote") as info:
+    with pytest.raises(InputError, match="pass allow_remote") as info:  # CLI: --allow-remote
         parse_endpoint(url)
     assert "\n" not in str(info.value)
     assert not parse_endpoint(url, allow_remote=True).local

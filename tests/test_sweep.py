@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from continuum_servo.cli import main
+from continuum_servo.cli import _user_message, main
 from continuum_servo.errors import InputError
 from continuum_servo.experiments.sweep import (
     ESTIMATOR_CHOICES,
@@ -56,9 +56,11 @@ def test_grids_are_half_open_for_angles_and_closed_otherwise():
     ],
 )
 def test_bad_param_specs_name_the_option(text, fragment):
-    with pytest.raises(InputError, match="--param") as err:
+    with pytest.raises(InputError) as err:
         parse_param(text)
-    assert fragment in str(err.value)
+    assert err.value.field == "params" and fragment in str(err.value)
+    # the library names the field params, the CLI its option (and the text given)
+    assert _user_message(err.value) == "--param" + str(err.value).removeprefix("params")
     assert "\n" not in str(err.value)
 
 
@@ -112,10 +114,12 @@ def test_parameters_reach_the_environment():
     for name, value in point.items():
         assert PARAMETERS[name].effective(env) == pytest.approx(value), name
     assert PARAMETERS["texture"].effective(env) == "generated"
-    with pytest.raises(InputError, match=r"^--param mu: field 'friction.mu'"):
+    with pytest.raises(InputError, match=r"^params mu: field 'friction.mu'") as err:
         environment_for("one-bend", {"mu": 5.0})
-    with pytest.raises(InputError, match="--param texture"):
+    assert _user_message(err.value).startswith("--param mu: field 'friction.mu'")
+    with pytest.raises(InputError, match=r"^params texture: ") as err:
         environment_for("one-bend", {"texture": "no-such-file.png"})
+    assert _user_message(err.value).startswith("--param texture: texture '")
 
 
 def test_wilson_interval_closed_form():

@@ -530,8 +530,8 @@ def _option_of(field: str) -> str:
 
 
 def _user_message(exc: InputError) -> str:
-    """An InputError as the user reads it: a library field named by its option."""
-    return str(exc) if exc.field is None else f"{_option_of(exc.field)}: {exc.detail}"
+    """An InputError as the user reads it: every library field named by its option."""
+    return exc.render(_option_of)
 
 
 def _from_options(model: type, data: dict) -> object:

@@ -64,13 +64,19 @@ def load_toml(path: str | Path) -> dict[str, Any]:
 
 
 def model_from_mapping(
-    model: type[M], data: dict[str, Any], source: str = "", *, field: str | None = None
+    model: type[M],
+    data: dict[str, Any],
+    source: str = "",
+    *,
+    field: str | None = None,
+    value: str | None = None,
 ) -> M:
     """Validate ``data`` into ``model``; errors become one InputError line naming ``source``
-    (a file) or, for data a library caller gave, the library ``field`` that held it."""
+    (a file) or, for data a library caller gave, the library ``field`` that held it (and
+    the ``value`` the user gave that field, see :class:`~continuum_servo.errors.InputError`)."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
         if field is not None:
-            raise InputError(_first_problem(exc), field=field) from None
+            raise InputError(_first_problem(exc), field=field, value=value) from None
         raise InputError(format_validation_error(source, exc)) from None

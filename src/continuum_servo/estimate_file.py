@@ -151,24 +151,27 @@ def load_estimate(path: str | Path, name: str) -> dict[str, Any]:
     ------
     InputError
         Unreadable file, not an estimate, or a missing or non-finite field, naming
-        ``--load-estimate``, the file and the field.
+        the field ``load_estimate``, the file and the field of the file.
     """
-    src = f"--load-estimate {path}"
+
+    def bad(detail: str) -> InputError:
+        return InputError(detail, field="load_estimate", value=str(path))
+
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise InputError(f"{src}: file not found") from None
+        raise bad("file not found") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise InputError(f"{src}: unreadable: {exc}") from None
+        raise bad(f"unreadable: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != ESTIMATE_FORMAT:
-        raise InputError(f"{src}: field 'format': not a continuum-servo estimate")
+        raise bad("field 'format': not a continuum-servo estimate")
     fields: dict[str, float] = {}
     for key in ("theta_hat_deg", "scale"):
         value = data.get(key)
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise InputError(f"{src}: field '{key}': missing or not a number")
+            raise bad(f"field '{key}': missing or not a number")
         if not math.isfinite(value) or (key == "scale" and value <= 0):
-            raise InputError(f"{src}: field '{key}': must be finite (and > 0 for scale)")
+            raise bad(f"field '{key}': must be finite (and > 0 for scale)")
         fields[key] = float(value)
     params: dict[str, Any] = {"theta0_rad": math.radians(fields["theta_hat_deg"])}
     if name in CORRECTION_NAMES:
@@ -180,6 +183,6 @@ def load_estimate(path: str | Path, name: str) -> dict[str, Any]:
         except (TypeError, ValueError):
             m = np.full((0,), np.nan)
         if m.shape != (2, 2) or not np.all(np.isfinite(m)):
-            raise InputError(f"{src}: field 'matrix': must be 2 x 2 finite numbers")
+            raise bad("field 'matrix': must be 2 x 2 finite numbers")
         params["matrix0"] = m.tolist()
     return params

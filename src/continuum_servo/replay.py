@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from continuum_servo.adaptation import IIRParams, OrientationEstimator
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.estimate_file import build_estimator
 from continuum_servo.logs import TrialCsvWriter
 from continuum_servo.recording import Recording
@@ -93,11 +93,11 @@ def estimators_for_replay(
     ------
     InputError
         Field ``alphas`` with another estimator or an alpha outside [0, 1]; a bad
-        parameter (naming ``--estimator-param`` and the field).
+        parameter (naming the field ``estimator_param`` and the parameter).
     """
     extra = dict(params or {})
     if "alpha" in extra:
-        raise InputError("give alpha with --alpha", field="estimator_param")
+        raise InputError(f"give alpha with {mention('alphas')}", field="estimator_param")
     if name != "iir":
         if alphas:
             raise InputError(f"only the 'iir' estimator has alpha, not {name!r}", field="alphas")

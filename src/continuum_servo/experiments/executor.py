@@ -35,7 +35,7 @@ from multiprocessing.connection import Connection, wait
 from typing import Any, Literal
 from urllib.parse import urlsplit
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 
 __all__ = [
     "ENGINES",
@@ -342,7 +342,7 @@ def make_executor(engine: str, *, jobs: int | None = None, address: str | None =
     if engine not in ENGINES:
         raise InputError(f"expected one of {', '.join(ENGINES)}, got {engine!r}", field="engine")
     if address is not None and engine != "ray":
-        raise InputError("applies to --engine ray only", field="address")
+        raise InputError(f"applies to {mention('engine')} ray only", field="address")
     if engine == "local":
         return LocalExecutor(jobs)
     return RayExecutor(jobs, address=address)

@@ -43,7 +43,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.experiments.executor import Executor
 from continuum_servo.experiments.pool import Interrupted, sigterm_raises
 from continuum_servo.experiments.specs import STUDY_ESTIMATORS, TrialSpec, trial_config
@@ -183,61 +183,68 @@ class ParamSpec(FrozenModel):
         return self.values is None
 
 
-def _number(text: str, option: str) -> float:
+class _SpecError(ValueError):
+    """Values of a parameter that do not parse (the caller names the input)."""
+
+
+def _number(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise InputError(f"{option}: {text!r} is not a number") from None
+        raise _SpecError(f"{text!r} is not a number") from None
     if not math.isfinite(value):
-        raise InputError(f"{option}: {text!r} is not a finite number")
+        raise _SpecError(f"{text!r} is not a finite number")
     return value
 
 
-def _grid(low: float, high: float, step: float, angle: bool, option: str) -> tuple[float, ...]:
+def _grid(low: float, high: float, step: float, angle: bool) -> tuple[float, ...]:
     """Grid values ``low + k step``: below ``high`` for angles, up to it otherwise."""
     if step <= 0:
-        raise InputError(f"{option}: the step must be > 0, got {step:g}")
+        raise _SpecError(f"the step must be > 0, got {step:g}")
     if high < low or (angle and high == low):
-        raise InputError(f"{option}: the range {low:g}:{high:g} holds no values")
+        raise _SpecError(f"the range {low:g}:{high:g} holds no values")
     span = (high - low) / step
     n = math.ceil(span - 1e-9) if angle else math.floor(span + 1e-9) + 1
     if n > 100_000:
-        raise InputError(f"{option}: {n} grid values is too many")
+        raise _SpecError(f"{n} grid values is too many")
     return tuple(round(low + k * step, 12) for k in range(n))
 
 
 def parse_param(text: str) -> tuple[str, ParamSpec]:
-    """Parse one ``--param NAME=SPEC`` (module docstring); bad input: InputError naming it."""
-    option = f"--param {text}"
+    """Parse one ``--param NAME=SPEC`` (module docstring); bad input: InputError naming
+    the field ``params`` and ``text``."""
     name, sep, spec = text.partition("=")
     name, spec = name.strip(), spec.strip()
     if name not in PARAMETERS:
-        raise InputError(f"--param: unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
-    if not sep or not spec:
-        raise InputError(f"{option}: no values (NAME=LO:HI:STEP, NAME=LO:HI or NAME=A,B)")
-    return name, _spec_from_text(name, spec, option)
+        known = ", ".join(PARAMETERS)
+        raise InputError(f"unknown parameter {name!r} (known: {known})", field="params")
+    try:
+        if not sep or not spec:
+            raise _SpecError("no values (NAME=LO:HI:STEP, NAME=LO:HI or NAME=A,B)")
+        return name, _spec_from_text(name, spec)
+    except _SpecError as exc:
+        raise InputError(str(exc), field="params", value=text) from None
 
 
-def _spec_from_text(name: str, spec: str, option: str) -> ParamSpec:
+def _spec_from_text(name: str, spec: str) -> ParamSpec:
+    """The values ``spec`` gives parameter ``name``; bad input: :class:`_SpecError`."""
     param = PARAMETERS[name]
     if param.kind == "text":
         values = tuple(v.strip() for v in spec.split(","))
         if any(not v for v in values):
-            raise InputError(f"{option}: an empty value")
+            raise _SpecError("an empty value")
         return ParamSpec(values=values)
     if ":" in spec:
         parts = spec.split(":")
         if len(parts) not in (2, 3) or any(not p.strip() for p in parts):
-            raise InputError(f"{option}: expected LO:HI or LO:HI:STEP")
-        low, high = (_number(p, option) for p in parts[:2])
+            raise _SpecError("expected LO:HI or LO:HI:STEP")
+        low, high = (_number(p) for p in parts[:2])
         if len(parts) == 3:
-            step = _number(parts[2], option)
-            return ParamSpec(values=_grid(low, high, step, param.angle, option))
+            return ParamSpec(values=_grid(low, high, _number(parts[2]), param.angle))
         if not high > low:
-            raise InputError(f"{option}: the range {low:g}:{high:g} holds no values")
+            raise _SpecError(f"the range {low:g}:{high:g} holds no values")
         return ParamSpec(low=low, high=high)
-    values = tuple(_number(v, option) for v in spec.split(","))
-    return ParamSpec(values=values)
+    return ParamSpec(values=tuple(_number(v) for v in spec.split(",")))
 
 
 def latin_hypercube(n: int, d: int, rng: np.random.Generator) -> np.ndarray:
@@ -350,7 +357,10 @@ def design_from_file(path: str | Path) -> dict[str, Any]:
             value = ",".join(str(v) for v in value)
         if not isinstance(value, str | int | float) or isinstance(value, bool) or value == "":
             raise InputError(f"{option}: expected LO:HI:STEP, LO:HI, a value or a list")
-        parsed[name] = _spec_from_text(name, str(value), option)
+        try:
+            parsed[name] = _spec_from_text(name, str(value))
+        except _SpecError as exc:
+            raise InputError(f"{option}: {exc}") from None
     data["params"] = parsed
     return data
 
@@ -461,11 +471,14 @@ def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
             value = 180.0 if _wrap_deg(value) == -180.0 else _wrap_deg(value)
         one = json.loads(json.dumps(data))
         _set(one, param.field, value)
-        model_from_mapping(Environment, one, f"--param {name}")  # names the culprit
+        model_from_mapping(Environment, one, field="params", value=name)  # names the culprit
         _set(data, param.field, value)
-    out = model_from_mapping(Environment, data, "--param")
+    out = model_from_mapping(Environment, data, field="params")
     if texture is not None and texture != "generated":
-        out = out.with_texture(Path(texture).resolve(), source="--param texture")
+        try:
+            out = out.with_texture(Path(texture).resolve())
+        except InputError as exc:  # the field texture of the environment: the parameter's
+            raise InputError(exc.detail, field="params", value="texture") from None
     return out
 
 
@@ -626,11 +639,13 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
             raise InputError(f"{saved} is unreadable", field="resume") from None
         if old != fingerprint:
             raise InputError(
-                f"{out} holds a sweep of another design (use its design or a new --out)",
+                f"{out} holds a sweep of another design (use its design or a new {mention('out')})",
                 field="resume",
             )
     elif saved.exists():
-        raise InputError(f"{out} already holds a sweep (add --resume to continue it)", field="out")
+        raise InputError(
+            f"{out} already holds a sweep (add {mention('resume')} to continue it)", field="out"
+        )
     else:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(

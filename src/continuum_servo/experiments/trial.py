@@ -188,11 +188,13 @@ class TrialConfig(FrozenModel):
             env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
         if self.task == "sequence":
             if env.scene.marker != "aruco":
-                raise InputError(f"--task sequence: needs ArUco markers, not {env.scene.marker!r}")
+                raise InputError(
+                    f"needs ArUco markers, not {env.scene.marker!r}", field="task", value="sequence"
+                )
             layout = {"marker_offset_px": SEQUENCE_LAYOUT_PX[0]}
             layout["sequence_offsets_px"] = SEQUENCE_LAYOUT_PX[1:]
             scene = model_from_mapping(
-                SceneConfig, {**env.scene.model_dump(), **layout}, "--task sequence"
+                SceneConfig, {**env.scene.model_dump(), **layout}, field="task", value="sequence"
             )
             env = env.model_copy(update={"scene": scene})
         return env

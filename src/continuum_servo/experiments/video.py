@@ -99,11 +99,13 @@ class OverlayVideoWriter:
         self.path = Path(path)
         suffix = self.path.suffix.lower()
         if suffix not in (".mp4", ".avi"):
-            raise InputError(f"--video {self.path}: expected a .mp4 or .avi file name")
+            raise InputError(
+                "expected a .mp4 or .avi file name", field="video", value=str(self.path)
+            )
         fourcc = cv2.VideoWriter_fourcc(*("mp4v" if suffix == ".mp4" else "MJPG"))
         self._writer = cv2.VideoWriter(str(self.path), fourcc, float(fps), size_px)
         if not self._writer.isOpened():
-            raise InputError(f"--video {self.path}: cannot open for writing")
+            raise InputError("cannot open for writing", field="video", value=str(self.path))
         self.frames = 0
 
     def write(self, bgr: NDArray[np.uint8]) -> None:

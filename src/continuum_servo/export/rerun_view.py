@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.export import check_new_output
 from continuum_servo.export.source import RigLog, log_of_recording
 from continuum_servo.geometry import wrap_angle
@@ -116,7 +116,7 @@ def ensure_viewer(timeout_s: float = 10.0) -> None:
     viewer.wait()
     raise InputError(
         f"no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
-        "started (no display?); use --rerun-save FILE.rrd",
+        f"started (no display?); use {mention('rerun_save')} FILE.rrd",
         field="rerun",
     )
 

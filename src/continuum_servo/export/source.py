@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.logs import motor_columns
 from continuum_servo.recording import Recording, load_recording
 
@@ -162,7 +162,9 @@ def _trial_csv(directory: Path, trial: str | None) -> Path:
         return path
     if len(logs) != 1:
         names = ", ".join(p.stem for p in logs) or "none"
-        raise InputError(f"{directory}: {len(logs)} trials, pick one with --trial ({names})")
+        raise InputError(
+            f"{directory}: {len(logs)} trials, pick one with {mention('trial')} ({names})"
+        )
     return logs[0]
 
 

@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.hardware.keys import load_key
 from continuum_servo.hardware.protocol import (
     Body,
@@ -234,7 +234,8 @@ def open_channel(
     if not endpoint.local and key_file is None:
         raise InputError(
             f"key: the link to {endpoint} leaves this machine and needs a key "
-            "(--key FILE on both ends; make one with 'continuum-servo keygen --out FILE')"
+            f"({mention('key')} FILE on both ends; make one with "
+            f"'continuum-servo keygen {mention('out')} FILE')"
         )
     key = None if key_file is None else load_key(key_file)
     return Channel(open_transport(endpoint, server=server), max_age_s=max_age_s, key=key)

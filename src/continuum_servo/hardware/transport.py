@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 from urllib.parse import parse_qs, urlsplit
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.hardware.protocol import MAX_PACKET_BYTES
 
 __all__ = [
@@ -186,7 +186,8 @@ def parse_endpoint(
         local = _serial_is_local(device)
         if not local and not allow_remote:
             raise InputError(
-                f"serial URL '{device}' may reach another machine; pass --allow-remote to use it",
+                f"serial URL '{device}' may reach another machine; "
+                f"pass {mention('allow_remote')} to use it",
                 field=field,
             )
         return Endpoint("serial", device=device, baud=baud, local=local)
@@ -201,7 +202,7 @@ def parse_endpoint(
     local = _is_loopback(host)
     if not allow_remote and not local:
         raise InputError(
-            f"host '{host}' is not loopback; pass --allow-remote to use a remote robot",
+            f"host '{host}' is not loopback; pass {mention('allow_remote')} to use a remote robot",
             field=field,
         )
     return Endpoint("udp", host=host, port=port, local=local)

@@ -94,8 +94,8 @@ def faults_from_spec(spec: str, base: FaultConfig | None = None) -> FaultConfig:
     Raises
     ------
     InputError
-        One line naming the field ``faults`` and the key (a file: ``--faults FILE``
-        and the key, the file's name as the user gave it).
+        One line naming the field ``faults`` and the key (a file: the field, the file's
+        name as the user gave it and the key).
     """
     from continuum_servo.sim.fault_config import FaultConfig  # it parses with this module
 
@@ -106,7 +106,7 @@ def faults_from_spec(spec: str, base: FaultConfig | None = None) -> FaultConfig:
         return FaultConfig()
     path = Path(text)
     if path.suffix == ".toml" or (path.is_file() and "=" not in text):
-        source, field = f"--faults {path}", None
+        value: str | None = str(path)
         try:
             data: dict[str, Any] = load_toml(path)
         except InputError as exc:
@@ -114,9 +114,8 @@ def faults_from_spec(spec: str, base: FaultConfig | None = None) -> FaultConfig:
         if set(data) == {"faults"} and isinstance(data["faults"], dict):
             data = data["faults"]
     else:
-        source, field = "", "faults"
-        data = _parse_inline(text)
+        value, data = None, _parse_inline(text)
     # Check the keys as the user wrote them before merging (so the error names them).
-    model_from_mapping(FaultConfig, data, source, field=field)
+    model_from_mapping(FaultConfig, data, field="faults", value=value)
     merged = (base or FaultConfig()).model_dump() | data
-    return model_from_mapping(FaultConfig, merged, source, field=field)
+    return model_from_mapping(FaultConfig, merged, field="faults", value=value)
