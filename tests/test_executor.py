@@ -59,9 +59,9 @@ def _run_and_kill(executor, out, find_victim):
 
 @pytest.fixture(scope="module")
 def local_killed(tmp_path_factory):
-    ex = LocalExecutor(2)
-    out = tmp_path_factory.mktemp("local")
-    return _run_and_kill(ex, out, lambda: next(iter(ex.busy_pids), None))
+    with LocalExecutor(2) as ex:
+        out = tmp_path_factory.mktemp("local")
+        return _run_and_kill(ex, out, lambda: next(iter(ex.busy_pids), None))
 
 
 def test_local_worker_killed_mid_sweep_costs_a_retry_not_a_row(local_killed):
@@ -69,6 +69,19 @@ def test_local_worker_killed_mid_sweep_costs_a_retry_not_a_row(local_killed):
     assert result.retried == 1 and not result.errors
     ids = [r["trial_id"] for r in result.rows]
     assert sorted(ids) == [f"{i:06d}" for i in range(4)]
+
+
+def test_local_workers_serve_every_call_until_closed():
+    with LocalExecutor(2) as ex:
+        first = sorted(c.value for c in ex.imap_unordered(abs, range(-2, 2)))
+        pids = list(ex.worker_pids)
+        second = sorted(c.value for c in ex.imap_unordered(_fails_on_three, range(3)))
+        assert ex.worker_pids == pids and len(pids) == 2  # the same two processes
+        procs = [psutil.Process(pid) for pid in pids]
+        assert all(p.is_running() for p in procs)
+    assert (first, second) == ([0, 1, 1, 2], [0, 1, 2])
+    _, alive = psutil.wait_procs(procs, timeout=10.0)
+    assert alive == []  # close() ended them
 
 
 def test_local_executor_reports_errors_without_retrying():

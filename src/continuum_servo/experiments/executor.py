@@ -14,7 +14,9 @@ retried (a bug or bad input fails the same way again).
 
 - :class:`LocalExecutor`: spawned worker processes, one pipe each, one item at a time.
   A worker's death closes its pipe; its item goes back to the queue and a new worker
-  starts.
+  starts. Workers outlive one :meth:`~Executor.imap_unordered` call: the next call (the
+  next round of a sweep run in rounds) reuses them, imports and per-process caches
+  included, until :meth:`~Executor.close`.
 - :class:`RayExecutor`: Ray remote tasks (``max_retries`` system-failure retries, done
   by Ray itself). Without an address it starts a local Ray bound to 127.0.0.1 only,
   without a dashboard; ``address="auto"`` joins the cluster of this machine and
@@ -88,8 +90,12 @@ class Executor(ABC):
 # --------------------------------------------------------------------------- local
 
 
-def _pipe_worker(conn: Connection, fn: Callable[[Any], Any]) -> None:
-    """Worker process: answer each ``(index, item)`` on ``conn`` until None or EOF."""
+def _pipe_worker(conn: Connection) -> None:
+    """Worker process: answer each ``(index, fn, item)`` on ``conn`` until None or EOF.
+
+    ``fn`` comes with every item (pickled by reference: a name), so one worker serves
+    any number of calls with any functions.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us on Ctrl-C
     import cv2
 
@@ -101,7 +107,7 @@ def _pipe_worker(conn: Connection, fn: Callable[[Any], Any]) -> None:
             return
         if msg is None:
             return
-        index, item = msg
+        index, fn, item = msg
         try:
             reply = (index, fn(item), None)
         except Exception as exc:  # reported to the parent; the worker goes on
@@ -126,10 +132,11 @@ class LocalExecutor(Executor):
         self._ctx = mp.get_context("spawn")  # no fork: OpenCV's threads do not survive it
         self.worker_pids: list[int] = []  # every worker started
         self.busy_pids: tuple[int, ...] = ()  # workers running an item now (replaced whole)
+        self._parked: dict[Connection, Any] = {}  # idle workers kept for the next call
 
-    def _start(self, fn: Callable[[Any], Any]) -> tuple[Connection, Any]:
+    def _start(self) -> tuple[Connection, Any]:
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_pipe_worker, args=(child, fn), daemon=True)
+        proc = self._ctx.Process(target=_pipe_worker, args=(child,), daemon=True)
         proc.start()
         child.close()  # the worker's death must close the pipe's last write end
         assert proc.pid is not None
@@ -142,6 +149,7 @@ class LocalExecutor(Executor):
         attempts = [0] * len(items)
         workers: dict[Connection, Any] = {}
         busy: dict[Connection, int] = {}
+        finished = False
 
         def mark() -> None:
             self.busy_pids = tuple(workers[c].pid for c in busy if c in workers)
@@ -152,14 +160,14 @@ class LocalExecutor(Executor):
                 attempts[i] += 1
                 busy[conn] = i
                 try:
-                    conn.send((i, items[i]))
+                    conn.send((i, fn, items[i]))
                 except OSError:  # died since its last answer: recv sees EOF, i is retried
                     pass
             mark()
 
         try:
             for _ in range(min(self.jobs, len(items))):
-                conn, proc = self._start(fn)
+                conn, proc = self._take()
                 workers[conn] = proc
                 feed(conn)
             while busy:
@@ -177,15 +185,34 @@ class LocalExecutor(Executor):
                         else:
                             todo.appendleft(i)
                         if todo:
-                            conn, proc = self._start(fn)
+                            conn, proc = self._start()
                             workers[conn] = proc
                             feed(conn)
                         continue
                     yield Completed(index, value, error, attempts[index])
                     feed(conn)
+            finished = True
         finally:
             self.busy_pids = ()
-            self._stop(workers)
+            if finished:  # every worker is idle: keep them for the next call
+                self._parked.update(workers)
+            else:  # stopped early (closed, Ctrl-C): stop the items under way
+                self._stop(workers)
+
+    def _take(self) -> tuple[Connection, Any]:
+        """A parked worker that is still alive, else a new one."""
+        while self._parked:
+            conn, proc = self._parked.popitem()
+            if proc.is_alive():
+                return conn, proc
+            proc.join(timeout=1.0)
+            conn.close()
+        return self._start()
+
+    def close(self) -> None:
+        """Stop the parked workers."""
+        parked, self._parked = self._parked, {}
+        self._stop(parked)
 
     @staticmethod
     def _stop(workers: dict[Connection, Any]) -> None:
