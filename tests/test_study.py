@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -165,6 +166,8 @@ def test_sigterm_keeps_rows_and_marks_interrupted_then_resume_completes(tmp_path
     rows = len(csv_path.read_text().splitlines()) - 1
     rec = json.loads((out / "summary.json").read_text())["trials"][0]
     assert rec["interrupted"] is True
+    # "frames" counts the in-memory record's periods: the trial stopped at a period
+    # boundary, so the record and the CSV hold the same periods.
     assert 30 <= rec["frames"] == rows < 1800
     # Resume reruns the interrupted trial, shortened here through the saved study.
     study = json.loads((out / "study.json").read_text())
@@ -175,6 +178,52 @@ def test_sigterm_keeps_rows_and_marks_interrupted_then_resume_completes(tmp_path
     assert result.ran == [spec.trial_id]
     rec = json.loads((out / "summary.json").read_text())["trials"][0]
     assert rec["interrupted"] is False and rec["frames"] == 60
+
+
+def _signal_here(signum):
+    """Send ``signum`` to this process (the handlers must be the main thread's)."""
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers need the main thread")
+    os.kill(os.getpid(), signum)
+
+
+def test_a_signal_inside_a_period_ends_the_trial_after_that_period():
+    # A SIGTERM landing in the per-frame callback once raised there: the record then held
+    # a period more than the rows the callback wrote. Now it ends the trial at the
+    # period boundary. The signal comes before this callback writes its row.
+    from continuum_servo.experiments.study import trial_config
+    from continuum_servo.experiments.trial import Trial
+    from continuum_servo.signals import stop_on_signals
+
+    trial, rows = Trial(trial_config(TrialSpec(env="no-bend", seconds=1.0))), []
+
+    def on_frame(step, truth):
+        if len(rows) == 10:
+            _signal_here(signal.SIGTERM)
+        rows.append(step.t_s)
+
+    with stop_on_signals() as stopped:
+        record = trial.run(on_frame, stop=stopped)
+    assert stopped() and rows == list(record.t_s) and len(rows) == 11
+    assert len(trial.truths) == 11
+
+
+def test_run_one_trial_interrupted_inside_a_period_keeps_record_and_csv_equal(tmp_path):
+    # progress is called from inside the per-frame callback, after 30 periods.
+    from continuum_servo.experiments.study import run_one_trial
+
+    def progress(n):
+        _signal_here(signal.SIGTERM)
+
+    before = signal.getsignal(signal.SIGTERM)
+    spec = TrialSpec(env="no-bend", seconds=2.0)
+    summary, record = run_one_trial(spec, tmp_path, progress=progress)
+    with (tmp_path / "trials" / f"{spec.trial_id}.csv").open() as fh:
+        t_csv = [float(row["t_s"]) for row in csv.DictReader(fh)]
+    assert summary["interrupted"] is True
+    assert summary["frames"] == len(record.t_s) == len(t_csv) == 30
+    assert t_csv == pytest.approx(record.t_s, abs=1e-6)
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is given back
 
 
 @pytest.mark.parametrize(

@@ -7,8 +7,9 @@ Ctrl-C reaches the workers through the terminal; SIGTERM is forwarded to them; e
 way the trials under way keep their rows and report themselves interrupted, and the
 pool waits up to a minute for those reports.
 
-The signal handling of a trial (:func:`sigterm_raises`, :func:`signals_ignored`) is built
-on the project's one helper, :func:`continuum_servo.signals.handling_signals`.
+The pool's signal handling (:func:`sigterm_raises`) is built on the project's one helper,
+:func:`continuum_servo.signals.handling_signals`; a trial itself stops at a period
+boundary on :func:`continuum_servo.signals.stop_on_signals`.
 """
 
 from __future__ import annotations
@@ -19,13 +20,13 @@ import queue
 import signal
 import time
 from collections.abc import Callable, Sequence
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from typing import Any
 
 from continuum_servo.experiments.specs import TrialSpec
 from continuum_servo.signals import handling_signals
 
-__all__ = ["Interrupted", "TrialTask", "run_pool", "signals_ignored", "sigterm_raises"]
+__all__ = ["Interrupted", "TrialTask", "run_pool", "sigterm_raises"]
 
 TrialTask = Callable[[TrialSpec, Callable[[int], None]], tuple[dict[str, Any], Any]]
 """``task(spec, progress) -> (summary record, result)``: one trial, top-level (picklable)."""
@@ -33,7 +34,7 @@ Event = tuple[str, str, Any]
 
 
 class Interrupted(Exception):
-    """SIGTERM inside a trial, turned into an exception so that the logs close cleanly."""
+    """SIGTERM while the pool (or a sweep) waits, turned into an exception (as Ctrl-C is)."""
 
 
 def _raise_interrupted(signum: int, frame: Any) -> None:
@@ -43,11 +44,6 @@ def _raise_interrupted(signum: int, frame: Any) -> None:
 def sigterm_raises() -> AbstractContextManager[bool]:
     """SIGTERM raises :class:`Interrupted` for the duration (Ctrl-C raises already)."""
     return handling_signals(_raise_interrupted, (signal.SIGTERM,))
-
-
-def signals_ignored(active: bool) -> AbstractContextManager[bool]:
-    """After a stop request, let the record be saved before a second Ctrl-C can land."""
-    return handling_signals(signal.SIG_IGN) if active else nullcontext(False)
 
 
 def _worker(task: TrialTask, tasks: Any, results: Any) -> None:

@@ -31,12 +31,7 @@ from pydantic import Field
 
 from continuum_servo.config import FrozenModel
 from continuum_servo.errors import InputError
-from continuum_servo.experiments.pool import (
-    Interrupted,
-    run_pool,
-    signals_ignored,
-    sigterm_raises,
-)
+from continuum_servo.experiments.pool import run_pool
 from continuum_servo.experiments.specs import (
     PAPER_ALPHAS,
     PAPER_ENVS,
@@ -63,6 +58,7 @@ from continuum_servo.logs import (
     step_row,
     trial_csv_columns,
 )
+from continuum_servo.signals import stop_on_signals
 
 if TYPE_CHECKING:
     from continuum_servo.export.rerun_view import RerunOptions
@@ -103,10 +99,12 @@ def run_one_trial(
 ) -> tuple[dict[str, Any], TrialRecord]:
     """Run one trial, logging every frame to ``trials/<id>.csv`` as it goes.
 
-    Ctrl-C and SIGTERM end the trial early: the rows so far stay on disk and the
-    returned (and saved) summary has ``"interrupted": true``. The summary is computed
-    from the in-memory :class:`~continuum_servo.experiments.trial.TrialRecord` of the
-    periods that ran, the same periods the CSV holds.
+    Ctrl-C and SIGTERM end the trial early, at the end of the period under way (the
+    signal only sets a flag the trial asks after each period): the rows so far stay on
+    disk and the returned (and saved) summary has ``"interrupted": true``. The summary
+    is computed from the in-memory :class:`~continuum_servo.experiments.trial.TrialRecord`
+    of the periods that ran, the same periods the CSV holds. A further signal while the
+    summary is saved only sets the flag again.
 
     Parameters
     ----------
@@ -154,8 +152,8 @@ def run_one_trial(
     view = None if rerun is None else rerun.open(start_unix_ns=time.time_ns(), name=spec.trial_id)
     pending = 0
     started = time.perf_counter()
-    interrupted = False
-    with TrialCsvWriter(out / "trials" / f"{spec.trial_id}.csv", columns) as writer:
+    csv_path = out / "trials" / f"{spec.trial_id}.csv"
+    with stop_on_signals() as stopped, TrialCsvWriter(csv_path, columns) as writer:
 
         def on_frame(step: Any, truth: Any) -> None:
             nonlocal pending
@@ -186,10 +184,7 @@ def run_one_trial(
                 pending = 0
 
         try:
-            with sigterm_raises():
-                trial.run(on_frame)
-        except (KeyboardInterrupt, Interrupted):
-            interrupted = True
+            trial.run(on_frame, stop=stopped)
         finally:
             if vw is not None:
                 vw.close()
@@ -197,7 +192,8 @@ def run_one_trial(
                 recorder.close()
             if view is not None:
                 view.close()
-    with signals_ignored(interrupted):
+        writer.close()  # the CSV complete on disk before its summary is
+        interrupted = stopped()
         if progress is not None and pending:
             progress(pending)
         result = trial.record()

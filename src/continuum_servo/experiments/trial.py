@@ -427,8 +427,15 @@ class Trial:
         self.wall_s = 0.0
         self.render_s = 0.0
 
-    def run(self, on_frame: FrameCallback | None = None) -> TrialRecord:
-        """Run every period (see :func:`run_trial`); returns :meth:`record`."""
+    def run(
+        self, on_frame: FrameCallback | None = None, *, stop: Callable[[], bool] | None = None
+    ) -> TrialRecord:
+        """Run every period (see :func:`run_trial`); returns :meth:`record`.
+
+        ``stop()`` (e.g. :func:`continuum_servo.signals.stop_on_signals`'s) is asked after
+        each period's ``on_frame``: True ends the trial there, at a period boundary, so
+        that the record and whatever ``on_frame`` wrote hold the same periods.
+        """
         sim, clock = self.sim, time.perf_counter
         q = np.zeros(self.env.section.n_tendons)
         start = clock()
@@ -457,6 +464,8 @@ class Trial:
                 self.truths.append(truth)
                 if on_frame is not None:
                     on_frame(step, truth)
+                if stop is not None and stop():
+                    break
                 if k + 1 < self.n_frames:
                     t_render = clock()
                     delivery = sim.step_delivery(q)
