@@ -12,6 +12,10 @@ The points come from parameter specifications (``--param`` or a TOML file):
   holds exactly one point, in an independent random order per parameter.
 
 Grid values and the hypercube's points are crossed (every grid point with every sample).
+Trials are numbered in the design's ``order``: ``"point"`` (each environment point with
+every estimator in turn) or ``"estimator"`` (every trial of the first estimator variant,
+then the next; within one, sample by sample, each sample with every grid point), so
+that a sweep cut short holds whole estimators, each with its grid points balanced.
 Every trial runs :func:`~continuum_servo.experiments.trial.run_trial` in the environment
 ``env`` with the parameters set, and gives one row of the table (:data:`RESULT_COLUMNS`).
 
@@ -37,7 +41,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -52,6 +56,9 @@ from continuum_servo.experiments.summary import trial_summary
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text
 from continuum_servo.sim import Environment, load_environment
+
+if typing.TYPE_CHECKING:
+    from continuum_servo.experiments.trial import TrialConfig
 
 __all__ = [
     "ESTIMATOR_CHOICES",
@@ -68,6 +75,7 @@ __all__ = [
     "run_sweep",
     "run_sweep_trial",
     "sweep_points",
+    "sweep_trial_config",
     "sweep_trials",
 ]
 
@@ -276,6 +284,8 @@ class SweepDesign(FrozenModel):
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(15.0, gt=0.0, le=3600.0)
+    order: Literal["point", "estimator"] = "point"
+    plant: Literal["effects", "physics"] | None = None
 
     @field_validator("params")
     @classmethod
@@ -386,11 +396,10 @@ def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
                 point[name] = _typed(name, spec.low + float(u) * (spec.high - spec.low))
             samples.append(point)
     grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
-    return [
-        {**dict(zip(grid, combo, strict=True)), **s}
-        for combo in itertools.product(*grids)
-        for s in samples
-    ]
+    combos = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grids)]
+    if design.order == "estimator":  # sample-major: a cut-short sweep stays grid-balanced
+        return [{**c, **s} for s in samples for c in combos]
+    return [{**c, **s} for c in combos for s in samples]
 
 
 def _typed(name: str, value: float | str) -> Any:
@@ -416,9 +425,10 @@ class SweepTrial(FrozenModel):
     task: str = "target"
     seed: int = 0
     seconds: float = 15.0
+    plant: Literal["effects", "physics"] | None = None
 
     def spec(self) -> TrialSpec:
-        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
+        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration, plant)."""
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
@@ -426,22 +436,30 @@ class SweepTrial(FrozenModel):
             task=self.task,
             seed=self.seed,
             seconds=self.seconds,
+            plant=self.plant,
         )
 
 
 def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
-    """All trials of a design in a stable order (point, estimator, alpha, task, seed)."""
+    """All trials of a design in a stable order.
+
+    ``order="point"``: point, estimator, alpha, task, seed; ``order="estimator"``:
+    estimator, alpha, point (sample-major, :func:`sweep_points`), task, seed.
+    """
     variants = [
         (e, a) for e in design.estimators for a in (design.alphas if e == "iir" else (1.0,))
     ]
     env = design.env
     if env.endswith(".toml"):
         env = str(Path(env).resolve())  # workers may start elsewhere
+    points = sweep_points(design)
+    if design.order == "estimator":
+        combos = ((p, v) for v in variants for p in points)
+    else:
+        combos = ((p, v) for p in points for v in variants)
     trials = []
-    for point in sweep_points(design):
-        for (estimator, alpha), task, k in itertools.product(
-            variants, design.tasks, range(design.seeds)
-        ):
+    for point, (estimator, alpha) in combos:
+        for task, k in itertools.product(design.tasks, range(design.seeds)):
             trials.append(
                 SweepTrial(
                     trial_id=f"{len(trials):06d}",
@@ -452,13 +470,15 @@ def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
                     task=task,
                     seed=design.first_seed + k,
                     seconds=design.seconds,
+                    plant=design.plant,
                 )
             )
     return trials
 
 
-def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
-    """``env`` (preset or file) with the point's parameters set; bad value: InputError."""
+def environment_for(env: str, point: Mapping[str, Any], plant: str | None = None) -> Environment:
+    """``env`` (preset or file) with the point's parameters set, simulated by ``plant``
+    (None: the environment's own); bad value: InputError."""
     base = load_environment(env)
     data = base.model_dump()
     texture = None
@@ -479,13 +499,21 @@ def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
             out = out.with_texture(Path(texture).resolve())
         except InputError as exc:  # the field texture of the environment: the parameter's
             raise InputError(exc.detail, field="params", value="texture") from None
-    return out
+    return out.with_plant(plant)
 
 
 def _set(data: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
     for key in path[:-1]:
         data = data[key]
     data[path[-1]] = value
+
+
+def sweep_trial_config(trial: SweepTrial) -> tuple[TrialSpec, TrialConfig]:
+    """The study's spec of a sweep trial and the config that runs it: the spec's, in the
+    environment with the point's parameters and the trial's plant."""
+    env = environment_for(trial.env, trial.point, trial.plant)
+    spec = trial.spec()
+    return spec, trial_config(spec).model_copy(update={"env": env})
 
 
 def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
@@ -499,9 +527,8 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     from continuum_servo.experiments.trial import run_trial
 
     started = time.perf_counter()
-    env = environment_for(trial.env, trial.point)
-    spec = trial.spec()
-    cfg = trial_config(spec).model_copy(update={"env": env})
+    spec, cfg = sweep_trial_config(trial)
+    env = cfg.env
     record = run_trial(cfg)
     summary = trial_summary(spec, record, env.camera.fps)
     error = summary.get("theta_hat_error_final_deg")
@@ -532,8 +559,15 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
 
 
 def design_fingerprint(trials: Sequence[SweepTrial]) -> str:
-    """SHA-256 of the trials' canonical JSON: two designs with the same trials match."""
-    blob = json.dumps([t.model_dump(mode="json") for t in trials], sort_keys=True)
+    """SHA-256 of the trials' canonical JSON: two designs with the same trials match.
+
+    A trial without a ``plant`` is written without the key, as before the plant existed,
+    so that folders of those sweeps still resume.
+    """
+    dumps = [
+        t.model_dump(mode="json", exclude={"plant"} if t.plant is None else None) for t in trials
+    ]
+    blob = json.dumps(dumps, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -627,7 +661,7 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
     """Trials of the design, every environment checked, the folder checked or created."""
     trials = sweep_trials(design)
     for point in {json.dumps(t.point, sort_keys=True): t.point for t in trials}.values():
-        environment_for(trials[0].env, point)
+        environment_for(trials[0].env, point, design.plant)
     fingerprint = design_fingerprint(trials)
     saved = out / "sweep.json"
     if resume:
@@ -671,12 +705,27 @@ def load_design(out: str | Path) -> SweepDesign:
     return model_from_mapping(SweepDesign, data, str(path))
 
 
+def _only(trials: Sequence[SweepTrial], names: Sequence[str]) -> list[SweepTrial]:
+    """The trials ``--only-estimator`` picks (by name or label); an unknown one: InputError."""
+    from continuum_servo.experiments.sweep_report import estimator_label
+
+    labels = [estimator_label({"estimator": t.estimator, "alpha": t.alpha}) for t in trials]
+    known = {t.estimator for t in trials} | set(labels)
+    for name in names:
+        if name not in known:
+            listed = ", ".join(sorted(known))
+            raise InputError(f"{name!r} is not in the design ({listed})", field="only_estimator")
+    return [t for t, lb in zip(trials, labels, strict=True) if t.estimator in names or lb in names]
+
+
 def run_sweep(
     design: SweepDesign,
     out_dir: str | Path,
     executor: Executor,
     *,
     resume: bool = False,
+    only_estimators: Sequence[str] | None = None,
+    max_trials: int | None = None,
     show_progress: bool = True,
     report: bool = True,
 ) -> SweepResult:
@@ -691,6 +740,13 @@ def run_sweep(
         Where the trials run (:func:`~continuum_servo.experiments.executor.make_executor`).
     resume : bool
         Run only the trials without a row.
+    only_estimators : sequence of str, optional
+        Run only the trials of these estimators of the design now (``--only-estimator``),
+        each a name (``iir``: every alpha) or a variant's label (``iir_a0.95``); the
+        others' trials stay without a row for a later ``--resume``. None: every trial.
+    max_trials : int, optional
+        Run at most this many of the trials without a row now, the first in the design's
+        order (``--max-trials``). None: all.
     show_progress : bool
         A progress bar over the trials' frames.
     report : bool
@@ -704,9 +760,15 @@ def run_sweep(
         written either way.
     """
     out = Path(out_dir)
+    if max_trials is not None and max_trials < 1:
+        raise InputError(f"must be >= 1, got {max_trials}", field="max_trials")
+    keep = None  # checked before the folder is touched
+    if only_estimators:
+        keep = {t.trial_id for t in _only(sweep_trials(design), only_estimators)}
     trials = _prepare(design, out, resume)
     done = {k: v for k, v in read_rows(out).items() if k in {t.trial_id for t in trials}}
-    todo = [t for t in trials if t.trial_id not in done]
+    todo = [t for t in trials if t.trial_id not in done and (keep is None or t.trial_id in keep)]
+    todo = todo[:max_trials]
     log = _RowLog(out / "rows.jsonl", set(done))
     started = time.perf_counter()
     errors: dict[str, str] = {}
