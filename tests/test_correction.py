@@ -31,8 +31,53 @@ def _feed(est, matrix, rng, n=200, noise_px=0.0, step_px=3.0):
 
 
 def test_names_are_registered():
+    from continuum_servo import adaptation, correction
+
     assert set(CORRECTION_NAMES) == {"vector", "affine", "auto"}
     assert ALL_ESTIMATOR_NAMES == ("none", "iir", "kalman", "vector", "affine", "auto")
+    # Each registry is keyed by exactly its names, in their order.
+    assert tuple(adaptation._REGISTRY) == adaptation.ESTIMATOR_NAMES
+    assert tuple(correction._REGISTRY) == CORRECTION_NAMES
+    registry = {**adaptation._REGISTRY, **correction._REGISTRY}
+    assert [type(make_estimator(n)) for n in ALL_ESTIMATOR_NAMES] == [
+        registry[n][1] for n in ALL_ESTIMATOR_NAMES
+    ]
+
+
+_NAMES_SEEN = """
+import importlib, json, sys
+from typing import get_args
+for module in sys.argv[1:]:
+    importlib.import_module(module)
+from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES
+from continuum_servo.experiments.specs import STUDY_ESTIMATORS
+from continuum_servo.experiments.trial import TrialConfig
+trial = get_args(TrialConfig.model_fields["estimator"].annotation)
+print(json.dumps([ALL_ESTIMATOR_NAMES, trial, STUDY_ESTIMATORS]))
+"""
+
+
+@pytest.mark.parametrize(
+    "first",
+    [
+        ["continuum_servo.correction"],
+        ["continuum_servo.cli"],
+        ["continuum_servo.experiments.specs", "continuum_servo.estimate_file"],
+    ],
+)
+def test_estimator_names_do_not_depend_on_import_order(first):
+    # A fresh interpreter importing the package in another order sees the same names:
+    # they are fixed in adaptation and correction, not gathered as modules import.
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _NAMES_SEEN, *first], capture_output=True, text=True, check=True
+    )
+    names, trial, study = json.loads(out.stdout)
+    assert names == trial == ["none", "iir", "kalman", "vector", "affine", "auto"]
+    assert study == ["iir", "none", "kalman", "broyden", "vector", "affine", "auto"]
 
 
 @pytest.mark.parametrize("name", CORRECTION_NAMES)

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -43,6 +43,7 @@ from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.correction import (
     CORRECTION_NAMES,
     CorrectionEstimator,
+    CorrectionName,
     make_correction_estimator,
 )
 from continuum_servo.errors import InputError
@@ -52,6 +53,7 @@ __all__ = [
     "ALL_ESTIMATOR_NAMES",
     "DEFAULT_ALPHA",
     "ESTIMATOR_NAMES",
+    "EstimatorName",
     "IIREstimator",
     "IIRParams",
     "KalmanEstimator",
@@ -420,15 +422,19 @@ class KalmanEstimator(OrientationEstimator):
         self._last_gain: float | None = None
 
 
+_RotationName = Literal["none", "iir", "kalman"]
+EstimatorName = Literal[_RotationName, CorrectionName]
+"""Every estimator :func:`make_estimator` builds, by name: the one list, fixed here and
+in :mod:`continuum_servo.correction` (nothing is added as modules import)."""
+ESTIMATOR_NAMES: tuple[str, ...] = get_args(_RotationName)
+"""The rotation estimators (the paper's filters)."""
+ALL_ESTIMATOR_NAMES: tuple[str, ...] = get_args(EstimatorName)
+"""Every estimator :func:`make_estimator` builds, the gain-compensating ones last."""
 _REGISTRY: dict[str, tuple[type[MeasurementParams], type[OrientationEstimator]]] = {
     "none": (MeasurementParams, NoCorrection),
     "iir": (IIRParams, IIREstimator),
     "kalman": (KalmanParams, KalmanEstimator),
-}
-ESTIMATOR_NAMES: tuple[str, ...] = tuple(_REGISTRY)
-"""The rotation estimators (the paper's filters)."""
-ALL_ESTIMATOR_NAMES: tuple[str, ...] = (*ESTIMATOR_NAMES, *CORRECTION_NAMES)
-"""Every estimator :func:`make_estimator` builds, the gain-compensating ones last."""
+}  # keyed by ESTIMATOR_NAMES (tests/test_correction.py checks it)
 
 
 def make_estimator(name: str, **params: Any) -> OrientationEstimator | CorrectionEstimator:

@@ -38,7 +38,7 @@ import cmath
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,6 +56,7 @@ __all__ = [
     "AutoEstimator",
     "AutoParams",
     "CorrectionEstimator",
+    "CorrectionName",
     "CorrectionParams",
     "MeasurementWindow",
     "VectorEstimator",
@@ -785,12 +786,14 @@ class AutoEstimator(CorrectionEstimator):
         return True
 
 
+CorrectionName = Literal["vector", "affine", "auto"]
+"""The gain-compensating estimators, by name (the one list of them)."""
+CORRECTION_NAMES: tuple[str, ...] = get_args(CorrectionName)
 _REGISTRY: dict[str, tuple[type[CorrectionParams], type[CorrectionEstimator]]] = {
     "vector": (VectorParams, VectorEstimator),
     "affine": (AffineParams, AffineEstimator),
     "auto": (AutoParams, AutoEstimator),
-}
-CORRECTION_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+}  # keyed by CORRECTION_NAMES (tests/test_correction.py checks it)
 
 
 def make_correction_estimator(name: str, **params: Any) -> CorrectionEstimator:

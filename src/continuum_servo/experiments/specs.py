@@ -18,8 +18,9 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import Field, field_validator
 
-from continuum_servo.adaptation import DEFAULT_ALPHA
+from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES, DEFAULT_ALPHA
 from continuum_servo.config import FrozenModel, model_from_mapping
+from continuum_servo.correction import CorrectionName
 from continuum_servo.errors import InputError
 
 if TYPE_CHECKING:
@@ -42,10 +43,10 @@ __all__ = [
 
 PAPER_ENVS = ("no-bend", "one-bend", "two-bend")
 PAPER_ALPHAS = (1.0, 0.95, 0.75, 0.5)
-StudyEstimator = Literal["iir", "none", "kalman", "broyden", "vector", "affine", "auto"]
+StudyEstimator = Literal["iir", "none", "kalman", "broyden", CorrectionName]
 """What a trial of the study runs: the paper's IIR, none, the Kalman filter, Broyden, or
 one of the gain-compensating estimators (:mod:`continuum_servo.correction`)."""
-ExtraEstimator = Literal["kalman", "broyden", "vector", "affine", "auto"]
+ExtraEstimator = Literal["kalman", "broyden", CorrectionName]
 """The variants a study may add beside the paper's IIR (``reproduce --estimator``)."""
 STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
 EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
@@ -202,7 +203,7 @@ def trial_config(spec: TrialSpec) -> TrialConfig:
     }
     if spec.estimator == "iir":
         kw.update(estimator="iir", alpha=spec.alpha, estimator_params=spec.estimator_params)
-    elif spec.estimator in ("none", "kalman", "vector", "affine", "auto"):
+    elif spec.estimator in ALL_ESTIMATOR_NAMES:
         kw.update(estimator=spec.estimator, estimator_params=spec.estimator_params)
     else:
         kw.update(estimator="none", jacobian="broyden")

@@ -27,6 +27,7 @@ from pydantic import Field, field_validator, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
+    EstimatorName,
     KalmanEstimator,
     OrientationEstimator,
     kalman_steady_state,
@@ -141,7 +142,7 @@ class TrialConfig(FrozenModel):
     """
 
     env: str | Environment = "one-bend"
-    estimator: Literal["none", "iir", "kalman", "vector", "affine", "auto"] = "iir"
+    estimator: EstimatorName = "iir"
     alpha: float | None = Field(None, ge=0.0, le=1.0)
     estimator_params: dict[str, Any] = Field(default_factory=dict)
     jacobian: Literal["model", "broyden"] = "model"
