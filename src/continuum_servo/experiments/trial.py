@@ -27,6 +27,7 @@ from pydantic import Field, field_validator, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
+    EstimatorName,
     KalmanEstimator,
     OrientationEstimator,
     kalman_steady_state,
@@ -141,7 +142,7 @@ class TrialConfig(FrozenModel):
     """
 
     env: str | Environment = "one-bend"
-    estimator: Literal["none", "iir", "kalman", "vector", "affine", "auto"] = "iir"
+    estimator: EstimatorName = "iir"
     alpha: float | None = Field(None, ge=0.0, le=1.0)
     estimator_params: dict[str, Any] = Field(default_factory=dict)
     jacobian: Literal["model", "broyden"] = "model"
@@ -188,11 +189,13 @@ class TrialConfig(FrozenModel):
             env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
         if self.task == "sequence":
             if env.scene.marker != "aruco":
-                raise InputError(f"--task sequence: needs ArUco markers, not {env.scene.marker!r}")
+                raise InputError(
+                    f"needs ArUco markers, not {env.scene.marker!r}", field="task", value="sequence"
+                )
             layout = {"marker_offset_px": SEQUENCE_LAYOUT_PX[0]}
             layout["sequence_offsets_px"] = SEQUENCE_LAYOUT_PX[1:]
             scene = model_from_mapping(
-                SceneConfig, {**env.scene.model_dump(), **layout}, "--task sequence"
+                SceneConfig, {**env.scene.model_dump(), **layout}, field="task", value="sequence"
             )
             env = env.model_copy(update={"scene": scene})
         return env
@@ -425,8 +428,15 @@ class Trial:
         self.wall_s = 0.0
         self.render_s = 0.0
 
-    def run(self, on_frame: FrameCallback | None = None) -> TrialRecord:
-        """Run every period (see :func:`run_trial`); returns :meth:`record`."""
+    def run(
+        self, on_frame: FrameCallback | None = None, *, stop: Callable[[], bool] | None = None
+    ) -> TrialRecord:
+        """Run every period (see :func:`run_trial`); returns :meth:`record`.
+
+        ``stop()`` (e.g. :func:`continuum_servo.signals.stop_on_signals`'s) is asked after
+        each period's ``on_frame``: True ends the trial there, at a period boundary, so
+        that the record and whatever ``on_frame`` wrote hold the same periods.
+        """
         sim, clock = self.sim, time.perf_counter
         q = np.zeros(self.env.section.n_tendons)
         start = clock()
@@ -455,6 +465,8 @@ class Trial:
                 self.truths.append(truth)
                 if on_frame is not None:
                     on_frame(step, truth)
+                if stop is not None and stop():
+                    break
                 if k + 1 < self.n_frames:
                     t_render = clock()
                     delivery = sim.step_delivery(q)
