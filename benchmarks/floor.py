@@ -97,15 +97,21 @@ def capture_cv2_calls() -> Iterator[CallLog]:
         cv2.aruco.ArucoDetector = detector_cls
 
 
-def replay_floor_s(log: CallLog, repeats: int = 5) -> dict[str, float]:
-    """Best-of-``repeats`` wall time of replaying every recorded call, per call name, s."""
+def replay_floor_s(
+    log: CallLog, repeats: int = 5, clock: Callable[[], float] = time.perf_counter
+) -> dict[str, float]:
+    """Best-of-``repeats`` time of replaying every recorded call, per call name, s.
+
+    ``clock`` is wall time by default; ``time.process_time`` gives CPU time, which the
+    other processes of a shared machine do not inflate as much.
+    """
     best: dict[str, float] = {}
     for name, calls in log.calls.items():
         times = []
         for _ in range(repeats):
-            start = time.perf_counter()
+            start = clock()
             for fn, args, kwargs in calls:
                 fn(*args, **kwargs)
-            times.append(time.perf_counter() - start)
+            times.append(clock() - start)
         best[name] = min(times)
     return best

@@ -205,7 +205,8 @@ def limit_step(
 def saturate(vec: ArrayLike, max_norm: float) -> NDArray[np.float64]:
     """Scale ``vec`` down to norm ``max_norm`` if it is longer; direction kept."""
     v = np.asarray(vec, dtype=np.float64)
-    n = float(np.linalg.norm(v))
+    flat = v.ravel()
+    n = math.sqrt(float(flat @ flat))  # np.linalg.norm's own sqrt(x . x), without its checks
     return v * (max_norm / n) if n > max_norm else v.copy()
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -394,6 +394,9 @@ def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
 class Trial:
     """One trial being run: the loop, the simulator and every period so far.
 
+    :attr:`steps` keeps every period's :class:`~continuum_servo.loop.LoopStep` without
+    its frame (``frame=None``); the frame goes to ``on_frame`` while its period runs.
+
     :func:`run_trial` is ``Trial(config).run(on_frame)``; a caller that may be
     interrupted (the study, on Ctrl-C or SIGTERM) keeps the :class:`Trial` and takes
     :meth:`record` of the periods that ran.
@@ -461,7 +464,9 @@ class Trial:
                     faults="+".join(sim.active),
                     true_matrix=true_m,
                 )
-                self.steps.append(step)
+                # kept without its frame: a 70 s trial's frames would hold 320 MB (960 in
+                # colour), and the fresh pages of each new frame cost the kernel time
+                self.steps.append(replace(step, frame=None))
                 self.truths.append(truth)
                 if on_frame is not None:
                     on_frame(step, truth)

@@ -244,7 +244,7 @@ class FeatureTracker:
         h, w = shape
         b = self.config.border_px
         self._lo = float(b)
-        self._hi_x, self._hi_y = float(w - 1 - b), float(h - 1 - b)
+        self._hi = np.array([w - 1 - b, h - 1 - b], dtype=np.float64)  # (x, y)
         self._centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         self._border_mask = np.zeros(shape, dtype=np.uint8)
         self._border_mask[b : h - b, b : w - b] = 255
@@ -263,8 +263,7 @@ class FeatureTracker:
             fb_err = np.hypot(d[:, 0], d[:, 1])
             good &= (status_back.ravel() == 1) & (fb_err < c.fb_check)
         pc = p1.reshape(-1, 2)
-        x, y = pc[:, 0], pc[:, 1]
-        good &= (x >= self._lo) & (x <= self._hi_x) & (y >= self._lo) & (y <= self._hi_y)
+        good &= ((pc >= self._lo) & (pc <= self._hi)).all(axis=1)  # inside the border
         pp = p0.reshape(-1, 2)[good]
         pc = pc[good]
         ids = self._ids[good]
