@@ -354,3 +354,30 @@ def test_new_estimators_run_in_a_sweep_selected_by_name_or_label(tmp_path, capsy
     summary = (out / "summary.md").read_text()
     for label in labels:
         assert f"| {label} | 2 |" in summary, label
+
+
+def test_uncrossed_grid_points_each_get_their_own_hypercube_points():
+    design = SweepDesign(
+        params={
+            "roll_deg": parse_param("roll_deg=-180:180:90")[1],
+            "mu": parse_param("mu=0.1:0.3")[1],
+            "noise_std": parse_param("noise_std=0:8")[1],
+        },
+        samples=3,
+        cross=False,
+        order="estimator",
+    )
+    points = sweep_points(design)
+    assert len(points) == 4 * 3  # not crossed: samples x grid points
+    assert sorted(p["roll_deg"] for p in points) == sorted([-180.0, -90.0, 0.0, 90.0] * 3)
+    for name, (lo, hi) in (("mu", (0.1, 0.3)), ("noise_std", (0.0, 8.0))):
+        strata = sorted(math.floor((p[name] - lo) / (hi - lo) * 12) for p in points)
+        assert strata == list(range(12)), name  # one hypercube of 12 points
+    # Sample-major: each run of 4 covers the roll grid once, at 4 other settings.
+    for start in range(0, 12, 4):
+        block = points[start : start + 4]
+        assert [p["roll_deg"] for p in block] == [-180.0, -90.0, 0.0, 90.0]
+        assert len({p["mu"] for p in block}) == 4
+    by_point = sweep_points(design.model_copy(update={"order": "point"}))
+    assert sorted(map(str, by_point)) == sorted(map(str, points))
+    assert [p["roll_deg"] for p in by_point[:3]] == [-180.0] * 3

@@ -11,7 +11,9 @@ The points come from parameter specifications (``--param`` or a TOML file):
   ``samples`` points: each range is cut into ``samples`` equal strata and every stratum
   holds exactly one point, in an independent random order per parameter.
 
-Grid values and the hypercube's points are crossed (every grid point with every sample).
+Grid values and the hypercube's points are crossed (every grid point with every sample),
+or, with ``cross = false``, each grid point gets samples of its own from one larger
+hypercube (a roll grid with every trial at different physical parameters).
 Trials are numbered in the design's ``order``: ``"point"`` (each environment point with
 every estimator in turn) or ``"estimator"`` (every trial of the first estimator variant,
 then the next; within one, sample by sample, each sample with every grid point), so
@@ -271,7 +273,10 @@ class SweepDesign(FrozenModel):
 
     ``params`` maps a parameter name (:data:`PARAMETERS`) to its values or range;
     ``samples`` is the number of Latin-hypercube points over the ranges (required when a
-    range is given); ``design_seed`` seeds the hypercube.
+    range is given); ``design_seed`` seeds the hypercube; ``cross`` crosses the grid
+    with the samples, or gives each grid point samples of its own (:func:`sweep_points`);
+    ``order`` numbers the trials (:func:`sweep_trials`); ``plant`` simulates every trial
+    with that plant (None: the environment's).
     """
 
     env: str = "one-bend"
@@ -285,6 +290,7 @@ class SweepDesign(FrozenModel):
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(15.0, gt=0.0, le=3600.0)
     order: Literal["point", "estimator"] = "point"
+    cross: bool = True
     plant: Literal["effects", "physics"] | None = None
 
     @field_validator("params")
@@ -376,17 +382,29 @@ def design_from_file(path: str | Path) -> dict[str, Any]:
 
 
 def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
-    """The design's environment points: grid values crossed with the hypercube's samples."""
+    """The design's environment points: grid values with the hypercube's samples.
+
+    ``cross=True``: every grid point with every one of the ``samples`` points.
+    ``cross=False``: each grid point with its own ``samples`` points, all drawn from one
+    hypercube of ``samples x (grid points)`` points (the ``j``-th point of grid point
+    ``c`` is the hypercube's row ``j C + c``), so that no two trials of a variant share
+    the ranges' values.
+    """
     names = [n for n in PARAMETERS if n in design.params]
     grid = [n for n in names if not design.params[n].is_range]
     ranges = [n for n in names if design.params[n].is_range]
     if ranges and design.samples is None:
         raise InputError(f"required to sample the range of {ranges[0]}", field="samples")
+    grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
+    combos = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grids)]
     samples: list[dict[str, Any]] = [{}]
     if ranges:
         assert design.samples is not None
+        n_points = design.samples * (1 if design.cross else len(combos))
+        if n_points > 100_000:
+            raise InputError(f"{n_points} hypercube points is too many", field="samples")
         rng = np.random.default_rng(design.design_seed)
-        unit = latin_hypercube(design.samples, len(ranges), rng)
+        unit = latin_hypercube(n_points, len(ranges), rng)
         samples = []
         for row in unit:
             point: dict[str, Any] = {}
@@ -395,8 +413,12 @@ def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
                 assert spec.low is not None and spec.high is not None
                 point[name] = _typed(name, spec.low + float(u) * (spec.high - spec.low))
             samples.append(point)
-    grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
-    combos = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grids)]
+    if ranges and not design.cross:
+        c_n, s_n = len(combos), design.samples or 1
+        pairs = [(j, c) for j in range(s_n) for c in range(c_n)]
+        if design.order != "estimator":
+            pairs.sort(key=lambda jc: (jc[1], jc[0]))
+        return [{**combos[c], **samples[j * c_n + c]} for j, c in pairs]
     if design.order == "estimator":  # sample-major: a cut-short sweep stays grid-balanced
         return [{**c, **s} for s in samples for c in combos]
     return [{**c, **s} for c in combos for s in samples]
