@@ -180,6 +180,35 @@ def test_sigterm_keeps_rows_and_marks_interrupted_then_resume_completes(tmp_path
     assert rec["interrupted"] is False and rec["frames"] == 60
 
 
+def test_shared_run_fields_are_declared_once_and_keep_the_files_key_order():
+    from typing import get_args
+
+    from continuum_servo.experiments import fields
+    from continuum_servo.experiments.trial import TrialConfig
+    from continuum_servo.tasks import DEFAULT_MOTION, TASKS
+
+    assert fields.DEFAULT_MOTION_TEXT == DEFAULT_MOTION
+    assert get_args(get_args(fields.Task)[0]) == TASKS
+    models = (TrialConfig, TrialSpec, StudyConfig)
+    for name in ("estimator_params", "task", "dwell_s", "motion", "target", "seconds"):
+        infos = [m.model_fields[name] for m in models]
+        assert len({repr((i.annotation, i.metadata)) for i in infos}) == 1, name
+    assert [m().target for m in (TrialConfig, StudyConfig)] == ["marker", "marker"]
+    for bad in ({"dwell_s": 0}, {"motion": "sine:x"}, {"target": "patch:"}, {"seconds": 4e3}):
+        for model in models:
+            with pytest.raises(ValueError, match=next(iter(bad))):
+                model(**({"env": "no-bend"} if model is TrialSpec else {}), **bad)
+    # The field order is the key order of study.json and of each trial's config.
+    assert list(TrialSpec.model_fields) == [
+        *("env", "estimator", "alpha", "estimator_params", "task", "dwell_s", "motion"),
+        *("seed", "seconds", "texture", "faults", "plant", "target"),
+    ]
+    assert list(StudyConfig.model_fields) == [
+        *("envs", "alphas", "estimators", "estimator_params", "task", "dwell_s", "motion"),
+        *("seeds", "first_seed", "seconds", "texture", "faults", "plant", "target"),
+    ]
+
+
 def _signal_here(signum):
     """Send ``signum`` to this process (the handlers must be the main thread's)."""
     if threading.current_thread() is not threading.main_thread():

@@ -22,6 +22,17 @@ from continuum_servo.adaptation import ALL_ESTIMATOR_NAMES, DEFAULT_ALPHA
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.correction import CorrectionName
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.fields import (
+    DwellS,
+    EstimatorParams,
+    FaultsText,
+    MotionText,
+    Plant,
+    Seconds,
+    TargetText,
+    Task,
+    TextureText,
+)
 
 if TYPE_CHECKING:
     from continuum_servo.experiments.trial import TrialConfig
@@ -52,20 +63,6 @@ STUDY_ESTIMATORS: tuple[str, ...] = get_args(StudyEstimator)
 EXTRA_ESTIMATORS: tuple[str, ...] = get_args(ExtraEstimator)
 
 
-def _target_syntax(v: str) -> str:
-    """A ``--target`` that parses (the validator TrialSpec and StudyConfig share)."""
-    from continuum_servo.vision.patch import checked_target
-
-    return checked_target(v)
-
-
-def _motion_syntax(v: str) -> str:
-    """A ``--motion`` that parses (the validator TrialSpec and StudyConfig share)."""
-    from continuum_servo.tasks import checked_motion
-
-    return checked_motion(v)
-
-
 class TrialSpec(FrozenModel):
     """One trial of a study.
 
@@ -76,22 +73,21 @@ class TrialSpec(FrozenModel):
     ``estimator_params`` are the estimator's further parameters (``--estimator-param``).
     """
 
+    # The shared fields' types, bounds and defaults: experiments.fields (the order here
+    # is the key order of the trial's config in its files).
     env: str
     estimator: StudyEstimator = "iir"
     alpha: float = Field(DEFAULT_ALPHA, ge=0.0, le=1.0)
-    estimator_params: dict[str, Any] = Field(default_factory=dict)
-    task: Literal["target", "sequence", "track"] = "target"
-    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
-    motion: str = "sine:40:0.25:0"
+    estimator_params: EstimatorParams
+    task: Task
+    dwell_s: DwellS
+    motion: MotionText
     seed: int = Field(0, ge=0)
-    seconds: float = Field(70.0, gt=0.0, le=3600.0)
-    texture: str | None = None
-    faults: str | None = None
-    plant: Literal["effects", "physics"] | None = None
-    target: str = "marker"
-
-    _target_syntax = field_validator("target")(_target_syntax)
-    _motion_syntax = field_validator("motion")(_motion_syntax)
+    seconds: Seconds = 70.0
+    texture: TextureText
+    faults: FaultsText
+    plant: Plant
+    target: TargetText
 
     @property
     def effective_alpha(self) -> float | None:
@@ -110,23 +106,21 @@ class TrialSpec(FrozenModel):
 class StudyConfig(FrozenModel):
     """The study's grid: every env x alpha (IIR), plus each extra estimator per env, x seeds."""
 
+    # The shared fields as in TrialSpec (the order here is the key order of study.json).
     envs: tuple[str, ...] = PAPER_ENVS
     alphas: tuple[float, ...] = PAPER_ALPHAS
     estimators: tuple[ExtraEstimator, ...] = ()
-    estimator_params: dict[str, Any] = Field(default_factory=dict)
-    task: Literal["target", "sequence", "track"] = "target"
-    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
-    motion: str = "sine:40:0.25:0"
+    estimator_params: EstimatorParams
+    task: Task
+    dwell_s: DwellS
+    motion: MotionText
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
-    seconds: float = Field(70.0, gt=0.0, le=3600.0)
-    texture: str | None = None
-    faults: str | None = None
-    plant: Literal["effects", "physics"] | None = None
-    target: str = "marker"
-
-    _target_syntax = field_validator("target")(_target_syntax)
-    _motion_syntax = field_validator("motion")(_motion_syntax)
+    seconds: Seconds = 70.0
+    texture: TextureText
+    faults: FaultsText
+    plant: Plant
+    target: TargetText
 
     @field_validator("alphas")
     @classmethod

@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
@@ -37,6 +37,14 @@ from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.correction import CORRECTION_NAMES
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.fields import (
+    DwellS,
+    EstimatorParams,
+    MotionText,
+    Seconds,
+    TargetText,
+    Task,
+)
 from continuum_servo.geometry import polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
@@ -47,15 +55,9 @@ from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.sim.environment import SceneConfig
 from continuum_servo.sim.truth import probe_true_matrix
-from continuum_servo.tasks import (
-    DEFAULT_MOTION,
-    SEQUENCE_LAYOUT_PX,
-    SequenceTarget,
-    checked_motion,
-    parse_motion,
-)
+from continuum_servo.tasks import SEQUENCE_LAYOUT_PX, SequenceTarget, parse_motion
 from continuum_servo.vision import TrackerConfig
-from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
+from continuum_servo.vision.patch import PatchTracker, parse_target
 
 __all__ = [
     "FrameCallback",
@@ -144,30 +146,20 @@ class TrialConfig(FrozenModel):
     env: str | Environment = "one-bend"
     estimator: EstimatorName = "iir"
     alpha: float | None = Field(None, ge=0.0, le=1.0)
-    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    estimator_params: EstimatorParams
     jacobian: Literal["model", "broyden"] = "model"
     broyden_eta: float = Field(0.5, gt=0.0, le=1.0)
-    seconds: float = Field(20.0, gt=0.0, le=3600.0)
+    seconds: Seconds = 20.0
     seed: int = Field(0, ge=0)
     controller: ControllerConfig | None = None
     tracker: TrackerConfig = LoopConfig().tracker
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
-    target: str = "marker"
+    target: TargetText
     truth_every_frames: int = Field(30, ge=0, le=30)
-    task: Literal["target", "sequence", "track"] = "target"
-    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
-    motion: str = DEFAULT_MOTION
-
-    @field_validator("target")
-    @classmethod
-    def _target_syntax(cls, v: str) -> str:
-        return checked_target(v)
-
-    @field_validator("motion")
-    @classmethod
-    def _motion_syntax(cls, v: str) -> str:
-        return checked_motion(v)
+    task: Task
+    dwell_s: DwellS
+    motion: MotionText
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
