@@ -11,7 +11,13 @@ The points come from parameter specifications (``--param`` or a TOML file):
   ``samples`` points: each range is cut into ``samples`` equal strata and every stratum
   holds exactly one point, in an independent random order per parameter.
 
-Grid values and the hypercube's points are crossed (every grid point with every sample).
+Grid values and the hypercube's points are crossed (every grid point with every sample),
+or, with ``cross = false``, each grid point gets samples of its own from one larger
+hypercube (a roll grid with every trial at different physical parameters).
+Trials are numbered in the design's ``order``: ``"point"`` (each environment point with
+every estimator in turn) or ``"estimator"`` (every trial of the first estimator variant,
+then the next; within one, sample by sample, each sample with every grid point), so
+that a sweep cut short holds whole estimators, each with its grid points balanced.
 Every trial runs :func:`~continuum_servo.experiments.trial.run_trial` in the environment
 ``env`` with the parameters set, and gives one row of the table (:data:`RESULT_COLUMNS`).
 
@@ -37,13 +43,13 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, mention
 from continuum_servo.experiments.executor import Executor
 from continuum_servo.experiments.pool import Interrupted, sigterm_raises
 from continuum_servo.experiments.specs import STUDY_ESTIMATORS, TrialSpec, trial_config
@@ -52,6 +58,9 @@ from continuum_servo.experiments.summary import trial_summary
 from continuum_servo.geometry import wrap_angle
 from continuum_servo.logs import atomic_write_json, atomic_write_text
 from continuum_servo.sim import Environment, load_environment
+
+if typing.TYPE_CHECKING:
+    from continuum_servo.experiments.trial import TrialConfig
 
 __all__ = [
     "ESTIMATOR_CHOICES",
@@ -68,6 +77,7 @@ __all__ = [
     "run_sweep",
     "run_sweep_trial",
     "sweep_points",
+    "sweep_trial_config",
     "sweep_trials",
 ]
 
@@ -183,61 +193,68 @@ class ParamSpec(FrozenModel):
         return self.values is None
 
 
-def _number(text: str, option: str) -> float:
+class _SpecError(ValueError):
+    """Values of a parameter that do not parse (the caller names the input)."""
+
+
+def _number(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise InputError(f"{option}: {text!r} is not a number") from None
+        raise _SpecError(f"{text!r} is not a number") from None
     if not math.isfinite(value):
-        raise InputError(f"{option}: {text!r} is not a finite number")
+        raise _SpecError(f"{text!r} is not a finite number")
     return value
 
 
-def _grid(low: float, high: float, step: float, angle: bool, option: str) -> tuple[float, ...]:
+def _grid(low: float, high: float, step: float, angle: bool) -> tuple[float, ...]:
     """Grid values ``low + k step``: below ``high`` for angles, up to it otherwise."""
     if step <= 0:
-        raise InputError(f"{option}: the step must be > 0, got {step:g}")
+        raise _SpecError(f"the step must be > 0, got {step:g}")
     if high < low or (angle and high == low):
-        raise InputError(f"{option}: the range {low:g}:{high:g} holds no values")
+        raise _SpecError(f"the range {low:g}:{high:g} holds no values")
     span = (high - low) / step
     n = math.ceil(span - 1e-9) if angle else math.floor(span + 1e-9) + 1
     if n > 100_000:
-        raise InputError(f"{option}: {n} grid values is too many")
+        raise _SpecError(f"{n} grid values is too many")
     return tuple(round(low + k * step, 12) for k in range(n))
 
 
 def parse_param(text: str) -> tuple[str, ParamSpec]:
-    """Parse one ``--param NAME=SPEC`` (module docstring); bad input: InputError naming it."""
-    option = f"--param {text}"
+    """Parse one ``--param NAME=SPEC`` (module docstring); bad input: InputError naming
+    the field ``params`` and ``text``."""
     name, sep, spec = text.partition("=")
     name, spec = name.strip(), spec.strip()
     if name not in PARAMETERS:
-        raise InputError(f"--param: unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
-    if not sep or not spec:
-        raise InputError(f"{option}: no values (NAME=LO:HI:STEP, NAME=LO:HI or NAME=A,B)")
-    return name, _spec_from_text(name, spec, option)
+        known = ", ".join(PARAMETERS)
+        raise InputError(f"unknown parameter {name!r} (known: {known})", field="params")
+    try:
+        if not sep or not spec:
+            raise _SpecError("no values (NAME=LO:HI:STEP, NAME=LO:HI or NAME=A,B)")
+        return name, _spec_from_text(name, spec)
+    except _SpecError as exc:
+        raise InputError(str(exc), field="params", value=text) from None
 
 
-def _spec_from_text(name: str, spec: str, option: str) -> ParamSpec:
+def _spec_from_text(name: str, spec: str) -> ParamSpec:
+    """The values ``spec`` gives parameter ``name``; bad input: :class:`_SpecError`."""
     param = PARAMETERS[name]
     if param.kind == "text":
         values = tuple(v.strip() for v in spec.split(","))
         if any(not v for v in values):
-            raise InputError(f"{option}: an empty value")
+            raise _SpecError("an empty value")
         return ParamSpec(values=values)
     if ":" in spec:
         parts = spec.split(":")
         if len(parts) not in (2, 3) or any(not p.strip() for p in parts):
-            raise InputError(f"{option}: expected LO:HI or LO:HI:STEP")
-        low, high = (_number(p, option) for p in parts[:2])
+            raise _SpecError("expected LO:HI or LO:HI:STEP")
+        low, high = (_number(p) for p in parts[:2])
         if len(parts) == 3:
-            step = _number(parts[2], option)
-            return ParamSpec(values=_grid(low, high, step, param.angle, option))
+            return ParamSpec(values=_grid(low, high, _number(parts[2]), param.angle))
         if not high > low:
-            raise InputError(f"{option}: the range {low:g}:{high:g} holds no values")
+            raise _SpecError(f"the range {low:g}:{high:g} holds no values")
         return ParamSpec(low=low, high=high)
-    values = tuple(_number(v, option) for v in spec.split(","))
-    return ParamSpec(values=values)
+    return ParamSpec(values=tuple(_number(v) for v in spec.split(",")))
 
 
 def latin_hypercube(n: int, d: int, rng: np.random.Generator) -> np.ndarray:
@@ -256,7 +273,10 @@ class SweepDesign(FrozenModel):
 
     ``params`` maps a parameter name (:data:`PARAMETERS`) to its values or range;
     ``samples`` is the number of Latin-hypercube points over the ranges (required when a
-    range is given); ``design_seed`` seeds the hypercube.
+    range is given); ``design_seed`` seeds the hypercube; ``cross`` crosses the grid
+    with the samples, or gives each grid point samples of its own (:func:`sweep_points`);
+    ``order`` numbers the trials (:func:`sweep_trials`); ``plant`` simulates every trial
+    with that plant (None: the environment's).
     """
 
     env: str = "one-bend"
@@ -269,6 +289,9 @@ class SweepDesign(FrozenModel):
     seeds: int = Field(1, ge=1, le=1000)
     first_seed: int = Field(0, ge=0)
     seconds: float = Field(15.0, gt=0.0, le=3600.0)
+    order: Literal["point", "estimator"] = "point"
+    cross: bool = True
+    plant: Literal["effects", "physics"] | None = None
 
     @field_validator("params")
     @classmethod
@@ -350,23 +373,38 @@ def design_from_file(path: str | Path) -> dict[str, Any]:
             value = ",".join(str(v) for v in value)
         if not isinstance(value, str | int | float) or isinstance(value, bool) or value == "":
             raise InputError(f"{option}: expected LO:HI:STEP, LO:HI, a value or a list")
-        parsed[name] = _spec_from_text(name, str(value), option)
+        try:
+            parsed[name] = _spec_from_text(name, str(value))
+        except _SpecError as exc:
+            raise InputError(f"{option}: {exc}") from None
     data["params"] = parsed
     return data
 
 
 def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
-    """The design's environment points: grid values crossed with the hypercube's samples."""
+    """The design's environment points: grid values with the hypercube's samples.
+
+    ``cross=True``: every grid point with every one of the ``samples`` points.
+    ``cross=False``: each grid point with its own ``samples`` points, all drawn from one
+    hypercube of ``samples x (grid points)`` points (the ``j``-th point of grid point
+    ``c`` is the hypercube's row ``j C + c``), so that no two trials of a variant share
+    the ranges' values.
+    """
     names = [n for n in PARAMETERS if n in design.params]
     grid = [n for n in names if not design.params[n].is_range]
     ranges = [n for n in names if design.params[n].is_range]
     if ranges and design.samples is None:
         raise InputError(f"required to sample the range of {ranges[0]}", field="samples")
+    grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
+    combos = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grids)]
     samples: list[dict[str, Any]] = [{}]
     if ranges:
         assert design.samples is not None
+        n_points = design.samples * (1 if design.cross else len(combos))
+        if n_points > 100_000:
+            raise InputError(f"{n_points} hypercube points is too many", field="samples")
         rng = np.random.default_rng(design.design_seed)
-        unit = latin_hypercube(design.samples, len(ranges), rng)
+        unit = latin_hypercube(n_points, len(ranges), rng)
         samples = []
         for row in unit:
             point: dict[str, Any] = {}
@@ -375,12 +413,15 @@ def sweep_points(design: SweepDesign) -> list[dict[str, Any]]:
                 assert spec.low is not None and spec.high is not None
                 point[name] = _typed(name, spec.low + float(u) * (spec.high - spec.low))
             samples.append(point)
-    grids = [[_typed(n, v) for v in design.params[n].values or ()] for n in grid]
-    return [
-        {**dict(zip(grid, combo, strict=True)), **s}
-        for combo in itertools.product(*grids)
-        for s in samples
-    ]
+    if ranges and not design.cross:
+        c_n, s_n = len(combos), design.samples or 1
+        pairs = [(j, c) for j in range(s_n) for c in range(c_n)]
+        if design.order != "estimator":
+            pairs.sort(key=lambda jc: (jc[1], jc[0]))
+        return [{**combos[c], **samples[j * c_n + c]} for j, c in pairs]
+    if design.order == "estimator":  # sample-major: a cut-short sweep stays grid-balanced
+        return [{**c, **s} for s in samples for c in combos]
+    return [{**c, **s} for c in combos for s in samples]
 
 
 def _typed(name: str, value: float | str) -> Any:
@@ -406,9 +447,10 @@ class SweepTrial(FrozenModel):
     task: str = "target"
     seed: int = 0
     seconds: float = 15.0
+    plant: Literal["effects", "physics"] | None = None
 
     def spec(self) -> TrialSpec:
-        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration) of the trial."""
+        """The study's :class:`TrialSpec` (estimator, alpha, seed, duration, plant)."""
         return TrialSpec(
             env=self.env,
             estimator=self.estimator,
@@ -416,22 +458,30 @@ class SweepTrial(FrozenModel):
             task=self.task,
             seed=self.seed,
             seconds=self.seconds,
+            plant=self.plant,
         )
 
 
 def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
-    """All trials of a design in a stable order (point, estimator, alpha, task, seed)."""
+    """All trials of a design in a stable order.
+
+    ``order="point"``: point, estimator, alpha, task, seed; ``order="estimator"``:
+    estimator, alpha, point (sample-major, :func:`sweep_points`), task, seed.
+    """
     variants = [
         (e, a) for e in design.estimators for a in (design.alphas if e == "iir" else (1.0,))
     ]
     env = design.env
     if env.endswith(".toml"):
         env = str(Path(env).resolve())  # workers may start elsewhere
+    points = sweep_points(design)
+    if design.order == "estimator":
+        combos = ((p, v) for v in variants for p in points)
+    else:
+        combos = ((p, v) for p in points for v in variants)
     trials = []
-    for point in sweep_points(design):
-        for (estimator, alpha), task, k in itertools.product(
-            variants, design.tasks, range(design.seeds)
-        ):
+    for point, (estimator, alpha) in combos:
+        for task, k in itertools.product(design.tasks, range(design.seeds)):
             trials.append(
                 SweepTrial(
                     trial_id=f"{len(trials):06d}",
@@ -442,13 +492,15 @@ def sweep_trials(design: SweepDesign) -> list[SweepTrial]:
                     task=task,
                     seed=design.first_seed + k,
                     seconds=design.seconds,
+                    plant=design.plant,
                 )
             )
     return trials
 
 
-def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
-    """``env`` (preset or file) with the point's parameters set; bad value: InputError."""
+def environment_for(env: str, point: Mapping[str, Any], plant: str | None = None) -> Environment:
+    """``env`` (preset or file) with the point's parameters set, simulated by ``plant``
+    (None: the environment's own); bad value: InputError."""
     base = load_environment(env)
     data = base.model_dump()
     texture = None
@@ -461,18 +513,29 @@ def environment_for(env: str, point: Mapping[str, Any]) -> Environment:
             value = 180.0 if _wrap_deg(value) == -180.0 else _wrap_deg(value)
         one = json.loads(json.dumps(data))
         _set(one, param.field, value)
-        model_from_mapping(Environment, one, f"--param {name}")  # names the culprit
+        model_from_mapping(Environment, one, field="params", value=name)  # names the culprit
         _set(data, param.field, value)
-    out = model_from_mapping(Environment, data, "--param")
+    out = model_from_mapping(Environment, data, field="params")
     if texture is not None and texture != "generated":
-        out = out.with_texture(Path(texture).resolve(), source="--param texture")
-    return out
+        try:
+            out = out.with_texture(Path(texture).resolve())
+        except InputError as exc:  # the field texture of the environment: the parameter's
+            raise InputError(exc.detail, field="params", value="texture") from None
+    return out.with_plant(plant)
 
 
 def _set(data: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
     for key in path[:-1]:
         data = data[key]
     data[path[-1]] = value
+
+
+def sweep_trial_config(trial: SweepTrial) -> tuple[TrialSpec, TrialConfig]:
+    """The study's spec of a sweep trial and the config that runs it: the spec's, in the
+    environment with the point's parameters and the trial's plant."""
+    env = environment_for(trial.env, trial.point, trial.plant)
+    spec = trial.spec()
+    return spec, trial_config(spec).model_copy(update={"env": env})
 
 
 def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
@@ -486,9 +549,8 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     from continuum_servo.experiments.trial import run_trial
 
     started = time.perf_counter()
-    env = environment_for(trial.env, trial.point)
-    spec = trial.spec()
-    cfg = trial_config(spec).model_copy(update={"env": env})
+    spec, cfg = sweep_trial_config(trial)
+    env = cfg.env
     record = run_trial(cfg)
     summary = trial_summary(spec, record, env.camera.fps)
     error = summary.get("theta_hat_error_final_deg")
@@ -519,8 +581,15 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
 
 
 def design_fingerprint(trials: Sequence[SweepTrial]) -> str:
-    """SHA-256 of the trials' canonical JSON: two designs with the same trials match."""
-    blob = json.dumps([t.model_dump(mode="json") for t in trials], sort_keys=True)
+    """SHA-256 of the trials' canonical JSON: two designs with the same trials match.
+
+    A trial without a ``plant`` is written without the key, as before the plant existed,
+    so that folders of those sweeps still resume.
+    """
+    dumps = [
+        t.model_dump(mode="json", exclude={"plant"} if t.plant is None else None) for t in trials
+    ]
+    blob = json.dumps(dumps, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -614,7 +683,7 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
     """Trials of the design, every environment checked, the folder checked or created."""
     trials = sweep_trials(design)
     for point in {json.dumps(t.point, sort_keys=True): t.point for t in trials}.values():
-        environment_for(trials[0].env, point)
+        environment_for(trials[0].env, point, design.plant)
     fingerprint = design_fingerprint(trials)
     saved = out / "sweep.json"
     if resume:
@@ -626,11 +695,13 @@ def _prepare(design: SweepDesign, out: Path, resume: bool) -> list[SweepTrial]:
             raise InputError(f"{saved} is unreadable", field="resume") from None
         if old != fingerprint:
             raise InputError(
-                f"{out} holds a sweep of another design (use its design or a new --out)",
+                f"{out} holds a sweep of another design (use its design or a new {mention('out')})",
                 field="resume",
             )
     elif saved.exists():
-        raise InputError(f"{out} already holds a sweep (add --resume to continue it)", field="out")
+        raise InputError(
+            f"{out} already holds a sweep (add {mention('resume')} to continue it)", field="out"
+        )
     else:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(
@@ -656,12 +727,27 @@ def load_design(out: str | Path) -> SweepDesign:
     return model_from_mapping(SweepDesign, data, str(path))
 
 
+def _only(trials: Sequence[SweepTrial], names: Sequence[str]) -> list[SweepTrial]:
+    """The trials ``--only-estimator`` picks (by name or label); an unknown one: InputError."""
+    from continuum_servo.experiments.sweep_report import estimator_label
+
+    labels = [estimator_label({"estimator": t.estimator, "alpha": t.alpha}) for t in trials]
+    known = {t.estimator for t in trials} | set(labels)
+    for name in names:
+        if name not in known:
+            listed = ", ".join(sorted(known))
+            raise InputError(f"{name!r} is not in the design ({listed})", field="only_estimator")
+    return [t for t, lb in zip(trials, labels, strict=True) if t.estimator in names or lb in names]
+
+
 def run_sweep(
     design: SweepDesign,
     out_dir: str | Path,
     executor: Executor,
     *,
     resume: bool = False,
+    only_estimators: Sequence[str] | None = None,
+    max_trials: int | None = None,
     show_progress: bool = True,
     report: bool = True,
 ) -> SweepResult:
@@ -676,6 +762,13 @@ def run_sweep(
         Where the trials run (:func:`~continuum_servo.experiments.executor.make_executor`).
     resume : bool
         Run only the trials without a row.
+    only_estimators : sequence of str, optional
+        Run only the trials of these estimators of the design now (``--only-estimator``),
+        each a name (``iir``: every alpha) or a variant's label (``iir_a0.95``); the
+        others' trials stay without a row for a later ``--resume``. None: every trial.
+    max_trials : int, optional
+        Run at most this many of the trials without a row now, the first in the design's
+        order (``--max-trials``). None: all.
     show_progress : bool
         A progress bar over the trials' frames.
     report : bool
@@ -689,9 +782,15 @@ def run_sweep(
         written either way.
     """
     out = Path(out_dir)
+    if max_trials is not None and max_trials < 1:
+        raise InputError(f"must be >= 1, got {max_trials}", field="max_trials")
+    keep = None  # checked before the folder is touched
+    if only_estimators:
+        keep = {t.trial_id for t in _only(sweep_trials(design), only_estimators)}
     trials = _prepare(design, out, resume)
     done = {k: v for k, v in read_rows(out).items() if k in {t.trial_id for t in trials}}
-    todo = [t for t in trials if t.trial_id not in done]
+    todo = [t for t in trials if t.trial_id not in done and (keep is None or t.trial_id in keep)]
+    todo = todo[:max_trials]
     log = _RowLog(out / "rows.jsonl", set(done))
     started = time.perf_counter()
     errors: dict[str, str] = {}

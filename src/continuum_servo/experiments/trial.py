@@ -18,15 +18,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
 from continuum_servo.adaptation import (
     DEFAULT_ALPHA,
+    EstimatorName,
     KalmanEstimator,
     OrientationEstimator,
     kalman_steady_state,
@@ -36,6 +37,14 @@ from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.control import ControllerConfig, ServoController
 from continuum_servo.correction import CORRECTION_NAMES
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.fields import (
+    DwellS,
+    EstimatorParams,
+    MotionText,
+    Seconds,
+    TargetText,
+    Task,
+)
 from continuum_servo.geometry import polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
@@ -46,15 +55,9 @@ from continuum_servo.safety import SafetyConfig
 from continuum_servo.sim import Environment, FaultyCatheter, SimulatedCatheter, load_environment
 from continuum_servo.sim.environment import SceneConfig
 from continuum_servo.sim.truth import probe_true_matrix
-from continuum_servo.tasks import (
-    DEFAULT_MOTION,
-    SEQUENCE_LAYOUT_PX,
-    SequenceTarget,
-    checked_motion,
-    parse_motion,
-)
+from continuum_servo.tasks import SEQUENCE_LAYOUT_PX, SequenceTarget, parse_motion
 from continuum_servo.vision import TrackerConfig
-from continuum_servo.vision.patch import PatchTracker, checked_target, parse_target
+from continuum_servo.vision.patch import PatchTracker, parse_target
 
 __all__ = [
     "FrameCallback",
@@ -141,32 +144,22 @@ class TrialConfig(FrozenModel):
     """
 
     env: str | Environment = "one-bend"
-    estimator: Literal["none", "iir", "kalman", "vector", "affine", "auto"] = "iir"
+    estimator: EstimatorName = "iir"
     alpha: float | None = Field(None, ge=0.0, le=1.0)
-    estimator_params: dict[str, Any] = Field(default_factory=dict)
+    estimator_params: EstimatorParams
     jacobian: Literal["model", "broyden"] = "model"
     broyden_eta: float = Field(0.5, gt=0.0, le=1.0)
-    seconds: float = Field(20.0, gt=0.0, le=3600.0)
+    seconds: Seconds = 20.0
     seed: int = Field(0, ge=0)
     controller: ControllerConfig | None = None
     tracker: TrackerConfig = LoopConfig().tracker
     model_depth_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     safety: SafetyConfig = LoopConfig().safety
-    target: str = "marker"
+    target: TargetText
     truth_every_frames: int = Field(30, ge=0, le=30)
-    task: Literal["target", "sequence", "track"] = "target"
-    dwell_s: float = Field(10.0, gt=0.0, le=3600.0)
-    motion: str = DEFAULT_MOTION
-
-    @field_validator("target")
-    @classmethod
-    def _target_syntax(cls, v: str) -> str:
-        return checked_target(v)
-
-    @field_validator("motion")
-    @classmethod
-    def _motion_syntax(cls, v: str) -> str:
-        return checked_motion(v)
+    task: Task
+    dwell_s: DwellS
+    motion: MotionText
 
     @model_validator(mode="after")
     def _alpha_only_for_iir(self) -> TrialConfig:
@@ -188,11 +181,13 @@ class TrialConfig(FrozenModel):
             env = env.model_copy(update={"scene": env.scene.model_copy(update={"marker": "none"})})
         if self.task == "sequence":
             if env.scene.marker != "aruco":
-                raise InputError(f"--task sequence: needs ArUco markers, not {env.scene.marker!r}")
+                raise InputError(
+                    f"needs ArUco markers, not {env.scene.marker!r}", field="task", value="sequence"
+                )
             layout = {"marker_offset_px": SEQUENCE_LAYOUT_PX[0]}
             layout["sequence_offsets_px"] = SEQUENCE_LAYOUT_PX[1:]
             scene = model_from_mapping(
-                SceneConfig, {**env.scene.model_dump(), **layout}, "--task sequence"
+                SceneConfig, {**env.scene.model_dump(), **layout}, field="task", value="sequence"
             )
             env = env.model_copy(update={"scene": scene})
         return env
@@ -391,6 +386,9 @@ def _controller_config(cfg: TrialConfig, env: Environment) -> ControllerConfig:
 class Trial:
     """One trial being run: the loop, the simulator and every period so far.
 
+    :attr:`steps` keeps every period's :class:`~continuum_servo.loop.LoopStep` without
+    its frame (``frame=None``); the frame goes to ``on_frame`` while its period runs.
+
     :func:`run_trial` is ``Trial(config).run(on_frame)``; a caller that may be
     interrupted (the study, on Ctrl-C or SIGTERM) keeps the :class:`Trial` and takes
     :meth:`record` of the periods that ran.
@@ -425,8 +423,15 @@ class Trial:
         self.wall_s = 0.0
         self.render_s = 0.0
 
-    def run(self, on_frame: FrameCallback | None = None) -> TrialRecord:
-        """Run every period (see :func:`run_trial`); returns :meth:`record`."""
+    def run(
+        self, on_frame: FrameCallback | None = None, *, stop: Callable[[], bool] | None = None
+    ) -> TrialRecord:
+        """Run every period (see :func:`run_trial`); returns :meth:`record`.
+
+        ``stop()`` (e.g. :func:`continuum_servo.signals.stop_on_signals`'s) is asked after
+        each period's ``on_frame``: True ends the trial there, at a period boundary, so
+        that the record and whatever ``on_frame`` wrote hold the same periods.
+        """
         sim, clock = self.sim, time.perf_counter
         q = np.zeros(self.env.section.n_tendons)
         start = clock()
@@ -451,10 +456,14 @@ class Trial:
                     faults="+".join(sim.active),
                     true_matrix=true_m,
                 )
-                self.steps.append(step)
+                # kept without its frame: a 70 s trial's frames would hold 320 MB (960 in
+                # colour), and the fresh pages of each new frame cost the kernel time
+                self.steps.append(replace(step, frame=None))
                 self.truths.append(truth)
                 if on_frame is not None:
                     on_frame(step, truth)
+                if stop is not None and stop():
+                    break
                 if k + 1 < self.n_frames:
                     t_render = clock()
                     delivery = sim.step_delivery(q)
