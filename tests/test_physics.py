@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,8 @@ from continuum_servo.sim.physics.rod import (
     kinematic_half_step,
 )
 from continuum_servo.sim.physics.tube import closest_on_tube
+
+DATA = Path(__file__).parent / "data"
 
 
 def _physics(env_name: str, **physics: object):
@@ -62,16 +65,6 @@ def _clamped_rod_run(rod: RodArrays, tip_torque: np.ndarray, steps: int, dt: flo
     return x, q
 
 
-def _graded_rod(inertia_scale: float = 1.0) -> RodArrays:
-    lengths = np.r_[np.full(6, 6e-3), np.full(12, 20e-3 / 12)]
-    youngs = np.r_[np.full(6, 200e6), np.full(12, 15e6)]
-    ones = np.ones(18)
-    return RodArrays(
-        lengths, youngs, youngs / 2.9, radius_m=1.1e-3, density_kg_m3=1200.0,
-        inertia_scale=inertia_scale, axial_scale=ones, torsion_scale=ones,
-    )  # fmt: skip
-
-
 def test_cantilever_under_a_tip_moment_bends_at_m_over_ei():
     # A 20 mm section (E 15 MPa, 2.2 mm) under a moment that bends it by 40 deg.
     lengths = np.full(12, 20e-3 / 12)
@@ -101,50 +94,22 @@ def test_cantilever_under_a_tip_moment_bends_at_m_over_ei():
 
 
 def test_fused_step_matches_pyelastica_on_the_same_graded_rod():
-    elastica = pytest.importorskip("elastica", reason="PyElastica is the reference (physics)")
-    rod = _graded_rod()
-    n = rod.n_elements
-    position = np.zeros((3, n + 1))
-    position[2] = np.r_[0.0, np.cumsum(rod.rest_lengths)]
-
-    class Sim(elastica.BaseSystemCollection, elastica.Constraints, elastica.Forcing):
-        pass
-
-    class TipTorque(elastica.NoForces):
-        def apply_torques(self, system, time=0.0):  # type: ignore[no-untyped-def]
-            system.external_torques[:, -1] += torque
-
-    torque = np.array([2e-5, 1e-4, 3e-6])
-    ref = elastica.CosseratRod.straight_rod(
-        n, np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
-        float(position[2, -1]), 1.1e-3, 1200.0, youngs_modulus=200e6, shear_modulus=200e6 / 2.9,
-        position=position,
+    # PyElastica 1.0's PositionVerlet / OneEndFixedBC on this rod, stored by
+    # benchmarks/pyelastica_reference.py (which reruns it and compares: its kernels take
+    # some 25 s of CPU to compile in a fresh process, too long for every test run).
+    ref = np.load(DATA / "pyelastica_graded_rod.npz")
+    ones = np.ones(ref["youngs_pa"].size)
+    rod = RodArrays(
+        ref["rest_lengths"], ref["youngs_pa"], ref["shear_pa"], radius_m=float(ref["radius_m"]),
+        density_kg_m3=float(ref["density_kg_m3"]), inertia_scale=float(ref["inertia_scale"]),
+        axial_scale=ones, torsion_scale=ones,
     )  # fmt: skip
-    # Same material as ours, element by element (PyElastica's constructor is uniform).
-    for k in range(n):
-        ref.shear_matrix[:, :, k] = np.diag(rod.shear[:, k])
-        ref.mass_second_moment_of_inertia[:, :, k] = np.diag(rod.inertia[:, k])
-        ref.inv_mass_second_moment_of_inertia[:, :, k] = np.diag(1.0 / rod.inertia[:, k])
-    for k in range(n - 1):
-        ref.bend_matrix[:, :, k] = np.diag(rod.bend[:, k])
-    np.testing.assert_allclose(ref.mass, rod.mass, rtol=1e-12)
-    sim = Sim()
-    sim.append(ref)
-    sim.constrain(ref).using(
-        elastica.OneEndFixedBC, constrained_position_idx=(0,), constrained_director_idx=(0,)
-    )
-    sim.add_forcing_to(ref).using(TipTorque)
-    sim.finalize()
-    stepper = elastica.PositionVerlet()
-    dt, steps = 2e-6, 400
-    t = 0.0
-    for _ in range(steps):
-        t = stepper.step(sim, t, dt)
-    x, q = _clamped_rod_run(rod, torque, steps, dt, 1.0)
-    scale = np.abs(ref.position_collection[:2]).max()
+    assert rod.n_elements == 18 and np.unique(ref["youngs_pa"]).size == 2  # graded
+    x, q = _clamped_rod_run(rod, ref["tip_torque"], int(ref["steps"]), float(ref["dt_s"]), 1.0)
+    scale = np.abs(ref["position"][:2]).max()
     assert scale > 1e-6  # it moved
-    np.testing.assert_allclose(x, ref.position_collection, atol=1e-9 * scale + 1e-15)
-    np.testing.assert_allclose(q, ref.director_collection, atol=1e-9)
+    np.testing.assert_allclose(x, ref["position"], atol=1e-9 * scale + 1e-15)
+    np.testing.assert_allclose(q, ref["directors"], atol=1e-9)
 
 
 def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
@@ -194,7 +159,7 @@ def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     worst = 0.0
     for k in range(model.n_shaft):
         centre = 0.5 * (x[:, k] + x[:, k + 1])
-        c = np.array(closest_on_tube(model.tube.pieces, centre))
+        c = np.array(closest_on_tube(model.tube.pieces, centre, 0, len(model.tube.pieces)))
         d = centre - c[:3]
         d -= (d @ c[3:]) * c[3:]
         worst = max(worst, np.linalg.norm(d) - gap)

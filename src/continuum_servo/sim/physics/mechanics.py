@@ -84,7 +84,12 @@ def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: 
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True)
+# An explicit signature: called with the literal node 0 and with a variable, it would
+# otherwise compile twice.
+@numba.njit(
+    "void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, :, ::1], i8, i8, f8, f8, f8, f8, f8, f8)",
+    cache=True,
+)
 def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` at point ``p`` carried by node ``node``, its torque on element ``k``."""
     forces[0, node] += f0
@@ -312,8 +317,12 @@ def tendon_loads(
         t_motor[i] = tm
         if tm <= 0.0:  # a slack tendon has no stretch to damp
             t_visc = 0.0
-        pre_t[i, :] = new_pre
-        seg_t[i, :] = new_seg
+        # Element by element: a slice assignment would compile numba's shape-error
+        # message formatting (strings), seconds of compile time for nothing.
+        for j in range(n_pre):
+            pre_t[i, j] = new_pre[j]
+        for j in range(m):
+            seg_t[i, j] = new_seg[j]
         for j in range(m):  # the loads carry the viscous part, the memory does not
             new_seg[j] = max(0.0, new_seg[j] + t_visc)
         t_in = max(0.0, new_pre[n_pre - 1] + t_visc) if lumen else 0.0  # coil: sheath cancels

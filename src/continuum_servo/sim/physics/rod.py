@@ -20,7 +20,8 @@ rod of ``N`` elements on ``N + 1`` nodes with directors ``Q_k`` (rows ``d1, d2, 
 element and Voronoi dilatations). :func:`step` integrates them with PyElastica's
 ``PositionVerlet`` and its ``AnalyticalLinearDamper``
 (``v <- v exp(-nu dt)``, ``omega <- omega exp(-nu_r dt)^e``). ``tests/test_physics.py``
-checks the step against PyElastica's own on the same graded rod.
+checks the step against PyElastica's own on the same graded rod (stored by
+``benchmarks/pyelastica_reference.py``).
 
 numba's on-disk cache keys each kernel by its own file only, and
 :func:`~continuum_servo.sim.physics.mechanics.advance` compiles these kernels into itself:
@@ -209,12 +210,7 @@ def internal_loads(
         torques[1, k] += jw2 * w[0, k] - jw0 * w[2, k] + jw1 * e_dot / e
         torques[2, k] += jw0 * w[1, k] - jw1 * w[0, k] + jw2 * e_dot / e
     for k in range(n - 1):
-        a = q[:, :, k]
-        b = q[:, :, k + 1]
-        k0 = _dot_rows(b, 2, a, 1) - _dot_rows(b, 1, a, 2)
-        k1 = _dot_rows(b, 0, a, 2) - _dot_rows(b, 2, a, 0)
-        k2 = _dot_rows(b, 1, a, 0) - _dot_rows(b, 0, a, 1)
-        trace = _dot_rows(b, 0, a, 0) + _dot_rows(b, 1, a, 1) + _dot_rows(b, 2, a, 2)
+        k0, k1, k2, trace = _relative_rotation(q, k)
         trace = min(max(trace, -1.0), 3.0)
         theta = math.acos(0.5 * trace - 0.5)
         # theta / sin(theta), by its series near 0 (PyElastica adds 1e-14 instead).
@@ -243,8 +239,22 @@ def internal_loads(
 
 
 @numba.njit(cache=True)
-def _dot_rows(a: NDArray[np.float64], i: int, b: NDArray[np.float64], j: int) -> float:
-    return a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
+def _relative_rotation(q: NDArray[np.float64], k: int) -> tuple[float, float, float, float]:
+    """``R = Q_{k+1} Q_k^T``: its skew part ``(R_21 - R_12, R_02 - R_20, R_10 - R_01)`` and
+    its trace (one function: a row-index helper would compile once per literal index)."""
+    b0, b1, b2 = q[:, 0, k + 1], q[:, 1, k + 1], q[:, 2, k + 1]
+    a0, a1, a2 = q[:, 0, k], q[:, 1, k], q[:, 2, k]
+    # R_ij = sum_c b[i, c] a[j, c], with b[i, c] = q[i, c, k + 1] and a[j, c] = q[j, c, k].
+    r01 = b0[0] * a0[1] + b1[0] * a1[1] + b2[0] * a2[1]
+    r10 = b0[1] * a0[0] + b1[1] * a1[0] + b2[1] * a2[0]
+    r02 = b0[0] * a0[2] + b1[0] * a1[2] + b2[0] * a2[2]
+    r20 = b0[2] * a0[0] + b1[2] * a1[0] + b2[2] * a2[0]
+    r12 = b0[1] * a0[2] + b1[1] * a1[2] + b2[1] * a2[2]
+    r21 = b0[2] * a0[1] + b1[2] * a1[1] + b2[2] * a2[1]
+    trace = 0.0
+    for i in range(3):
+        trace += b0[i] * a0[i] + b1[i] * a1[i] + b2[i] * a2[i]
+    return r21 - r12, r02 - r20, r10 - r01, trace
 
 
 @numba.njit(cache=True)
