@@ -107,20 +107,26 @@ def _loop(sim: SimulatedCatheter) -> dict[str, float]:
 
 
 def _stability() -> dict[str, float]:
+    """One-bend (lumen), 70 s of a slow figure of eight near the limits: the largest node
+    speed and wall penetration over the run (every frame), when the speed peaked, and the
+    median of the frames' largest node speeds."""
     env = _env("one-bend", "physics")
     sim = SimulatedCatheter(env, seed=0)
     plant = sim._plant
-    worst_speed, t0 = 0.0, time.process_time()
+    speeds, worst_pen, t0 = [], -math.inf, time.process_time()
     for k in range(70 * 30):
         t = k / 30
         q = 0.7 * np.array([math.sin(0.5 * t), math.sin(t), -math.sin(0.5 * t), -math.sin(t)])
         step_frames(sim, q, 1)
-        worst_speed = max(worst_speed, float(np.abs(plant.state[1]).max()))
+        speeds.append(float(np.linalg.norm(plant.state[1], axis=0).max()))
+        worst_pen = max(worst_pen, float(plant.state[8].max()))
     gap = plant.model.params[3]
     return {
         "finite": bool(np.all(np.isfinite(plant.state[0]))),
-        "max_node_speed_m_s": round(worst_speed, 4),
-        "max_wall_penetration_um": round(1e6 * float(plant.state[8].max()), 1),
+        "max_node_speed_m_s": round(max(speeds), 4),
+        "max_speed_at_s": round((int(np.argmax(speeds)) + 1) / 30, 2),
+        "median_frame_max_speed_m_s": round(float(np.median(speeds)), 4),
+        "max_wall_penetration_um": round(1e6 * worst_pen, 1),
         "bore_gap_um": round(1e6 * gap, 1),
         "cpu_s": round(time.process_time() - t0, 1),
     }

@@ -8,34 +8,48 @@ import numpy as np
 import pytest
 
 from continuum_servo.errors import InputError
-from continuum_servo.sim import PHYSICS, PRESETS, Environment, SimulatedCatheter, load_environment
+from continuum_servo.sim import (
+    PHYSICS,
+    PHYSICS_FIT,
+    PRESETS,
+    Environment,
+    PathPhysics,
+    SimulatedCatheter,
+    load_environment,
+)
 
 
-def _expected_effects(bend_angles_deg: list[float], radii_mm: list[float]) -> dict[str, float]:
-    """The path model of docs/simulator.md, written out by hand from the PHYSICS table."""
+def _expected_effects(
+    bend_angles_deg: list[float], radii_mm: list[float], table: PathPhysics = PHYSICS
+) -> dict[str, float]:
+    """The path model of docs/simulator.md, written out by hand from a coefficient table."""
     bends_rad = sum(math.radians(a) for a in bend_angles_deg)
-    wrap = math.radians(PHYSICS.residual_wrap_deg) + bends_rad
-    gain = math.exp(-PHYSICS.mu * wrap)
+    residual = math.radians(table.residual_wrap_deg)
+    wrap = residual + bends_rad
     strain = sum(
-        math.radians(a) * PHYSICS.shaft_radius_mm / r
+        math.radians(a) * table.shaft_radius_mm / r
         for a, r in zip(bend_angles_deg, radii_mm, strict=True)
     )
     return {
         "wrap_rad": wrap,
-        "gain": gain,
+        "gain": math.exp(-table.mu * (residual + table.displacement_wrap_per_bend * bends_rad)),
         "roll_rad": math.radians(
-            PHYSICS.base_roll_deg + PHYSICS.roll_per_bend_deg_per_deg * sum(bend_angles_deg)
+            table.base_roll_deg + table.roll_per_bend_deg_per_deg * sum(bend_angles_deg)
         ),
-        "roll_drift_rad_per_s": math.radians(PHYSICS.creep_deg_per_s * strain),
-        "backlash_mm": PHYSICS.backlash_base_mm + 2 * PHYSICS.lumen_clearance_mm * wrap,
-        "hysteresis_mm": PHYSICS.hysteresis_per_loss_mm * (1 - gain),
+        "roll_drift_rad_per_s": math.radians(table.creep_deg_per_s * strain),
+        "backlash_mm": table.backlash_base_mm + 2 * table.lumen_clearance_mm * wrap,
+        "hysteresis_mm": table.hysteresis_per_loss_mm * (1 - math.exp(-table.mu * wrap)),
     }
 
 
-@pytest.mark.parametrize(
-    ("name", "angles", "radii"),
-    [("no-bend", [], []), ("one-bend", [90.0], [30.0]), ("two-bend", [90.0, 90.0], [30.0, 30.0])],
-)
+FIXTURES = [
+    ("no-bend", [], []),
+    ("one-bend", [90.0], [30.0]),
+    ("two-bend", [90.0, 90.0], [30.0, 30.0]),
+]
+
+
+@pytest.mark.parametrize(("name", "angles", "radii"), FIXTURES)
 def test_presets_derive_their_effects_from_the_bends(name, angles, radii):
     env = load_environment(name)
     assert env is PRESETS[name]
@@ -125,6 +139,7 @@ def test_derived_roll_wraps_into_half_open_interval():
         ("[robot]\nhunting_mm = -0.001\n", "robot.hunting_mm"),
         ("[robot]\nhunting_tau_s = 0\n", "robot.hunting_tau_s"),
         ("[camera]\nflicker_std = 0.5\n", "camera.flicker_std"),
+        ('effects_fit = "tuned"\n', "effects_fit"),
     ],
 )
 def test_bad_files_name_the_file_and_the_field(tmp_path: Path, text: str, field: str):
@@ -184,3 +199,30 @@ def test_a_marker_off_the_fixture_is_rejected_at_load(tmp_path: Path):
         load_environment(path)
     path.write_text("[scene]\nextent_mm = 30\nmarker_offset_px = [60, -60]\n")
     assert load_environment(path).scene.extent_mm == 30
+
+
+@pytest.mark.parametrize(("name", "angles", "radii"), FIXTURES)
+def test_effects_fit_physics_derives_the_effects_from_the_refitted_table(name, angles, radii):
+    preset = PRESETS[name]
+    assert preset.effects_fit == "paper"  # the presets keep the published table
+    refit = preset.model_copy(update={"effects_fit": "physics"})
+    fx, published = refit.effects, preset.effects
+    for key, value in _expected_effects(angles, radii, PHYSICS_FIT).items():
+        assert getattr(fx, key) == pytest.approx(value, rel=1e-12, abs=1e-15), key
+    # As docs/physics.md says of the physics plant: no roll picked up in the bends and no
+    # displacement lost to their wrap (the same roll and gain in every fixture) ...
+    assert math.degrees(fx.roll_rad) == pytest.approx(PHYSICS.base_roll_deg)
+    assert fx.gain == pytest.approx(math.exp(-PHYSICS.mu * math.radians(PHYSICS.residual_wrap_deg)))
+    # ... while what the physics does not model stays the published model's.
+    for key in ("wrap_rad", "roll_drift_rad_per_s", "noise_std", "hunting_mm", "flicker_std"):
+        assert getattr(fx, key) == getattr(published, key), key
+    if angles:  # in the bends the re-fit changes the roll and the gain
+        assert fx.roll_rad != published.roll_rad and fx.gain > published.gain
+
+
+def test_effects_fit_is_an_environment_file_key(tmp_path: Path):
+    path = tmp_path / "fit.toml"
+    path.write_text('effects_fit = "physics"\n[[bends]]\nangle_deg = 90\nradius_mm = 30\n')
+    env = load_environment(path)
+    assert env.effects == PRESETS["one-bend"].model_copy(update={"effects_fit": "physics"}).effects
+    assert load_environment("one-bend").effects.roll_rad == pytest.approx(math.radians(80.0))

@@ -14,6 +14,7 @@ docs/simulator.md describes the model and the presets; docs/faults.md the fault 
 from continuum_servo.sim.catheter import SimulatedCatheter
 from continuum_servo.sim.environment import (
     PHYSICS,
+    PHYSICS_FIT,
     PRESETS,
     Bend,
     CameraConfig,
@@ -39,6 +40,7 @@ from continuum_servo.sim.faults import FaultyCatheter
 __all__ = [
     "CAMERA_FAULTS",
     "PHYSICS",
+    "PHYSICS_FIT",
     "PRESETS",
     "Bend",
     "CameraConfig",

@@ -9,7 +9,9 @@ explicit key:
   (torsion picked up in the bends), creeping at
   ``roll_drift = creep * sum|theta_j| * (r_shaft / R_j)`` (viscoelastic relaxation of the
   jacket, driven by its bending strain ``r_shaft / R``);
-- capstan friction: tendon gain ``exp(-mu * W)`` with the total wrap ``W = W_0 + sum|theta_j|``;
+- capstan friction: tendon gain ``exp(-mu * (W_0 + k_g sum|theta_j|))``, with ``k_g = 1``
+  (the tip's displacement follows the tension through the total wrap
+  ``W = W_0 + sum|theta_j|``) in the published table;
 - backlash ``b_0 + 2 c W`` (a tendon crosses its lumen's clearance ``c`` on every reversal,
   which changes its path length by ``2 c`` per radian of wrap);
 - hysteresis ``h_per_loss * (1 - exp(-mu W))`` (the tension lost to friction, times the
@@ -21,13 +23,15 @@ explicit key:
   tip elastically, times the capstan gain;
 - LED flicker: the light ring's output changes from frame to frame (relative std ``f``).
 
-All the coefficients sit in one table, :data:`PHYSICS`, so they are easy to tune.
+All the coefficients sit in one table, :data:`PHYSICS`, so they are easy to tune; the
+presets use it. :data:`PHYSICS_FIT` is the same model re-fitted to the physics plant's
+measurements (docs/physics.md), used by an environment with ``effects_fit = "physics"``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Literal
@@ -46,6 +50,7 @@ from continuum_servo.sim.physics.config import PhysicsConfig
 
 __all__ = [
     "PHYSICS",
+    "PHYSICS_FIT",
     "PRESETS",
     "Bend",
     "CameraConfig",
@@ -79,6 +84,11 @@ class PathPhysics:
         Outer radius of the catheter (2.2 mm diameter).
     mu : float
         Coulomb friction coefficient of steel tendon in its lumen (capstan law).
+    displacement_wrap_per_bend : float
+        ``k_g``: the fraction of the bends' wrap that costs the tip displacement (the
+        gain ``exp(-mu (W_0 + k_g sum|theta_j|))``). 1 when the displacement follows the
+        tension (a tendon far more compliant than the section); the tension's loss, which
+        sets the hysteresis, always takes the whole wrap ``W``.
     residual_wrap_deg : float
         Wrap of a "straight" path: a 1 m shaft is never perfectly straight.
     backlash_base_mm : float
@@ -109,6 +119,7 @@ class PathPhysics:
     creep_deg_per_s: float = 1.0
     shaft_radius_mm: float = 1.1
     mu: float = 0.2
+    displacement_wrap_per_bend: float = 1.0
     residual_wrap_deg: float = 20.0
     backlash_base_mm: float = 0.01
     lumen_clearance_mm: float = 0.015
@@ -121,7 +132,22 @@ class PathPhysics:
 
 
 PHYSICS = PathPhysics()
-"""The coefficients used by every environment (see :class:`PathPhysics`)."""
+"""The published coefficients: the presets and every environment by default."""
+
+PHYSICS_FIT = replace(
+    PHYSICS,
+    roll_per_bend_deg_per_deg=0.0,
+    displacement_wrap_per_bend=0.0,
+    backlash_base_mm=0.0,
+    lumen_clearance_mm=0.005,
+    hysteresis_per_loss_mm=0.0,
+)
+"""The path model re-fitted to the physics plant (tendons in coil sheaths, position
+control; ``benchmarks/effects_fit.py``, docs/physics.md): no roll from the bends (the
+rotation of ``M`` at rest is the mount roll in every fixture), no displacement lost to
+the bends' wrap (the scale of ``M`` at rest is the same in every fixture), and the loops'
+widths and dead bands. Creep, noise, hunting and flicker are not what the physics plant
+models: unchanged. Used by ``effects_fit = "physics"``."""
 
 
 class Bend(FrozenModel):
@@ -271,7 +297,8 @@ class Effects:
 class Environment(FrozenModel):
     """A tortuous path, the scene at its exit, the endoscope and the robot.
 
-    Effect keys left out (``None``) are derived from ``bends`` (see :attr:`effects`).
+    Effect keys left out (``None``) are derived from ``bends`` (see :attr:`effects`),
+    through :data:`PHYSICS` or, with ``effects_fit = "physics"``, :data:`PHYSICS_FIT`.
     ``faults`` (none by default) are injected by
     :class:`~continuum_servo.sim.faults.FaultyCatheter` (docs/faults.md).
     """
@@ -290,6 +317,7 @@ class Environment(FrozenModel):
     faults: FaultConfig = FaultConfig()
     plant: Literal["effects", "physics"] = "effects"
     physics: PhysicsConfig = PhysicsConfig()
+    effects_fit: Literal["paper", "physics"] = "paper"
 
     @field_validator("faults")
     @classmethod
@@ -370,17 +398,22 @@ class Environment(FrozenModel):
         return self.model_copy(update={"scene": self.scene.model_copy(update={"texture": path})})
 
 
-def derive_effects(env: Environment, physics: PathPhysics = PHYSICS) -> Effects:
+def derive_effects(env: Environment, physics: PathPhysics | None = None) -> Effects:
     r"""Effects of the path's bends through the model of the module docstring.
 
     .. math::
-        W = W_0 + \sum_j |\theta_j|, \quad g = e^{-\mu W}, \quad
+        W = W_0 + \sum_j |\theta_j|, \quad
+        g = e^{-\mu (W_0 + k_g \sum_j |\theta_j|)}, \quad
         \psi = \psi_0 + k_\psi \sum_j |\theta_j|, \quad
         \dot\psi = k_c \sum_j |\theta_j| \frac{r_s}{R_j}
 
-    with backlash ``b_0 + 2 c W`` and hysteresis ``h (1 - g)``; backlash spread, motor
-    hunting and LED flicker are properties of the robot and camera (``physics``).
+    with backlash ``b_0 + 2 c W`` and hysteresis ``h (1 - e^{-mu W})`` (``h (1 - g)`` when
+    ``k_g = 1``); backlash spread, motor hunting and LED flicker are properties of the
+    robot and camera. ``physics``: the coefficients (default :data:`PHYSICS`, or
+    :data:`PHYSICS_FIT` for ``env.effects_fit == "physics"``).
     """
+    if physics is None:
+        physics = PHYSICS_FIT if env.effects_fit == "physics" else PHYSICS
     bend_sum_rad = sum(math.radians(b.angle_deg) for b in env.bends)
     strain_sum_rad = sum(
         math.radians(b.angle_deg) * physics.shaft_radius_mm / b.radius_mm for b in env.bends
@@ -388,14 +421,15 @@ def derive_effects(env: Environment, physics: PathPhysics = PHYSICS) -> Effects:
     wrap_rad = math.radians(physics.residual_wrap_deg) + bend_sum_rad
     fr = env.friction
     mu = physics.mu if fr.mu is None else fr.mu
-    gain = math.exp(-mu * wrap_rad)
+    residual_rad = math.radians(physics.residual_wrap_deg)
+    gain = math.exp(-mu * (residual_rad + physics.displacement_wrap_per_bend * bend_sum_rad))
     backlash = (
         physics.backlash_base_mm + 2.0 * physics.lumen_clearance_mm * wrap_rad
         if fr.backlash_mm is None
         else fr.backlash_mm
     )
     hysteresis = (
-        physics.hysteresis_per_loss_mm * (1.0 - gain)
+        physics.hysteresis_per_loss_mm * (1.0 - math.exp(-mu * wrap_rad))
         if fr.hysteresis_mm is None
         else fr.hysteresis_mm
     )

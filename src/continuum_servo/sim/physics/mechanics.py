@@ -84,12 +84,7 @@ def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: 
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-# An explicit signature: called with the literal node 0 and with a variable, it would
-# otherwise compile twice.
-@numba.njit(
-    "void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, :, ::1], i8, i8, f8, f8, f8, f8, f8, f8)",
-    cache=True,
-)
+@numba.njit(cache=True)
 def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` at point ``p`` carried by node ``node``, its torque on element ``k``."""
     forces[0, node] += f0
@@ -339,9 +334,10 @@ def tendon_loads(
                 f0 -= t_in * q[2, 0, first]
                 f1 -= t_in * q[2, 1, first]
                 f2 -= t_in * q[2, 2, first]
-            if k < 0:  # the entry, on node 0: the proximal lumen pulls it back
+            if k < 0:  # the entry, on node 0 (k + 1): the proximal lumen pulls it back
+                # (k + 1, not a literal 0: numba would compile a second _add_at_node for it)
                 _add_at_node(
-                    forces, torques, x, q, 0, 0, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+                    forces, torques, x, q, k + 1, k + 1, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
                 )
             else:
                 _add_at_element(
