@@ -312,8 +312,12 @@ def tendon_loads(
         t_motor[i] = tm
         if tm <= 0.0:  # a slack tendon has no stretch to damp
             t_visc = 0.0
-        pre_t[i, :] = new_pre
-        seg_t[i, :] = new_seg
+        # Element by element: a slice assignment would compile numba's shape-error
+        # message formatting (strings), seconds of compile time for nothing.
+        for j in range(n_pre):
+            pre_t[i, j] = new_pre[j]
+        for j in range(m):
+            seg_t[i, j] = new_seg[j]
         for j in range(m):  # the loads carry the viscous part, the memory does not
             new_seg[j] = max(0.0, new_seg[j] + t_visc)
         t_in = max(0.0, new_pre[n_pre - 1] + t_visc) if lumen else 0.0  # coil: sheath cancels
@@ -330,9 +334,10 @@ def tendon_loads(
                 f0 -= t_in * q[2, 0, first]
                 f1 -= t_in * q[2, 1, first]
                 f2 -= t_in * q[2, 2, first]
-            if k < 0:  # the entry, on node 0: the proximal lumen pulls it back
+            if k < 0:  # the entry, on node 0 (k + 1): the proximal lumen pulls it back
+                # (k + 1, not a literal 0: numba would compile a second _add_at_node for it)
                 _add_at_node(
-                    forces, torques, x, q, 0, 0, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+                    forces, torques, x, q, k + 1, k + 1, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
                 )
             else:
                 _add_at_element(
