@@ -14,6 +14,12 @@ of the true ``M`` (``theta_hat_error_final_deg``, docs/method.md):
 - per-frame against windowed (4 frames) angle-measurement error on the IIR 0.95 trials'
   own commands and flows (the same data, two ways of measuring it).
 
+With ``--from-results DIR [DIR ...]`` it runs nothing: it reads the folders that the
+project's own ``continuum-servo reproduce`` wrote (``summary.json`` and the per-trial
+CSV logs; ``--task target``, ``sequence``, ``track``, and a sequence run on an
+environment whose ``roll_drift_deg_per_s`` is not 0 for the drift target) and prints
+the same table and targets from them (docs/results.md, "Gain-compensating estimators").
+
 Nothing here is a timed test: the machine may be shared, and only simulated-time
 quantities are reported.
 """
@@ -21,9 +27,11 @@ quantities are reported.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import multiprocessing as mp
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -106,6 +114,82 @@ def _one(job: tuple[str, str, int, float]) -> dict[str, Any]:
             row[f"meas_rms_w{w}_deg"] = float(np.sqrt(np.mean(e**2))) if e.size else None
             row[f"meas_n_w{w}"] = int(e.size)
     return row
+
+
+def _learn_s(t_s: np.ndarray, err_deg: np.ndarray) -> float:
+    """Time after which ``|err|`` stays below 10 deg (inf if it ends above)."""
+    big = np.flatnonzero(~(np.abs(err_deg) < 10.0))
+    if big.size == 0:
+        return 0.0
+    return math.inf if big[-1] + 1 >= err_deg.size else float(t_s[big[-1] + 1])
+
+
+def _row_from_trial(
+    folder: Path, trial: dict[str, Any], centre: np.ndarray, rename: str | None
+) -> dict[str, Any]:
+    """One reproduce trial (summary.json entry and its CSV) as a row of :func:`_report`."""
+    est = trial["estimator"]
+    label = f"iir{trial['alpha']:g}" if est == "iir" else (rename or est)
+    with open(folder / trial["csv"], encoding="utf-8", newline="") as fh:
+        cols = {k: [] for k in ("t_s", "theta_hat_deg", "true_rotation_deg")}
+        extra = ("cmd_x_px", "cmd_y_px", "flow_x_px", "flow_y_px")
+        extra += ("true_target_x_px", "true_target_y_px")
+        cols.update({k: [] for k in extra})
+        for line in csv.DictReader(fh):
+            for k in cols:
+                cols[k].append(float(line[k]) if line[k] != "" else math.nan)
+    a = {k: np.asarray(v) for k, v in cols.items()}
+    t = a["t_s"]
+    err = _wrap_deg(a["theta_hat_deg"] + a["true_rotation_deg"])  # truth is -phi
+    last10 = t >= t[-1] - 10.0
+    true = np.stack([a["true_target_x_px"], a["true_target_y_px"]], axis=1)
+    dist = np.linalg.norm(true - centre, axis=1)
+    task, drift = trial["task"], trial["env"] not in ENVS
+    suffix = {"sequence": "@seq", "track": "@track"}.get(task, "")
+    row = {
+        "label": label + ("@drift" if drift else suffix),
+        "env": "one-bend" if drift else trial["env"],
+        "seed": trial["seed"],
+        "task": task,
+        "converged": bool(trial["converged"]),
+        "time_to_converge_s": trial["time_to_converge_s"],
+        "final_distance_px": trial["final_distance_px"],
+        "mean_distance_last10_px": float(np.nanmean(dist[last10])),
+        "theta_hat_error_final_deg": trial["theta_hat_error_final_deg"],
+        "learn_s": _learn_s(t, err),
+        "std_last10_deg": trial["theta_hat_std_last_10s_deg"],
+        "path_efficiency_mean": trial.get("path_efficiency_mean"),
+        "targets": trial.get("targets"),
+        "all_converged": bool(trial["converged"]),
+        "tracking_error_rms_px": trial.get("tracking_error_rms_px"),
+    }
+    if label == "iir0.95" and task == "target":
+        command = np.stack([a["cmd_x_px"], a["cmd_y_px"]], axis=1)
+        flow = np.stack([a["flow_x_px"], a["flow_y_px"]], axis=1)
+        for w in (1, 4):
+            e = _angle_errors(command, flow, -a["true_rotation_deg"], w)
+            row[f"meas_rms_w{w}_deg"] = float(np.sqrt(np.mean(e**2))) if e.size else None
+            row[f"meas_n_w{w}"] = int(e.size)
+    return row
+
+
+def rows_from_results(folders: list[str]) -> list[dict[str, Any]]:
+    """Rows of :func:`_report` from folders written by ``continuum-servo reproduce``.
+
+    ``DIR@LABEL`` names that folder's new estimators ``LABEL`` (for example
+    ``auto-nodither`` for a run with ``--estimator-param excitation=false``) and skips
+    its IIR trials, which another folder already holds.
+    """
+    centre = np.asarray(load_environment(ENVS[0]).pinhole_camera.centre_px, dtype=float)
+    rows = []
+    for name in folders:
+        path, _, rename = name.partition("@")
+        folder = Path(path)
+        with open(folder / "summary.json", encoding="utf-8") as fh:
+            trials = json.load(fh)["trials"]
+        keep = [tr for tr in trials if tr.get("csv") and not (rename and tr["estimator"] == "iir")]
+        rows += [_row_from_trial(folder, tr, centre, rename or None) for tr in keep]
+    return rows
 
 
 def _median(xs: list[float | None]) -> float | None:
@@ -194,6 +278,18 @@ def _report(rows: list[dict[str, Any]], seeds: int) -> None:
                         f"  {env:9s} {label:14s} {shown} {[r['all_converged'] for r in rs]}"
                         f"  >= 0.9: {'met' if ok else 'NOT met'}"
                     )
+    track = [r for r in rows if r["label"].endswith("@track")]
+    if track:
+        print("\ntrack task: tracking_error_rms_px per seed, converged")
+        for env in ENVS:
+            for label in sorted({r["label"] for r in track}):
+                rs = sorted(
+                    (r for r in track if r["env"] == env and r["label"] == label),
+                    key=lambda r: r["seed"],
+                )
+                if rs:
+                    errs = [f"{r['tracking_error_rms_px']:.1f}" for r in rs]
+                    print(f"  {env:9s} {label:14s} {errs} {[r['converged'] for r in rs]}")
     print("\nangle measurement error against the probe, IIR 0.95 trials (rms deg, count):")
     for env in ENVS:
         rs = by.get((env, "iir0.95"), [])
@@ -221,7 +317,15 @@ def main() -> None:
         "--drift", default="", help="Estimators on one-bend at 0.5 deg/s, sequence task."
     )
     ap.add_argument("--report", default=None, help="Only print the report of a --json file.")
+    ap.add_argument("--from-results", nargs="+", default=None, help="reproduce folders.")
     args = ap.parse_args()
+    if args.from_results:
+        rows = rows_from_results(args.from_results)
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(rows, fh, indent=1)
+        _report(rows, args.seeds)
+        return
     if args.report:
         with open(args.report, encoding="utf-8") as fh:
             _report(json.load(fh), args.seeds)
