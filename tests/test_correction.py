@@ -254,6 +254,17 @@ def test_dither_takes_up_each_axis_dead_band_separately():
 
 
 @pytest.mark.parametrize("name", CORRECTION_NAMES)
+def test_windows_the_dead_band_ate_teach_nothing(name):
+    # 16 px of command answered by 0.2 px, sideways (the start's take-up): not the map
+    est = make_estimator(name, excitation=False, window_frames=1, theta0_rad=0.2)
+    assert not est.update(command_px=[16.0, 0.0], flow_px=[0.0, 0.2])
+    assert est.theta_hat_rad == pytest.approx(0.2) and est.scale == pytest.approx(1.0)
+    # an engaged window (half the learned gain) is learnt from
+    assert est.update(command_px=[16.0, 0.0], flow_px=[0.0, 8.0])
+    assert est.theta_hat_rad != pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("name", CORRECTION_NAMES)
 def test_dither_measurements_wait_until_both_axes_are_engaged(name):
     # the tip never leaves the dead band, only the tracker's noise moves: the dither runs
     # and grows, but nothing is learnt from its noise
