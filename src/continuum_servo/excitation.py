@@ -17,17 +17,21 @@ in the flow of one sense and ``+phi`` in the other, so over a pair of cycles it 
 
 What is bounded is the tip's true motion, not the command: the backlash's dead band
 (5 to 28 px of command on the presets) has to be taken up before the tip moves at all.
-The amplitude adapts once per cycle from the tip's measured excursion ``E``, the
-radius of its circle at the dither's frequency in the integrated flow, by lock-in
-detection (:meth:`Dither.excursion_px`; a slow approach of the target does not count). It
-starts at ``E* / s_hat`` (the radius that gives ``E*`` without a dead band), grows by
-``min(A / 5, step_px)`` a cycle while ``E`` is below ``E* / 3`` (inside the dead band,
-where ``E`` is tracking noise), by a Newton step ``(E* - E) / (2 s_hat)`` between
-(past the dead band the tip's radius grows as ``s_hat (A - r)``), and shrinks by a
-fifth above ``E*``, within ``[A_min, A_max]``. Crossing the dead band's edge the tip's
-circle overshoots by at most ``s_hat step_px`` for one cycle; a dead band of ``2 r``
-px of command is reached after about ``r / step_px`` cycles (28 s for the presets'
-widest, once: the amplitude is kept from one run of the dither to the next);
+Each tendon pair has its own dead band, so the circle is an ellipse with one amplitude
+per command axis (the model Jacobian's pair directions), each adapted once per cycle
+from the tip's excursion ``E_j`` along that axis: the tip's fundamental at the dither's
+frequency in the integrated flow, by lock-in detection (:func:`fundamental_px`; a slow
+approach of the target does not count), taken back to the command axes through the
+estimator's ``M_hat``. ``A_j`` starts at ``E* / s_j`` (the radius that gives ``E*``
+without a dead band), grows by ``min(A_j / 5, step_px)`` a cycle while ``E_j`` is below
+``E* / 3`` (inside the dead band, where ``E_j`` is tracking noise), by a Newton step
+``(E* - E_j) / (2 s_j)`` between (past the dead band the tip's radius grows as
+``s_j (A_j - r_j)``), and by a Newton step back, at most half of ``A_j``, above ``E*``,
+within ``[A_min, A_max]``. Crossing the dead band's edge the tip's circle overshoots by
+at most ``s_j step_px`` for one cycle; a dead band of ``2 r`` px of command is reached
+after about ``r / step_px`` cycles (28 s for the presets' widest, once: the amplitude is
+kept from one run of the dither to the next); :attr:`Dither.engaged` says when both axes
+move the tip clear of the tracker's noise.
 ``E*`` = ``target_px`` (0.5 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
