@@ -68,6 +68,9 @@ class DitherParams(FrozenModel):
     on_below_px : float
         The dither runs while the wanted step ``|u|`` (px/frame) is below this (0.25:
         within 5 px of the target at the default gain 0.05 per frame).
+    engage_noise_factor : float
+        :attr:`Dither.engaged` needs each axis's excursion to clear this many times the
+        lock-in's noise floor over a measurement's two cycles.
     """
 
     period_frames: int = Field(30, ge=4, le=10_000)
@@ -77,6 +80,7 @@ class DitherParams(FrozenModel):
     max_px: float = Field(40.0, gt=0.0, le=1000.0)
     step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
+    engage_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
 
     @model_validator(mode="after")
     def _ordered(self) -> DitherParams:
@@ -132,7 +136,8 @@ class Dither:
         if len(self._recent) < 2:
             return False
         e = np.mean([r[0] for r in self._recent], axis=0)
-        floor = 3.0 * float(np.mean([r[1] for r in self._recent])) / math.sqrt(2.0)
+        noise = float(np.mean([r[1] for r in self._recent])) / math.sqrt(2.0)
+        floor = self.params.engage_noise_factor * noise
         return bool(np.min(e) >= max(self.params.target_px / 3.0, floor))
 
     def _start_cycle(self) -> None:
