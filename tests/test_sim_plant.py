@@ -1,12 +1,13 @@
 """The plant: motor lag and limits, capstan gain, backlash, hysteresis, anisotropy, roll."""
 
+import copy
 import math
 
 import numpy as np
 import pytest
 
 from continuum_servo.kinematics import TendonSection, tendons_from_bending
-from continuum_servo.sim import Environment, SimulatedCatheter
+from continuum_servo.sim import Environment, SimulatedCatheter, load_environment
 from continuum_servo.sim.plant import PlayHysteresis, motor_substep
 
 NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0, "backlash_spread": 0.0}
@@ -123,3 +124,23 @@ def test_roll_rotates_the_bending_and_creeps():
     angle = math.degrees(math.atan2(sim.bending_rad[1], sim.bending_rad[0]))
     assert angle == pytest.approx(40.0, abs=1e-6)
     assert np.hypot(*sim.bending_rad) == pytest.approx(0.2, rel=1e-9)
+
+
+def test_a_frames_substeps_in_one_call_equal_one_call_each():
+    """``substeps(n)`` is ``n`` calls of ``substep``, bit for bit, hunting and slack included."""
+    sim = SimulatedCatheter(load_environment("two-bend"), seed=4)
+    one, many = copy.deepcopy(sim._plant), copy.deepcopy(sim._plant)
+    assert one._hunting is not None and one._friction._state.shape[1] > 1
+    rng = np.random.default_rng(1)
+    for k in range(300):  # 300 frames: the hunting refills its block of draws
+        target = one.clip_setpoint(rng.normal(0.0, 0.7, 4))
+        count, dt = int(rng.integers(0, 12)), float(rng.choice([1 / 300, 0.001]))
+        if k == 150:
+            one.set_slack(2)
+            many.set_slack(2)
+        for _ in range(count):
+            one.substep(target, dt)
+        many.substeps(target, dt, count)
+        assert one.t_s == many.t_s
+        for name in ("q_motor_mm", "q_distal_mm"):
+            assert np.array_equal(getattr(one, name), getattr(many, name)), (k, name)

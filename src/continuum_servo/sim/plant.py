@@ -197,13 +197,16 @@ class MotorHunting:
             self._coeffs = (dt_s, a, b)
         _, a, b = self._coeffs
         h = self.h_mm.tolist()
-        for _ in range(steps):  # on floats: the same products and sums as on arrays
+        left = steps
+        while left > 0:  # on floats: the same products and sums as on arrays
             if self._next == len(self._draws):
                 self._draws = self._rng.standard_normal((self._BLOCK, len(h)))
                 self._next = 0
-            xi = self._draws[self._next].tolist()
-            h = [a * hi + b * x for hi, x in zip(h, xi, strict=True)]
-            self._next += 1
+            take = min(left, len(self._draws) - self._next)
+            for xi in self._draws[self._next : self._next + take].tolist():
+                h = [a * hi + b * x for hi, x in zip(h, xi, strict=True)]
+            self._next += take
+            left -= take
         self.h_mm = np.array(h)
         return self.h_mm
 
@@ -366,7 +369,15 @@ class TendonPlant:
         goal = target_mm.tolist()
         path = []
         for _ in range(count):  # motor_substep's arithmetic, element by element
-            q = [x + min(max(frac * (g - x), lo), max_step) for x, g in zip(q, goal, strict=True)]
+            moved = []
+            for x, g in zip(q, goal, strict=True):
+                d = frac * (g - x)
+                if d < lo:  # np.maximum(d, lo), then np.minimum(., max_step)
+                    d = lo
+                elif d > max_step:
+                    d = max_step
+                moved.append(x + d)
+            q = moved
             path.append(q)
             self.t_s += dt_s
         self.q_motor_mm = np.array(q)
