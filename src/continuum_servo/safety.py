@@ -174,10 +174,14 @@ def _exposure_reason(frame: NDArray[np.uint8], config: SafetyConfig) -> GateReas
     rows = frame[::_ROW_STRIDE]
     if rows.ndim == 3:
         rows = cv2.cvtColor(np.ascontiguousarray(rows), cv2.COLOR_BGR2GRAY)
-    saturated = cv2.minMaxLoc(rows)[1] >= 255 and np.count_nonzero(rows == 255)  # 0 if none
-    if saturated >= config.max_saturated_fraction * rows.size:
+    mean, std = cv2.meanStdDev(rows)
+    # A fraction f of the pixels at 255 makes the mean at least 255 f: below that (the
+    # margin absorbs rounding) there is nothing to count.
+    fraction = config.max_saturated_fraction
+    if float(mean[0, 0]) >= 255.0 * fraction - 1e-6 and (
+        np.count_nonzero(rows == 255) >= fraction * rows.size
+    ):
         return "saturated_frame"
-    _, std = cv2.meanStdDev(rows)
     if float(std[0, 0]) < config.min_contrast:
         return "blank_frame"
     return None

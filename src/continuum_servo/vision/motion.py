@@ -50,7 +50,8 @@ _EMPTY_POINTS = np.zeros((0, 2), dtype=np.float32)
 
 def _median(x: NDArray) -> NDArray[np.float64] | float:
     """Median along axis 0 (same value as ``np.median``, a fifth of its overhead on N ~ 100)."""
-    s = np.sort(x, axis=0)
+    s = x.copy()
+    s.sort(axis=0)  # in place: np.sort's copy and sort without its wrapper
     n = len(s)
     return 0.5 * (s[(n - 1) // 2].astype(np.float64) + s[n // 2])
 
