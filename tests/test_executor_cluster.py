@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from continuum_servo.cli import main
 from continuum_servo.experiments.executor import RayExecutor, loopback_ray
 from continuum_servo.experiments.sweep import SweepDesign, parse_param, run_sweep
 
@@ -112,10 +113,12 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
     assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
 
 
+_SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
+_SWEEP_ARGS += ["--estimator", "iir", "--estimator", "kalman", "--seconds", "1", "--no-progress"]
+
+
 def _cli_sweep(out, *extra):
-    args = [sys.executable, "-m", "continuum_servo.cli", "sweep", "--env", "no-bend"]
-    args += ["--param", "roll_deg=-90:90:90", "--estimator", "iir", "--estimator", "kalman"]
-    args += ["--seconds", "1", "--no-progress", "--out", str(out), *extra]
+    args = [sys.executable, "-m", "continuum_servo.cli", *_SWEEP_ARGS, "--out", str(out), *extra]
     return subprocess.run(args, capture_output=True, text=True, timeout=600, env=dict(os.environ))
 
 
@@ -132,8 +135,11 @@ def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_p
     client = _cli_sweep(tmp_path / "client", "--engine", "ray", "--address", address)
     assert client.returncode == 0, client.stderr
     assert "engine ray" in client.stdout and "2 worker(s)" in client.stdout  # the cluster's CPUs
-    local = _cli_sweep(tmp_path / "local", "--jobs", "1")
-    assert local.returncode == 0, local.stderr
+    # The local engine's table, through the same entry point in-process (the client
+    # sweep above is the one that needs its own process).
+    with pytest.raises(SystemExit) as local:
+        main([*_SWEEP_ARGS, "--out", str(tmp_path / "local"), "--jobs", "1"])
+    assert local.value.code == 0
 
     def table(out):
         rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]

@@ -29,7 +29,7 @@ def _finished(out) -> list[dict]:
     return [r for r in records if not r.get("interrupted")]
 
 
-def test_paper_outcomes_in_short_trials_after_ctrl_c_and_resume(tmp_path):
+def test_paper_outcomes_in_short_trials_after_ctrl_c_and_resume(tmp_path, capsys):
     out = tmp_path / "study"
     # Its own session, so that SIGINT reaches the whole group, workers included, as a
     # terminal's Ctrl-C does.
@@ -53,13 +53,10 @@ def test_paper_outcomes_in_short_trials_after_ctrl_c_and_resume(tmp_path):
     assert proc.returncode == 130, err
     assert f"continuum-servo reproduce --resume {out}" in err
     assert 1 <= len(_finished(out)) < 9  # some trials done, some not: that is what --resume is for
-    done = subprocess.run(
-        _cli("reproduce", "--resume", str(out), "--jobs", "2", "--no-progress"),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert done.returncode == 0, done.stderr
+    # The resume through the same entry point in-process: only Ctrl-C needs a process.
+    with pytest.raises(SystemExit) as done:
+        main(["reproduce", "--resume", str(out), "--jobs", "2", "--no-progress"])
+    assert done.value.code == 0, capsys.readouterr().err
     trials = json.loads((out / "summary.json").read_text())["trials"]
     outcome = {(t["env"], t["alpha"]): t["outcome"] for t in trials}
     assert len(outcome) == 9 and not any(t.get("interrupted") for t in trials)

@@ -258,8 +258,10 @@ def test_sigterm_keeps_the_rows_and_resume_finishes_without_duplicates(tmp_path)
     assert 1 <= len(kept) < 4
     csv_rows = (out / "sweep.csv").read_text().splitlines()[1:]
     assert len(csv_rows) == len(kept)
-    done = subprocess.run([*args, "--out", str(out), "--resume"], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    # The resume through the same entry point in-process: only the SIGTERM needs a process.
+    with pytest.raises(SystemExit) as done:
+        main([*args[3:], "--out", str(out), "--resume"])
+    assert done.value.code == 0
     ids = [json.loads(line)["trial_id"] for line in rows.read_text().splitlines()]
     assert sorted(ids) == [f"{i:06d}" for i in range(4)]
     assert rows.read_text().startswith("".join(json.dumps(r) + "\n" for r in kept))
