@@ -9,9 +9,11 @@ For the three fixtures and both tendon routings, and beside them the effect mode
 - the hysteresis loop of pair 0 under a 0.8 mm triangle at 1 mm/s: its width (tip angle
   at the zero crossings) and the dead band after the reversal (motor travel, % of 2 A,
   before the tip has moved 2 % of the loop's height back);
-- with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight.
+- with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight;
+- with ``--chatter`` (alone), the tip's motion step by step with the motors held.
 
     PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
+    PYTHONPATH=src python benchmarks/physics_validation.py --chatter
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 """
 
@@ -25,7 +27,12 @@ import time
 import numpy as np
 
 from continuum_servo.sim import SimulatedCatheter, load_environment
-from continuum_servo.sim.physics.probe import hysteresis_sweep, small_signal_map, step_frames
+from continuum_servo.sim.physics.probe import (
+    hysteresis_sweep,
+    quiet_copy,
+    small_signal_map,
+    step_frames,
+)
 
 ENVS = ("no-bend", "one-bend", "two-bend")
 
@@ -132,15 +139,44 @@ def _stability() -> dict[str, float]:
     }
 
 
+def _chatter() -> dict[str, dict[str, float]]:
+    """One-bend (lumen), hunting off, motors held (at 0, then 1 s after a pull): the tip's
+    largest excursion from its mean over 4000 fused steps (56 ms), recorded step by step,
+    the dominant frequency of its axial motion, and the largest node speed."""
+    sim = quiet_copy(SimulatedCatheter(_env("one-bend", "physics"), seed=0))
+    plant = sim._plant
+    out = {}
+    for label, q in (("rest", np.zeros(4)), ("held after a pull", [0.35, 0.7, -0.35, -0.7])):
+        step_frames(sim, np.asarray(q), 30)
+        tip, speed = [], 0.0
+        for _ in range(4000):
+            plant.model.run(plant.state, plant._q_rod_m, plant._q_rod_m, 1, plant.free_len)
+            tip.append(plant.state[0][:, -1].copy())
+            speed = max(speed, float(np.linalg.norm(plant.state[1], axis=0).max()))
+        dev = np.array(tip) - np.mean(tip, axis=0)
+        spectrum = np.abs(np.fft.rfft(dev[:, 2]))[1:]
+        freqs = np.fft.rfftfreq(len(dev), plant.model.cfg.dt_s)[1:]
+        out[label] = {
+            "tip_excursion_um": round(1e6 * float(np.linalg.norm(dev, axis=1).max()), 1),
+            "axial_peak_hz": round(float(freqs[spectrum.argmax()]), 0),
+            "max_node_speed_m_s": round(speed, 3),
+        }
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--stability", action="store_true", help="also the 70 s run")
+    parser.add_argument("--chatter", action="store_true", help="only the held tip's motion")
     parser.add_argument("--markdown", default=None, help="only print the tables of this JSON")
     parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
     parser.add_argument("--no-m", action="store_true", help="everything but the M")
     parser.add_argument("--env", action="append", default=None, help="fixtures (repeatable)")
     args = parser.parse_args()
+    if args.chatter:
+        print(json.dumps(_chatter()))
+        return
     if args.markdown:
         with open(args.markdown, encoding="utf-8") as fh:
             print(markdown(json.load(fh)), end="")
