@@ -3,6 +3,7 @@ from another process through Ray Client (``--address ray://127.0.0.1:PORT``)."""
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -117,9 +118,26 @@ _SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
 _SWEEP_ARGS += ["--estimator", "iir", "--estimator", "kalman", "--seconds", "1", "--no-progress"]
 
 
+# Ray Client's proxier forks a server for each new client; that child can die in the fork
+# (a gRPC poller race, ray-project/ray#63202): the join then fails before anything runs.
+# Seen here about every other run while another worker kept the cores busy.
+_CLIENT_SERVER_DIED = ("Starting Ray client server failed", "ZombieProcess")
+
+
 def _cli_sweep(out, *extra):
     args = [sys.executable, "-m", "continuum_servo.cli", *_SWEEP_ARGS, "--out", str(out), *extra]
     return subprocess.run(args, capture_output=True, text=True, timeout=600, env=dict(os.environ))
+
+
+def _client_sweep(out, address):
+    """The sweep through Ray Client; a join lost to Ray's fork race is tried again (3 in all)."""
+    for _ in range(3):
+        proc = _cli_sweep(out, "--engine", "ray", "--address", address)
+        if proc.returncode != 2 or not any(s in proc.stderr for s in _CLIENT_SERVER_DIED):
+            return proc
+        assert not (out / "rows.jsonl").exists()  # refused before the sweep: nothing ran
+        shutil.rmtree(out, ignore_errors=True)
+    return proc
 
 
 def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_path):
@@ -132,7 +150,7 @@ def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_p
     }
     assert listening and all(ip.removeprefix("::ffff:").startswith("127.") for ip in listening)
     address = f"ray://127.0.0.1:{CLIENT_PORT}"
-    client = _cli_sweep(tmp_path / "client", "--engine", "ray", "--address", address)
+    client = _client_sweep(tmp_path / "client", address)
     assert client.returncode == 0, client.stderr
     assert "engine ray" in client.stdout and "2 worker(s)" in client.stdout  # the cluster's CPUs
     # The local engine's table, through the same entry point in-process (the client
