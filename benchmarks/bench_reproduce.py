@@ -11,7 +11,12 @@ the frames actually run (so a shorter ``--seconds`` gives a comparable ratio). P
 - the ratio of the trials' wall time to ``frames x floor per frame / cores``, the
   floor being the cv2 calls of a frame replayed on a trial's own frames
   (``benchmarks/floor.py``, measured here in the same run, OpenCV single-threaded as in
-  the study's workers).
+  the study's workers);
+- the CPU time of the whole command (its worker processes included) and its ratio to
+  ``frames x floor`` in CPU time: on a shared machine, where other processes stretch
+  the wall time, the comparable number.
+
+``--out DIR`` keeps the reproduction's results there (default: a temporary folder).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -58,28 +64,35 @@ print("PHASES " + json.dumps(phases))
 """
 
 
-def floor_ms_per_frame(seconds: float = 10.0) -> float:
-    """The cv2 floor of one frame of the one-bend preset, OpenCV single-threaded, ms."""
+def floor_ms_per_frame(seconds: float = 10.0) -> tuple[float, float]:
+    """The cv2 floor of one frame of the one-bend preset, single-threaded: (wall, CPU) ms."""
     cv2.setNumThreads(1)
     config = TrialConfig(env="one-bend", alpha=0.95, seconds=seconds, seed=0)
     with capture_cv2_calls() as log:
         rec = run_trial(config)
-    return 1e3 * sum(replay_floor_s(log, repeats=5).values()) / rec.n_frames
+    wall = sum(replay_floor_s(log, repeats=5).values())
+    cpu = sum(replay_floor_s(log, repeats=5, clock=time.process_time).values())
+    return 1e3 * wall / rec.n_frames, 1e3 * cpu / rec.n_frames
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=None, help="worker processes (all cores)")
     parser.add_argument("--seconds", type=float, default=70.0, help="trial length, s")
+    parser.add_argument("--out", default=None, help="keep the results here (default: none)")
     args = parser.parse_args()
     cores = os.cpu_count() or 1
     jobs = args.jobs or cores
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-c", _CHILD, "reproduce", "--out", str(Path(tmp) / "out")]
+        out = args.out or str(Path(tmp) / "out")
+        cmd = [sys.executable, "-c", _CHILD, "reproduce", "--out", out]
         cmd += ["--seconds", str(args.seconds), "--jobs", str(jobs), "--no-progress"]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         started = time.time()
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         ended = time.time()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     wall = ended - started
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("PHASES ")]
     if proc.returncode != 0 or not lines:
@@ -89,7 +102,7 @@ def main() -> None:
     startup = ph["study_start"] - started
     rest = wall - startup - ph["trials"] - ph["summaries"] - ph["figures"]
     budget = TARGET_S * frames / TARGET_FRAMES
-    floor = floor_ms_per_frame()
+    floor, floor_cpu = floor_ms_per_frame()
     ideal = frames * floor / 1e3 / cores
     print(f"{frames} frames, jobs={jobs}, {cores} cores")
     print(
@@ -106,6 +119,11 @@ def main() -> None:
         f"floor {floor:.2f} ms/frame (single-threaded cv2); frames x floor / cores = "
         f"{ideal:.1f} s; trials / that = {ph['trials'] / ideal:.2f}, wall / that = "
         f"{wall / ideal:.2f}"
+    )
+    print(
+        f"CPU time {cpu:.1f} s (workers included), {1e3 * cpu / frames:.2f} ms per frame; "
+        f"floor {floor_cpu:.2f} ms/frame in CPU time: CPU / (frames x floor) = "
+        f"{cpu / (frames * floor_cpu / 1e3):.2f}"
     )
 
 
