@@ -383,3 +383,15 @@ def test_uncrossed_grid_points_each_get_their_own_hypercube_points():
     by_point = sweep_points(design.model_copy(update={"order": "point"}))
     assert sorted(map(str, by_point)) == sorted(map(str, points))
     assert [p["roll_deg"] for p in by_point[:3]] == [-180.0] * 3
+
+
+def test_grid_rolls_through_the_environment_fill_one_bin_each():
+    # The table's roll is the environment's (through radians: -105 comes back as
+    # -105.00000000000001); each value of the 15 deg grid must land in its own bin.
+    rolls = parse_param("roll_deg=-180:180:15")[1].values
+    rows = [
+        {"roll_deg": PARAMETERS["roll_deg"].effective(environment_for("one-bend", {"roll_deg": v}))}
+        | {"converged": True}
+        for v in rolls
+    ]
+    assert [b["n"] for b in roll_bins(rows)] == [1] * 24

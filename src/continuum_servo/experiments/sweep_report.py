@@ -68,7 +68,9 @@ def roll_bins(rows: Sequence[Mapping[str, Any]], width_deg: float = ROLL_BIN_DEG
     n = np.zeros(n_bins, dtype=int)
     k = np.zeros(n_bins, dtype=int)
     for r in rows:
-        b = int(((float(r["roll_deg"]) + 180.0) % 360.0) // width_deg) % n_bins
+        # A grid roll comes back through radians a hair off (-105.00000000000001): the
+        # tolerance keeps it in its own bin, not the one below.
+        b = math.floor(((float(r["roll_deg"]) + 180.0) % 360.0) / width_deg + 1e-9) % n_bins
         n[b] += 1
         k[b] += bool(r["converged"])
     return [
