@@ -541,3 +541,28 @@ def test_rerun_without_a_viewer_exits_2_before_the_run(viewer_port, tmp_path, ca
         "started (no display?); use --rerun-save FILE.rrd"
     ]
     assert not (tmp_path / "res").exists()
+
+
+def test_a_viewer_that_listens_then_dies_is_no_viewer(viewer_port, tmp_path, capsys, monkeypatch):
+    """A viewer that opens its port and exits a moment later (its window failed) is refused
+    before the run, not found missing after ``--out`` was made."""
+    from continuum_servo.export import rerun_view
+
+    script = tmp_path / "viewer.py"
+    script.write_text(
+        "import socket, sys, time\n"
+        "port = int(sys.argv[sys.argv.index('--port') + 1])\n"
+        "s = socket.socket(); s.bind(('127.0.0.1', port)); s.listen()\n"
+        "time.sleep(0.3)\n"
+    )
+    script.chmod(0o755)
+    wrapper = tmp_path / "viewer"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {script} "$@"\n')
+    wrapper.chmod(0o755)
+    monkeypatch.setattr(rerun_view, "_viewer_executable", lambda: str(wrapper))
+    monkeypatch.setenv("DISPLAY", ":99")  # a display is claimed, the window still fails
+    argv = ["run", "--env", "no-bend", "--seconds", "0.2", "--out", tmp_path / "res", "--rerun"]
+    code, _, err = _cli(argv, capsys)
+    assert code == 2
+    assert err.strip().startswith(f"error: --rerun: no Rerun viewer on 127.0.0.1:{viewer_port}")
+    assert not (tmp_path / "res").exists()

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import re
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -103,22 +105,42 @@ def ensure_viewer(timeout_s: float = 10.0) -> None:
     """
     if _viewer_listening():
         return
+    no_viewer = InputError(
+        f"no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
+        f"started (no display?); use {mention('rerun_save')} FILE.rrd",
+        field="rerun",
+    )
+    if _no_display():
+        raise no_viewer  # the native viewer would listen for a moment, then die
     argv = [_viewer_executable(), "--bind", "127.0.0.1", "--port", str(VIEWER_PORT)]
     dev = subprocess.DEVNULL
     viewer = subprocess.Popen(argv, stdin=dev, stdout=dev, stderr=dev, start_new_session=True)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and viewer.poll() is None:
-        if _viewer_listening(0.2):
+        if _viewer_listening(0.2) and _stays_up(viewer):
             return
         time.sleep(0.1)
     if viewer.poll() is None:
         viewer.kill()  # started but never listened: do not leave it behind
     viewer.wait()
-    raise InputError(
-        f"no Rerun viewer on 127.0.0.1:{VIEWER_PORT} and none could be "
-        f"started (no display?); use {mention('rerun_save')} FILE.rrd",
-        field="rerun",
-    )
+    raise no_viewer
+
+
+def _no_display() -> bool:
+    """Whether a native window cannot open here (Linux without X11 or Wayland)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    return not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _stays_up(viewer: subprocess.Popen[bytes], settle_s: float = 1.0) -> bool:
+    """Whether a viewer that listens is still running ``settle_s`` later.
+
+    A viewer that cannot open its window starts its server first and exits after; a
+    check that returned on the first accepted connection let the run start without one.
+    """
+    time.sleep(settle_s)
+    return viewer.poll() is None and _viewer_listening(0.2)
 
 
 @dataclass(frozen=True)
