@@ -130,8 +130,8 @@ def _cli_sweep(out, *extra):
 
 
 def _client_sweep(out, address):
-    """The sweep through Ray Client; a join lost to Ray's fork race is tried again (3 in all)."""
-    for _ in range(3):
+    """The sweep through Ray Client; a join lost to Ray's fork race is tried again (6 in all)."""
+    for _ in range(6):  # at one in two under load, six joins all lost is 1 in 64
         proc = _cli_sweep(out, "--engine", "ray", "--address", address)
         if proc.returncode != 2 or not any(s in proc.stderr for s in _CLIENT_SERVER_DIED):
             return proc
