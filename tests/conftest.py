@@ -36,6 +36,7 @@ UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
 # here follow in file order.
 LONGEST_FIRST = (
     "test_physics.py",
+    "test_physics_pyelastica.py",
     "ray",
     "test_study_cli.py",
     "test_correction_closed_loop.py",

@@ -1,0 +1,43 @@
+"""The stored PyElastica reference is what the installed PyElastica computes.
+
+``tests/test_physics.py`` checks the fused kernels against PyElastica's output stored in
+``tests/data/pyelastica_graded_rod.npz`` (so that file's tests need no PyElastica
+compile). This file reruns the real PyElastica (``PositionVerlet``, ``OneEndFixedBC``,
+``CosseratRod``) on the stored inputs, through ``benchmarks/pyelastica_reference.py``,
+and requires the same positions and directors: together the two files check the
+kernels against the live library. Its own xdist group, since PyElastica's numba kernels
+take some 25 s of CPU to compile in a fresh process.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _reference_module():
+    spec = importlib.util.spec_from_file_location(
+        "pyelastica_reference", ROOT / "benchmarks" / "pyelastica_reference.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_live_pyelastica_reproduces_the_stored_reference():
+    pytest.importorskip("elastica", reason="PyElastica is the reference (extra physics)")
+    ref = _reference_module()
+    stored = np.load(ref.OUT)
+    inputs = {key: stored[key] for key in ref.INPUTS}
+    for key, value in ref.INPUTS.items():  # the stored run is the documented one
+        np.testing.assert_array_equal(inputs[key], value)
+    x, q = ref.pyelastica_run(inputs)
+    assert np.abs(x[:2]).max() > 1e-6  # the tip torque moved the rod
+    np.testing.assert_allclose(x, stored["position"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q, stored["directors"], rtol=0, atol=1e-12)
