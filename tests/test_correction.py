@@ -214,11 +214,9 @@ def test_dither_offset_is_a_closed_circle_of_alternating_sense():
     np.testing.assert_allclose(offsets[-1] + back, 0.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("dead_band_px", [0.0, 10.0, 28.0])
-def test_dither_keeps_the_tip_within_one_px_past_any_dead_band(dead_band_px):
-    # each image axis through a play operator of full width dead_band_px, gain 0.7
-    gain, prm = 0.7, DitherParams(period_frames=30)
-    dither, play = Dither(prm), PlayHysteresis(2, dead_band_px, 0.0)
+def _dithered_tip(dither, play, gain: float, prm) -> np.ndarray:
+    """The tip (image px) over the last 20 of 90 dither periods about a set-point at 0,
+    the command through ``play`` at ``gain``, the dither fed the tip's own motion."""
     command, tip, flow, tips = np.zeros(2), np.zeros(2), np.zeros(2), []
     for _ in range(90 * prm.period_frames):
         dither.observe(flow)
@@ -226,7 +224,15 @@ def test_dither_keeps_the_tip_within_one_px_past_any_dead_band(dead_band_px):
         new_tip = gain * play(command)
         flow, tip = new_tip - tip, new_tip
         tips.append(tip)
-    last = np.array(tips[-20 * prm.period_frames :])
+    return np.array(tips[-20 * prm.period_frames :])
+
+
+@pytest.mark.parametrize("dead_band_px", [0.0, 10.0, 28.0])
+def test_dither_keeps_the_tip_within_one_px_past_any_dead_band(dead_band_px):
+    # each image axis through a play operator of full width dead_band_px, gain 0.7
+    gain, prm = 0.7, DitherParams(period_frames=30)
+    dither, play = Dither(prm), PlayHysteresis(2, dead_band_px, 0.0)
+    last = _dithered_tip(dither, play, gain, prm)
     rest = last.mean(axis=0)
     assert np.max(np.linalg.norm(last - rest, axis=1)) <= 1.0
     # and it does move the tip: the dead band is taken up
@@ -238,14 +244,7 @@ def test_dither_takes_up_each_axis_dead_band_separately():
     gain, prm = 0.7, DitherParams(period_frames=30)
     dither, play = Dither(prm), PlayHysteresis(2, 16.0, 0.0)
     play.set_tendon_scale([6.0 / 16.0, 26.0 / 16.0])
-    command, tip, flow, tips = np.zeros(2), np.zeros(2), np.zeros(2), []
-    for _ in range(90 * prm.period_frames):
-        dither.observe(flow)
-        command = command + dither.offset_step([0.0, 0.0], gain)
-        new_tip = gain * play(command)
-        flow, tip = new_tip - tip, new_tip
-        tips.append(tip)
-    last = np.array(tips[-20 * prm.period_frames :])
+    last = _dithered_tip(dither, play, gain, prm)
     span = last.max(axis=0) - last.min(axis=0)
     assert np.all(span >= prm.target_px / 3.0)  # both axes move the tip
     assert np.max(np.linalg.norm(last - last.mean(axis=0), axis=1)) <= 1.0
