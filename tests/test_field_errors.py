@@ -377,6 +377,8 @@ def test_fields_mentioned_in_a_message(tmp_path, capsys, monkeypatch):
     from continuum_servo.hardware.link import open_channel
     from continuum_servo.hardware.transport import parse_endpoint
 
+    # Every call below, the remote endpoint's parse and refusal included, opens no socket.
+    monkeypatch.setattr(socket, "socket", lambda *a, **k: pytest.fail("a socket was opened"))
     two = tmp_path / "two"
     (two / "trials").mkdir(parents=True)
     (two / "study.json").write_text("{}")
@@ -388,7 +390,6 @@ def test_fields_mentioned_in_a_message(tmp_path, capsys, monkeypatch):
     address = _library_error(lambda: make_executor("local", address="auto"), "address")
     assert address.detail == "applies to engine ray only"
     remote = parse_endpoint("192.168.1.20:9870", allow_remote=True)
-    monkeypatch.setattr(socket, "socket", lambda *a, **k: pytest.fail("a socket was opened"))
     with pytest.raises(InputError) as key:
         open_channel(remote, server=True)
     assert str(key.value).endswith(
