@@ -95,3 +95,21 @@ class InputError(ValueError):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(self.template, field=state["field"], value=state.get("value"))
+
+
+def checked_by(parse: Callable[[str], object]) -> Callable[[str], str]:
+    """A pydantic field validator made from a parser of the field's text.
+
+    The validator returns the text itself when ``parse`` accepts it, else raises
+    ValueError with the parser's :class:`InputError` detail (pydantic names the field).
+    """
+
+    def check(text: str) -> str:
+        try:
+            parse(text)
+        except InputError as exc:
+            raise ValueError(exc.detail) from None
+        return text
+
+    check.__doc__ = f"``text`` if :func:`{parse.__name__}` accepts it, else ValueError."
+    return check

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, checked_by
 from continuum_servo.vision.markers import ArucoMarkerDetector
 
 __all__ = [
@@ -259,13 +259,8 @@ def parse_motion(text: str) -> SineMotion:
     return SineMotion(amplitude, freq, values[2] if len(values) == 3 else 0.0)
 
 
-def checked_motion(text: str) -> str:
-    """``text`` if it parses as a ``--motion``, else ValueError (a pydantic field validator)."""
-    try:
-        parse_motion(text)
-    except InputError as exc:
-        raise ValueError(exc.detail) from None
-    return text
+checked_motion = checked_by(parse_motion)
+"""``text`` if it parses as a ``--motion``, else ValueError (a pydantic field validator)."""
 
 
 def tracking_error_rms(

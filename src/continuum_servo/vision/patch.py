@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from continuum_servo.config import FrozenModel
-from continuum_servo.errors import InputError
+from continuum_servo.errors import InputError, checked_by
 from continuum_servo.vision.image import as_gray
 from continuum_servo.vision.target import TargetFix
 
@@ -119,13 +119,8 @@ def parse_target(text: str, field: str = _FIELD) -> TargetSpec:
     return TargetSpec("patch", (float(m.group(1)), float(m.group(2))), size)
 
 
-def checked_target(text: str) -> str:
-    """``text`` if it parses as a ``--target``, else ValueError (a pydantic field validator)."""
-    try:
-        parse_target(text)
-    except InputError as exc:
-        raise ValueError(exc.detail) from None
-    return text
+checked_target = checked_by(parse_target)
+"""``text`` if it parses as a ``--target``, else ValueError (a pydantic field validator)."""
 
 
 class PatchConfig(FrozenModel):
