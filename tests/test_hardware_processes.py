@@ -203,7 +203,9 @@ def test_dry_run_computes_commands_but_sends_no_setpoints(processes, tmp_path):
     folder = tmp_path / "frames"
     folder.mkdir()
     frame = sim.reset(seed=3)
-    for k in range(12):
+    # 60 frames (2 s at 30 fps): the robot's first STATE can take several frame periods
+    # to arrive (with 12, all of them were sometimes "robot_lost" on the quiet machine)
+    for k in range(60):
         assert cv2.imwrite(str(folder / f"{k:03d}.png"), frame)
         frame = sim.step(np.zeros(4))
     robot, address = _fake_robot(processes, "--state-only")
@@ -214,7 +216,7 @@ def test_dry_run_computes_commands_but_sends_no_setpoints(processes, tmp_path):
     s = servo.wait_event("summary")
     r = _stop(robot)
     steps = [e for e in servo.events if e["event"] == "step"]
-    assert len(steps) == s["frames"] == 12  # the folder ends the run
+    assert len(steps) == s["frames"] == 60  # the folder ends the run
     moving = [e for e in steps if e["reason"] == "moving"]
     assert moving and all(not e["sent"] for e in steps)
     assert all(np.hypot(*e["command_px"]) > 0 for e in moving)
