@@ -150,7 +150,7 @@ def _chatter() -> dict[str, dict[str, float]]:
         step_frames(sim, np.asarray(q), 30)
         tip, speed = [], 0.0
         for _ in range(4000):
-            plant.model.run(plant.state, plant._q_rod_m, plant._q_rod_m, 1, plant.free_len)
+            plant.model.run(plant.state, plant._q_rod_m, plant._q_rod_m, 1)
             tip.append(plant.state[0][:, -1].copy())
             speed = max(speed, float(np.linalg.norm(plant.state[1], axis=0).max()))
         dev = np.array(tip) - np.mean(tip, axis=0)

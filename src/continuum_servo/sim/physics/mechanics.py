@@ -52,14 +52,14 @@ import numpy as np
 from continuum_servo.sim.physics.rod import dynamic_update, internal_loads, kinematic_half_step
 from continuum_servo.sim.physics.tube import closest_on_tube
 
-__all__ = ["advance"]
+__all__ = ["advance", "chain_size", "tendon_chain", "tendon_step"]
 
 # Scalar parameters, one float array (P_* indices).
 P_DT, P_DAMP_V, P_DAMP_W, P_GAP, P_KN, P_CN, P_KT, P_MU_W = 0, 1, 2, 3, 4, 5, 6, 7
 P_RADIUS, P_TENDON_R, P_MU_T, P_COMPLIANCE, P_LPROX, P_W0 = 8, 9, 10, 11, 12, 13
 P_K_AX, P_K_TW, P_LUMEN, P_FIRST, P_N_IN_TUBE, P_TENSION_CONTROL = 14, 15, 16, 17, 18, 19
-P_C_TENDON = 20
-N_PARAMS = 21
+P_C_TENDON, P_K_STICK = 20, 21
+N_PARAMS = 22
 
 
 @numba.njit(cache=True)
@@ -178,44 +178,6 @@ def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped
 
 
 @numba.njit(cache=True)
-def _clip(val, lo, hi):  # type: ignore[no-untyped-def]
-    return min(max(val, lo), hi)
-
-
-@numba.njit(cache=True)
-def _profile(t_m, old_pre, old_seg, pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg):  # type: ignore[no-untyped-def]
-    """Tensions for a motor-side tension ``t_m`` (memory ``old_*``); elongation and its slope.
-
-    ``*_g`` are the capstan factors ``exp(mu phi)`` of each turn.
-    """
-    tp, slope = t_m, 1.0
-    elong, d_elong = 0.0, 0.0
-    for j in range(pre_g.shape[0]):  # the proximal wrap, then the sheath (coil)
-        g = pre_g[j]
-        lo, hi = tp / g, tp * g
-        val = _clip(old_pre[j], lo, hi)
-        slope = slope / g if val == lo else (slope * g if val == hi else 0.0)
-        new_pre[j] = val
-        tp = val
-        if j == 0:  # the straight proximal shaft, its tension the mean of its two ends
-            elong += par[P_LPROX] * 0.5 * (t_m + tp)
-            d_elong += par[P_LPROX] * 0.5 * (1.0 + slope)
-        else:
-            elong += pre_len[j] * val
-            d_elong += pre_len[j] * slope
-    for j in range(seg_g.shape[0]):
-        g = seg_g[j]
-        lo, hi = tp / g, tp * g
-        val = _clip(old_seg[j], lo, hi)
-        slope = slope / g if val == lo else (slope * g if val == hi else 0.0)
-        new_seg[j] = val
-        tp = val
-        elong += seg_len[j] * val
-        d_elong += seg_len[j] * slope
-    return par[P_COMPLIANCE] * elong, par[P_COMPLIANCE] * d_elong
-
-
-@numba.njit(cache=True)
 def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     """Angle between unit vectors, ``2 atan2(|a - b|, |a + b|)`` (exact near 0 and pi)."""
     d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2)
@@ -223,131 +185,248 @@ def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return 2.0 * math.atan2(d, s)
 
 
-@numba.njit(cache=True)
-def tendon_workspace(n_elements, first, lumen, n_pre):  # type: ignore[no-untyped-def]
-    """Scratch arrays of :func:`tendon_loads` (allocated once per call of :func:`advance`)."""
+def chain_size(n_elements: int, first: int, lumen: bool) -> tuple[int, int, int]:
+    """``(n_pre, m, C)``: proximal tension slots, rod segments, and chain segments.
+
+    A tendon's chain, motor to tip: the motor's half of the proximal shaft, its distal
+    half (after the residual wrap), in coil routing the sheath along the shaft's
+    ``first`` elements, then the ``m`` segments between its lumen points in the rod.
+    """
+    n_pre = first + 1
     m = n_elements - first + (1 if lumen else 0)
+    return n_pre, m, 1 + n_pre + m
+
+
+@numba.njit(cache=True)
+def tendon_workspace(n_tendons, n_elements, first, lumen, n_pre):  # type: ignore[no-untyped-def]
+    """Scratch arrays of :func:`tendon_step` (allocated once per call of :func:`advance`)."""
+    m = n_elements - first + (1 if lumen else 0)
+    c_n = 1 + n_pre + m
     return (
-        np.empty((3, m + 1)),
-        np.empty((3, m)),
-        np.empty(m),
-        np.empty(m),
-        np.empty(n_pre),
-        np.empty(m),
-        np.empty(n_pre),
-        np.zeros(n_pre),
+        np.empty((3, m + 1)),  # lumen points
+        np.empty((3, m)),  # segment directions
+        np.empty(c_n),  # chain segment lengths
+        np.ones(c_n),  # capstan factors at the point before each segment
+        np.empty(c_n),  # tensions (signed)
+        np.empty(m),  # a tension buffer
+        np.empty((4, c_n)),  # the tridiagonal system: sub, diagonal, super, right side
+        np.empty(c_n),  # material coordinates a_c
     )
 
 
 @numba.njit(cache=True)
-def tendon_loads(
-    x,
-    q,
-    rest_l,
-    betas,
-    t_motor,
-    pre_t,
-    seg_t,
-    free_len,
-    q_motor,
-    axial_shift,
-    par,
-    forces,
-    torques,
-    paths,
-    stretch,
-    work,
-):  # type: ignore[no-untyped-def]
-    """Solve each tendon's tensions for its motor position and load the rod; ``paths`` out."""
+def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g):  # type: ignore[no-untyped-def]
+    """One tendon's points, directions, chain lengths and capstan factors; its rod path."""
     first = int(par[P_FIRST])
-    n = q.shape[2]
     lumen = par[P_LUMEN] > 0.5
-    off = 1 if lumen else 0
-    m = n - first + off
     mu = par[P_MU_T]
-    n_pre = pre_t.shape[1]
-    pts, u, seg_len, seg_g, new_pre, new_seg, pre_g, pre_len = work
-    pre_g[0] = math.exp(mu * par[P_W0])
+    m = u.shape[1]
+    _tendon_points(x, q, beta, par[P_TENDON_R], first, lumen, pts)
+    half = 0.5 * par[P_LPROX]
+    lam[0] = half + q_m  # the motor reels the tendon in: its path grows by q_m
+    lam[1] = half - shift if lumen else half
+    g[1] = math.exp(mu * par[P_W0])
     for j in range(1, n_pre):  # sheath: the shaft's turning between elements (coil only)
         ang = _turn(
             q[2, 0, j - 1], q[2, 1, j - 1], q[2, 2, j - 1], q[2, 0, j], q[2, 1, j], q[2, 2, j]
         )
-        pre_g[j] = math.exp(mu * ang)
-        pre_len[j] = rest_l[j - 1]
-    for i in range(betas.shape[0]):
-        _tendon_points(x, q, betas[i], par[P_TENDON_R], first, lumen, pts)
-        path = 0.0
-        for j in range(m):
-            d0 = pts[0, j + 1] - pts[0, j]
-            d1 = pts[1, j + 1] - pts[1, j]
-            d2 = pts[2, j + 1] - pts[2, j]
-            ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + 1e-15
-            seg_len[j] = ln
-            path += ln
-            u[0, j], u[1, j], u[2, j] = d0 / ln, d1 / ln, d2 / ln
-            if j == 0:
-                ang = _turn(
-                    q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0]
-                )
+        g[1 + j] = math.exp(mu * ang)
+        lam[1 + j] = rest_l[j - 1]
+    path = 0.0
+    for j in range(m):
+        d0 = pts[0, j + 1] - pts[0, j]
+        d1 = pts[1, j + 1] - pts[1, j]
+        d2 = pts[2, j + 1] - pts[2, j]
+        ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + 1e-15
+        lam[1 + n_pre + j] = ln
+        path += ln
+        u[0, j], u[1, j], u[2, j] = d0 / ln, d1 / ln, d2 / ln
+        if j == 0:
+            ang = _turn(q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0])
+        else:
+            ang = _turn(u[0, j - 1], u[1, j - 1], u[2, j - 1], u[0, j], u[1, j], u[2, j])
+        g[1 + n_pre + j] = math.exp(mu * ang)
+    return path
+
+
+@numba.njit(cache=True)
+def _load_tendon(x, q, pts, u, tens, t_in, par, forces, torques):  # type: ignore[no-untyped-def]
+    """Loads of one tendon with rod-segment tensions ``tens`` (m,) and entry tension ``t_in``.
+
+    At point ``j``: ``T_j u_j - T_{j-1} u_{j-1}`` (at the entry ``-t_in d3``), the
+    gradient of the tendon's elastic energy in the rod's coordinates.
+    """
+    first = int(par[P_FIRST])
+    off = 1 if par[P_LUMEN] > 0.5 else 0
+    n = q.shape[2]
+    m = u.shape[1]
+    for j in range(m):
+        k = first + j - off
+        f0 = tens[j] * u[0, j]
+        f1 = tens[j] * u[1, j]
+        f2 = tens[j] * u[2, j]
+        if j > 0:
+            f0 -= tens[j - 1] * u[0, j - 1]
+            f1 -= tens[j - 1] * u[1, j - 1]
+            f2 -= tens[j - 1] * u[2, j - 1]
+        else:
+            f0 -= t_in * q[2, 0, first]
+            f1 -= t_in * q[2, 1, first]
+            f2 -= t_in * q[2, 2, first]
+        if k < 0:  # the entry, on node 0 (k + 1): the proximal lumen pulls it back
+            # (k + 1, not a literal 0: numba would compile a second _add_at_node for it)
+            _add_at_node(
+                forces, torques, x, q, k + 1, k + 1, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+            )
+        else:
+            _add_at_element(forces, torques, x, q, k, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2)
+    # The termination: at the tip node, its moment on the last element.
+    f0 = -tens[m - 1] * u[0, m - 1]
+    f1 = -tens[m - 1] * u[1, m - 1]
+    f2 = -tens[m - 1] * u[2, m - 1]
+    _add_at_node(forces, torques, x, q, n, n - 1, pts[0, m], pts[1, m], pts[2, m], f0, f1, f2)
+
+
+STICK, SLIP_IN, SLIP_OUT = 0.0, 1.0, -1.0  # a point's state (SLIP_IN: toward the motor)
+
+
+@numba.njit(cache=True)
+def _tensions(lam, kk, a, t_fixed, out):  # type: ignore[no-untyped-def]
+    """``T_c = k_c (l_c - a_c + a_{c+1})`` (``a_C = 0``); ``t_fixed >= 0`` holds ``T_0``."""
+    c_n = lam.shape[0]
+    for c in range(c_n):
+        nxt = a[c + 1] if c + 1 < c_n else 0.0
+        out[c] = kk[c] * (lam[c] - a[c] + nxt)
+    if t_fixed >= 0.0:
+        out[0] = t_fixed
+
+
+@numba.njit(cache=True)
+def _solve_chain(lam, kk, kf, g, anchor, mode, t_fixed, sys, a):  # type: ignore[no-untyped-def]
+    """The massless tendon's material coordinates ``a_1 .. a_{C-1}`` for a set of point states.
+
+    At point ``c``: stuck, ``T_{c-1} - T_c = k_f (abar_c - a_c)`` (the friction spring);
+    slipping toward the motor, ``T_{c-1} = g T_c``; away from it, ``T_c = g T_{c-1}``.
+    ``a_0`` (the motor's end) is given, or ``T_0 = t_fixed``. Thomas' algorithm: the
+    system is diagonally dominant, strictly in its last row.
+    """
+    c_n = lam.shape[0]
+    for c in range(1, c_n):
+        p, r, f = 1.0, 1.0, kf[c]
+        if mode[c] == SLIP_IN:
+            p, r, f = 1.0, g[c], 0.0
+        elif mode[c] == SLIP_OUT:
+            p, r, f = g[c], 1.0, 0.0
+        sub, diag = -p * kk[c - 1], p * kk[c - 1] + r * kk[c] + f
+        rhs = -p * kk[c - 1] * lam[c - 1] + r * kk[c] * lam[c] + f * anchor[c]
+        if c == 1:
+            if t_fixed >= 0.0:  # T_0 given: no a_0 in the row
+                diag -= p * kk[0]
+                rhs += p * kk[0] * lam[0] - p * t_fixed
             else:
-                ang = _turn(u[0, j - 1], u[1, j - 1], u[2, j - 1], u[0, j], u[1, j], u[2, j])
-            seg_g[j] = math.exp(mu * ang)
-        paths[i] = path
-        tm = t_motor[i]
-        need = q_motor[i] + path + par[P_LPROX] - free_len[i]
-        if lumen:
-            need -= axial_shift
-        # The tendon's internal damping on its stretch rate (damps the tip's axial mode).
+                rhs -= sub * anchor[0]
+            sub = 0.0
+        sys[0, c], sys[1, c], sys[3, c] = sub, diag, rhs
+        sys[2, c] = -r * kk[c] if c + 1 < c_n else 0.0
+    for c in range(2, c_n):  # forward elimination
+        w = sys[0, c] / sys[1, c - 1]
+        sys[1, c] -= w * sys[2, c - 1]
+        sys[3, c] -= w * sys[3, c - 1]
+    a[0] = anchor[0]
+    a[c_n - 1] = sys[3, c_n - 1] / sys[1, c_n - 1]
+    for c in range(c_n - 2, 0, -1):
+        a[c] = (sys[3, c] - sys[2, c] * a[c + 1]) / sys[1, c]
+    if t_fixed >= 0.0:  # the motor's end where T_0 puts it
+        a[0] = lam[0] + a[1] - t_fixed / kk[0]
+
+
+@numba.njit(cache=True)
+def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # type: ignore[no-untyped-def]
+    """One tendon's tensions ``t`` (C,) by an active-set solve of stick and slip (docs/physics.md).
+
+    ``anchor[0]`` is the material length from the tip to the motor (m, fixed while the
+    motor holds position), ``anchor[c]`` the rest point of friction spring ``c`` in the
+    material coordinate; ``mode`` each point's state and ``slack`` each segment's, both
+    carried from the last step and updated here. A stuck point keeps its anchor (the
+    tendon is elastic there: no work over a closed cycle); a slipping one takes the
+    capstan ratio ``g`` and drags its anchor, never backward (friction only dissipates).
+    """
+    c_n = lam.shape[0]
+    comp = par[P_COMPLIANCE]
+    kk = np.empty(c_n)
+    for _ in range(4 * c_n):
+        for c in range(c_n):
+            kk[c] = 1.0 / (comp * lam[c])
+            if slack[c] > 0.5:  # a slack segment carries (almost) nothing
+                kk[c] *= 1e-9
+        _solve_chain(lam, kk, kf, g, anchor, mode, t_fixed, sys, a)
+        _tensions(lam, kk, a, t_fixed, t)
+        changed = False
+        for c in range(c_n):
+            stretch = lam[c] - a[c] + (a[c + 1] if c + 1 < c_n else 0.0)
+            now = 1.0 if stretch < 0.0 and not (c == 0 and t_fixed >= 0.0) else 0.0
+            if now != slack[c]:
+                slack[c], changed = now, True
+        for c in range(1, c_n):
+            lo, hi = max(0.0, t[c - 1]), max(0.0, t[c])
+            if mode[c] == STICK:
+                if lo > g[c] * hi:
+                    mode[c], changed = SLIP_IN, True
+                elif hi > g[c] * lo:
+                    mode[c], changed = SLIP_OUT, True
+            else:  # the anchor may only follow the slip
+                moved = a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]
+                if moved * mode[c] > 0.0:
+                    mode[c], changed = STICK, True
+        if not changed:
+            break
+    for c in range(1, c_n):
+        if mode[c] != STICK:
+            anchor[c] = a[c] + (t[c - 1] - t[c]) / kf[c]
+    anchor[0] = a[0]
+
+
+@numba.njit(cache=True)
+def tendon_step(x, q, rest_l, betas, q_motor, shift, par, forces, torques, tens, paths, work):  # type: ignore[no-untyped-def]
+    """The tendons' tensions this step and their loads on the rod (docs/physics.md).
+
+    ``tens`` = (t_motor, pre_t, seg_t, stretch, anchor, mode, slack): the tensions by
+    part (out), the total stretch (the damper's memory), and each tendon's chain state
+    (:func:`tendon_chain`).
+    """
+    t_motor, pre_t, seg_t, stretch, anchor, mode, slack = tens
+    pts, u, lam, g, t, buf, sys, a = work
+    n_pre = pre_t.shape[1]
+    m = u.shape[1]
+    c_n = lam.shape[0]
+    lumen = par[P_LUMEN] > 0.5
+    control = par[P_TENSION_CONTROL] > 0.5
+    kf = np.empty(c_n)
+    for i in range(betas.shape[0]):
+        paths[i] = _tendon_geometry(
+            x, q, rest_l, betas[i], q_motor[i], shift, par, n_pre, pts, u, lam, g
+        )
+        for c in range(1, c_n):  # friction springs: k_s times the point's share of lumen
+            kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])
+        t_fixed = t_motor[i] if control else -1.0
+        tendon_chain(lam, g, kf, anchor[i], mode[i], slack[i], t_fixed, par, sys, a, t)
+        # The tendon's internal damping on its total stretch rate (damps the tip's axial
+        # mode); it loads the rod, never the tendon's state.
+        need = q_motor[i] + paths[i] + par[P_LPROX] - (shift if lumen else 0.0)
         t_visc = par[P_C_TENDON] * (need - stretch[i]) / par[P_DT]
         stretch[i] = need
-        if par[P_TENSION_CONTROL] > 0.5:
-            t_visc = 0.0
-        else:
-            for _ in range(2):
-                e, de = _profile(
-                    tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg
-                )
-                tm = max(0.0, tm + (need - e) / de)
-        _profile(tm, pre_t[i], seg_t[i], pre_g, pre_len, seg_g, seg_len, par, new_pre, new_seg)
-        t_motor[i] = tm
-        if tm <= 0.0:  # a slack tendon has no stretch to damp
+        t_motor[i] = max(0.0, t[0])
+        if control or t_motor[i] <= 0.0:  # a slack tendon has no stretch to damp
             t_visc = 0.0
         # Element by element: a slice assignment would compile numba's shape-error
         # message formatting (strings), seconds of compile time for nothing.
         for j in range(n_pre):
-            pre_t[i, j] = new_pre[j]
+            pre_t[i, j] = max(0.0, t[1 + j])
         for j in range(m):
-            seg_t[i, j] = new_seg[j]
-        for j in range(m):  # the loads carry the viscous part, the memory does not
-            new_seg[j] = max(0.0, new_seg[j] + t_visc)
-        t_in = max(0.0, new_pre[n_pre - 1] + t_visc) if lumen else 0.0  # coil: sheath cancels
-        for j in range(m):
-            k = first + j - off
-            f0 = new_seg[j] * u[0, j]
-            f1 = new_seg[j] * u[1, j]
-            f2 = new_seg[j] * u[2, j]
-            if j > 0:
-                f0 -= new_seg[j - 1] * u[0, j - 1]
-                f1 -= new_seg[j - 1] * u[1, j - 1]
-                f2 -= new_seg[j - 1] * u[2, j - 1]
-            else:
-                f0 -= t_in * q[2, 0, first]
-                f1 -= t_in * q[2, 1, first]
-                f2 -= t_in * q[2, 2, first]
-            if k < 0:  # the entry, on node 0 (k + 1): the proximal lumen pulls it back
-                # (k + 1, not a literal 0: numba would compile a second _add_at_node for it)
-                _add_at_node(
-                    forces, torques, x, q, k + 1, k + 1, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
-                )
-            else:
-                _add_at_element(
-                    forces, torques, x, q, k, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
-                )
-        # The termination: at the tip node, its moment on the last element.
-        f0 = -new_seg[m - 1] * u[0, m - 1]
-        f1 = -new_seg[m - 1] * u[1, m - 1]
-        f2 = -new_seg[m - 1] * u[2, m - 1]
-        _add_at_node(forces, torques, x, q, n, n - 1, pts[0, m], pts[1, m], pts[2, m], f0, f1, f2)
+            seg_t[i, j] = max(0.0, t[1 + n_pre + j])
+            buf[j] = max(0.0, seg_t[i, j] + t_visc)  # the loads carry the viscous part
+        t_in = max(0.0, pre_t[i, n_pre - 1] + t_visc) if lumen else 0.0  # coil: sheath cancels
+        _load_tendon(x, q, pts, u, buf, t_in, par, forces, torques)
 
 
 @numba.njit(cache=True)
@@ -383,14 +462,16 @@ def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps, free_len):  # type: ignore[no-untyped-def]
+def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps):  # type: ignore[no-untyped-def]
     """``n_steps`` fused steps, the motors ramped linearly from ``q_start`` to ``q_end`` (m).
 
-    ``state`` = (x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch);
-    ``rod`` = (rest_l, rest_vl, mass, shear, bend, inertia); ``base`` holds x0, axis,
-    d1_rest and the last axial shift.
+    ``state`` = (x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch,
+    anchor, mode, slack); ``rod`` = (rest_l, rest_vl, mass, shear, bend, inertia); ``base``
+    holds x0, axis, d1_rest and the last axial shift.
     """
-    x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch = state
+    x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch, anchor, mode, slack = (
+        state
+    )
     rest_l, rest_vl, mass, shear, bend, inertia = rod
     dt = par[P_DT]
     n = rest_l.shape[0]
@@ -399,7 +480,9 @@ def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps,
     dil = np.empty(n)
     x0, axis, d1_rest = base[0:3], base[3:6], base[6:9]
     q_now = np.empty_like(q_start)
-    work = tendon_workspace(n, int(par[P_FIRST]), par[P_LUMEN] > 0.5, pre_t.shape[1])
+    n_pre = pre_t.shape[1]
+    work = tendon_workspace(betas.shape[0], n, int(par[P_FIRST]), par[P_LUMEN] > 0.5, n_pre)
+    tens = (t_motor, pre_t, seg_t, stretch, anchor, mode, slack)
     for s in range(n_steps):
         frac = (s + 1.0) / n_steps
         for i in range(q_now.shape[0]):
@@ -412,24 +495,7 @@ def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps,
         wall_contact(x, v, q, w, rest_l, tube_pieces, hints, stick, par, forces, torques, contact)
         shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
         base[9] = shift
-        tendon_loads(
-            x,
-            q,
-            rest_l,
-            betas,
-            t_motor,
-            pre_t,
-            seg_t,
-            free_len,
-            q_now,
-            shift,
-            par,
-            forces,
-            torques,
-            paths,
-            stretch,
-            work,
-        )
+        tendon_step(x, q, rest_l, betas, q_now, shift, par, forces, torques, tens, paths, work)
         dynamic_update(v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W])
         _constrain_base(x, v, q, w, x0, axis)
         kinematic_half_step(x, v, q, w, 0.5 * dt)

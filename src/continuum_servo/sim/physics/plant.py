@@ -99,6 +99,7 @@ class RodModel:
         par[mech.P_C_TENDON] = cfg.tendon_damping_n_s_per_m
         par[mech.P_LUMEN] = 1.0 if cfg.tendon_routing == "lumen" else 0.0
         par[mech.P_FIRST] = self.first
+        par[mech.P_K_STICK] = cfg.tendon_stick_n_per_m2
         par[mech.P_N_IN_TUBE] = self.n_shaft
         return par
 
@@ -120,7 +121,7 @@ class RodModel:
             d1 = np.cross(y, t)
             q[:, :, k] = np.stack([d1 / np.linalg.norm(d1), y, t])
         n_t = self.betas.size
-        m = n - self.first + (1 if self.cfg.tendon_routing == "lumen" else 0)
+        n_pre, m, c_n = mech.chain_size(n, self.first, self.cfg.tendon_routing == "lumen")
         base = np.zeros(10)
         base[0:3], base[3:6], base[6:9] = x[:, 0], q[2, :, 0], q[0, :, 0]
         return (
@@ -130,13 +131,41 @@ class RodModel:
             np.zeros((3, n)),
             np.zeros((3, n)),
             np.full(n_t, pretension_n),
-            np.full((n_t, self.first + 1), pretension_n),
+            np.full((n_t, n_pre), pretension_n),
             np.full((n_t, m), pretension_n),
             np.zeros(n),
             np.zeros(n_t),
             base,
             np.zeros(n_t),
+            self.anchors(x, q, 0.0, pretension_n),
+            np.zeros((n_t, c_n)),
+            np.zeros((n_t, c_n)),
         )
+
+    def chain_lengths(
+        self, x: NDArray[np.float64], q: NDArray[np.float64], shift_m: float
+    ) -> NDArray[np.float64]:
+        """Each tendon's chain segment lengths at ``q_m = 0``, shape (n, C), m.
+
+        The proximal shaft's two halves (the distal one less the axial shift in lumen
+        routing), the sheath's segments (coil), then the segments in the rod.
+        """
+        half = 0.5 * self.params[mech.P_LPROX]
+        lumen = self.cfg.tendon_routing == "lumen"
+        n_t = self.betas.size
+        pre = np.r_[half, half - shift_m if lumen else half, self.rod.rest_lengths[: self.first]]
+        return np.concatenate([np.tile(pre, (n_t, 1)), self.segment_lengths(x, q)], axis=1)
+
+    def anchors(
+        self, x: NDArray[np.float64], q: NDArray[np.float64], shift_m: float, tension_n: float
+    ) -> NDArray[np.float64]:
+        """Material coordinates of each tendon's points, all at ``tension_n``, (n, C), m.
+
+        Segment ``c`` holds ``s_c = l_c (1 - c' T)`` of material; ``a_c`` sums them from
+        the tip, ``a_0`` is the whole tendon's. The friction springs start relaxed.
+        """
+        s = self.chain_lengths(x, q, shift_m) * (1.0 - self.params[mech.P_COMPLIANCE] * tension_n)
+        return np.cumsum(s[:, ::-1], axis=1)[:, ::-1].copy()
 
     @property
     def rod_tuple(self) -> tuple[NDArray[np.float64], ...]:
@@ -149,7 +178,6 @@ class RodModel:
         q_start_m: NDArray[np.float64],
         q_end_m: NDArray[np.float64],
         n_steps: int,
-        free_len_m: NDArray[np.float64],
         *,
         tension_control: bool = False,
     ) -> None:
@@ -165,14 +193,13 @@ class RodModel:
             q_start_m,
             q_end_m,
             n_steps,
-            free_len_m,
         )
 
-    def settled(self) -> tuple[tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
-        """The rod settled in the tube under the pretension, and the tendons' free lengths.
+    def settled(self) -> tuple[NDArray[np.float64], ...]:
+        """The rod settled in the tube under the pretension, the tendons' material fixed.
 
         Computed once per model and process (the settle takes ``settle_s`` of simulated
-        time), then copied.
+        time, the motors holding the pretension), then copied.
         """
         key = self.cfg.model_dump_json() + repr(self.tube.pieces.tobytes()) + repr(self.betas)
         key += repr(self.params.tobytes())
@@ -181,42 +208,18 @@ class RodModel:
             zeros = np.zeros(self.betas.size)
             steps = round(self.cfg.settle_s / self.cfg.dt_s / 4)
             for _ in range(3):
-                self.run(state, zeros, zeros, steps, zeros, tension_control=True)
+                self.run(state, zeros, zeros, steps, tension_control=True)
                 # Push the catheter in by what the pretension compressed it: the
                 # section's base sits at the exit, the fixture at its distance.
                 shortfall = self.section_m - state[0][2, -1]
                 state[10][0:3] += shortfall * state[10][3:6]
-            self.run(state, zeros, zeros, steps, zeros, tension_control=True)
-            free = self.free_lengths(state)
-            # The stretch at q = 0 (the damper's reference: no rate at the start).
+            self.run(state, zeros, zeros, steps, tension_control=True)
+            # From here on the motors hold the tendon's end (its material, anchor[:, 0]).
             shift = state[10][9] if self.cfg.tendon_routing == "lumen" else 0.0
-            state[11][:] = state[9] + self.params[mech.P_LPROX] - shift - free
-            _SETTLED[key] = (*state, free)
-        saved = _SETTLED[key]
-        return tuple(a.copy() for a in saved[:-1]), saved[-1].copy()
-
-    def free_lengths(self, state: tuple[NDArray[np.float64], ...]) -> NDArray[np.float64]:
-        """Unstretched lengths ``L_u`` that make the current tensions those at ``q = 0``, (n,) m."""
-        x, q, seg_t, pre_t, paths, base = (
-            state[0],
-            state[2],
-            state[7],
-            state[6],
-            state[9],
-            state[10],
-        )
-        par = self.params
-        comp = par[mech.P_COMPLIANCE]
-        seg_len = self.segment_lengths(x, q)
-        elong = comp * (
-            par[mech.P_LPROX] * 0.5 * (state[5] + pre_t[:, 0])
-            + (pre_t[:, 1:] * self.rod.rest_lengths[: self.first]).sum(axis=1)
-            + (seg_t * seg_len).sum(axis=1)
-        )
-        free = paths + par[mech.P_LPROX] - elong
-        if self.cfg.tendon_routing == "lumen":
-            free -= base[9]
-        return free
+            # The stretch at q = 0 (the damper's reference: no rate at the start).
+            state[11][:] = state[9] + self.params[mech.P_LPROX] - shift
+            _SETTLED[key] = state
+        return tuple(a.copy() for a in _SETTLED[key])
 
     def segment_lengths(
         self, x: NDArray[np.float64], q: NDArray[np.float64]
@@ -342,7 +345,7 @@ class PhysicsPlant:
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """The rod settled in the tube, motors at 0, ``t = 0``; ``rng`` seeds the hunting."""
-        self.state, self.free_len = self.model.settled()
+        self.state = self.model.settled()
         n = self.section.n_tendons
         self._hunting = (
             MotorHunting(n, self.hunting_mm, self.hunting_tau_s, rng)
@@ -374,7 +377,7 @@ class PhysicsPlant:
             q = q + self._hunting.advance(dt_s)
         q_new = np.where(self.slack, self._q_rod_m, q * _MM)
         n_steps = max(1, round(dt_s / self.model.cfg.dt_s))
-        self.model.run(self.state, self._q_rod_m, q_new, n_steps, self.free_len)
+        self.model.run(self.state, self._q_rod_m, q_new, n_steps)
         if not np.all(np.isfinite(self.state[0])):
             raise FloatingPointError("the rod diverged (lower physics.dt_s)")
         self._q_rod_m = q_new
