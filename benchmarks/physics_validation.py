@@ -10,10 +10,11 @@ For the three fixtures and both tendon routings, and beside them the effect mode
   at the zero crossings) and the dead band after the reversal (motor travel, % of 2 A,
   before the tip has moved 2 % of the loop's height back);
 - with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight;
-- with ``--chatter`` (alone), the tip's motion step by step with the motors held.
+- with ``--chatter`` (alone), the tip's motion step by step with the motors held (both
+  routings).
 
     PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
-    PYTHONPATH=src python benchmarks/physics_validation.py --chatter
+    PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 """
 
@@ -139,28 +140,44 @@ def _stability() -> dict[str, float]:
     }
 
 
+def _kinetic_j(plant) -> float:  # type: ignore[no-untyped-def]
+    """Translational plus rotational kinetic energy of the rod (J)."""
+    v, w = plant.state[1], plant.state[3]
+    inertia = plant.model.rod.inertia
+    return float(0.5 * (plant.model.rod.mass * (v * v).sum(axis=0)).sum()) + float(
+        0.5 * (inertia * w * w).sum()
+    )
+
+
 def _chatter() -> dict[str, dict[str, float]]:
-    """One-bend (lumen), hunting off, motors held (at 0, then 1 s after a pull): the tip's
-    largest excursion from its mean over 4000 fused steps (56 ms), recorded step by step,
-    the dominant frequency of its axial motion, and the largest node speed."""
-    sim = quiet_copy(SimulatedCatheter(_env("one-bend", "physics"), seed=0))
-    plant = sim._plant
+    """One-bend, both routings, hunting off, motors held (at 0, then 1 s after a pull): the
+    tip's largest excursion from its mean over 4000 fused steps (56 ms), recorded step by
+    step, the dominant frequency of its axial motion, the largest node speed, and the
+    rod's kinetic energy at the first and the last step."""
     out = {}
-    for label, q in (("rest", np.zeros(4)), ("held after a pull", [0.35, 0.7, -0.35, -0.7])):
-        step_frames(sim, np.asarray(q), 30)
-        tip, speed = [], 0.0
-        for _ in range(4000):
-            plant.model.run(plant.state, plant._q_rod_m, plant._q_rod_m, 1)
-            tip.append(plant.state[0][:, -1].copy())
-            speed = max(speed, float(np.linalg.norm(plant.state[1], axis=0).max()))
-        dev = np.array(tip) - np.mean(tip, axis=0)
-        spectrum = np.abs(np.fft.rfft(dev[:, 2]))[1:]
-        freqs = np.fft.rfftfreq(len(dev), plant.model.cfg.dt_s)[1:]
-        out[label] = {
-            "tip_excursion_um": round(1e6 * float(np.linalg.norm(dev, axis=1).max()), 1),
-            "axial_peak_hz": round(float(freqs[spectrum.argmax()]), 0),
-            "max_node_speed_m_s": round(speed, 3),
-        }
+    for routing in ("lumen", "coil"):
+        env = _env("one-bend", "physics", tendon_routing=routing)
+        sim = quiet_copy(SimulatedCatheter(env, seed=0))
+        plant = sim._plant
+        for label, q in (("rest", np.zeros(4)), ("held after a pull", [0.35, 0.7, -0.35, -0.7])):
+            step_frames(sim, np.asarray(q), 30)
+            tip, speed, kinetic = [], 0.0, []
+            for _ in range(4000):
+                plant.model.run(plant.state, plant._q_rod_m, plant._q_rod_m, 1)
+                tip.append(plant.state[0][:, -1].copy())
+                speed = max(speed, float(np.linalg.norm(plant.state[1], axis=0).max()))
+                kinetic.append(_kinetic_j(plant))
+            dev = np.array(tip) - np.mean(tip, axis=0)
+            spectrum = np.abs(np.fft.rfft(dev[:, 2]))[1:]
+            freqs = np.fft.rfftfreq(len(dev), plant.model.cfg.dt_s)[1:]
+            out[f"{routing}, {label}"] = {
+                "tip_excursion_um": float(f"{1e6 * float(np.linalg.norm(dev, axis=1).max()):.3g}"),
+                "axial_peak_hz": round(float(freqs[spectrum.argmax()]), 0),
+                "max_node_speed_m_s": float(f"{speed:.3g}"),
+                "kinetic_first_j": float(f"{kinetic[0]:.3g}"),
+                "kinetic_last_j": float(f"{kinetic[-1]:.3g}"),
+            }
+            print(routing, label, json.dumps(out[f"{routing}, {label}"]), flush=True)
     return out
 
 
@@ -175,7 +192,10 @@ def main() -> None:
     parser.add_argument("--env", action="append", default=None, help="fixtures (repeatable)")
     args = parser.parse_args()
     if args.chatter:
-        print(json.dumps(_chatter()))
+        chatter = _chatter()
+        if args.out:
+            with open(args.out, "w", encoding="utf-8") as fh:
+                json.dump(chatter, fh, indent=1)
         return
     if args.markdown:
         with open(args.markdown, encoding="utf-8") as fh:

@@ -112,24 +112,38 @@ def test_fused_step_matches_pyelastica_on_the_same_graded_rod():
     np.testing.assert_allclose(q, ref["directors"], atol=1e-9)
 
 
+def _tendon_state(model, x, q, t_motor: float, tension_n: float):
+    """Chain state of every tendon, all its segments at ``tension_n``, the motor at ``t_motor``."""
+    n_t = model.betas.size
+    n_pre, m, c_n = mech.chain_size(q.shape[2], model.first, model.cfg.tendon_routing == "lumen")
+    return (
+        np.full(n_t, t_motor), np.zeros((n_t, n_pre)), np.zeros((n_t, m)), np.zeros(n_t),
+        model.anchors(x, q, 0.0, tension_n), np.zeros((n_t, c_n)), np.zeros((n_t, c_n)),
+    )  # fmt: skip
+
+
 def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     # The rod settled in one bend; every tendon loaded from slack to 1 N at the motor.
+    # With friction springs stiff enough that the tendon's stretch carries every point
+    # past its pre-sliding distance (gross slip everywhere: the rigid-stick limit), each
+    # point slips toward the motor at the capstan ratio.
     plant = one_bend_plant
     plant.reset()
     model = plant.model
     x, q = plant.state[0], plant.state[2]
     n_t = model.betas.size
-    t_motor = np.ones(n_t)
-    pre_t = np.zeros_like(plant.state[6])
-    seg_t = np.zeros_like(plant.state[7])
+    tens = _tendon_state(model, x, q, 1.0, 0.0)
     par = model.params.copy()
     par[mech.P_TENSION_CONTROL] = 1.0
+    par[mech.P_K_STICK] = 1e12  # N/m per metre: pre-sliding distances of pm
     forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
-    mech.tendon_loads(
-        x, q, model.rod.rest_lengths, model.betas, t_motor, pre_t, seg_t, plant.free_len,
-        np.zeros(n_t), 0.0, par, forces, torques, np.zeros(n_t), np.zeros(n_t),
-        mech.tendon_workspace(q.shape[2], model.first, True, pre_t.shape[1]),
+    work = mech.tendon_workspace(n_t, q.shape[2], model.first, True, tens[1].shape[1])
+    mech.tendon_step(
+        x, q, model.rod.rest_lengths, model.betas, np.zeros(n_t), 0.0, par, forces, torques,
+        tens, np.zeros(n_t), work,
     )  # fmt: skip
+    pre_t, seg_t, mode = tens[1], tens[2], tens[5]
+    assert np.all(mode[:, 1:] == mech.SLIP_IN)
     # Independently: the turning angles of each tendon's polyline, T_tip = exp(-mu W).
     pts = model.tendon_points(x, q)  # (n, 3, M + 1)
     for i in range(n_t):
@@ -145,6 +159,48 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))
     # The loads on the rod are internal to it but for the motor's pull on the entry.
     np.testing.assert_allclose(forces.sum(axis=1), -n_t * pre_t[0, 0] * q[2, :, 0], atol=1e-9)
+
+
+def _chain_cycle(amplitude_m: float, steps: int = 400):
+    """A 6-segment tendon held at the motor, segment 3's length cycled once (sine).
+
+    Returns the work the tendon does on its surroundings, ``-sum T dl`` (midpoint rule,
+    exact for a linear elastic chain), the tensions' largest change, and the point states.
+    """
+    lam0 = np.array([0.35, 0.35, 0.006, 0.006, 0.006, 0.006])
+    g = np.exp(0.2 * np.array([0.0, 0.35, 0.3, 0.2, 0.3, 0.1]))
+    par = np.zeros(mech.N_PARAMS)
+    par[mech.P_COMPLIANCE] = 6e-5
+    kf = np.r_[0.0, 5e5 * 0.5 * (lam0[1:] + lam0[:-1])]
+    # Every segment at 1 N, the friction springs relaxed, the motor holding its end.
+    anchor = np.cumsum((lam0 * (1.0 - 6e-5 * 1.0))[::-1])[::-1].copy()
+    mode, slack = np.zeros(6), np.zeros(6)
+    sys, a, t = np.empty((4, 6)), np.empty(6), np.empty(6)
+    mech.tendon_chain(lam0, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+    t0 = t.copy()
+    work, lam_prev, t_prev = 0.0, lam0.copy(), t.copy()
+    for k in range(1, steps + 1):
+        lam = lam0.copy()
+        lam[3] += amplitude_m * math.sin(2 * math.pi * k / steps)
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+        work -= 0.5 * (t + t_prev) @ (lam - lam_prev)
+        lam_prev, t_prev = lam, t.copy()
+    return work, np.abs(t - t0).max(), t0, mode
+
+
+def test_a_stuck_tendon_does_no_work_over_a_closed_cycle():
+    # Small enough that no point slips: the tendon is elastic, its work over the cycle 0
+    # (a tension held while the length changes would do T * 0 = 0 here too, but it would
+    # not return: the tensions end where they started only if the material is conserved).
+    work, drift, t0, mode = _chain_cycle(2e-7)
+    np.testing.assert_allclose(t0, 1.0, rtol=1e-9)
+    assert np.all(mode == mech.STICK)
+    assert abs(work) < 1e-6 * t0.max() * 2e-7
+    assert drift < 1e-9
+    # A larger cycle slips: the tendon only takes energy (friction), never gives it.
+    work_slip, drift_slip, _, _ = _chain_cycle(5e-5)
+    assert work_slip < -1e-9
+    assert drift_slip > 1e-3  # and the slips leave the tensions changed: memory
 
 
 def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):

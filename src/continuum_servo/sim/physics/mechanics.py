@@ -14,28 +14,29 @@ and stick/slip friction on the rod's surface point ``X + a n``, whose slip veloc
 
 Tendons (tendon ``i`` at angle ``beta_i`` in the material frame, radius ``r``): it runs
 through the points ``p_j = X_k + r(\cos\beta_i d_1 + \sin\beta_i d_2)`` at the element
-centres of its route (entering at node 0 in lumen routing) and ends at the tip node, so
-its loads are the gradient of its elastic energy in the rod's coordinates. Its segment
-tensions obey the capstan law with memory: with ``phi_j`` the turning angle at point ``j``,
+centres of its route (entering at node 0 in lumen routing) and ends at the tip node. Each
+tendon is a massless elastic chain, motor to tip, of segments ``c`` of length ``l_c``
+(the proximal shaft's two halves, the sheath in coil routing, then the rod's segments;
+the motor lengthens the first by ``q_m``) with the material coordinate ``a_c`` of the
+tendon at point ``c`` (``a_C = 0`` at the termination, ``a_0`` the whole tendon's
+material, held by the motor):
 
 .. math::
-    T_j \leftarrow \operatorname{clip}\big(T_j,\ T_{j-1} e^{-\mu \varphi_j},\
-    T_{j-1} e^{+\mu \varphi_j}\big)
+    T_c = \frac{l_c - a_c + a_{c+1}}{c'\, l_c}, \qquad
+    \text{stuck: } T_{c-1} - T_c = k_f (\bar a_c - a_c), \qquad
+    \text{slipping: } T_{c-1} = e^{\pm\mu\varphi_c}\, T_c
 
-(stick holds the stored tension; slip sets it on the bound), so a monotonic pull gives
-``T_0 exp(-mu sum phi)`` and a reversal leaves the distal tension held until the bound
-reaches it. The loads on the rod at point ``j`` are ``T_j u_j - T_{j-1} u_{j-1}`` (the
-tendon's turn, including the friction's axial part), placed at ``p_j`` with the torque
-``(p_j - X_k) x F``. The motor sets the length of the tendon: with the tendon's
-compliance ``c'`` per metre,
-
-.. math::
-    c' \Big(L_p \bar T_p + \sum_j \ell_j T_j\Big)
-    = \sum_j \ell_j + (L_p - \delta_{ax}) + q_m - L_u
-
-(``L_u`` the unstretched length between tip and motor at ``q_m = 0``), solved for the
-motor-side tension by Newton's method on the piecewise-linear left side; a viscous part
-``c_t d(stretch)/dt`` (the tendon's internal damping) loads the rod but not the memory.
+(``c'`` the compliance per metre, ``k_f = k_s (l_{c-1} + l_c) / 2`` the friction spring
+of point ``c``, ``abar_c`` its rest point, ``phi_c`` the turning angle). A stuck point is
+within the capstan cone ``T_{c-1} e^{-\mu\varphi} <= T_c <= T_{c-1} e^{\mu\varphi}``; a
+slipping one sits on it and drags ``abar_c`` along (only forward: friction dissipates).
+The point states are found per step by an active-set iteration, each a tridiagonal solve
+(:func:`tendon_chain`). Material is conserved; while stuck the tendon is elastic (its
+energy a function of the ``l_c``), so it does no work over a closed cycle. The loads on
+the rod at point ``j`` are ``T_j u_j - T_{j-1} u_{j-1}`` (the turn and the friction's
+axial part), placed at ``p_j`` with the torque ``(p_j - X_k) x F``: the gradient of the
+chain's energy in the rod's coordinates. A viscous part ``c_t d(stretch)/dt`` (the
+tendon's internal damping) loads the rod but not the chain.
 ``coil`` routing runs the tendon in a sheath to the base of the bending section (no load
 on the shaft; the sheath's wrap still costs tension), ``lumen`` routing along the whole
 shaft. The straight proximal shaft outside the model is a spring at the first node:

@@ -251,8 +251,9 @@ def build_rod_model(env: Environment) -> RodModel:
 def stable_step_s(env: Environment) -> float:
     r"""Largest stable step of the explicit integrator, estimated per element (s).
 
-    The fastest of: axial and shear waves across an element,
-    :math:`\ell \sqrt{\rho / (s_a E)}`; bending rotation of an element,
+    The fastest of: the axial wave across an element with the tendons' friction springs
+    at its nodes, :math:`2 / \sqrt{(4 s_a E A / \ell + n_t k_s \ell) / (\rho A \ell)}`
+    (:math:`\ell \sqrt{\rho / (s_a E)}` without them); bending rotation of an element,
     :math:`\ell \sqrt{\rho s_J / E}`; shear rotation, :math:`a \sqrt{\rho s_J / (\alpha G)}`
     (``s_a`` the axial scale, ``s_J`` the inertia scale, ``a`` the radius); and the tip's
     mass (and the section's base) on the tendons' axial stiffness and damping.
@@ -261,6 +262,7 @@ def stable_step_s(env: Environment) -> float:
     rho = cfg.density_kg_m3
     a = 0.5 * cfg.shaft_diameter_mm * _MM
     out = math.inf
+    n_t = env.robot.n_tendons
     for e_mpa, ell_mm, s_ax in (
         (cfg.shaft_modulus_mpa, cfg.shaft_element_mm, cfg.shaft_axial_scale),
         (cfg.tip_modulus_mpa, env.robot.length_mm / cfg.section_elements, 1.0),
@@ -268,9 +270,13 @@ def stable_step_s(env: Environment) -> float:
         e = e_mpa * 1e6
         g = e / (2.0 * (1.0 + cfg.poisson))
         ell = ell_mm * _MM
+        area = math.pi * a**2
+        # The alternating axial mode, 4 s_a E A / l, and every tendon's friction spring
+        # k_s l at the node: dt < 2 / w (l sqrt(rho / (s_a E)) without the springs).
+        k_node = 4.0 * s_ax * e * area / ell + n_t * cfg.tendon_stick_n_per_m2 * ell
         out = min(
             out,
-            ell * math.sqrt(rho / (s_ax * e)),
+            2.0 / math.sqrt(k_node / (rho * area * ell)),
             ell * math.sqrt(rho * cfg.inertia_scale / e),
             a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
         )
