@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -43,9 +44,9 @@ class PinholeCamera:
         if not 1.0 < self.hfov_deg < 170.0:
             raise ValueError(f"camera hfov_deg must be in (1, 170), got {self.hfov_deg}")
 
-    @property
+    @cached_property
     def focal_px(self) -> float:
-        """Focal length in pixels, ``f = (w / 2) / tan(hfov / 2)``."""
+        """Focal length in pixels, ``f = (w / 2) / tan(hfov / 2)`` (computed once: frozen)."""
         return 0.5 * self.width_px / math.tan(math.radians(self.hfov_deg) / 2.0)
 
     @property
@@ -116,7 +117,8 @@ def interaction_matrix(
         Maps ``(v_x, v_y, v_z [mm/s], w_x, w_y, w_z [rad/s])`` to pixel velocity.
     """
     f = camera.focal_px
-    x, y = (np.asarray(pixel, dtype=np.float64) - camera.centre_px) / f
+    # Python floats: the same IEEE products as on NumPy scalars, without their overhead
+    x, y = ((np.asarray(pixel, dtype=np.float64) - camera.centre_px) / f).reshape(2).tolist()
     z = float(depth_mm)
     lm = np.array(
         [

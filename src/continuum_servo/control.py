@@ -34,6 +34,7 @@ from pydantic import Field
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel
+from continuum_servo.geometry import all_finite as _finite
 from continuum_servo.jacobians import JacobianProvider
 
 __all__ = [
@@ -138,11 +139,6 @@ class ControlOutput:
     reason: str
     scale_hat: float = 1.0
     anisotropy_hat: float = 1.0
-
-
-def _finite(a: NDArray[np.float64]) -> bool:
-    """Whether every element of a small float array is finite (a quarter of np.all's cost)."""
-    return all(map(math.isfinite, a.ravel().tolist()))
 
 
 def damped_pseudo_inverse(jac: ArrayLike, damping: float) -> NDArray[np.float64]:

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "all_finite",
     "angle_of",
     "polar_parts",
     "rotate",
@@ -23,6 +24,14 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+
+
+def all_finite(a: NDArray[np.float64]) -> bool:
+    """Whether every element of a small float array is finite (``np.isfinite(a).all()``).
+
+    On Python floats: a quarter of the cost of the two NumPy calls for a few elements.
+    """
+    return all(map(math.isfinite, a.ravel().tolist()))
 
 
 def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64] | float:
@@ -70,6 +79,12 @@ def _scaled(v: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.where(m > 0, v / np.where(m > 0, m, 1.0), v)
 
 
+def _scaled_floats(x: float, y: float) -> tuple[float, float]:
+    """:func:`_scaled` of one finite vector on Python floats (the same IEEE divisions)."""
+    m = max(abs(x), abs(y))
+    return (x / m, y / m) if m > 0 else (x, y)
+
+
 def signed_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64] | float:
     r"""Signed angle that rotates ``from_vec`` onto ``to_vec``.
 
@@ -95,8 +110,16 @@ def signed_angle(from_vec: ArrayLike, to_vec: ArrayLike) -> NDArray[np.float64] 
     --------
     unsigned_angle : the paper's ``acos`` form (eq. 9 of Verghese et al.), no sign.
     """
-    a = _scaled(_as_vec2(from_vec, "from_vec"))
-    b = _scaled(_as_vec2(to_vec, "to_vec"))
+    a = _as_vec2(from_vec, "from_vec")
+    b = _as_vec2(to_vec, "to_vec")
+    if a.shape == (2,) and b.shape == (2,):  # one pair (the per-frame case)
+        ax, ay = a.tolist()
+        bx, by = b.tolist()
+        if all(map(math.isfinite, (ax, ay, bx, by))):
+            ax, ay = _scaled_floats(ax, ay)
+            bx, by = _scaled_floats(bx, by)
+            return wrap_angle(np.arctan2(ax * by - ay * bx, ax * bx + ay * by))
+    a, b = _scaled(a), _scaled(b)
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     dot = a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
     return wrap_angle(np.arctan2(cross, dot))

@@ -214,7 +214,8 @@ def tip_pose_from_bending(bending_rad: ArrayLike, length_mm: float) -> NDArray[n
     ndarray, shape (4, 4)
         Homogeneous transform from tip (camera) frame to base frame, mm.
     """
-    bx, by = np.asarray(bending_rad, dtype=np.float64)
+    # Python floats: the same IEEE products as on NumPy scalars, without their overhead
+    bx, by = np.asarray(bending_rad, dtype=np.float64).reshape(2).tolist()
     theta = math.hypot(bx, by)
     s, a, _, _, _ = _smooth_terms(theta)
     wx = _hat_planar(bx, by)
@@ -234,8 +235,7 @@ def tip_twist_jacobian(bending_rad: ArrayLike, length_mm: float) -> NDArray[np.f
     + \frac{\theta-\sin\theta}{\theta^3}[\omega]_\times^2`.
     Both are expressed in the tip (camera) frame, ``(v [mm/rad], w [rad/rad])``.
     """
-    b = np.asarray(bending_rad, dtype=np.float64)
-    bx, by = b
+    bx, by = np.asarray(bending_rad, dtype=np.float64).reshape(2).tolist()  # Python floats
     theta = math.hypot(bx, by)
     s, a, c3, ds, da = _smooth_terms(theta)
     # d/db of (a bx, a by, s), using d(theta)/db = b / theta.

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -452,13 +452,13 @@ class Trial:
                 truth = FrameTruth(
                     true_roll_rad=sim.true_roll_rad,
                     true_target_px=sim.target_px(),
-                    q_motor_mm=np.array(sim.q_motor_mm, dtype=np.float64),
+                    q_motor_mm=np.asarray(sim.q_motor_mm, dtype=np.float64),  # a copy already
                     faults="+".join(sim.active),
                     true_matrix=true_m,
                 )
                 # kept without its frame: a 70 s trial's frames would hold 320 MB (960 in
                 # colour), and the fresh pages of each new frame cost the kernel time
-                self.steps.append(replace(step, frame=None))
+                self.steps.append(step.without_frame())
                 self.truths.append(truth)
                 if on_frame is not None:
                     on_frame(step, truth)

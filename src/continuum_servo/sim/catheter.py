@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.camera import PinholeCamera
+from continuum_servo.geometry import all_finite
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.sim.environment import Environment
 from continuum_servo.sim.plant import TendonPlant
@@ -379,9 +380,10 @@ class SimulatedCatheter:
         return self._in_view(self.project_px(self.target_base_mm))
 
     def _in_view(self, px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        if not np.isfinite(px).all():
+        if not all_finite(px):
             return None
         w, h = self.camera.width_px, self.camera.height_px
-        if not (-0.5 <= px[0] <= w - 0.5 and -0.5 <= px[1] <= h - 0.5):
+        x, y = px.tolist()
+        if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
             return None
         return px

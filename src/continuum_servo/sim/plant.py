@@ -20,7 +20,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from continuum_servo.geometry import rotation_matrix, wrap_angle
+from continuum_servo.geometry import all_finite, rotation_matrix, wrap_angle
 from continuum_servo.kinematics import TendonSection, bending_from_tendons, tip_pose_from_bending
 
 __all__ = ["MotorHunting", "PlayHysteresis", "TendonPlant", "clip_setpoint", "motor_substep"]
@@ -33,9 +33,10 @@ def clip_setpoint(
     q = np.asarray(q_setpoint_mm, dtype=np.float64)
     if q.shape != (n_tendons,):
         raise ValueError(f"q_setpoint_mm must have shape ({n_tendons},), got {q.shape}")
-    if not np.isfinite(q).all():
+    if not all_finite(q):
         raise ValueError("q_setpoint_mm must be finite")
-    return np.clip(q, -q_limit_mm, q_limit_mm)
+    # np.clip's arithmetic on finite values, without its per-call dispatch
+    return np.minimum(np.maximum(q, -q_limit_mm), q_limit_mm)
 
 
 def motor_substep(

@@ -50,7 +50,7 @@ def _roi(
     """Window ``(x0, y0, x1, y1)`` of half-side ``half_px`` around ``hint``, clipped, or None."""
     if hint is None:
         return None
-    hx, hy = (float(v) for v in np.asarray(hint, dtype=np.float64).reshape(2))
+    hx, hy = np.asarray(hint, dtype=np.float64).reshape(2).tolist()
     if not (math.isfinite(hx) and math.isfinite(hy)):
         return None
     h, w = shape[:2]

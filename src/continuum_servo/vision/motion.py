@@ -53,6 +53,8 @@ def _median(x: NDArray) -> NDArray[np.float64] | float:
     s = x.copy()
     s.sort(axis=0)  # in place: np.sort's copy and sort without its wrapper
     n = len(s)
+    if s.ndim == 1:  # the same float64 sum on Python floats (exact conversions)
+        return 0.5 * (float(s[(n - 1) // 2]) + float(s[n // 2]))
     return 0.5 * (s[(n - 1) // 2].astype(np.float64) + s[n // 2])
 
 
@@ -204,8 +206,9 @@ def fit_median(
     vp = zp[k:] - zp[: n - k]
     vq = zq[k:] - zq[: n - k]
     keep = np.abs(vp) >= _MIN_PAIR_BASELINE_PX
-    if keep.any():
-        ratio = vq[keep] / vp[keep]  # s e^{i phi} for each pair
+    vp_kept = vp[keep]
+    if len(vp_kept):
+        ratio = vq[keep] / vp_kept  # s e^{i phi} for each pair
         rotation = float(_median(np.arctan2(ratio.imag, ratio.real)))  # np.angle's own
         scale = float(np.exp(_median(np.log(np.maximum(np.abs(ratio), 1e-12)))))
     else:  # all tracks within a few px of each other: no rotation information

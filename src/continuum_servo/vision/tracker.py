@@ -263,7 +263,9 @@ class FeatureTracker:
             fb_err = np.hypot(d[:, 0], d[:, 1])
             good &= (status_back.ravel() == 1) & (fb_err < c.fb_check)
         pc = p1.reshape(-1, 2)
-        good &= ((pc >= self._lo) & (pc <= self._hi)).all(axis=1)  # inside the border
+        inside = (pc >= self._lo) & (pc <= self._hi)  # inside the border, per coordinate
+        good &= inside[:, 0]  # both columns: .all(axis=1)'s verdict without its dispatch
+        good &= inside[:, 1]
         pp = p0.reshape(-1, 2)[good]
         pc = pc[good]
         ids = self._ids[good]
