@@ -165,7 +165,13 @@ class FrameGate:
             return "duplicate_frame"
         self._shape = frame.shape
         self._last_timestamp_s = t
-        self._recent.append((digest, frame.copy()))
+        recent = self._recent
+        if len(recent) == recent.maxlen:  # the oldest copy's buffer takes the new one
+            _, kept = recent.popleft()
+            np.copyto(kept, frame)
+        else:
+            kept = frame.copy()
+        recent.append((digest, kept))
         return None
 
 

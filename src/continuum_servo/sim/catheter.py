@@ -49,9 +49,13 @@ def project_from_pose(
     """
     p = np.asarray(points_base_mm, dtype=np.float64)
     p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
-    z = p_cam[..., 2:3]
-    # divided only in front of the camera (no warnings to silence), NaN behind it
-    xy = np.divide(p_cam[..., :2], z, out=np.full(p_cam[..., :2].shape, np.nan), where=z > 1e-9)
+    if p_cam.ndim == 1:  # one point (the per-frame truth): the same divisions on floats
+        x, y, z = p_cam.tolist()
+        xy = np.array([x / z, y / z]) if z > 1e-9 else np.full(2, np.nan)
+    else:
+        z = p_cam[..., 2:3]
+        # divided only in front of the camera (no warnings to silence), NaN behind it
+        xy = np.divide(p_cam[..., :2], z, out=np.full(p_cam[..., :2].shape, np.nan), where=z > 1e-9)
     if camera.k1 != 0.0:
         xy = distort_normalized(xy, camera.k1)
     return camera.focal_px * xy + camera.centre_px
