@@ -41,6 +41,9 @@ def test_duplicates_are_rejected_bit_for_bit():
     assert gate.check(nudged, 12.0) is None
     # only the last 4 accepted frames are remembered: frames[0] has left the window
     assert gate.check(frames[0].copy(), 13.0) is None
+    # the copies live on in the buffers the window reuses: both are still known
+    assert gate.check(nudged.copy(), 14.0) == "duplicate_frame"
+    assert gate.check(frames[0].copy(), 15.0) == "duplicate_frame"
 
 
 def test_timestamps_must_increase():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from continuum_servo.geometry import (
+    all_finite,
     angle_of,
     rotate,
     rotation_matrix,
@@ -60,6 +61,26 @@ def test_signed_angle_sign_and_unsigned_loses_it():
     b = rotate(a, -math.radians(60))
     assert math.degrees(signed_angle(a, b)) == pytest.approx(-60)
     assert math.degrees(unsigned_angle(a, b)) == pytest.approx(60)
+
+
+def test_one_pair_gives_the_batch_angle_bit_for_bit():
+    # One pair takes a path on Python floats; a batch row must give the very same float.
+    rng = np.random.default_rng(2)
+    special = [0.0, -0.0, 5e-324, 1e-300, -1e300, 3.0, math.inf, -math.inf, math.nan]
+    pairs = [rng.choice(special, (2, 2)) for _ in range(300)]
+    pairs += [rng.normal(0.0, 10.0 ** rng.uniform(-200, 200), (2, 2)) for _ in range(300)]
+    a, b = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+    with np.errstate(all="ignore"):
+        batch = signed_angle(a, b)
+        one = np.array([signed_angle(x, y) for x, y in zip(a, b, strict=True)])
+    assert np.array_equal(one, batch, equal_nan=True)
+    assert np.signbit(one).tolist() == np.signbit(batch).tolist()
+
+
+def test_all_finite_is_isfinite_all():
+    for values in ([1.0, -2.0], [0.0, math.nan], [[1.0, math.inf]], [], [[-math.inf]]):
+        a = np.array(values, dtype=np.float64)
+        assert all_finite(a) is bool(np.isfinite(a).all())
 
 
 def test_zero_vectors_give_zero_angle():

@@ -4,6 +4,7 @@ Frames are simulator frames (a marker on a textured fixture), so the marker, the
 and the holds are the loop's real ones.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -59,6 +60,8 @@ def test_loop_holds_without_frame_and_tracks_through_a_caller_hold(env):
     assert np.linalg.norm(u) == pytest.approx(min(4.0, 0.05 * moving.distance_px))
     assert [s.k for s in (first, nothing, lost, moving)] == [0, 1, 2, 3]
     assert set(loop.stage_s) == {"safety", "detect", "track", "control"}
+    kept = moving.without_frame()  # what a trial keeps: every field but the frame
+    assert kept == dataclasses.replace(moving, frame=None) and moving.frame is frame
 
 
 def test_step_row_has_exactly_the_log_columns(env):
