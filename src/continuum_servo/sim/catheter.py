@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.camera import PinholeCamera
+from continuum_servo.geometry import all_finite
 from continuum_servo.kinematics import TendonSection
 from continuum_servo.sim.environment import Environment
 from continuum_servo.sim.plant import TendonPlant
@@ -48,9 +49,13 @@ def project_from_pose(
     """
     p = np.asarray(points_base_mm, dtype=np.float64)
     p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
-    z = p_cam[..., 2:3]
-    # divided only in front of the camera (no warnings to silence), NaN behind it
-    xy = np.divide(p_cam[..., :2], z, out=np.full(p_cam[..., :2].shape, np.nan), where=z > 1e-9)
+    if p_cam.ndim == 1:  # one point (the per-frame truth): the same divisions on floats
+        x, y, z = p_cam.tolist()
+        xy = np.array([x / z, y / z]) if z > 1e-9 else np.full(2, np.nan)
+    else:
+        z = p_cam[..., 2:3]
+        # divided only in front of the camera (no warnings to silence), NaN behind it
+        xy = np.divide(p_cam[..., :2], z, out=np.full(p_cam[..., :2].shape, np.nan), where=z > 1e-9)
     if camera.k1 != 0.0:
         xy = distort_normalized(xy, camera.k1)
     return camera.focal_px * xy + camera.centre_px
@@ -379,9 +384,10 @@ class SimulatedCatheter:
         return self._in_view(self.project_px(self.target_base_mm))
 
     def _in_view(self, px: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        if not np.isfinite(px).all():
+        if not all_finite(px):
             return None
         w, h = self.camera.width_px, self.camera.height_px
-        if not (-0.5 <= px[0] <= w - 0.5 and -0.5 <= px[1] <= h - 0.5):
+        x, y = px.tolist()
+        if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
             return None
         return px
