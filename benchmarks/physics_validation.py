@@ -14,6 +14,8 @@ For the three fixtures and both tendon routings, and beside them the effect mode
   routings).
 
     PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
+        [--env NAME ...] [--routing coil|lumen ...]
+    PYTHONPATH=src python benchmarks/physics_validation.py --stability-only [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 """
@@ -128,6 +130,9 @@ def _stability() -> dict[str, float]:
         step_frames(sim, q, 1)
         speeds.append(float(np.linalg.norm(plant.state[1], axis=0).max()))
         worst_pen = max(worst_pen, float(plant.state[8].max()))
+        if (k + 1) % 300 == 0:  # every 10 s simulated: the run so far
+            print(f"{t + 1 / 30:.1f} s: max speed {max(speeds):.4f} m/s, ", end="")
+            print(f"deepest {1e6 * worst_pen:.1f} um, finite", np.isfinite(plant.state[0]).all())
     gap = plant.model.params[3]
     return {
         "finite": bool(np.all(np.isfinite(plant.state[0]))),
@@ -190,6 +195,10 @@ def main() -> None:
     parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
     parser.add_argument("--no-m", action="store_true", help="everything but the M")
     parser.add_argument("--env", action="append", default=None, help="fixtures (repeatable)")
+    parser.add_argument(
+        "--routing", action="append", default=None, help="tendon routings (default both)"
+    )
+    parser.add_argument("--stability-only", action="store_true", help="only the 70 s run")
     args = parser.parse_args()
     if args.chatter:
         chatter = _chatter()
@@ -202,27 +211,28 @@ def main() -> None:
             print(markdown(json.load(fh)), end="")
         return
     results: dict[str, object] = {}
-    for name in args.env or ENVS:
+    routings = args.routing or ["coil", "lumen"]
+    for name in [] if args.stability_only else args.env or ENVS:
         effects = SimulatedCatheter(_env(name, "effects"), seed=0)
         if args.m_only:
             results[f"{name} effects"] = {"M": _m_rows(effects)}
-            for routing in ("coil", "lumen"):
+            for routing in routings:
                 sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
                 results[f"{name} {routing}"] = {"M": _m_rows(sim)}
                 print(name, routing, json.dumps(results[f"{name} {routing}"]), flush=True)
             continue
         results[f"{name} effects"] = {"M": _m_rows(effects, args.no_m), "loop": _loop(effects)}
         print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
-        for routing in ("coil", "lumen"):
+        for routing in routings:
             sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
             entry = {"M": _m_rows(sim, args.no_m), "roll": _roll_rows(sim), "loop": _loop(sim)}
             results[f"{name} {routing}"] = entry
             print(name, routing, json.dumps(entry), flush=True)
-        if name != "no-bend":
+        if name != "no-bend" and "lumen" in routings:
             braided = SimulatedCatheter(_env(name, "physics", shaft="braided"), seed=0)
             results[f"{name} lumen braided"] = {"roll": _roll_rows(braided)}
             print(name, "braided", json.dumps(results[f"{name} lumen braided"]), flush=True)
-    if args.stability:
+    if args.stability or args.stability_only:
         results["stability one-bend lumen 70 s"] = _stability()
         print(json.dumps(results["stability one-bend lumen 70 s"]), flush=True)
     if args.out:

@@ -53,7 +53,7 @@ class PhysicsConfig(FrozenModel):
     damping_per_s: float = Field(default=300.0, ge=0.0, le=1e5)
     rotational_damping_per_s: float = Field(default=60.0, ge=0.0, le=1e5)
     settle_s: float = Field(default=0.6, ge=0.0, le=30.0)
-    tendon_stick_n_per_m2: float = Field(default=5e5, gt=0.0, le=1e9)
+    tendon_stick_n_per_m2: float = Field(default=1e5, gt=0.0, le=1e9)
 
     @property
     def shaft_torsion_factor(self) -> float:

@@ -190,10 +190,11 @@ def chain_size(n_elements: int, first: int, lumen: bool) -> tuple[int, int, int]
     """``(n_pre, m, C)``: proximal tension slots, rod segments, and chain segments.
 
     A tendon's chain, motor to tip: the motor's half of the proximal shaft, its distal
-    half (after the residual wrap), in coil routing the sheath along the shaft's
-    ``first`` elements, then the ``m`` segments between its lumen points in the rod.
+    half (after the residual wrap; in coil routing with the sheath along the shaft's
+    ``first`` elements, whose wrap acts at the sheath's end), then the ``m`` segments
+    between its lumen points in the rod.
     """
-    n_pre = first + 1
+    n_pre = 1
     m = n_elements - first + (1 if lumen else 0)
     return n_pre, m, 1 + n_pre + m
 
@@ -227,12 +228,12 @@ def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g)
     lam[0] = half + q_m  # the motor reels the tendon in: its path grows by q_m
     lam[1] = half - shift if lumen else half
     g[1] = math.exp(mu * par[P_W0])
-    for j in range(1, n_pre):  # sheath: the shaft's turning between elements (coil only)
-        ang = _turn(
+    wrap = 0.0
+    for j in range(1, first + 1):  # coil: the sheath along the shaft, one segment
+        wrap += _turn(
             q[2, 0, j - 1], q[2, 1, j - 1], q[2, 2, j - 1], q[2, 0, j], q[2, 1, j], q[2, 2, j]
         )
-        g[1 + j] = math.exp(mu * ang)
-        lam[1 + j] = rest_l[j - 1]
+        lam[1] += rest_l[j - 1]
     path = 0.0
     for j in range(m):
         d0 = pts[0, j + 1] - pts[0, j]
@@ -242,8 +243,10 @@ def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g)
         lam[1 + n_pre + j] = ln
         path += ln
         u[0, j], u[1, j], u[2, j] = d0 / ln, d1 / ln, d2 / ln
-        if j == 0:
-            ang = _turn(q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0])
+        if j == 0:  # the entry (lumen) or the sheath's end (coil), with the sheath's wrap
+            ang = wrap + _turn(
+                q[2, 0, first], q[2, 1, first], q[2, 2, first], u[0, 0], u[1, 0], u[2, 0]
+            )
         else:
             ang = _turn(u[0, j - 1], u[1, j - 1], u[2, j - 1], u[0, j], u[1, j], u[2, j])
         g[1 + n_pre + j] = math.exp(mu * ang)
@@ -351,11 +354,15 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
     carried from the last step and updated here. A stuck point keeps its anchor (the
     tendon is elastic there: no work over a closed cycle); a slipping one takes the
     capstan ratio ``g`` and drags its anchor, never backward (friction only dissipates).
+    Stuck points outside the cone slip first; only once none is left does a slipping
+    point whose anchor would go back stick again. The iteration is capped at ``4 C + 8``
+    solves, its last two without reversals, so that it ends within the cone.
     """
     c_n = lam.shape[0]
     comp = par[P_COMPLIANCE]
     kk = np.empty(c_n)
-    for _ in range(4 * c_n):
+    n_iter = 4 * c_n + 8
+    for it in range(n_iter):
         for c in range(c_n):
             kk[c] = 1.0 / (comp * lam[c])
             if slack[c] > 0.5:  # a slack segment carries (almost) nothing
@@ -368,14 +375,17 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
             now = 1.0 if stretch < 0.0 and not (c == 0 and t_fixed >= 0.0) else 0.0
             if now != slack[c]:
                 slack[c], changed = now, True
-        for c in range(1, c_n):
+        for c in range(1, c_n):  # stuck points outside the cone slip
             lo, hi = max(0.0, t[c - 1]), max(0.0, t[c])
             if mode[c] == STICK:
                 if lo > g[c] * hi:
                     mode[c], changed = SLIP_IN, True
                 elif hi > g[c] * lo:
                     mode[c], changed = SLIP_OUT, True
-            else:  # the anchor may only follow the slip
+        if changed or it >= n_iter - 2:  # (near the end: leave it on the cone)
+            continue
+        for c in range(1, c_n):  # within the cone: a slip whose anchor would go back sticks
+            if mode[c] != STICK:
                 moved = a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]
                 if moved * mode[c] > 0.0:
                     mode[c], changed = STICK, True
@@ -407,7 +417,11 @@ def tendon_step(x, q, rest_l, betas, q_motor, shift, par, forces, torques, tens,
         paths[i] = _tendon_geometry(
             x, q, rest_l, betas[i], q_motor[i], shift, par, n_pre, pts, u, lam, g
         )
-        for c in range(1, c_n):  # friction springs: k_s times the point's share of lumen
+        # Friction springs: k_s times the point's share of lumen, in the rod only where
+        # the point is the rod's (the entry, the sheath's end: half the first segment).
+        kf[1] = par[P_K_STICK] * 0.5 * (lam[0] + lam[1])
+        kf[2] = par[P_K_STICK] * 0.5 * lam[2]
+        for c in range(3, c_n):
             kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])
         t_fixed = t_motor[i] if control else -1.0
         tendon_chain(lam, g, kf, anchor[i], mode[i], slack[i], t_fixed, par, sys, a, t)

@@ -148,12 +148,13 @@ class RodModel:
         """Each tendon's chain segment lengths at ``q_m = 0``, shape (n, C), m.
 
         The proximal shaft's two halves (the distal one less the axial shift in lumen
-        routing), the sheath's segments (coil), then the segments in the rod.
+        routing, with the sheath in coil routing), then the segments in the rod.
         """
         half = 0.5 * self.params[mech.P_LPROX]
         lumen = self.cfg.tendon_routing == "lumen"
         n_t = self.betas.size
-        pre = np.r_[half, half - shift_m if lumen else half, self.rod.rest_lengths[: self.first]]
+        distal = half - shift_m if lumen else half + self.rod.rest_lengths[: self.first].sum()
+        pre = np.r_[half, distal]
         return np.concatenate([np.tile(pre, (n_t, 1)), self.segment_lengths(x, q)], axis=1)
 
     def anchors(
