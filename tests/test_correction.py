@@ -184,6 +184,85 @@ def test_dither_window_is_least_squares_over_both_senses():
     assert pairs[0].gain == pytest.approx(math.sqrt(abs(np.linalg.det(fitted))))
 
 
+def test_dither_window_carries_its_fits_residual_variance():
+    # v = M c + white noise of sigma per axis: the fit's residual variance, over
+    # 2 n - 4 degrees of freedom, is sigma^2 (and exactly 0 without noise)
+    m, sigma, n = np.array([[0.2, -0.1], [0.05, 0.3]]), 0.6, 4000
+    rng = np.random.default_rng(3)
+    for noise, want, rel in ((0.0, 0.0, 0.0), (sigma, sigma**2, 0.05)):
+        win = MeasurementWindow(frames=3, dither_frames=n)
+        pairs = []
+        for _ in range(n):
+            c = 3.0 * rng.standard_normal(2)
+            pairs += win.add(c, m @ c + noise * rng.standard_normal(2), True)
+        assert len(pairs) == 2 and pairs[0].noise_px2 == pairs[1].noise_px2
+        assert pairs[0].noise_px2 == pytest.approx(want, rel=rel, abs=1e-12)
+
+
+def _auto_dither_pair(v_px2: float, noise_px2: float, angle_rad: float = 0.4):
+    from continuum_servo.correction import WindowPair
+
+    c = np.array([10.0, 0.0])
+    v = math.sqrt(v_px2) * np.array([math.cos(angle_rad), math.sin(angle_rad)])
+    return WindowPair(c, v, 10.0, True, 60, 0.05, noise_px2)
+
+
+def test_auto_weighs_a_dither_fit_by_its_own_noise():
+    # R = sigma^2 / (|V|^2 - 2 sigma^2): the posterior variance is p R / (p + R)
+    est = make_estimator("auto", q0_per_frame=1e-10, q_min_per_frame=1e-10)
+    p = est._var_psi + 60 * 1e-10
+    assert est._fuse(_auto_dither_pair(v_px2=1.0, noise_px2=0.1))
+    r = 0.1 / (1.0 - 0.2)
+    assert est._var_psi == pytest.approx(p * r / (p + r))
+    assert est._psi == pytest.approx(0.4 * p / (p + r))
+
+
+def test_auto_learns_nothing_from_a_dither_fit_within_its_noise():
+    # |V|^2 <= 2 sigma^2: what the fit calls signal is its noise's own length
+    est = make_estimator("auto", theta0_rad=0.3)
+    assert not est._fuse(_auto_dither_pair(v_px2=0.19, noise_px2=0.1))
+    assert est.theta_hat_rad == pytest.approx(0.3)
+    matched = make_estimator("auto", theta0_rad=0.3, dither_noise="matched")
+    assert matched._fuse(_auto_dither_pair(v_px2=0.19, noise_px2=0.1))  # r_d / |V|^2
+    assert matched.theta_hat_rad != pytest.approx(0.3)
+
+
+def _jittered_windows(est, m, rng, n, command_px, jitter_px):
+    """``n`` windows of moves along ``command_px``, the flow ``m c`` plus the jitter a
+    window's summed flow carries (white per axis)."""
+    c = np.asarray(command_px, dtype=float)
+    for _ in range(n):
+        est.update(command_px=c, flow_px=m @ c + jitter_px * rng.standard_normal(2))
+
+
+def test_auto_gain_is_not_lengthened_by_the_jitter():
+    # 1 px windows answered by 0.67 px of motion plus 0.8 px of jitter per axis:
+    # |V| / |C| reads about 1.6 times the gain; the projection on the learned
+    # direction does not
+    m = 0.67 * rotation_matrix(0.5)
+    got = {}
+    for measure in ("projection", "length"):
+        est = make_estimator(
+            "auto", **OPEN_LOOP, theta0_rad=-0.5, scale0=0.67, gain_measure=measure
+        )
+        _jittered_windows(est, m, np.random.default_rng(4), 3000, [1.0, 0.0], 0.8)
+        got[measure] = est.scale
+    assert got["projection"] == pytest.approx(0.67, rel=0.1)
+    assert got["length"] > 1.3 * 0.67
+
+
+def test_auto_weighs_a_window_by_its_predicted_length():
+    # the same window, once with a flow lengthened by jitter: with the predicted
+    # length both weigh the same; with the measured one the jitter buys weight
+    for weight, same in (("predicted", True), ("measured", False)):
+        var = []
+        for flow in ([0.5, 0.0], [0.5, 2.0]):
+            est = make_estimator("auto", **OPEN_LOOP, scale0=0.5, angle_weight=weight)
+            est.update(command_px=[1.0, 0.0], flow_px=flow)
+            var.append(est.noise["p_rad2"])
+        assert (var[0] == pytest.approx(var[1])) is same
+
+
 def test_settle_skips_travel_after_a_reversal():
     win = MeasurementWindow(frames=1, dither_frames=4, settle_px=2.5)
     c, v = np.array([1.0, 0.0]), np.array([0.5, 0.0])

@@ -91,6 +91,10 @@ class WindowPair:
     gain : float
         For a dither measurement, ``sqrt|det(A B^-1)|``: the gain of its least-squares
         map (shrunk by the dead band); 1 for a window of moves.
+    noise_px2 : float
+        For a dither measurement, the residual variance per axis of one frame's flow
+        about its least-squares map, ``sigma^2 = (sum |v_k|^2 - tr(A B^-1 A^T)) /
+        (2 n - 4)``, px^2 (:class:`MeasurementWindow`); 0 (unknown) for a window of moves.
     """
 
     command_px: NDArray[np.float64]
@@ -99,6 +103,7 @@ class WindowPair:
     dithered: bool
     frames: int
     gain: float = 1.0
+    noise_px2: float = 0.0
 
 
 class MeasurementWindow:
@@ -153,6 +158,7 @@ class MeasurementWindow:
     def _clear_dither(self) -> None:
         self._a = np.zeros((2, 2))
         self._b = np.zeros((2, 2))
+        self._vv = 0.0
         self._d_travel = 0.0
         self._nd = 0
 
@@ -163,9 +169,11 @@ class MeasurementWindow:
             m = self._a @ np.linalg.inv(self._b)
             share = self._d_travel / 2.0
             gain = math.sqrt(abs(float(np.linalg.det(m))))
+            dof = max(2 * self._nd - 4, 1)
+            noise = max(self._vv - float(np.trace(m @ self._a.T)), 0.0) / dof
             for b_i, e_i in zip(b_vals, b_vecs.T, strict=True):
                 c = math.sqrt(b_i) * e_i
-                pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain))
+                pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain, noise))
         self._clear_dither()
         return pairs
 
@@ -185,6 +193,7 @@ class MeasurementWindow:
                 closed.append(self._close_moves())
             self._a += np.outer(flow_px, command_px)
             self._b += np.outer(command_px, command_px)
+            self._vv += float(flow_px @ flow_px)
             self._d_travel += travel
             self._nd += 1
             if self._nd >= self.dither_frames:
@@ -436,7 +445,9 @@ class CorrectionEstimator(ABC):
         if not (np.all(norms > 0) and np.all(np.isfinite(m))):
             return moves
         return moves + [
-            WindowPair(w.command_px, m @ w.command_px, w.travel_px, True, w.frames, w.gain)
+            WindowPair(
+                w.command_px, m @ w.command_px, w.travel_px, True, w.frames, w.gain, w.noise_px2
+            )
             for w in dither
         ]
 
@@ -721,6 +732,18 @@ class AutoParams(CorrectionParams):
     memory : int
         Windows over which the innovation statistics are averaged (exponential weight
         ``1 / memory``): a statistics horizon, not a filter gain.
+    q_step : float
+        Step of ``log q`` per normalised innovation product (the whiteness test).
+    dither_noise : {"fit", "matched"}
+        The angle noise of a dither measurement: ``fit``, from its own least-squares
+        residuals with its signal power debiased (:meth:`AutoEstimator._angle_noise`);
+        ``matched``, ``r_d / |V|^2`` with ``r_d`` by covariance matching, as for moves.
+    gain_measure : {"projection", "length"}
+        What a window of moves says of the gain (:meth:`AutoEstimator._fuse_gain`):
+        the component of ``V / C`` along the learned direction, or its length.
+    angle_weight : {"predicted", "measured"}
+        The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
+        (:meth:`AutoEstimator._angle_noise`).
     """
 
     p0_rad2: float = Field(math.pi**2 / 3.0, gt=0.0, allow_inf_nan=False)
@@ -731,6 +754,9 @@ class AutoParams(CorrectionParams):
     q_max_per_frame: float = Field(1e-2, gt=0.0, allow_inf_nan=False)
     memory: int = Field(50, ge=2, le=100_000)
     q_step: float = Field(0.5, gt=0.0, le=10.0)
+    dither_noise: Literal["fit", "matched"] = "fit"
+    gain_measure: Literal["projection", "length"] = "projection"
+    angle_weight: Literal["predicted", "measured"] = "predicted"
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
@@ -830,8 +856,44 @@ class AutoEstimator(CorrectionEstimator):
             return moves
         c = math.sqrt(cc)
         travel, frames = sum(p.travel_px for p in dither), sum(p.frames for p in dither)
-        merged = WindowPair(np.array([c, 0.0]), _vec(cv / c), travel, True, frames, dither[0].gain)
+        merged = WindowPair(
+            np.array([c, 0.0]),
+            _vec(cv / c),
+            travel,
+            True,
+            frames,
+            dither[0].gain,
+            dither[0].noise_px2,
+        )
         return [*moves, merged]
+
+    def _angle_noise(self, pair: WindowPair, v2: float) -> float | None:
+        r"""The angle noise ``R`` of a window whose summed flow has power ``|V|^2``, rad^2.
+
+        A window of moves: ``r / |V|^2`` with ``r`` matched from the residuals, and with
+        ``angle_weight="predicted"`` (default) ``r / (s_hat^2 |C|^2)``: the predicted
+        length, since the jitter lengthens the measured one (``E|V|^2 = |M C|^2 + 2 r``)
+        and would give the windows that are mostly jitter, the few-px ones that end an
+        approach, the weight of real motion. A
+        dither measurement with ``dither_noise="fit"``: its own least-squares fit's,
+        from the residual variance ``sigma^2`` of its ``n`` frames (``pair.noise_px2``,
+        ``2 n - 4`` degrees of freedom): the fitted ``m`` has noise ``sigma^2 / S``
+        per component (``S = sum |c_k|^2 = |C|^2``) and ``E|V|^2 = |m|^2 S + 2
+        sigma^2``, so
+
+        .. math:: R = \frac{\sigma^2}{|V|^2 - 2\sigma^2}
+
+        and None (no information) where ``|V|^2 <= 2 sigma^2``. A measurement's noise is
+        then measured where it is taken, over its 116 degrees of freedom, instead of by
+        an average over ``memory`` dither measurements that a trial never collects
+        (a few per 10 s), and the jitter that lengthens ``|V|`` does not raise its weight.
+        """
+        if pair.dithered and self.params.dither_noise == "fit" and pair.noise_px2 > 0.0:
+            signal = v2 - 2.0 * pair.noise_px2
+            return pair.noise_px2 / signal if signal > 0.0 else None
+        if not pair.dithered and self.params.angle_weight == "predicted":
+            return self._r / (abs(self.m_hat) ** 2 * float(pair.command_px @ pair.command_px))
+        return (self._r_dither if pair.dithered else self._r) / v2
 
     def _fuse(self, pair: WindowPair) -> bool:
         prm = self.params
@@ -843,7 +905,9 @@ class AutoEstimator(CorrectionEstimator):
         kind = pair.dithered
         q_d = math.exp(self._log_q[kind]) * pair.frames
         r_noise = self._r_dither if pair.dithered else self._r
-        r_meas = r_noise / v2
+        r_meas = self._angle_noise(pair, v2)
+        if r_meas is None:
+            return False  # a dither fit with no signal above its own noise
         # angle
         p_prior = self._var_psi + q_d
         innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
@@ -868,15 +932,42 @@ class AutoEstimator(CorrectionEstimator):
             self._log_q[kind] = min(max(self._log_q[kind] + prm.q_step * product, lo), hi)
         self._prev_innov[kind] = norm
         self._psi, self._var_psi = psi, var_psi
-        # log-gain, from windows without dither
-        if not pair.dithered:
-            pg = self._var_gain + q_d
-            kg = pg / (pg + r_meas)
-            self._log_gain += kg * (math.log(abs(ratio)) - self._log_gain)
-            p = self.params
-            self._log_gain = min(max(self._log_gain, math.log(p.scale_min)), math.log(p.scale_max))
-            self._var_gain = (1.0 - kg) * pg
+        if not pair.dithered:  # the log-gain, from windows without dither
+            self._fuse_gain(c, ratio, q_d, r_noise, r_meas)
         return True
+
+    def _fuse_gain(
+        self, c: complex, ratio: complex, q_d: float, r_noise: float, r_meas: float
+    ) -> None:
+        r"""One window's gain into the log-gain ``l`` (variance ``p_g``).
+
+        ``gain_measure="length"``: ``y = log|V / C|`` with noise ``R``, as the angle.
+        But the jitter lengthens ``V``, ``E|V|^2 = |M C|^2 + 2 r``: near the target, where
+        the windows are a few px, ``|V| / |C|`` read 1.1 to 1.7 times the probed gain on
+        one-bend. ``"projection"`` (default) measures instead the component of ``V / C``
+        along the learned direction, ``g_m = Re(e^{-i psi} V / C)``, which isotropic noise
+        leaves unbiased, in an extended Kalman step on ``g = e^l`` (``H = g``, noise
+        ``r / |C|^2``, weighted by the predicted length ``g |C|``, not the measured one):
+
+        .. math::
+            S = g^2 p_g^- + r / |C|^2, \quad K = p_g^- g / S, \quad
+            l \leftarrow l + K (g_m - g), \quad p_g \leftarrow (1 - K g) p_g^-
+        """
+        p = self.params
+        pg = self._var_gain + q_d
+        if p.gain_measure == "length":
+            kg = pg / (pg + r_meas)
+            log_gain = self._log_gain + kg * (math.log(abs(ratio)) - self._log_gain)
+            var_gain = (1.0 - kg) * pg
+        else:
+            g = math.exp(self._log_gain)
+            along = (ratio * cmath.exp(-1j * self._psi)).real
+            k = pg * g / (g * g * pg + r_noise / abs(c) ** 2)
+            log_gain = self._log_gain + k * (along - g)
+            var_gain = (1.0 - k * g) * pg
+        if math.isfinite(log_gain) and math.isfinite(var_gain):
+            lo, hi = math.log(p.scale_min), math.log(p.scale_max)
+            self._log_gain, self._var_gain = min(max(log_gain, lo), hi), var_gain
 
 
 CorrectionName = Literal["vector", "affine", "auto"]
