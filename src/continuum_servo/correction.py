@@ -14,9 +14,10 @@ estimators here learn more of ``M`` and hand the controller the command that und
     Recursive least squares on the full 2 x 2 ``M`` with the same forgetting, bounded in
     condition number (:class:`AffineEstimator`); ``c = M_hat^-1 u``, regularised.
 ``auto``
-    A Kalman filter on ``m`` that tunes itself from its innovations: the measurement
-    noise by residual covariance matching, the process noise by the innovations'
-    whiteness (:class:`AutoEstimator`); no alpha to choose.
+    A Kalman filter on ``m`` that tunes itself: the measurement noise of windows of
+    moves by residual covariance matching, of a dither measurement from its own fit's
+    residuals, the process noise by the innovations' whiteness (:class:`AutoEstimator`);
+    no alpha to choose.
 
 All three share one measurement path (:class:`CorrectionEstimator.update`): per-frame
 pairs ``(c_k, v_k)`` are summed over a short window (:class:`MeasurementWindow`; a
@@ -771,11 +772,13 @@ class AutoEstimator(CorrectionEstimator):
     Two scalar random walks per frame (the roll creeps in time; a window of ``f``
     frames adds ``q f``), both measured from a window's
     summed command ``C`` and flow ``V`` (complex): the angle ``psi`` by
-    ``z = arg(V / C)`` from every window, the log-gain ``l`` by ``y = log(|V| / |C|)``
-    from windows without dither (the dead band shrinks the dither's flow). A flow
-    with noise ``r`` per axis has angle and log-length noise ``R = r / |V|^2``, so a
-    jitter-sized window weighs little. For each filter (estimate ``x``, variance ``p``,
-    innovation :math:`\epsilon`, wrapped for the angle):
+    ``z = arg(V / C)`` from every window, the log-gain ``l`` from windows without
+    dither (the dead band shrinks the dither's flow) by the projection of ``V / C`` on
+    the learned direction (:meth:`_fuse_gain`). A flow with noise ``r`` per axis has
+    angle noise ``R = r / (s_hat^2 |C|^2)`` (the predicted length: the jitter lengthens
+    the measured one), so a jitter-sized window weighs little; a dither measurement's
+    ``R`` comes from its own fit (:meth:`_angle_noise`). For each filter (estimate
+    ``x``, variance ``p``, innovation :math:`\epsilon`, wrapped for the angle):
 
     .. math::
         p^- = p + q f, \quad K = \frac{p^-}{p^- + R}, \quad
@@ -784,7 +787,8 @@ class AutoEstimator(CorrectionEstimator):
     The noises are estimated from the angle's innovations, with an exponential average
     :math:`\langle\cdot\rangle` over ``memory`` windows:
 
-    - ``r`` by residual covariance matching (Mohamed and Schwarz, 1999):
+    - ``r`` (windows of moves) by residual covariance matching (Mohamed and Schwarz,
+      1999):
       :math:`\hat r = \langle |V|^2 (\epsilon^{+2} + p)\rangle` with
       :math:`\epsilon^+` the post-fit residual;
     - ``q`` by the innovations' whiteness (Mehra, 1970): an optimal filter's
