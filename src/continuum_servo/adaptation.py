@@ -47,7 +47,7 @@ from continuum_servo.correction import (
     make_correction_estimator,
 )
 from continuum_servo.errors import InputError
-from continuum_servo.geometry import rotate, signed_angle, unsigned_angle, wrap_angle
+from continuum_servo.geometry import all_finite, rotate, signed_angle, unsigned_angle, wrap_angle
 
 __all__ = [
     "ALL_ESTIMATOR_NAMES",
@@ -273,7 +273,7 @@ class OrientationEstimator(ABC):
                 f"command_px and flow_px must have shape (2,), got {c.shape} and {v.shape}"
             )
         q = float(quality)
-        if not (valid and math.isfinite(q) and np.all(np.isfinite(c)) and np.all(np.isfinite(v))):
+        if not (valid and math.isfinite(q) and all_finite(c) and all_finite(v)):
             return False
         flow_norm = math.hypot(v[0], v[1])
         p = self.params
