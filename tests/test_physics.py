@@ -123,25 +123,28 @@ def _tendon_state(model, x, q, t_motor: float, tension_n: float):
 
 
 def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
-    # The rod settled in one bend; every tendon loaded from slack to 1 N at the motor.
-    # With friction springs stiff enough that the tendon's stretch carries every point
-    # past its pre-sliding distance (gross slip everywhere: the rigid-stick limit), each
+    # The rod settled in one bend and held still; every tendon loaded from slack to 1 N at
+    # the motor, slowly (50 steps), with friction springs stiff enough that the stretch
+    # carries every point past its pre-sliding distance (gross slip everywhere): each
     # point slips toward the motor at the capstan ratio.
     plant = one_bend_plant
     plant.reset()
     model = plant.model
     x, q = plant.state[0], plant.state[2]
     n_t = model.betas.size
-    tens = _tendon_state(model, x, q, 1.0, 0.0)
+    tens = _tendon_state(model, x, q, 0.0, 0.0)
     par = model.params.copy()
     par[mech.P_TENSION_CONTROL] = 1.0
-    par[mech.P_K_STICK] = 1e12  # N/m per metre: pre-sliding distances of pm
+    par[mech.P_K_STICK] = 1e9  # N/m per metre: pre-sliding distances of nanometres
     forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
     work = mech.tendon_workspace(n_t, q.shape[2], model.first, True, tens[1].shape[1])
-    mech.tendon_step(
-        x, q, model.rod.rest_lengths, model.betas, np.zeros(n_t), 0.0, par, forces, torques,
-        tens, np.zeros(n_t), work,
-    )  # fmt: skip
+    for k in range(50):
+        forces[:], torques[:] = 0.0, 0.0
+        tens[0][:] = (k + 1) / 50
+        mech.tendon_step(
+            x, q, model.rod.rest_lengths, model.betas, np.zeros(n_t), 0.0, par, forces,
+            torques, tens, np.zeros(n_t), work,
+        )  # fmt: skip
     pre_t, seg_t, mode = tens[1], tens[2], tens[5]
     assert np.all(mode[:, 1:] == mech.SLIP_IN)
     # Independently: the turning angles of each tendon's polyline, T_tip = exp(-mu W).

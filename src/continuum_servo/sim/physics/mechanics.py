@@ -354,15 +354,14 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
     carried from the last step and updated here. A stuck point keeps its anchor (the
     tendon is elastic there: no work over a closed cycle); a slipping one takes the
     capstan ratio ``g`` and drags its anchor, never backward (friction only dissipates).
-    Stuck points outside the cone slip first; only once none is left does a slipping
-    point whose anchor would go back stick again. The iteration is capped at ``4 C + 8``
-    solves, its last two without reversals, so that it ends within the cone.
+    Within a step points only start slipping (or segments go slack), so the iteration
+    ends; a slipping point whose anchor went back sticks from the next step on, its
+    anchor where the cone left it (a one-step lag instead of an iteration that can cycle).
     """
     c_n = lam.shape[0]
     comp = par[P_COMPLIANCE]
     kk = np.empty(c_n)
-    n_iter = 4 * c_n + 8
-    for it in range(n_iter):
+    for _ in range(2 * c_n + 2):  # each pass adds slips or slackens: it ends
         for c in range(c_n):
             kk[c] = 1.0 / (comp * lam[c])
             if slack[c] > 0.5:  # a slack segment carries (almost) nothing
@@ -382,18 +381,14 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
                     mode[c], changed = SLIP_IN, True
                 elif hi > g[c] * lo:
                     mode[c], changed = SLIP_OUT, True
-        if changed or it >= n_iter - 2:  # (near the end: leave it on the cone)
-            continue
-        for c in range(1, c_n):  # within the cone: a slip whose anchor would go back sticks
-            if mode[c] != STICK:
-                moved = a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]
-                if moved * mode[c] > 0.0:
-                    mode[c], changed = STICK, True
         if not changed:
             break
     for c in range(1, c_n):
-        if mode[c] != STICK:
-            anchor[c] = a[c] + (t[c - 1] - t[c]) / kf[c]
+        if mode[c] != STICK:  # the anchor on the cone; one that went back sticks next step
+            moved = a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]
+            anchor[c] += moved
+            if moved * mode[c] > 0.0:
+                mode[c] = STICK
     anchor[0] = a[0]
 
 
