@@ -63,15 +63,7 @@ def main() -> None:
     prev = sim.reset(seed=1)
     curr = sim.step(np.full(env.section.n_tendons, 0.05))
     tracker = LoopConfig().tracker
-    lk = {
-        "winSize": (tracker.window_px, tracker.window_px),
-        "maxLevel": tracker.pyramid_levels,
-        "criteria": (
-            cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-            tracker.lk_max_iterations,
-            tracker.lk_epsilon_px,
-        ),
-    }
+    lk = tracker.lk_params()
     p0 = cv2.goodFeaturesToTrack(prev, tracker.max_features, tracker.quality_level, 8.0)
     p0 = p0.astype(np.float32)
     detector = make_marker_detector(env.scene.marker)

@@ -88,12 +88,7 @@ def run_tracker(cfg: TrackerConfig, frames: list[np.ndarray]) -> np.ndarray:
 
 def run_bare(cfg: TrackerConfig, frames: list[np.ndarray], points: list[np.ndarray]) -> np.ndarray:
     """Seconds of the bare LK call(s) on the tracker's point sets, per frame, shape (n - 1,)."""
-    lk = {
-        "winSize": (cfg.window_px, cfg.window_px),
-        "maxLevel": cfg.pyramid_levels,
-        "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations,
-                     cfg.lk_epsilon_px),
-    }  # fmt: skip
+    lk = cfg.lk_params()
     fb = cfg.fb_check is not None
     out = np.empty(len(frames) - 1)
     clock = time.perf_counter

@@ -116,6 +116,19 @@ class TrackerConfig(FrozenModel):
             )
         return self
 
+    def lk_params(self) -> dict[str, object]:
+        """Keyword arguments of ``cv2.calcOpticalFlowPyrLK`` for this configuration:
+        ``winSize``, ``maxLevel`` and the termination ``criteria`` (iterations, px)."""
+        return {
+            "winSize": (self.window_px, self.window_px),
+            "maxLevel": self.pyramid_levels,
+            "criteria": (
+                cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                self.lk_max_iterations,
+                self.lk_epsilon_px,
+            ),
+        }
+
 
 class FeatureTracker:
     """Shi-Tomasi / pyramidal Lucas-Kanade tracker with sparse re-detection.
@@ -138,15 +151,7 @@ class FeatureTracker:
         self.config = TrackerConfig() if config is None else config
         c = self.config
         # cached once: the per-frame path reads plain attributes, not the pydantic model
-        self._lk = {
-            "winSize": (c.window_px, c.window_px),
-            "maxLevel": c.pyramid_levels,
-            "criteria": (
-                cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                c.lk_max_iterations,
-                c.lk_epsilon_px,
-            ),
-        }
+        self._lk = c.lk_params()
         self._aggregate = AGGREGATORS[c.aggregation]
         r = c.min_distance_px + 0.75  # + half a pixel diagonal: survivors are rounded
         k = math.ceil(r)
