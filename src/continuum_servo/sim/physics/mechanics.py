@@ -29,7 +29,7 @@ material, held by the motor):
 (``c'`` the compliance per metre, ``k_f = k_s (l_{c-1} + l_c) / 2`` the friction spring
 of point ``c``, ``abar_c`` its rest point, ``phi_c`` the turning angle). A stuck point is
 within the capstan cone ``T_{c-1} e^{-\mu\varphi} <= T_c <= T_{c-1} e^{\mu\varphi}``; a
-slipping one sits on it and drags ``abar_c`` along (only forward: friction dissipates).
+slipping one sits on it and drags ``abar_c`` along (friction dissipates).
 The point states are found per step by an active-set iteration, each a tridiagonal solve
 (:func:`tendon_chain`). Material is conserved; while stuck the tendon is elastic (its
 energy a function of the ``l_c``), so it does no work over a closed cycle. The loads on
@@ -353,7 +353,7 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
     material coordinate; ``mode`` each point's state and ``slack`` each segment's, both
     carried from the last step and updated here. A stuck point keeps its anchor (the
     tendon is elastic there: no work over a closed cycle); a slipping one takes the
-    capstan ratio ``g`` and drags its anchor, never backward (friction only dissipates).
+    capstan ratio ``g`` and drags its anchor in the slip's direction (friction dissipates).
     Within a step points only start slipping (or segments go slack), so the iteration
     ends; a slipping point whose anchor went back sticks from the next step on, its
     anchor where the cone left it (a one-step lag instead of an iteration that can cycle).
