@@ -34,7 +34,7 @@ from pydantic import Field
 from continuum_servo.adaptation import OrientationEstimator
 from continuum_servo.camera import PinholeCamera
 from continuum_servo.config import FrozenModel
-from continuum_servo.geometry import all_finite as _finite
+from continuum_servo.geometry import all_finite
 from continuum_servo.jacobians import JacobianProvider
 
 __all__ = [
@@ -279,7 +279,7 @@ class ServoController:
         q_now = np.asarray(q_setpoint_now_mm, dtype=np.float64).reshape(-1)
         n = q_now.shape[0]
         theta = self.estimator.theta_hat_rad
-        if not _finite(q_now):
+        if not all_finite(q_now):
             # There is no finite position to hold at, and guessing one could move the tip.
             raise ValueError(f"q_setpoint_now_mm must be finite, got {q_now}")
         reason = self._usable(target_px, motion)
@@ -306,14 +306,14 @@ class ServoController:
         error = self.centre_px - target
         u = saturate(cfg.gain_per_frame * error, cfg.max_step_px)
         jac = np.asarray(self.jacobian.matrix(q_now, target), dtype=np.float64)
-        if jac.shape != (2, n) or not _finite(jac):
+        if jac.shape != (2, n) or not all_finite(jac):
             return self._hold(q_now, theta, "non_finite", target)
         dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ self.estimator.correct(u)
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
         q_new, dq = limit_step(q_now, dq, cfg)
         command = jac @ dq
-        if not (_finite(q_new) and _finite(command)):
+        if not (all_finite(q_new) and all_finite(command)):
             return self._hold(q_now, theta, "non_finite", target)
         self._prev_command_px = command
         self._prev_dq_mm = dq
@@ -346,7 +346,7 @@ class ServoController:
             )
         if not bool(motion.valid):
             return "invalid_motion"
-        if not (_finite(target) and _finite(flow)):
+        if not (all_finite(target) and all_finite(flow)):
             return "non_finite"
         if not math.isfinite(float(motion.quality)):
             return "non_finite"
@@ -363,7 +363,7 @@ class ServoController:
         error = np.zeros(2)
         if target_px is not None:
             target = np.asarray(target_px, dtype=np.float64).reshape(-1)
-            if target.shape == (2,) and _finite(target):
+            if target.shape == (2,) and all_finite(target):
                 error = self.centre_px - target
         # Nothing was sent, so the next interval's flow answers no command.
         self._prev_command_px = np.zeros(2)

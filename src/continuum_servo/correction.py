@@ -871,8 +871,9 @@ class AutoEstimator(CorrectionEstimator):
         )
         return [*moves, merged]
 
-    def _angle_noise(self, pair: WindowPair, v2: float) -> float | None:
-        r"""The angle noise ``R`` of a window whose summed flow has power ``|V|^2``, rad^2.
+    def _angle_noise(self, pair: WindowPair, v2: float, r_noise: float) -> float | None:
+        r"""The angle noise ``R`` of a window whose summed flow has power ``|V|^2``, rad^2;
+        ``r_noise`` is the matched per-axis flow noise of the pair's kind, px^2.
 
         A window of moves: ``r / |V|^2`` with ``r`` matched from the residuals, and with
         ``angle_weight="predicted"`` (default) ``r / (s_hat^2 |C|^2)``: the predicted
@@ -896,8 +897,8 @@ class AutoEstimator(CorrectionEstimator):
             signal = v2 - 2.0 * pair.noise_px2
             return pair.noise_px2 / signal if signal > 0.0 else None
         if not pair.dithered and self.params.angle_weight == "predicted":
-            return self._r / (abs(self.m_hat) ** 2 * float(pair.command_px @ pair.command_px))
-        return (self._r_dither if pair.dithered else self._r) / v2
+            return r_noise / (abs(self.m_hat) ** 2 * float(pair.command_px @ pair.command_px))
+        return r_noise / v2
 
     def _fuse(self, pair: WindowPair) -> bool:
         prm = self.params
@@ -909,7 +910,7 @@ class AutoEstimator(CorrectionEstimator):
         kind = pair.dithered
         q_d = math.exp(self._log_q[kind]) * pair.frames
         r_noise = self._r_dither if pair.dithered else self._r
-        r_meas = self._angle_noise(pair, v2)
+        r_meas = self._angle_noise(pair, v2, r_noise)
         if r_meas is None:
             return False  # a dither fit with no signal above its own noise
         # angle
