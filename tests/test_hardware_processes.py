@@ -144,12 +144,20 @@ def test_servo_drives_fake_robot_within_limits_and_records(processes, tmp_path):
     assert (tmp_path / "rec" / "replay" / "replay.png").stat().st_size > 1000
 
 
-def _resumed_after_robot_lost(events: list[dict]) -> bool:
-    """Whether the servo reported a hold for the lost robot, then a resume."""
-    kinds = [(e["event"], e.get("reason")) for e in list(events) if e["event"] != "step"]
-    if ("hold", "robot_lost") not in kinds:
-        return False
-    return ("resume", None) in kinds[kinds.index(("hold", "robot_lost")) :]
+# A frozen robot stops its frames before its STATE is overdue, so the hold that covers
+# its loss may begin as no_frame or watchdog: hold events mark transitions, not reasons
+# (the summary's robot_lost count says the loss itself was seen).
+_LOSS_REASONS = {"robot_lost", "no_frame", "watchdog"}
+
+
+def _resumed_after_robot_lost(events: list[dict], since: int = 0) -> bool:
+    """Whether the servo reported a hold for the lost robot, then a resume, among the
+    events from index ``since`` on."""
+    kinds = [(e["event"], e.get("reason")) for e in list(events)[since:] if e["event"] != "step"]
+    holds = [
+        i for i, (event, reason) in enumerate(kinds) if event == "hold" and reason in _LOSS_REASONS
+    ]
+    return bool(holds) and ("resume", None) in kinds[holds[0] :]
 
 
 def test_heartbeat_loss_makes_both_sides_hold(processes):
@@ -172,19 +180,20 @@ def test_heartbeat_loss_makes_both_sides_hold(processes):
         time.sleep(0.05)
     assert resumes, "robot did not resume after the controller came back"
     time.sleep(0.5)
+    before = len(servo.events)
     robot.proc.send_signal(signal.SIGSTOP)  # the robot freezes: no STATE, no frames
     time.sleep(1.2)
     robot.proc.send_signal(signal.SIGCONT)
     # The servo said so while it happened: a hold for the lost robot, then a resume.
     deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and not _resumed_after_robot_lost(servo.events):
+    while time.monotonic() < deadline and not _resumed_after_robot_lost(servo.events, before):
         time.sleep(0.05)
     time.sleep(0.5)  # a few frames under control again
     servo.proc.send_signal(signal.SIGTERM)
     assert servo.finish() == 0, servo.stderr_tail()
     s = servo.wait_event("summary")
     r = _stop(robot)
-    assert _resumed_after_robot_lost(servo.events)
+    assert _resumed_after_robot_lost(servo.events, before)
     assert s["holds"].get("robot_lost", 0) >= 1
     assert s["link"]["robot_lost"] >= 1
     # STATE and FRAME packets queued while the servo was stopped arrived too late.
