@@ -115,7 +115,7 @@ def test_fused_step_matches_pyelastica_on_the_same_graded_rod():
 def _tendon_state(model, x, q, t_motor: float, tension_n: float):
     """Chain state of every tendon, all its segments at ``tension_n``, the motor at ``t_motor``."""
     n_t = model.betas.size
-    n_pre, m, c_n = mech.chain_size(q.shape[2], model.first, model.cfg.tendon_routing == "lumen")
+    n_pre, m, c_n = mech.chain_size(q.shape[2], model.first)
     return (
         np.full(n_t, t_motor), np.zeros((n_t, n_pre)), np.zeros((n_t, m)), np.zeros(n_t),
         model.anchors(x, q, 0.0, tension_n), np.zeros((n_t, c_n)), np.zeros((n_t, c_n)),
@@ -137,12 +137,13 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     par[mech.P_TENSION_CONTROL] = 1.0
     par[mech.P_K_STICK] = 1e9  # N/m per metre: pre-sliding distances of nanometres
     forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
-    work = mech.tendon_workspace(n_t, q.shape[2], model.first, True, tens[1].shape[1])
+    work = mech.tendon_workspace(n_t, q.shape[2], model.first, tens[1].shape[1])
     for k in range(50):
         forces[:], torques[:] = 0.0, 0.0
         tens[0][:] = (k + 1) / 50
         mech.tendon_step(
-            x, q, model.rod.rest_lengths, model.betas, np.zeros(n_t), 0.0, par, forces,
+            x, q, model.rod.rest_lengths, model.rod.mass, model.betas, np.zeros(n_t), 0.0,
+            par, forces,
             torques, tens, np.zeros(n_t), work,
         )  # fmt: skip
     pre_t, seg_t, mode = tens[1], tens[2], tens[5]
@@ -204,6 +205,53 @@ def test_a_stuck_tendon_does_no_work_over_a_closed_cycle():
     work_slip, drift_slip, _, _ = _chain_cycle(5e-5)
     assert work_slip < -1e-9
     assert drift_slip > 1e-3  # and the slips leave the tensions changed: memory
+
+
+def test_a_slip_that_reverses_sticks_in_the_same_step():
+    # Two segments, one point (capstan ratio g), the motor holding T_0 = 1 N. Pulled, the
+    # point slips away from the motor at T_1 = g T_0; the distal segment then shortened
+    # by d: the point sticks at once, its friction spring k_f in series with the segment
+    # (k_1 = 1 / (c' l_1) before, k_1' after): from the anchor the slip left,
+    # T_1 = k_1' k_f / (k_1' + k_f) (g T_0 (1 / k_1 + 1 / k_f) - d), about
+    # g T_0 - d k_1 k_f / (k_1 + k_f). (Kept slipping for
+    # that step, the point held T_1 = g T_0 and its anchor slid back: energy from nowhere,
+    # which kept coil routing's rod chattering under a held tension.)
+    comp, g1, kf1 = 6e-5, math.exp(0.2 * 0.35), 5e4
+    lam = np.array([0.35, 0.6])
+    g, kf = np.array([1.0, g1]), np.array([0.0, kf1])
+    par = np.zeros(mech.N_PARAMS)
+    par[mech.P_COMPLIANCE] = comp
+    anchor = np.array([0.95, 0.6 * (1.0 - comp)])  # the distal segment at 1 N
+    mode, slack = np.zeros(2), np.zeros(2)
+    sys, a, t = np.empty((4, 2)), np.empty(2), np.empty(2)
+    for k in range(20):  # pulled by 1 um a step: slips past its 4 um pre-sliding window
+        lam[1] = 0.6 + 1e-6 * k
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+    assert mode[1] == mech.SLIP_OUT
+    assert t[1] == pytest.approx(g1, rel=1e-9)
+    d, k1 = 3e-7, 1.0 / (comp * lam[1])
+    lam[1] -= d
+    mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+    k1_after = 1.0 / (comp * lam[1])
+    expected = k1_after * kf1 / (k1_after + kf1) * (g1 * (1.0 / k1 + 1.0 / kf1) - d)
+    assert mode[1] == mech.STICK
+    assert t[1] == pytest.approx(expected, rel=1e-9)
+    assert g1 - t[1] > 0.9 * d * k1 * kf1 / (k1 + kf1)  # it dropped: 5.4 mN, not 0
+
+
+def test_coil_routing_is_at_rest_after_the_settle():
+    # One bend, tendons in coil sheaths, the motors held at 0 after the settle: the rod
+    # stays at rest. (Measured before the fix: the section's base nodes chattered at
+    # about 6 kHz and 1.9 m/s, from the slip reversal above during the settle and the
+    # tendons' explicit damper on the section's light nodes after it.)
+    plant = PhysicsPlant(_physics("one-bend", tendon_routing="coil"))
+    model, state = plant.model, plant.state
+    zeros = np.zeros(model.betas.size)
+    worst = 0.0
+    for _ in range(40):  # 4000 steps, 56 ms
+        model.run(state, zeros, zeros, 100)
+        worst = max(worst, float(np.linalg.norm(state[1], axis=0).max()))
+    assert worst < 1e-3  # m/s: the settle's last creep, no chatter
 
 
 def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):

@@ -156,21 +156,18 @@ def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques,
 
 
 @numba.njit(cache=True)
-def _tendon_points(x, q, beta, r, first, lumen, pts):  # type: ignore[no-untyped-def]
-    """A tendon's lumen points, ``pts`` (3, M + 1): its entry at node 0 (lumen routing),
-    the element centres from ``first`` on, and the termination at the tip node."""
+def _tendon_points(x, q, beta, r, first, pts):  # type: ignore[no-untyped-def]
+    """A tendon's lumen points, ``pts`` (3, M + 1): its entry at node ``first`` (node 0 in
+    lumen routing, the section's base in coil routing, where the sheath ends), the element
+    centres from ``first`` on, and the termination at the tip node."""
     n = q.shape[2]
-    off = 1 if lumen else 0
-    m = n - first + off
+    m = n - first + 1
     cb, sb = r * math.cos(beta), r * math.sin(beta)
     for j in range(m + 1):
-        if j < off:
-            k = 0
-        else:
-            k = min(first + j - off, n - 1)
+        k = first if j == 0 else min(first + j - 1, n - 1)
         for i in range(3):
-            if j < off:
-                base = x[i, 0]
+            if j == 0:
+                base = x[i, first]
             elif j < m:
                 base = 0.5 * (x[i, k] + x[i, k + 1])
             else:
@@ -186,7 +183,7 @@ def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return 2.0 * math.atan2(d, s)
 
 
-def chain_size(n_elements: int, first: int, lumen: bool) -> tuple[int, int, int]:
+def chain_size(n_elements: int, first: int) -> tuple[int, int, int]:
     """``(n_pre, m, C)``: proximal tension slots, rod segments, and chain segments.
 
     A tendon's chain, motor to tip: the motor's half of the proximal shaft, its distal
@@ -195,14 +192,14 @@ def chain_size(n_elements: int, first: int, lumen: bool) -> tuple[int, int, int]
     between its lumen points in the rod.
     """
     n_pre = 1
-    m = n_elements - first + (1 if lumen else 0)
+    m = n_elements - first + 1
     return n_pre, m, 1 + n_pre + m
 
 
 @numba.njit(cache=True)
-def tendon_workspace(n_tendons, n_elements, first, lumen, n_pre):  # type: ignore[no-untyped-def]
+def tendon_workspace(n_tendons, n_elements, first, n_pre):  # type: ignore[no-untyped-def]
     """Scratch arrays of :func:`tendon_step` (allocated once per call of :func:`advance`)."""
-    m = n_elements - first + (1 if lumen else 0)
+    m = n_elements - first + 1
     c_n = 1 + n_pre + m
     return (
         np.empty((3, m + 1)),  # lumen points
@@ -213,6 +210,9 @@ def tendon_workspace(n_tendons, n_elements, first, lumen, n_pre):  # type: ignor
         np.empty(m),  # a tension buffer
         np.empty((4, c_n)),  # the tridiagonal system: sub, diagonal, super, right side
         np.empty(c_n),  # material coordinates a_c
+        np.empty((n_tendons, 3, n_elements + 1)),  # nodal loads of a unit tension
+        np.empty((n_tendons, 3, n_elements)),  # their torques
+        np.empty(n_tendons),  # stretch rates (NaN: no damper)
     )
 
 
@@ -223,7 +223,7 @@ def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g)
     lumen = par[P_LUMEN] > 0.5
     mu = par[P_MU_T]
     m = u.shape[1]
-    _tendon_points(x, q, beta, par[P_TENDON_R], first, lumen, pts)
+    _tendon_points(x, q, beta, par[P_TENDON_R], first, pts)
     half = 0.5 * par[P_LPROX]
     lam[0] = half + q_m  # the motor reels the tendon in: its path grows by q_m
     lam[1] = half - shift if lumen else half
@@ -257,15 +257,15 @@ def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g)
 def _load_tendon(x, q, pts, u, tens, t_in, par, forces, torques):  # type: ignore[no-untyped-def]
     """Loads of one tendon with rod-segment tensions ``tens`` (m,) and entry tension ``t_in``.
 
-    At point ``j``: ``T_j u_j - T_{j-1} u_{j-1}`` (at the entry ``-t_in d3``), the
-    gradient of the tendon's elastic energy in the rod's coordinates.
+    At point ``j``: ``T_j u_j - T_{j-1} u_{j-1}`` (at the entry, on node ``first``:
+    ``T_0 u_0 - t_in d3``), the gradient of the tendon's elastic energy in the rod's
+    coordinates.
     """
     first = int(par[P_FIRST])
-    off = 1 if par[P_LUMEN] > 0.5 else 0
     n = q.shape[2]
     m = u.shape[1]
     for j in range(m):
-        k = first + j - off
+        k = first + j - 1
         f0 = tens[j] * u[0, j]
         f1 = tens[j] * u[1, j]
         f2 = tens[j] * u[2, j]
@@ -277,10 +277,10 @@ def _load_tendon(x, q, pts, u, tens, t_in, par, forces, torques):  # type: ignor
             f0 -= t_in * q[2, 0, first]
             f1 -= t_in * q[2, 1, first]
             f2 -= t_in * q[2, 2, first]
-        if k < 0:  # the entry, on node 0 (k + 1): the proximal lumen pulls it back
-            # (k + 1, not a literal 0: numba would compile a second _add_at_node for it)
+        if j == 0:  # the entry, on node `first` (lumen: the proximal lumen pulls it back;
+            # coil: the sheath's end abuts the section's base there and takes the sheath's side)
             _add_at_node(
-                forces, torques, x, q, k + 1, k + 1, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
+                forces, torques, x, q, first, first, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2
             )
         else:
             _add_at_element(forces, torques, x, q, k, pts[0, j], pts[1, j], pts[2, j], f0, f1, f2)
@@ -361,7 +361,7 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
     c_n = lam.shape[0]
     comp = par[P_COMPLIANCE]
     kk = np.empty(c_n)
-    for _ in range(2 * c_n + 2):  # each pass adds slips or slackens: it ends
+    for _ in range(2 * c_n + 2):
         for c in range(c_n):
             kk[c] = 1.0 / (comp * lam[c])
             if slack[c] > 0.5:  # a slack segment carries (almost) nothing
@@ -374,34 +374,35 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
             now = 1.0 if stretch < 0.0 and not (c == 0 and t_fixed >= 0.0) else 0.0
             if now != slack[c]:
                 slack[c], changed = now, True
-        for c in range(1, c_n):  # stuck points outside the cone slip
+        for c in range(1, c_n):
             lo, hi = max(0.0, t[c - 1]), max(0.0, t[c])
-            if mode[c] == STICK:
+            if mode[c] == STICK:  # stuck points outside the cone slip
                 if lo > g[c] * hi:
                     mode[c], changed = SLIP_IN, True
                 elif hi > g[c] * lo:
                     mode[c], changed = SLIP_OUT, True
+            elif (a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]) * mode[c] > 0.0:
+                # a slip whose anchor would go back: it sticks, its anchor where it is
+                mode[c], changed = STICK, True
         if not changed:
             break
     for c in range(1, c_n):
-        if mode[c] != STICK:  # the anchor on the cone; one that went back sticks next step
-            moved = a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]
-            anchor[c] += moved
-            if moved * mode[c] > 0.0:
-                mode[c] = STICK
+        if mode[c] != STICK:  # the anchor dragged on the cone, in the slip's direction
+            anchor[c] = a[c] + (t[c - 1] - t[c]) / kf[c]
     anchor[0] = a[0]
 
 
 @numba.njit(cache=True)
-def tendon_step(x, q, rest_l, betas, q_motor, shift, par, forces, torques, tens, paths, work):  # type: ignore[no-untyped-def]
+def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques, tens, paths, work):  # type: ignore[no-untyped-def]
     """The tendons' tensions this step and their loads on the rod (docs/physics.md).
 
     ``tens`` = (t_motor, pre_t, seg_t, stretch, anchor, mode, slack): the tensions by
     part (out), the total stretch (the damper's memory), and each tendon's chain state
-    (:func:`tendon_chain`).
+    (:func:`tendon_chain`). Called last before the velocity update: ``forces`` then holds
+    every other load, which the tendons' damper needs (:func:`_tendon_damping`).
     """
     t_motor, pre_t, seg_t, stretch, anchor, mode, slack = tens
-    pts, u, lam, g, t, buf, sys, a = work
+    pts, u, lam, g, t, buf, sys, a, unit_f, unit_t, rate = work
     n_pre = pre_t.shape[1]
     m = u.shape[1]
     c_n = lam.shape[0]
@@ -420,23 +421,94 @@ def tendon_step(x, q, rest_l, betas, q_motor, shift, par, forces, torques, tens,
             kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])
         t_fixed = t_motor[i] if control else -1.0
         tendon_chain(lam, g, kf, anchor[i], mode[i], slack[i], t_fixed, par, sys, a, t)
-        # The tendon's internal damping on its total stretch rate (damps the tip's axial
-        # mode); it loads the rod, never the tendon's state.
+        # The stretch rate over the last step, the damper's (it loads the rod, never the
+        # tendon's state); none under tension control or for a slack tendon.
         need = q_motor[i] + paths[i] + par[P_LPROX] - (shift if lumen else 0.0)
-        t_visc = par[P_C_TENDON] * (need - stretch[i]) / par[P_DT]
+        rate[i] = (need - stretch[i]) / par[P_DT]
         stretch[i] = need
         t_motor[i] = max(0.0, t[0])
-        if control or t_motor[i] <= 0.0:  # a slack tendon has no stretch to damp
-            t_visc = 0.0
         # Element by element: a slice assignment would compile numba's shape-error
         # message formatting (strings), seconds of compile time for nothing.
         for j in range(n_pre):
             pre_t[i, j] = max(0.0, t[1 + j])
         for j in range(m):
             seg_t[i, j] = max(0.0, t[1 + n_pre + j])
-            buf[j] = max(0.0, seg_t[i, j] + t_visc)  # the loads carry the viscous part
-        t_in = max(0.0, pre_t[i, n_pre - 1] + t_visc) if lumen else 0.0  # coil: sheath cancels
-        _load_tendon(x, q, pts, u, buf, t_in, par, forces, torques)
+        t_in = pre_t[i, n_pre - 1] if lumen else 0.0  # coil: the sheath takes its side
+        _load_tendon(x, q, pts, u, seg_t[i], t_in, par, forces, torques)
+        # The loads of a unit tension added along the whole tendon (the damper's pattern).
+        for j in range(m):
+            buf[j] = 1.0
+        unit_f[i] = 0.0
+        unit_t[i] = 0.0
+        _load_tendon(x, q, pts, u, buf, 1.0 if lumen else 0.0, par, unit_f[i], unit_t[i])
+        if control or t_motor[i] <= 0.0:
+            rate[i] = math.nan  # marks the tendon without a damper
+    _tendon_damping(seg_t, pre_t, lumen, mass, par, forces, torques, unit_f, unit_t, rate)
+
+
+@numba.njit(cache=True)
+def _tendon_damping(seg_t, pre_t, lumen, mass, par, forces, torques, unit_f, unit_t, rate):  # type: ignore[no-untyped-def]
+    r"""The tendons' internal damping, a uniform tension ``t_i = c_t \dot s_i`` per tendon.
+
+    Its rate is taken at the velocities *after* this step's update (backward Euler in the
+    damper): with ``P_i`` the nodal loads of a unit tension along tendon ``i`` (so
+    ``\dot s_i = -P_i \cdot v``), ``v^+ = v + dt M^{-1}(F + \sum_j t_j P_j)`` gives
+
+    .. math:: (I + c_t\, dt\, G)\, t = c_t (\dot s^{-} - dt\, P M^{-1} F), \qquad
+              G_{ij} = P_i \cdot M^{-1} P_j
+
+    (``\dot s^-`` the stretch rate over the last step, ``F`` every other load). An
+    explicit damper on the section's light nodes (the sheath's end in coil routing) is
+    unstable at this step (``omega dt`` about 1.9 for their axial mode); this one is not.
+    The rotations' share of the rate stays explicit (rotational inertia x100). Each
+    tension is then held where no segment of its tendon would go into compression.
+    """
+    n_t = rate.shape[0]
+    cdt = par[P_C_TENDON] * par[P_DT]
+    mat = np.zeros((n_t, n_t))
+    rhs = np.zeros(n_t)
+    n_nodes = mass.shape[0]
+    for i in range(n_t):
+        if math.isnan(rate[i]):
+            mat[i, i] = 1.0
+            continue
+        acc = 0.0
+        for k in range(n_nodes):
+            for d in range(3):
+                acc += unit_f[i, d, k] * forces[d, k] / mass[k]
+        rhs[i] = par[P_C_TENDON] * (rate[i] - par[P_DT] * acc)
+        for j in range(n_t):
+            if math.isnan(rate[j]):
+                continue
+            gij = 0.0
+            for k in range(n_nodes):
+                for d in range(3):
+                    gij += unit_f[i, d, k] * unit_f[j, d, k] / mass[k]
+            mat[i, j] = cdt * gij + (1.0 if i == j else 0.0)
+    for c in range(n_t):  # Gauss elimination (symmetric positive definite: no pivoting)
+        for r in range(c + 1, n_t):
+            w = mat[r, c] / mat[c, c]
+            for cc in range(c, n_t):
+                mat[r, cc] -= w * mat[c, cc]
+            rhs[r] -= w * rhs[c]
+    for c in range(n_t - 1, -1, -1):
+        acc = rhs[c]
+        for cc in range(c + 1, n_t):
+            acc -= mat[c, cc] * rhs[cc]
+        rhs[c] = acc / mat[c, c]
+    for i in range(n_t):
+        if math.isnan(rate[i]):
+            continue
+        low = pre_t[i, pre_t.shape[1] - 1] if lumen else math.inf
+        for j in range(seg_t.shape[1]):
+            low = min(low, seg_t[i, j])
+        t_i = max(rhs[i], -low)
+        for k in range(n_nodes):
+            for d in range(3):
+                forces[d, k] += t_i * unit_f[i, d, k]
+        for k in range(unit_t.shape[2]):
+            for d in range(3):
+                torques[d, k] += t_i * unit_t[i, d, k]
 
 
 @numba.njit(cache=True)
@@ -491,7 +563,7 @@ def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps)
     x0, axis, d1_rest = base[0:3], base[3:6], base[6:9]
     q_now = np.empty_like(q_start)
     n_pre = pre_t.shape[1]
-    work = tendon_workspace(betas.shape[0], n, int(par[P_FIRST]), par[P_LUMEN] > 0.5, n_pre)
+    work = tendon_workspace(betas.shape[0], n, int(par[P_FIRST]), n_pre)
     tens = (t_motor, pre_t, seg_t, stretch, anchor, mode, slack)
     for s in range(n_steps):
         frac = (s + 1.0) / n_steps
@@ -505,7 +577,9 @@ def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps)
         wall_contact(x, v, q, w, rest_l, tube_pieces, hints, stick, par, forces, torques, contact)
         shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
         base[9] = shift
-        tendon_step(x, q, rest_l, betas, q_now, shift, par, forces, torques, tens, paths, work)
+        tendon_step(
+            x, q, rest_l, mass, betas, q_now, shift, par, forces, torques, tens, paths, work
+        )
         dynamic_update(v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W])
         _constrain_base(x, v, q, w, x0, axis)
         kinematic_half_step(x, v, q, w, 0.5 * dt)

@@ -121,7 +121,7 @@ class RodModel:
             d1 = np.cross(y, t)
             q[:, :, k] = np.stack([d1 / np.linalg.norm(d1), y, t])
         n_t = self.betas.size
-        n_pre, m, c_n = mech.chain_size(n, self.first, self.cfg.tendon_routing == "lumen")
+        n_pre, m, c_n = mech.chain_size(n, self.first)
         base = np.zeros(10)
         base[0:3], base[3:6], base[6:9] = x[:, 0], q[2, :, 0], q[0, :, 0]
         return (
@@ -230,16 +230,17 @@ class RodModel:
         return np.linalg.norm(np.diff(pts, axis=2), axis=1)
 
     def tendon_points(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Each tendon's lumen points (entry, element centres of its route, tip), (n, 3, M+1)."""
+        """Each tendon's lumen points (entry, element centres of its route, tip), (n, 3, M+1).
+
+        The entry is node ``first``: node 0 in lumen routing, the section's base in coil
+        routing (the sheath's end).
+        """
         r = self.params[mech.P_TENDON_R]
-        mids = 0.5 * (x[:, :-1] + x[:, 1:])[:, self.first :]
-        base = np.concatenate([mids, x[:, -1:]], axis=1)
-        d1 = np.concatenate([q[0, :, self.first :], q[0, :, -1:]], axis=1)
-        d2 = np.concatenate([q[1, :, self.first :], q[1, :, -1:]], axis=1)
-        if self.cfg.tendon_routing == "lumen":  # the entry at node 0
-            base = np.concatenate([x[:, :1], base], axis=1)
-            d1 = np.concatenate([q[0, :, :1], d1], axis=1)
-            d2 = np.concatenate([q[1, :, :1], d2], axis=1)
+        f = self.first
+        mids = 0.5 * (x[:, :-1] + x[:, 1:])[:, f:]
+        base = np.concatenate([x[:, f : f + 1], mids, x[:, -1:]], axis=1)
+        d1 = np.concatenate([q[0, :, f : f + 1], q[0, :, f:], q[0, :, -1:]], axis=1)
+        d2 = np.concatenate([q[1, :, f : f + 1], q[1, :, f:], q[1, :, -1:]], axis=1)
         c, s = np.cos(self.betas), np.sin(self.betas)
         return base[None] + r * (c[:, None, None] * d1[None] + s[:, None, None] * d2[None])
 
@@ -257,7 +258,7 @@ def stable_step_s(env: Environment) -> float:
     (:math:`\ell \sqrt{\rho / (s_a E)}` without them); bending rotation of an element,
     :math:`\ell \sqrt{\rho s_J / E}`; shear rotation, :math:`a \sqrt{\rho s_J / (\alpha G)}`
     (``s_a`` the axial scale, ``s_J`` the inertia scale, ``a`` the radius); and the tip's
-    mass (and the section's base) on the tendons' axial stiffness and damping.
+    mass (and the section's base) on the tendons' axial stiffness.
     """
     cfg = env.physics
     rho = cfg.density_kg_m3
@@ -281,18 +282,15 @@ def stable_step_s(env: Environment) -> float:
             ell * math.sqrt(rho * cfg.inertia_scale / e),
             a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
         )
-    # The tendons in parallel (stiffness k, damping c) hold the tip's mass axially, and in
-    # coil routing the section's base (its two nodes in series); a damped explicit
-    # oscillator is stable for dt < (2 / w) (sqrt(1 + z^2) - z).
+    # The tendons in parallel (stiffness k) hold the tip's mass axially, and in coil
+    # routing the section's base node: dt < 2 / w. (Their damper is implicit in the step,
+    # mechanics._tendon_damping: it does not lower the limit.)
     rho_a = rho * math.pi * a**2
     tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho_a * ell
-    base_m = 4.0 / (1.0 / (0.5 * rho_a * (ell + cfg.shaft_element_mm * _MM)) + 1.0 / (rho_a * ell))
+    base_m = 0.5 * rho_a * (ell + cfg.shaft_element_mm * _MM)
     k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
-    c = env.robot.n_tendons * cfg.tendon_damping_n_s_per_m
     for m in (tip_m, base_m):
-        w = math.sqrt(k / m)
-        z = c / (2.0 * m * w)
-        out = min(out, 2.0 / w * (math.sqrt(1.0 + z * z) - z))
+        out = min(out, 2.0 / math.sqrt(k / m))
     return out
 
 
@@ -394,9 +392,8 @@ class PhysicsPlant:
     def _section_lengths(
         self, x: NDArray[np.float64], q: NDArray[np.float64]
     ) -> NDArray[np.float64]:
-        seg = self.model.segment_lengths(x, q)
-        off = 1 if self.model.cfg.tendon_routing == "lumen" else 0
-        return seg[:, self.model.n_shaft - self.model.first + off :].sum(axis=1)
+        seg = self.model.segment_lengths(x, q)  # from the entry at node `first`
+        return seg[:, self.model.n_shaft - self.model.first + 1 :].sum(axis=1)
 
     @property
     def q_distal_mm(self) -> NDArray[np.float64]:
