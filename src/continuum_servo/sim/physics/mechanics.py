@@ -354,14 +354,15 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
     carried from the last step and updated here. A stuck point keeps its anchor (the
     tendon is elastic there: no work over a closed cycle); a slipping one takes the
     capstan ratio ``g`` and drags its anchor in the slip's direction (friction dissipates).
-    Within a step points only start slipping (or segments go slack), so the iteration
-    ends; a slipping point whose anchor went back sticks from the next step on, its
-    anchor where the cone left it (a one-step lag instead of an iteration that can cycle).
+    A slipping point whose anchor would go back (its slip reversed) sticks in the same
+    step, its anchor where the slip left it; that is decided on the first solve only,
+    after which points only start slipping (or segments go slack), so the iteration ends
+    (reversals on every pass could cycle between stick and slip).
     """
     c_n = lam.shape[0]
     comp = par[P_COMPLIANCE]
     kk = np.empty(c_n)
-    for _ in range(2 * c_n + 2):
+    for it in range(2 * c_n + 2):
         for c in range(c_n):
             kk[c] = 1.0 / (comp * lam[c])
             if slack[c] > 0.5:  # a slack segment carries (almost) nothing
@@ -381,8 +382,9 @@ def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # t
                     mode[c], changed = SLIP_IN, True
                 elif hi > g[c] * lo:
                     mode[c], changed = SLIP_OUT, True
-            elif (a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]) * mode[c] > 0.0:
+            elif it == 0 and (a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]) * mode[c] > 0.0:
                 # a slip whose anchor would go back: it sticks, its anchor where it is
+                # (first pass only: after it points only start slipping, so the loop ends)
                 mode[c], changed = STICK, True
         if not changed:
             break
