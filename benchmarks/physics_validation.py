@@ -11,12 +11,18 @@ For the three fixtures and both tendon routings, and beside them the effect mode
   before the tip has moved 2 % of the loop's height back);
 - with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight;
 - with ``--chatter`` (alone), the tip's motion step by step with the motors held (both
-  routings).
+  routings; ``--stick K`` sets the friction springs' ``tendon_stick_n_per_m2``);
+- with ``--capstan K ...`` (alone), the capstan loss under a pure stretch for each
+  friction-spring stiffness ``K``: the settled one-bend rod (lumen) held still, every
+  tendon loaded from slack to 1 N at the motor in 50 steps; the tension reaching the tip
+  against the law ``exp(-mu W)`` over the tendon's polyline, and the share of its points
+  slipping.
 
     PYTHONPATH=src python benchmarks/physics_validation.py [--out FILE.json] [--stability]
         [--env NAME ...] [--routing coil|lumen ...]
     PYTHONPATH=src python benchmarks/physics_validation.py --stability-only [--out FILE.json]
-    PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--out FILE.json]
+    PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--stick K] [--out FILE.json]
+    PYTHONPATH=src python benchmarks/physics_validation.py --capstan 1e5 1e6 2e6 [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 """
 
@@ -154,14 +160,15 @@ def _kinetic_j(plant) -> float:  # type: ignore[no-untyped-def]
     )
 
 
-def _chatter() -> dict[str, dict[str, float]]:
+def _chatter(stick: float | None) -> dict[str, dict[str, float]]:
     """One-bend, both routings, hunting off, motors held (at 0, then 1 s after a pull): the
     tip's largest excursion from its mean over 4000 fused steps (56 ms), recorded step by
     step, the dominant frequency of its axial motion, the largest node speed, and the
     rod's kinetic energy at the first and the last step."""
     out = {}
+    extra = {} if stick is None else {"tendon_stick_n_per_m2": stick}
     for routing in ("lumen", "coil"):
-        env = _env("one-bend", "physics", tendon_routing=routing)
+        env = _env("one-bend", "physics", tendon_routing=routing, **extra)
         sim = quiet_copy(SimulatedCatheter(env, seed=0))
         plant = sim._plant
         for label, q in (("rest", np.zeros(4)), ("held after a pull", [0.35, 0.7, -0.35, -0.7])):
@@ -186,11 +193,61 @@ def _chatter() -> dict[str, dict[str, float]]:
     return out
 
 
+def _capstan(stiffnesses: list[float]) -> dict[str, dict[str, float]]:
+    """The capstan loss under a pure stretch, per friction-spring stiffness (module doc)."""
+    from continuum_servo.sim.physics import mechanics as mech
+
+    plant = SimulatedCatheter(_env("one-bend", "physics"), seed=0)._plant
+    model = plant.model
+    x, q = plant.state[0], plant.state[2]
+    n_t = model.betas.size
+    n_pre, m, c_n = mech.chain_size(q.shape[2], model.first)
+    pts = model.tendon_points(x, q)
+    out = {}
+    for stick in stiffnesses:
+        tens = (
+            np.zeros(n_t), np.zeros((n_t, n_pre)), np.zeros((n_t, m)), np.zeros(n_t),
+            model.anchors(x, q, 0.0, 0.0), np.zeros((n_t, c_n)), np.zeros((n_t, c_n)),
+        )  # fmt: skip
+        par = model.params.copy()
+        par[mech.P_TENSION_CONTROL] = 1.0
+        par[mech.P_K_STICK] = stick
+        forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
+        work = mech.tendon_workspace(n_t, q.shape[2], model.first, n_pre)
+        for k in range(50):
+            forces[:], torques[:] = 0.0, 0.0
+            tens[0][:] = (k + 1) / 50
+            mech.tendon_step(
+                x, q, model.rod.rest_lengths, model.rod.mass, model.betas, np.zeros(n_t), 0.0,
+                par, forces, torques, tens, np.zeros(n_t), work,
+            )  # fmt: skip
+        law = []
+        for i in range(n_t):
+            u = np.diff(pts[i], axis=1)
+            u /= np.linalg.norm(u, axis=0)
+            incoming = np.concatenate([q[2, :, :1], u[:, :-1]], axis=1)
+            turns = 2 * np.arctan2(
+                np.linalg.norm(incoming - u, axis=0), np.linalg.norm(incoming + u, axis=0)
+            )
+            law.append(math.exp(-par[mech.P_MU_T] * (par[mech.P_W0] + turns.sum())))
+        out[f"k_s {stick:g}"] = {
+            "tip_fraction": [round(float(v), 4) for v in tens[2][:, -1]],
+            "capstan_law": [round(v, 4) for v in law],
+            "slipping_pct": round(100 * float((tens[5][:, 1:] != 0).mean()), 0),
+        }
+        print(f"k_s {stick:g}", json.dumps(out[f"k_s {stick:g}"]), flush=True)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--stability", action="store_true", help="also the 70 s run")
     parser.add_argument("--chatter", action="store_true", help="only the held tip's motion")
+    parser.add_argument("--stick", type=float, default=None, help="k_s for --chatter (N/m^2)")
+    parser.add_argument(
+        "--capstan", type=float, nargs="+", default=None, help="only the pure-stretch capstan"
+    )
     parser.add_argument("--markdown", default=None, help="only print the tables of this JSON")
     parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
     parser.add_argument("--no-m", action="store_true", help="everything but the M")
@@ -200,11 +257,11 @@ def main() -> None:
     )
     parser.add_argument("--stability-only", action="store_true", help="only the 70 s run")
     args = parser.parse_args()
-    if args.chatter:
-        chatter = _chatter()
+    if args.chatter or args.capstan:
+        alone = _chatter(args.stick) if args.chatter else _capstan(args.capstan)
         if args.out:
             with open(args.out, "w", encoding="utf-8") as fh:
-                json.dump(chatter, fh, indent=1)
+                json.dump(alone, fh, indent=1)
         return
     if args.markdown:
         with open(args.markdown, encoding="utf-8") as fh:
