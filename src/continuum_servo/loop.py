@@ -128,8 +128,8 @@ class LoopConfig(FrozenModel):
     """What the loop itself needs besides the controller: tracker and safety thresholds.
 
     The defaults are the simulated trial's (:class:`~continuum_servo.experiments.trial.
-    TrialConfig`): up to 150 corners, a 15 px LK window on 2 pyramid levels, and a
-    0.25 s watchdog on the loop's clock. The rig keeps :data:`RIG_LOOP_CONFIG`; why
+    TrialConfig`): up to 150 corners, an 11 px LK window on 2 pyramid levels, one LK
+    call per frame (no forward-backward check), and a 0.25 s watchdog on the loop's clock. The rig keeps :data:`RIG_LOOP_CONFIG`; why
     the two differ is said there.
 
     Parameters
@@ -139,7 +139,7 @@ class LoopConfig(FrozenModel):
     """
 
     tracker: TrackerConfig = TrackerConfig(
-        max_features=150, min_tracks=75, window_px=15, pyramid_levels=2
+        max_features=150, min_tracks=75, window_px=11, pyramid_levels=2, fb_check=None
     )
     safety: SafetyConfig = SafetyConfig()
 

@@ -107,14 +107,16 @@ class TrialConfig(FrozenModel):
         and the camera's frame period.
     tracker : TrackerConfig
         Default the :class:`~continuum_servo.loop.LoopConfig`'s: up to 150 corners
-        (re-detect below 75), 15 px LK window, 2 pyramid levels. The median flow's angle noise
-        falls with the number of tracks (with the tracker's default 100 corners the final
-        ``theta_hat`` error over 24 ideal-environment trials, 8 rolls x 3 seeds, reached 3.3
-        deg at worst). The smaller window and pyramid keep the full reproduction within its
-        time budget: over the same 24 trials, 1.12 deg rms (max 2.46) at 3.7 ms per frame,
-        against 0.80 deg rms (max 2.16) at 4.7 ms with a 21 px window and 3 levels. Frame
-        motion stays below ~5 px (the controller's 4 px step plus jitter), well inside what
-        a 15 px window on 2 levels tracks.
+        (re-detect below 75), 11 px LK window, 2 pyramid levels, no forward-backward check.
+        The median flow's angle noise falls with the number of tracks (with the tracker's
+        default 100 corners the final ``theta_hat`` error over 24 ideal-environment trials
+        reached 3.3 deg at worst). The window and the single LK call keep the study and the
+        sweeps cheap at no measured cost in accuracy (``benchmarks/tracker_choice.py``, 30
+        trials of 10 s: the flow's error against the true image motion 0.107 px rms and
+        1.55 deg against 0.105 px and 1.51 deg with a 15 px window and the check, the same
+        verdicts and times to converge, 0.58 x the CPU per frame). Frame motion stays below
+        ~5 px (the controller's 4 px step plus jitter), well inside what an 11 px window on
+        2 levels tracks (about 20 px).
     model_depth_mm : float, optional
         Nominal scene depth of the model Jacobian; default the fixture distance.
     safety : SafetyConfig
