@@ -74,7 +74,11 @@ def test_one_pair_gives_the_batch_angle_bit_for_bit():
         batch = signed_angle(a, b)
         one = np.array([signed_angle(x, y) for x, y in zip(a, b, strict=True)])
     assert np.array_equal(one, batch, equal_nan=True)
-    assert np.signbit(one).tolist() == np.signbit(batch).tolist()
+    # the sign of a zero is part of the value; a NaN's sign bit is not (numpy's SIMD
+    # paths differ between CPUs in what they propagate)
+    numbers = ~np.isnan(batch)
+    assert np.signbit(one[numbers]).tolist() == np.signbit(batch[numbers]).tolist()
+    assert np.count_nonzero(batch[numbers] == 0.0) > 10  # the zeros are there to compare
 
 
 def test_all_finite_is_isfinite_all():
