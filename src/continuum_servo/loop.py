@@ -129,8 +129,8 @@ class LoopConfig(FrozenModel):
 
     The defaults are the simulated trial's (:class:`~continuum_servo.experiments.trial.
     TrialConfig`): up to 150 corners, an 11 px LK window on 2 pyramid levels, one LK
-    call per frame (no forward-backward check), and a 0.25 s watchdog on the loop's clock. The rig keeps :data:`RIG_LOOP_CONFIG`; why
-    the two differ is said there.
+    call per frame (no forward-backward check), and a 0.25 s watchdog on the loop's
+    clock. The rig keeps :data:`RIG_LOOP_CONFIG`; why the two differ is said there.
 
     Parameters
     ----------
