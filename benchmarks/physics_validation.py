@@ -297,10 +297,6 @@ def main() -> None:
             json.dump(results, fh, indent=1)
 
 
-if __name__ == "__main__":
-    main()
-
-
 def markdown(results: dict) -> str:  # type: ignore[type-arg]
     """The tables of docs/physics.md from a results JSON."""
     lines = ["| plant | probe point | rotation + / - (deg) | scale + / - | anisotropy + / - |"]
@@ -332,3 +328,7 @@ def markdown(results: dict) -> str:  # type: ignore[type-arg]
                 f"| {key} | {lp['width_deg']} | {lp['height_deg']} | {lp['dead_band_pct']:.0f} |"
             )
     return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
