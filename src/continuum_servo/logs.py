@@ -232,6 +232,7 @@ class TrialCsvWriter:
     def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
         self.path = Path(path)
         self.columns = list(columns)
+        self._known = frozenset(self.columns)  # kept: every row is checked against it
         self._fh: TextIO | None = self.path.open("w", newline="", encoding="utf-8")
         self._writer = csv.writer(self._fh)
         self._writer.writerow(self.columns)
@@ -242,8 +243,8 @@ class TrialCsvWriter:
         """Append one row and flush it to the operating system."""
         if self._fh is None:
             raise ValueError(f"{self.path}: log already closed")
-        unknown = set(row) - set(self.columns)
-        if unknown:
+        if not self._known.issuperset(row):
+            unknown = set(row) - self._known
             raise ValueError(f"{self.path}: unknown log columns {sorted(unknown)}")
         self._writer.writerow([_cell(row.get(c)) for c in self.columns])
         self._fh.flush()

@@ -161,8 +161,9 @@ class FrameGate:
         # A digest of every 8th row finds the candidates (a sixth of a whole frame's crc32);
         # the full comparison decides, so the verdict is exact.
         digest = zlib.crc32(np.ascontiguousarray(frame[::_DIGEST_ROW_STRIDE]).data)
-        if any(d == digest and np.array_equal(f, frame) for d, f in self._recent):
-            return "duplicate_frame"
+        for d, f in self._recent:  # a loop, not any(genexpr): no generator per frame
+            if d == digest and np.array_equal(f, frame):
+                return "duplicate_frame"
         self._shape = frame.shape
         self._last_timestamp_s = t
         recent = self._recent

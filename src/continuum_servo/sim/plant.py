@@ -204,8 +204,13 @@ class MotorHunting:
                 self._draws = self._rng.standard_normal((self._BLOCK, len(h)))
                 self._next = 0
             take = min(left, len(self._draws) - self._next)
-            for xi in self._draws[self._next : self._next + take].tolist():
-                h = [a * hi + b * x for hi, x in zip(h, xi, strict=True)]
+            # tendon by tendon (each its own recursion): no list per sub-step
+            columns = self._draws[self._next : self._next + take].T.tolist()
+            for i, column in enumerate(columns):
+                hi = h[i]
+                for x in column:
+                    hi = a * hi + b * x
+                h[i] = hi
             self._next += take
             left -= take
         self.h_mm = np.array(h)
@@ -366,23 +371,23 @@ class TendonPlant:
         frac = 1.0 if self.motor_tau_s == 0.0 else -math.expm1(-dt_s / self.motor_tau_s)
         max_step = self.rate_limit_mm_s * dt_s
         lo = -max_step
-        q = self.q_motor_mm.tolist()
-        goal = target_mm.tolist()
-        path = []
-        for _ in range(count):  # motor_substep's arithmetic, element by element
-            moved = []
-            for x, g in zip(q, goal, strict=True):
+        columns = []  # each motor's positions after each sub-step
+        for x, g in zip(self.q_motor_mm.tolist(), target_mm.tolist(), strict=True):
+            column = []
+            for _ in range(count):  # motor_substep's arithmetic on floats
                 d = frac * (g - x)
                 if d < lo:  # np.maximum(d, lo), then np.minimum(., max_step)
                     d = lo
                 elif d > max_step:
                     d = max_step
-                moved.append(x + d)
-            q = moved
-            path.append(q)
+                x += d
+                column.append(x)
+            columns.append(column)
+        for _ in range(count):  # the same sums of the same increments as sub-step by sub-step
             self.t_s += dt_s
-        self.q_motor_mm = np.array(q)
-        q_tendon = self._friction.follow(np.array(path))
+        path = np.array(columns).T  # (count, n)
+        self.q_motor_mm = path[-1].copy()
+        q_tendon = self._friction.follow(path)
         if self._hunting is not None:
             q_tendon = q_tendon + self._hunting.advance(dt_s, count)
         self._set_distal(self.tendon_gains * q_tendon)

@@ -50,7 +50,9 @@ def _roi(
     """Window ``(x0, y0, x1, y1)`` of half-side ``half_px`` around ``hint``, clipped, or None."""
     if hint is None:
         return None
-    hx, hy = np.asarray(hint, dtype=np.float64).reshape(2).tolist()
+    if not (isinstance(hint, np.ndarray) and hint.dtype == np.float64 and hint.shape == (2,)):
+        hint = np.asarray(hint, dtype=np.float64).reshape(2)  # (the last fix already is)
+    hx, hy = hint.tolist()
     if not (math.isfinite(hx) and math.isfinite(hy)):
         return None
     h, w = shape[:2]
@@ -78,13 +80,15 @@ def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
     ndarray, shape (2,)
     """
     c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
-    d0, d1 = c[2] - c[0], c[3] - c[1]
-    denom = d0[0] * d1[1] - d0[1] * d1[0]
-    if abs(denom) < 1e-9 * (d0 @ d0 + d1 @ d1):
+    # Python floats: the same IEEE operations as on the array's elements, without their
+    # overhead (the first frame-rate call of the detector)
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c.tolist()
+    d0x, d0y, d1x, d1y = x2 - x0, y2 - y0, x3 - x1, y3 - y1
+    denom = d0x * d1y - d0y * d1x
+    if abs(denom) < 1e-9 * ((d0x * d0x + d0y * d0y) + (d1x * d1x + d1y * d1y)):
         return c.mean(axis=0)
-    r = c[1] - c[0]
-    a = (r[0] * d1[1] - r[1] * d1[0]) / denom
-    return c[0] + a * d0
+    a = ((x1 - x0) * d1y - (y1 - y0) * d1x) / denom
+    return np.array([x0 + a * d0x, y0 + a * d0y])
 
 
 def _aruco_parameters(threshold_px: int | None = None) -> cv2.aruco.DetectorParameters:
@@ -170,9 +174,11 @@ class ArucoMarkerDetector:
         window = _roi(gray.shape, roi_hint, self.roi_half_px)
         if window is not None:
             x0, y0, x1, y1 = window
-            found = self._find(np.ascontiguousarray(gray[y0:y1, x0:x1]), self._roi_detector)
+            # a view: OpenCV reads the window's rows in place (its row stride is the frame's)
+            found = self._find(gray[y0:y1, x0:x1], self._roi_detector)
             if found is not None:
-                return found + np.array([x0, y0], dtype=np.float64)
+                found += (x0, y0)  # quad_centre's array is a new one
+                return found
         return self._find(gray, self._detector)
 
     def corners(
@@ -186,10 +192,10 @@ class ArucoMarkerDetector:
         corners, ids, _ = detector.detectMarkers(as_gray(frame))
         if ids is None:
             return None
-        hits = np.flatnonzero(ids.ravel() == self.marker_id)
-        if len(hits) == 0:
+        found = ids.ravel().tolist()
+        if self.marker_id not in found:
             return None
-        return np.asarray(corners[hits[0]], dtype=np.float64).reshape(4, 2)
+        return corners[found.index(self.marker_id)].astype(np.float64).reshape(4, 2)
 
     def _find(
         self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector

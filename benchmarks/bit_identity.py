@@ -1,0 +1,120 @@
+"""Digests of trials' every per-frame output, to show a change leaves behaviour bit for bit.
+
+Run before and after a change meant to preserve behaviour (a speed-up), on the same
+machine::
+
+    python benchmarks/bit_identity.py --save /tmp/before.json   # on the old code
+    python benchmarks/bit_identity.py --check /tmp/before.json  # on the new code
+
+Each trial (every estimator on the three presets, Broyden's Jacobian, a sweep-style
+environment with JPEG, noise and anisotropy set, injected faults, a patch target, the
+sequence and track tasks) is run once; its digest is the SHA-256 of every array of its
+:class:`~continuum_servo.experiments.trial.TrialRecord` (bytes, dtype and shape; every
+NaN as one NaN), its ``reason`` and ``faults`` texts, and the CSV rows the study's log
+writes (:func:`~continuum_servo.logs.step_row` through
+:class:`~continuum_servo.logs.TrialCsvWriter`). ``--check`` prints each trial's verdict
+and exits 1 if any digest differs. ``tests/test_bit_identity.py`` holds a few short trials'
+digests against which the suite checks the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from continuum_servo.experiments.sweep import environment_for
+from continuum_servo.experiments.trial import Trial, TrialConfig
+from continuum_servo.logs import TrialCsvWriter, motor_columns, step_row, trial_csv_columns
+from continuum_servo.sim import faults_from_spec, load_environment
+
+SECONDS = 10.0
+
+
+def trial_configs(seconds: float = SECONDS) -> dict[str, TrialConfig]:
+    """The trials checked, by name."""
+    configs: dict[str, TrialConfig] = {}
+    for env in ("one-bend", "two-bend", "no-bend"):
+        for est in ("iir", "none", "kalman", "auto", "vector", "affine"):
+            configs[f"{env}/{est}"] = TrialConfig(env=env, estimator=est, seconds=seconds, seed=3)
+        configs[f"{env}/broyden"] = TrialConfig(
+            env=env, jacobian="broyden", seconds=seconds, seed=4
+        )
+    point = {"jpeg_quality": 60, "noise_std": 4.0, "anisotropy": 0.3, "roll_deg": -120.0}
+    sweep_env = environment_for("one-bend", point)
+    for est in ("iir", "auto", "kalman"):
+        configs[f"sweep/{est}"] = TrialConfig(env=sweep_env, estimator=est, seconds=seconds, seed=5)
+    base = load_environment("two-bend")
+    faulty = base.model_copy(
+        update={"faults": faults_from_spec("drop=0.05,freeze=0.02,blank=3-3.3,occlude=5-6")}
+    )
+    configs["faults/iir"] = TrialConfig(env=faulty, seconds=seconds, seed=6)
+    configs["patch/iir"] = TrialConfig(env="no-bend", target="patch:auto", seconds=seconds, seed=1)
+    configs["sequence/iir"] = TrialConfig(
+        env="one-bend", task="sequence", dwell_s=2.0, seconds=seconds, seed=2
+    )
+    configs["track/iir"] = TrialConfig(env="one-bend", task="track", seconds=seconds, seed=2)
+    return configs
+
+
+def trial_digest(config: TrialConfig) -> str:
+    """SHA-256 of a trial's record (every array and text) and of its CSV log."""
+    trial = Trial(config)
+    n = trial.env.section.n_tendons
+    columns = trial_csv_columns(n, ["held", "reason", "flow_valid", "flow_quality"])
+    columns += ["true_target_x_px", "true_target_y_px", "faults", *motor_columns(n)]
+    columns += ["scale_hat", "anisotropy_hat", "target_index"]
+    columns += ["true_rotation_deg", "true_scale", "true_anisotropy"]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "log.csv"
+        with TrialCsvWriter(path, columns) as log:
+            record = trial.run(lambda step, truth: log.write(step_row(step, truth)))
+        log_bytes = path.read_bytes()
+    digest = hashlib.sha256()
+    for field in dataclasses.fields(record):
+        value = getattr(record, field.name)
+        if isinstance(value, np.ndarray):
+            if value.dtype.kind == "f":  # one NaN: its sign bit is no output (numpy's
+                value = np.where(np.isnan(value), np.nan, value)  # SIMD paths differ)
+            digest.update(f"{field.name}:{value.dtype}:{value.shape}".encode())
+            digest.update(np.ascontiguousarray(value).tobytes())
+        elif field.name in ("reason", "faults", "env_name", "alpha", "image_size_px"):
+            digest.update(f"{field.name}:{value!r}".encode())
+    digest.update(log_bytes)
+    return digest.hexdigest()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--save", type=Path, help="write the digests to this JSON file")
+    group.add_argument("--check", type=Path, help="compare with the digests of this JSON file")
+    parser.add_argument("--seconds", type=float, default=SECONDS)
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+    start = time.process_time()
+    digests = {name: trial_digest(cfg) for name, cfg in trial_configs(args.seconds).items()}
+    print(f"{len(digests)} trials of {args.seconds:g} s in {time.process_time() - start:.1f} s CPU")
+    if args.save is not None:
+        args.save.write_text(json.dumps(digests, indent=2) + "\n")
+        return 0
+    expected = json.loads(args.check.read_text())
+    bad = 0
+    for name, value in digests.items():
+        same = expected.get(name) == value
+        bad += not same
+        print(f"{name:<20s} {'identical' if same else 'DIFFERENT'}")
+    print(f"{len(digests) - bad} of {len(digests)} identical")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
