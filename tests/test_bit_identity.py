@@ -2,7 +2,7 @@
 
 Each digest (``benchmarks/bit_identity.py``: every array of the
 :class:`~continuum_servo.experiments.trial.TrialRecord`, its texts, and the CSV rows of
-the study's log) was computed on commit 66a18c6, before the per-frame speed-ups of
+the study's log) was computed on main at 4bbdb13, before the per-frame speed-ups of
 session 5. A change that is meant to keep behaviour must keep them; a change meant to
 alter behaviour (a new default, a model change) updates them, says so in its commit
 message, and states its measured effect (docs/results.md). The trials exclude the
