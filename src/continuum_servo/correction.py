@@ -47,7 +47,7 @@ from pydantic import Field, FiniteFloat, model_validator
 
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
-from continuum_servo.excitation import Dither, DitherParams
+from continuum_servo.excitation import Dither, DitherParams, SquareMeasurement
 from continuum_servo.geometry import polar_parts, wrap_angle
 
 __all__ = [
@@ -184,11 +184,25 @@ class MeasurementWindow:
         return pair
 
     def add(
-        self, command_px: NDArray[np.float64], flow_px: NDArray[np.float64], dithered: bool
+        self,
+        command_px: NDArray[np.float64],
+        flow_px: NDArray[np.float64],
+        dithered: bool,
+        measure: bool = True,
     ) -> list[WindowPair]:
-        """Add one frame pair; return the windows it closed (zero, one or two)."""
+        """Add one frame pair; return the windows it closed (zero, one or two).
+
+        ``measure=False``: the pair is not measured here (a ``square`` dither's frame,
+        which the dither measures itself); it only closes the open window of moves.
+        """
         closed = []
         travel = math.hypot(command_px[0], command_px[1])
+        if not measure:
+            if self._n:
+                closed.append(self._close_moves())
+            self._clear_dither()
+            self._last_command = None
+            return closed
         if dithered:
             if self._n:
                 closed.append(self._close_moves())
@@ -335,7 +349,7 @@ class CorrectionEstimator(ABC):
         c = self._undo(u)
         self._dithered_last = False
         if self.dither is not None:
-            step = self.dither.offset_step(u, self.scale, self.matrix)
+            step = self.dither.offset_step(u, self.scale, self.matrix, command_px=c)
             self._dithered_last = self.dither.active
             c = c + step
         return c
@@ -392,7 +406,11 @@ class CorrectionEstimator(ABC):
         if math.hypot(c[0], c[1]) == 0.0:
             return False  # the loop held: this flow answers no command
         accepted = False
-        closed = self._window.add(c, v, dithered)
+        if dithered and self.dither is not None and self.dither.params.shape == "square":
+            closed = self._window.add(c, v, dithered=False, measure=False)
+            closed += self._square_pairs(self.dither.take_measurement())
+        else:
+            closed = self._window.add(c, v, dithered)
         if self.dither is not None and not self.dither.engaged:
             closed = [w for w in closed if not w.dithered]  # still inside a dead band
         closed = self._dither_directions(closed)
@@ -416,6 +434,38 @@ class CorrectionEstimator(ABC):
 
     def _grouped(self, pairs: list[WindowPair]) -> list[WindowPair]:
         """The closed windows as this estimator fuses them (all of them, by default)."""
+        return pairs
+
+    @staticmethod
+    def _square_pairs(meas: SquareMeasurement | None) -> list[WindowPair]:
+        r"""A ``square`` dither measurement as two equivalent dither pairs.
+
+        Its columns ``m_j`` (variance ``v_j`` per component) are handed on as the least
+        squares fit they equal: pairs ``C_j = c_j e_j``, ``V_j = c_j m_j`` with
+        ``c_j = sqrt(sigma^2 / v_j)`` and noise ``sigma^2`` (the tip's jitter per frame),
+        so that ``sigma^2 / c_j^2 = v_j`` and every estimator weighs each column by its
+        own noise, as it weighs a circle's fit (:class:`MeasurementWindow`).
+        """
+        if meas is None or meas.jitter_px2 <= 0.0 or not np.all(meas.variance > 0.0):
+            return []
+        cols = meas.columns
+        gain = math.sqrt(abs(float(np.linalg.det(cols))))
+        scales = np.sqrt(meas.jitter_px2 / meas.variance)
+        pairs = []
+        for j in range(2):
+            c = np.zeros(2)
+            c[j] = scales[j]
+            pairs.append(
+                WindowPair(
+                    c,
+                    cols[:, j] * scales[j],
+                    0.5 * meas.travel_px,
+                    True,
+                    meas.frames // 2,
+                    gain,
+                    meas.jitter_px2,
+                )
+            )
         return pairs
 
     def _dither_directions(self, pairs: list[WindowPair]) -> list[WindowPair]:
@@ -742,6 +792,14 @@ class AutoParams(CorrectionParams):
     gain_measure : {"projection", "length"}
         What a window of moves says of the gain (:meth:`AutoEstimator._fuse_gain`):
         the component of ``V / C`` along the learned direction, or its length.
+    dither_q0_per_frame : float
+        Initial process noise of the dither's measurements, rad^2 per frame (1e-5, as
+        ``q0_per_frame``; with ``dither.shape=square``, whose measurements' angles are
+        noisy by about 6 deg on the presets, 1e-6 keeps the gain from 0.2 to 0.3).
+    dither_gate : float or None
+        A dither measurement whose innovation exceeds this many standard deviations of
+        ``p^- + R`` is not fused (an outlier: the approach's tail read as the dither's
+        response); None (default): no gate.
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).
@@ -756,13 +814,18 @@ class AutoParams(CorrectionParams):
     memory: int = Field(50, ge=2, le=100_000)
     q_step: float = Field(0.5, gt=0.0, le=10.0)
     dither_noise: Literal["fit", "matched"] = "fit"
+    dither_gate: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    dither_q0_per_frame: float = Field(1e-5, gt=0.0, allow_inf_nan=False)
     gain_measure: Literal["projection", "length"] = "projection"
     angle_weight: Literal["predicted", "measured"] = "predicted"
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
-        if not self.q_min_per_frame <= self.q0_per_frame <= self.q_max_per_frame:
-            raise ValueError("need q_min_per_frame <= q0_per_frame <= q_max_per_frame")
+        q0s = (self.q0_per_frame, self.dither_q0_per_frame)
+        if not all(self.q_min_per_frame <= q <= self.q_max_per_frame for q in q0s):
+            raise ValueError(
+                "need q_min_per_frame <= q0_per_frame, dither_q0_per_frame <= q_max_per_frame"
+            )
         return self
 
 
@@ -816,7 +879,7 @@ class AutoEstimator(CorrectionEstimator):
         self._r_dither = p.r0_px2
         # per kind of measurement (key: dithered): the approach's windows and the
         # dither's see the roll through different errors, so each has its own q
-        self._log_q = {False: math.log(p.q0_per_frame), True: math.log(p.q0_per_frame)}
+        self._log_q = {False: math.log(p.q0_per_frame), True: math.log(p.dither_q0_per_frame)}
         self._rho = 0.0
         self._prev_innov: dict[bool, float | None] = {False: None, True: None}
 
@@ -916,6 +979,9 @@ class AutoEstimator(CorrectionEstimator):
         # angle
         p_prior = self._var_psi + q_d
         innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
+        gate = prm.dither_gate
+        if pair.dithered and gate is not None and innov * innov > gate**2 * (p_prior + r_meas):
+            return False  # a dither measurement its own noise does not explain: an outlier
         gain = p_prior / (p_prior + r_meas)
         psi = float(wrap_angle(self._psi + gain * innov))
         var_psi = (1.0 - gain) * p_prior

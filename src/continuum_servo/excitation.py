@@ -39,6 +39,8 @@ stays within 1 px: measured in docs/method.md).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,7 +48,7 @@ from pydantic import Field, model_validator
 
 from continuum_servo.config import FrozenModel
 
-__all__ = ["Dither", "DitherParams", "fundamental_px"]
+__all__ = ["Dither", "DitherParams", "SquareMeasurement", "fundamental_px"]
 
 
 class DitherParams(FrozenModel):
@@ -70,7 +72,29 @@ class DitherParams(FrozenModel):
         within 5 px of the target at the default gain 0.05 per frame).
     engage_noise_factor : float
         :attr:`Dither.engaged` needs each axis's excursion to clear this many times the
-        lock-in's noise floor over a measurement's two cycles.
+        lock-in's noise floor over a measurement's two cycles (``square``: this many
+        times the noise of its hold-averaged excursion).
+    shape : {"circle", "square"}
+        ``circle``: the ellipse above. ``square``: the offset visits the corners
+        ``(+-A_x, +-A_y)`` of a rectangle in turn, one axis flipping at a time, and holds
+        each for ``period_frames / 4`` frames (:meth:`Dither.take_measurement`).
+    settle_frames : int
+        ``square``: frames of a hold not averaged after its corner is reached (the
+        motors' lag and the frame's exposure).
+    max_step_px : float
+        ``square``: largest change of the offset in one frame, px of command (a flip is
+        spread over frames so that the rig's rate limit does not cut it: 4 mm/s is 46 px
+        a frame of command on the presets' model).
+    centre_play : bool
+        ``square``: centre the rectangle on the dead band's middle as a play model of
+        the command along each axis predicts it (half-width ``A_j - E* / s_j``), so a
+        run that starts with a kept amplitude does not swing the tip by the dead band.
+    max_chi2 : float
+        ``square``: a measurement whose fit's ``chi^2`` (two degrees of freedom) exceeds
+        this is dropped (13.8: 0.1 % of consistent fits).
+    noise_floor_px : float
+        ``square``: the least per-frame noise a hold's mean is weighted by, px (the
+        tracker's own error when the tip does not jitter).
     """
 
     period_frames: int = Field(30, ge=4, le=10_000)
@@ -81,12 +105,20 @@ class DitherParams(FrozenModel):
     step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
     engage_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
+    shape: Literal["circle", "square"] = "circle"
+    settle_frames: int = Field(4, ge=0, le=1000)
+    max_step_px: float = Field(20.0, gt=0.0, allow_inf_nan=False)
+    centre_play: bool = True
+    max_chi2: float = Field(13.8, gt=0.0, allow_inf_nan=False)
+    noise_floor_px: float = Field(0.1, gt=0.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _ordered(self) -> DitherParams:
         start = self.min_px if self.start_px is None else self.start_px
         if not self.min_px <= start <= self.max_px:
             raise ValueError("need min_px <= start_px <= max_px")
+        if self.shape == "square" and self.settle_frames + 2 > self.period_frames // 4:
+            raise ValueError("need settle_frames + 2 <= period_frames / 4 for shape 'square'")
         return self
 
 
@@ -120,6 +152,16 @@ class Dither:
         self._offset = np.zeros(2)
         self._cycle = 0
         self._matrix = np.eye(2)
+        # square: a play model of the command along each axis (x: the summed command,
+        # y: where its dead band's middle is), the holds' averages, the measurement
+        self._play_x = np.zeros(2)
+        self._play_y = np.zeros(2)
+        self._centre = np.zeros(2)
+        self._holds: list[_Hold] = []
+        self._holds_since = 0
+        self._square_engaged = False
+        self._measurement: SquareMeasurement | None = None
+        self._pos = np.zeros(2)  # square: the tip from the run's start (integrated flow)
         self._start_cycle()
 
     @property
@@ -133,6 +175,8 @@ class Dither:
         jitter): below that it is tracking noise, and a dither measurement of a circle
         that one pair's dead band still swallows is a noisy, biased line, not a map.
         """
+        if self.params.shape == "square":
+            return self._square_engaged
         if len(self._recent) < 2:
             return False
         e = np.mean([r[0] for r in self._recent], axis=0)
@@ -143,6 +187,15 @@ class Dither:
     def _start_cycle(self) -> None:
         self._k = 0
         self._positions: list[NDArray[np.float64]] = [np.zeros(2)]
+        self._start_hold()
+
+    def _start_hold(self) -> None:
+        self._hold_k = 0
+        self._reached = -1  # commands since the hold's corner was reached (-1: not yet)
+        self._sample_next = False
+        self._acc_n = 0
+        self._acc_sum = np.zeros(2)
+        self._acc_sq = np.zeros(2)
 
     def _offset_at(self, k: int) -> NDArray[np.float64]:
         phi = 2.0 * math.pi * k / self.params.period_frames
@@ -150,7 +203,11 @@ class Dither:
         return self.amplitude_px * np.array([math.cos(phi), sense * math.sin(phi)])
 
     def offset_step(
-        self, u_px: ArrayLike, gain: float = 1.0, matrix: ArrayLike | None = None
+        self,
+        u_px: ArrayLike,
+        gain: float = 1.0,
+        matrix: ArrayLike | None = None,
+        command_px: ArrayLike | None = None,
     ) -> NDArray[np.float64]:
         """Change of the dither offset for this frame's command, shape (2,) px.
 
@@ -166,6 +223,9 @@ class Dither:
             The estimator's ``M_hat`` (None: ``gain I``): it takes the tip's circle back
             to the command axes, so that each axis's amplitude is adapted to its own
             dead band (:meth:`_end_cycle`).
+        command_px : array_like, shape (2,), optional
+            This frame's command without the dither (``square``: it drives the play
+            model that centres the rectangle); None: zero.
         """
         g = gain if math.isfinite(gain) and gain > 0 else 1.0
         m = g * np.eye(2) if matrix is None else np.asarray(matrix, dtype=np.float64)
@@ -173,18 +233,27 @@ class Dither:
         self._matrix = m if ok and abs(float(np.linalg.det(m))) > 1e-12 else g * np.eye(2)
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
+        square = self.params.shape == "square"
         if not on:
             step = -self._offset
             self._offset = np.zeros(2)
             if self.active:  # interrupted: the next run starts a fresh cycle
                 self._start_cycle()
+                self._holds, self._holds_since = [], 0
             self.active = False
+            if square:
+                self._follow_play(command_px, step)
             return step
+        started = not self.active
         self.active = True
         if self.amplitude_px is None:
             prm = self.params
             gains = np.linalg.norm(self._matrix, axis=0)
             self.amplitude_px = np.clip(prm.target_px / gains, prm.min_px, prm.max_px)
+        if square:
+            step = self._square_step(started)
+            self._follow_play(command_px, step)
+            return step
         self._k += 1
         new = self._offset_at(self._k)
         step = new - self._offset
@@ -198,8 +267,170 @@ class Dither:
         if not self.active:
             return
         v = np.asarray(flow_px, dtype=np.float64).reshape(2)
-        if np.all(np.isfinite(v)) and math.hypot(v[0], v[1]) < 1e3:
-            self._positions.append(self._positions[-1] + v)
+        if not (np.all(np.isfinite(v)) and math.hypot(v[0], v[1]) < 1e3):
+            return
+        if self.params.shape == "square":
+            self._pos = self._pos + v
+            if self._sample_next:
+                self._acc_n += 1
+                self._acc_sum += self._pos
+                self._acc_sq += self._pos**2
+            return
+        self._positions.append(self._positions[-1] + v)
+
+    # -- square ---------------------------------------------------------------------------
+    def _half_widths(self) -> NDArray[np.float64]:
+        """The play model's half-widths ``A_j - E* / s_j`` (0 before an amplitude), px."""
+        if self.amplitude_px is None:
+            return np.zeros(2)
+        gains = np.maximum(np.linalg.norm(self._matrix, axis=0), 1e-6)
+        return np.maximum(self.amplitude_px - self.params.target_px / gains, 0.0)
+
+    def _follow_play(self, command_px: ArrayLike | None, step: NDArray[np.float64]) -> None:
+        """Advance the play model by this frame's whole command (its own plus ``step``)."""
+        c = np.zeros(2) if command_px is None else np.asarray(command_px, dtype=np.float64)
+        c = c.reshape(2) + step
+        if not np.all(np.isfinite(c)):
+            return
+        w = self._half_widths()
+        self._play_x = self._play_x + c
+        self._play_y = np.minimum(np.maximum(self._play_y, self._play_x - w), self._play_x + w)
+
+    def _corner(self, hold: int) -> NDArray[np.float64]:
+        sx, sy = _SQUARE_CORNERS[hold % 4]
+        return self._centre + self.amplitude_px * np.array([sx, sy])
+
+    def _square_step(self, started: bool) -> NDArray[np.float64]:
+        """The offset's change toward the current hold's corner, at most ``max_step_px``."""
+        prm = self.params
+        if started:
+            self._pos = np.zeros(2)
+            self._hold = 0
+            self._start_hold()
+            self._centre = (
+                np.clip(self._play_y - self._play_x, -self._half_widths(), self._half_widths())
+                if prm.centre_play
+                else np.zeros(2)
+            )
+        hold_frames = prm.period_frames // 4
+        if self._hold_k >= hold_frames:
+            self._end_hold()
+            self._hold += 1
+            self._start_hold()
+        self._hold_k += 1
+        target = self._corner(self._hold)
+        step = np.clip(target - self._offset, -prm.max_step_px, prm.max_step_px)
+        self._offset = self._offset + step
+        if self._reached < 0 and np.all(np.abs(target - self._offset) < 1e-9):
+            self._reached = 0
+        if self._reached >= 0:
+            self._reached += 1
+        # the flow observed next answers this command: average it once settled
+        self._sample_next = self._reached > prm.settle_frames
+        return step
+
+    def _end_hold(self) -> None:
+        """Close a hold: its mean position and the variance of that mean."""
+        if self._acc_n >= 2:
+            mean = self._acc_sum / self._acc_n
+            var = np.maximum(self._acc_sq / self._acc_n - mean**2, 0.0) * (
+                self._acc_n / (self._acc_n - 1)
+            )
+            corner = self._offset.copy()
+            hold = _Hold(mean, var, self._acc_n, corner)
+            self._holds = [*self._holds[-4:], hold]
+            if len(self._holds) >= 2:
+                self._adapt_flip(self._holds[-2], self._holds[-1])
+        else:
+            self._holds = []  # a hold without samples breaks the chain of transitions
+        self._holds_since += 1
+        if len(self._holds) == 5 and self._holds_since >= 4:
+            self._holds_since = 0
+            self._square_measure()
+
+    def _square_measure(self) -> None:
+        r"""A map from the last five holds' means, by weighted least squares with a drift.
+
+        Between consecutive holds one axis flips; over five holds each axis flips twice,
+        once each way. Each axis ``d`` of the tip's hold means is fitted as
+
+        .. math:: p_{h,d} = b_d + \delta_d\, h + m_{d x}\, o_{h,x} + m_{d y}\, o_{h,y}
+
+        (``o_h`` the offset held, ``h`` the hold's index), each mean weighted by the inverse
+        of its variance ``sigma_h^2 / n_h``: the drift ``delta`` takes up the loop's own
+        slow motion (a creeping roll re-centred), and ``m_j = M_d e_j`` is the plant's
+        column ``M e_j`` shrunk by axis ``j``'s dead band, its direction the plant's (a
+        command along one axis moves one tendon pair), its length not. One degree of
+        freedom per axis is left, and its residual is a test: a fit whose ``chi^2`` (two
+        degrees of freedom) exceeds ``max_chi2`` is dropped (the approach's decaying tail,
+        a drift that is not linear, or a jolt the jitter does not explain).
+        """
+        holds = self._holds
+        prm = self.params
+        h = np.arange(len(holds), dtype=np.float64)
+        x = np.column_stack([np.ones_like(h), h - h.mean(), [o.corner for o in holds]])
+        cols, var, chi2 = np.zeros((2, 2)), np.zeros(2), 0.0
+        for d in range(2):
+            floor = prm.noise_floor_px**2
+            w = np.array([o.n / max(float(o.var[d]), floor) for o in holds])
+            xtw = x.T * w
+            try:
+                cov = np.linalg.inv(xtw @ x)
+            except np.linalg.LinAlgError:
+                return
+            y = np.array([o.mean[d] for o in holds])
+            coef = cov @ (xtw @ y)
+            resid = y - x @ coef
+            chi2 += float(resid @ (w * resid))
+            cols[d] = coef[2:]
+            var += np.diag(cov)[2:] / 2.0
+        if not (np.all(np.isfinite(cols)) and np.all(np.isfinite(var)) and np.all(var > 0)):
+            return
+        if chi2 > prm.max_chi2:
+            self._square_engaged = False
+            return
+        amp = self.amplitude_px
+        length2 = np.sum(cols**2, axis=0)
+        excursion = amp * np.sqrt(np.maximum(length2 - 2.0 * var, 0.0))
+        noise = amp * np.sqrt(var)
+        self.last_axis_excursion_px = excursion
+        self.last_excursion_px = float(math.sqrt(0.5 * float(np.sum(excursion**2))))
+        self.last_noise_px = float(np.max(noise))
+        floor = np.maximum(prm.target_px / 3.0, prm.engage_noise_factor * noise)
+        self._square_engaged = bool(np.all(excursion >= floor))
+        sigma2 = float(np.mean([np.mean(h.var) for h in holds]))
+        frames = float(np.mean([h.n for h in holds]))
+        travel = sum(
+            float(np.sum(np.abs(holds[i].corner - holds[i - 1].corner))) for i in range(1, 5)
+        )
+        self._measurement = SquareMeasurement(
+            cols, var, sigma2, frames, 5 * (prm.period_frames // 4), travel
+        )
+
+    def _adapt_flip(self, before: _Hold, after: _Hold) -> None:
+        """Adapt the flipped axis's amplitude from the tip's move across the flip.
+
+        The tip's excursion ``E_j`` is half its move between the two holds' means,
+        debiased by their variances (``E|t|^2 = |t_true|^2 + sum var``), and axis ``j``'s
+        amplitude takes one step of :meth:`_adapted`: one per flip, so the dead band is
+        searched at ``step_px`` per two holds, not per measurement.
+        """
+        d = after.corner - before.corner
+        j = int(np.argmax(np.abs(d)))
+        if abs(d[j]) <= 0.0:
+            return
+        move = after.mean - before.mean
+        noise = float(np.sum(before.var / before.n + after.var / after.n))
+        excursion = 0.5 * math.sqrt(max(float(move @ move) - noise, 0.0))
+        gain = max(float(np.linalg.norm(self._matrix[:, j])), 1e-6)
+        amp = self.amplitude_px.copy()
+        amp[j] = self._adapted(float(amp[j]), excursion, gain)
+        self.amplitude_px = amp
+
+    def take_measurement(self) -> SquareMeasurement | None:
+        """The ``square`` dither's last measurement, once (None if there is no new one)."""
+        m, self._measurement = self._measurement, None
+        return m
 
     def _end_cycle(self) -> None:
         """Adapt each axis's amplitude to the tip's response to that axis.
@@ -268,6 +499,47 @@ class Dither:
         """
         a = fundamental_px(positions_px, period_frames)
         return float(math.sqrt(0.5 * float(np.sum(np.abs(a) ** 2))))
+
+
+_SQUARE_CORNERS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
+"""The rectangle's corners in the order visited: one axis flips at each."""
+
+
+@dataclass(frozen=True)
+class _Hold:
+    mean: NDArray[np.float64]  # mean tip position over the hold's settled frames, px
+    var: NDArray[np.float64]  # per axis variance of one frame's position about it, px^2
+    n: int  # frames averaged
+    corner: NDArray[np.float64]  # the offset held, px of command
+
+
+@dataclass(frozen=True)
+class SquareMeasurement:
+    """One measurement of the ``square`` dither (:meth:`Dither.take_measurement`).
+
+    Attributes
+    ----------
+    columns : ndarray, shape (2, 2)
+        ``[m_x, m_y]``: the tip's motion per px of command along each axis, the plant's
+        columns shrunk by the dead bands.
+    variance : ndarray, shape (2,)
+        Variance per component of each column, px^2 per px^2 of command.
+    jitter_px2 : float
+        The tip's variance per axis about a hold's mean, one frame, px^2.
+    frames_per_hold : float
+        Frames averaged per hold.
+    frames : int
+        Frames the measurement spans.
+    travel_px : float
+        Commanded travel of its four flips, px.
+    """
+
+    columns: NDArray[np.float64]
+    variance: NDArray[np.float64]
+    jitter_px2: float
+    frames_per_hold: float
+    frames: int
+    travel_px: float
 
 
 def _lock_in_noise_px(p: NDArray[np.float64], a: NDArray[np.complex128], n: int) -> float:
