@@ -792,8 +792,8 @@ class AutoParams(CorrectionParams):
     gain_measure : {"projection", "length"}
         What a window of moves says of the gain (:meth:`AutoEstimator._fuse_gain`):
         the component of ``V / C`` along the learned direction, or its length.
-    dither_q0_per_frame : float
-        Initial process noise of the dither's measurements, rad^2 per frame (1e-5, as
+    dither_q0_per_frame : float or None
+        Initial process noise of the dither's measurements, rad^2 per frame (None:
         ``q0_per_frame``; with ``dither.shape=square``, whose measurements' angles are
         noisy by about 6 deg on the presets, 1e-6 keeps the gain from 0.2 to 0.3).
     dither_gate : float or None
@@ -815,13 +815,13 @@ class AutoParams(CorrectionParams):
     q_step: float = Field(0.5, gt=0.0, le=10.0)
     dither_noise: Literal["fit", "matched"] = "fit"
     dither_gate: float | None = Field(None, gt=0.0, allow_inf_nan=False)
-    dither_q0_per_frame: float = Field(1e-5, gt=0.0, allow_inf_nan=False)
+    dither_q0_per_frame: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     gain_measure: Literal["projection", "length"] = "projection"
     angle_weight: Literal["predicted", "measured"] = "predicted"
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
-        q0s = (self.q0_per_frame, self.dither_q0_per_frame)
+        q0s = (self.q0_per_frame, self.dither_q0_per_frame or self.q0_per_frame)
         if not all(self.q_min_per_frame <= q <= self.q_max_per_frame for q in q0s):
             raise ValueError(
                 "need q_min_per_frame <= q0_per_frame, dither_q0_per_frame <= q_max_per_frame"
@@ -879,7 +879,8 @@ class AutoEstimator(CorrectionEstimator):
         self._r_dither = p.r0_px2
         # per kind of measurement (key: dithered): the approach's windows and the
         # dither's see the roll through different errors, so each has its own q
-        self._log_q = {False: math.log(p.q0_per_frame), True: math.log(p.dither_q0_per_frame)}
+        q0_dither = p.q0_per_frame if p.dither_q0_per_frame is None else p.dither_q0_per_frame
+        self._log_q = {False: math.log(p.q0_per_frame), True: math.log(q0_dither)}
         self._rho = 0.0
         self._prev_innov: dict[bool, float | None] = {False: None, True: None}
 
