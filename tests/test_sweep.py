@@ -25,6 +25,7 @@ from continuum_servo.experiments.sweep import (
 )
 from continuum_servo.experiments.sweep_report import (
     estimator_label,
+    format_region,
     region_of_convergence,
     roll_bins,
     wilson_interval,
@@ -152,6 +153,8 @@ def test_region_of_convergence_is_the_longest_run_of_good_measured_bins():
     # Across the cut at +-180 deg: bins 22, 23, 0, 1 good.
     bins = roll_bins(_rows({22: 20, 23: 19, 0: 20, 1: 18, 2: 17}))
     assert region_of_convergence(bins) == (150.0, 210.0)
+    assert format_region((150.0, 210.0)) == "[150, 180) and [-180, -150) deg (60 deg wide)"
+    assert format_region((-30.0, 45.0)) == "[-30, 45) deg"
     # A bin with too few trials does not count even at 100 %.
     few = [r for r in _rows({5: 20}) if r["converged"]][:19]
     assert region_of_convergence(roll_bins(few)) is None

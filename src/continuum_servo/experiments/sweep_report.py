@@ -128,14 +128,17 @@ def _fmt_rate(k: int, n: int) -> str:
     return f"{100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] ({k}/{n})"
 
 
-def _fmt_region(region: tuple[float, float] | None) -> str:
+def format_region(region: tuple[float, float] | None) -> str:
+    """A region of convergence as text: ``[low, high) deg``; a run across the +-180 deg cut
+    as its two intervals and its width; ``the whole circle``; ``none measured``."""
     if region is None:
         return "none measured"
     low, high = region
     if high - low >= 360.0:
         return "the whole circle"
-    wrap = f" (to {high - 360:g} deg)" if high > 180.0 else ""
-    return f"[{low:g}, {high:g}) deg{wrap}"
+    if high > 180.0:  # a run across the cut: two intervals, one region
+        return f"[{low:g}, 180) and [-180, {high - 360.0:g}) deg ({high - low:g} deg wide)"
+    return f"[{low:g}, {high:g}) deg"
 
 
 def _bins_of(values: Sequence[Any], kind_text: bool, lo: float, hi: float) -> list[Any]:
@@ -208,7 +211,7 @@ def write_report(
         maps[label] = map_parameters(group, swept) if len(swept) >= 2 else []
         lines.append(
             f"| {label} | {len(group)} | {_fmt_rate(k, len(group))} | "
-            f"{_fmt_region(region_of_convergence(bins))} | {counted} of {len(bins)} | "
+            f"{format_region(region_of_convergence(bins))} | {counted} of {len(bins)} | "
             f"{' x '.join(maps[label]) or '-'} |"
         )
     lines += ["", "## Success rate per roll bin", ""]
