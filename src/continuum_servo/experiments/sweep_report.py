@@ -31,6 +31,7 @@ from continuum_servo.logs import atomic_write_text
 __all__ = [
     "ROLL_BIN_DEG",
     "estimator_label",
+    "format_region",
     "region_of_convergence",
     "roll_bins",
     "wilson_interval",
