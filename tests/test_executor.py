@@ -3,6 +3,9 @@
 A worker killed mid-sweep (a local worker process, a Ray worker process) costs a retry
 of its trial: the table still has every trial exactly once, and the same rows as on
 the other engine.
+
+Ray is imported by the executor, not by this file: every xdist worker collects it, and
+each spawned worker that runs ``_fails_on_three`` imports it, neither of which needs Ray.
 """
 
 import ipaddress
@@ -16,8 +19,6 @@ import pytest
 
 from continuum_servo.experiments.executor import LocalExecutor, RayExecutor, loopback_ray
 from continuum_servo.experiments.sweep import SweepDesign, parse_param, run_sweep
-
-ray = loopback_ray()
 
 DESIGN = SweepDesign(
     env="no-bend",
@@ -117,7 +118,7 @@ def _loopback(text: str) -> bool:
 
 def test_local_ray_listens_on_loopback_only_without_dashboard(local_ray):
     assert local_ray.jobs == 2
-    assert ray.util.get_node_ip_address() == "127.0.0.1"
+    assert loopback_ray().util.get_node_ip_address() == "127.0.0.1"
     pids = {p.pid for p in psutil.Process().children(recursive=True)}
     listening = [
         c.laddr.ip

@@ -1,5 +1,9 @@
 """A local multi-node Ray (head and a second node, both on 127.0.0.1) runs a sweep, also
-from another process through Ray Client (``--address ray://127.0.0.1:PORT``)."""
+from another process through Ray Client (``--address ray://127.0.0.1:PORT``).
+
+Ray is imported where a test uses it, not at import: every xdist worker collects this
+file, and only the one that runs it needs Ray (some 0.4 s of CPU to import).
+"""
 
 import json
 import os
@@ -15,10 +19,10 @@ from continuum_servo.cli import main
 from continuum_servo.experiments.executor import RayExecutor, loopback_ray
 from continuum_servo.experiments.sweep import SweepDesign, parse_param, run_sweep
 
-ray = loopback_ray()
-
 
 def _node_of(x: int) -> tuple[int, str]:
+    import ray
+
     time.sleep(1.0)  # overlap, so both 1-CPU nodes take tasks
     return x, ray.get_runtime_context().get_node_id()
 
@@ -34,6 +38,7 @@ CLIENT_PORT = _free_port()
 
 @pytest.fixture(scope="module")
 def cluster():
+    ray = loopback_ray()
     from ray.cluster_utils import Cluster
 
     head = {"num_cpus": 1, "include_dashboard": False, "ray_client_server_port": CLIENT_PORT}
@@ -49,6 +54,7 @@ def cluster():
 
 
 def test_two_local_nodes_share_the_trials(cluster, tmp_path):
+    ray = loopback_ray()
     nodes = [n for n in ray.nodes() if n["Alive"]]
     assert len(nodes) == 2
     assert {n["NodeManagerAddress"] for n in nodes} == {"127.0.0.1"}

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from rerun.chunk import RrdReader
 from ruamel.yaml import YAML
 from skimage import data as skdata
 
@@ -340,6 +339,8 @@ def test_bad_input_exits_2_with_one_line_and_overwrites_nothing(
 
 def _rrd_rows(path):
     """Rows per entity (non-static) and the scalar values per entity, by Rerun's reader."""
+    from rerun.chunk import RrdReader  # here: Rerun takes ~0.5 s to import in every collection
+
     rows, values = Counter(), {}
     for chunk in RrdReader(path).stream().collect().stream():
         if chunk.is_static:
