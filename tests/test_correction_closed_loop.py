@@ -36,9 +36,12 @@ def ideal_environment(roll_deg: float, *, gain: float = 1.0, anisotropy: float =
 # A trial's length only sets its number of frames: a shorter trial is, bit for bit, the
 # first frames of a longer one. Each test's trials run the shortest length from which
 # every one of its assertions held at every longer prefix up to 10 s (measured), plus a
-# margin: converged and learnt from 5.0 s on, the dither's 3 s tail from 6.6 s (8 s:
-# 1.4 s margin), the affine-vs-IIR pace under half gain from 7.2 s (9 s), the
-# anisotropy from 3.0 s (4.5 s).
+# margin of 1.5 s or more: converged and learnt from 5.0 s on (6.5 s), the dither's 3 s
+# tail from 6.4 s (8 s; the converging test reuses those three trials), both with the
+# 11 px single-call tracker; with the tracker before it, the affine-vs-IIR pace under
+# half gain from 7.2 s (9 s; 6.0 s at -60 deg with this one), the anisotropy from 3.0 s
+# (4.5 s).
+CONVERGE_SECONDS = 6.5
 SECONDS = 8.0
 HALF_GAIN_SECONDS = 9.0
 ANISOTROPY_SECONDS = 4.5
@@ -86,7 +89,9 @@ ROLLS = {
     ("estimator", "roll_deg"), [(e, r) for e, rolls in ROLLS.items() for r in rolls]
 )
 def test_converges_and_learns_the_true_correction(estimator, roll_deg):
-    rec = _trial(estimator, roll_deg)
+    # the dither test's roll: its longer trial, computed once for both tests
+    seconds = SECONDS if roll_deg == ROLLS[estimator][1] else CONVERGE_SECONDS
+    rec = _trial(estimator, roll_deg, seconds=seconds)
     outcome = classify_trial(rec.t_s, rec.target_px, rec.centre_px)
     assert outcome.outcome == "converged"
     assert rec.true_distance_px[-1] < 3.0
@@ -123,7 +128,7 @@ def test_affine_learns_an_anisotropy_of_two(roll_deg):
 
 @pytest.mark.parametrize("estimator", ["vector", "affine", "auto"])
 def test_dither_keeps_the_resting_tip_within_one_px(estimator):
-    rec = _trial(estimator, ROLLS[estimator][1])
+    rec = _trial(estimator, ROLLS[estimator][1], seconds=SECONDS)
     tail = rec.t_s > rec.t_s[-1] - 3.0
     true = rec.true_target_px[tail]
     rest = np.median(true, axis=0)
