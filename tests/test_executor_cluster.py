@@ -91,35 +91,6 @@ def _trials_on(node) -> int:
     return count
 
 
-def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
-    import threading
-
-    node = cluster.add_node(num_cpus=1)
-    cluster.wait_for_nodes()
-    design = SweepDesign(
-        env="no-bend",
-        params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
-        seconds=10.0,
-    )  # 3 trials, one CPU per node; long enough that each node has one before any ends
-    ex = RayExecutor()
-    box = {}
-
-    def sweep() -> None:
-        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
-
-    thread = threading.Thread(target=sweep)
-    thread.start()
-    deadline = time.monotonic() + 120.0
-    while not _trials_on(node) and thread.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert _trials_on(node) == 1, "no trial ran on the node to be removed"
-    cluster.remove_node(node)  # its raylet and workers die with their trial
-    thread.join(timeout=300.0)
-    result = box["result"]
-    assert not result.errors
-    assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
-
-
 _SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
 _SWEEP_ARGS += ["--estimator", "iir", "--estimator", "kalman", "--seconds", "1", "--no-progress"]
 
@@ -171,3 +142,33 @@ def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_p
 
     assert len(table(tmp_path / "client")) == 4  # 2 rolls x (iir, kalman)
     assert table(tmp_path / "client") == table(tmp_path / "local")
+
+
+def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
+    import threading
+
+    # Last in this file: it takes the cluster's second node away (adding a third node to
+    # lose instead would cost another Ray node's start-up).
+    (node,) = cluster.worker_nodes
+    design = SweepDesign(
+        env="no-bend",
+        params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
+        seconds=10.0,
+    )  # 3 trials on two 1-CPU nodes; long enough that each node has one before any ends
+    ex = RayExecutor()
+    box = {}
+
+    def sweep() -> None:
+        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+
+    thread = threading.Thread(target=sweep)
+    thread.start()
+    deadline = time.monotonic() + 120.0
+    while not _trials_on(node) and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert _trials_on(node) == 1, "no trial ran on the node to be removed"
+    cluster.remove_node(node)  # its raylet and workers die with their trial
+    thread.join(timeout=300.0)
+    result = box["result"]
+    assert not result.errors
+    assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
