@@ -36,11 +36,11 @@ def ideal_environment(roll_deg: float, *, gain: float = 1.0, anisotropy: float =
 # A trial's length only sets its number of frames: a shorter trial is, bit for bit, the
 # first frames of a longer one. Each test's trials run the shortest length from which
 # every one of its assertions held at every longer prefix up to 10 s (measured), plus a
-# margin of 1.5 s or more: converged and learnt from 5.0 s on (6.5 s), the dither's 3 s
-# tail from 6.4 s (8 s; the converging test reuses those three trials), both with the
-# 11 px single-call tracker; with the tracker before it, the affine-vs-IIR pace under
-# half gain from 7.2 s (9 s; 6.0 s at -60 deg with this one), the anisotropy from 3.0 s
-# (4.5 s).
+# margin of 1.4 s or more. With the 11 px single-call tracker: converged and learnt
+# from 5.03 s on (worst roll: auto at 170 deg; 6.5 s), the dither's 3 s tail from
+# 6.43 s (8 s; the converging test reuses those three trials). With the tracker before
+# it: the affine-vs-IIR pace under half gain from 7.2 s (9 s; 6.0 s at -60 deg with
+# this one), the anisotropy from 3.0 s (4.5 s).
 CONVERGE_SECONDS = 6.5
 SECONDS = 8.0
 HALF_GAIN_SECONDS = 9.0
