@@ -1,5 +1,9 @@
 """A local multi-node Ray (head and a second node, both on 127.0.0.1) runs a sweep, also
-from another process through Ray Client (``--address ray://127.0.0.1:PORT``)."""
+from another process through Ray Client (``--address ray://127.0.0.1:PORT``).
+
+Ray is imported where a test uses it, not at import: every xdist worker collects this
+file, and only the one that runs it needs Ray (some 0.4 s of CPU to import).
+"""
 
 import json
 import os
@@ -15,10 +19,10 @@ from continuum_servo.cli import main
 from continuum_servo.experiments.executor import RayExecutor, loopback_ray
 from continuum_servo.experiments.sweep import SweepDesign, parse_param, run_sweep
 
-ray = loopback_ray()
-
 
 def _node_of(x: int) -> tuple[int, str]:
+    import ray
+
     time.sleep(1.0)  # overlap, so both 1-CPU nodes take tasks
     return x, ray.get_runtime_context().get_node_id()
 
@@ -34,6 +38,7 @@ CLIENT_PORT = _free_port()
 
 @pytest.fixture(scope="module")
 def cluster():
+    ray = loopback_ray()
     from ray.cluster_utils import Cluster
 
     head = {"num_cpus": 1, "include_dashboard": False, "ray_client_server_port": CLIENT_PORT}
@@ -49,6 +54,7 @@ def cluster():
 
 
 def test_two_local_nodes_share_the_trials(cluster, tmp_path):
+    ray = loopback_ray()
     nodes = [n for n in ray.nodes() if n["Alive"]]
     assert len(nodes) == 2
     assert {n["NodeManagerAddress"] for n in nodes} == {"127.0.0.1"}
@@ -83,35 +89,6 @@ def _trials_on(node) -> int:
         except psutil.Error:
             continue
     return count
-
-
-def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
-    import threading
-
-    node = cluster.add_node(num_cpus=1)
-    cluster.wait_for_nodes()
-    design = SweepDesign(
-        env="no-bend",
-        params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
-        seconds=10.0,
-    )  # 3 trials, one CPU per node; long enough that each node has one before any ends
-    ex = RayExecutor()
-    box = {}
-
-    def sweep() -> None:
-        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
-
-    thread = threading.Thread(target=sweep)
-    thread.start()
-    deadline = time.monotonic() + 120.0
-    while not _trials_on(node) and thread.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert _trials_on(node) == 1, "no trial ran on the node to be removed"
-    cluster.remove_node(node)  # its raylet and workers die with their trial
-    thread.join(timeout=300.0)
-    result = box["result"]
-    assert not result.errors
-    assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
 
 
 _SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
@@ -165,3 +142,33 @@ def test_a_sweep_through_ray_client_gives_the_local_engines_table(cluster, tmp_p
 
     assert len(table(tmp_path / "client")) == 4  # 2 rolls x (iir, kalman)
     assert table(tmp_path / "client") == table(tmp_path / "local")
+
+
+def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
+    import threading
+
+    # Last in this file: it takes the cluster's second node away (adding a third node to
+    # lose instead would cost another Ray node's start-up).
+    (node,) = cluster.worker_nodes
+    design = SweepDesign(
+        env="no-bend",
+        params={"roll_deg": parse_param("roll_deg=-90:90:60")[1]},
+        seconds=10.0,
+    )  # 3 trials on two 1-CPU nodes; long enough that each node has one before any ends
+    ex = RayExecutor()
+    box = {}
+
+    def sweep() -> None:
+        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+
+    thread = threading.Thread(target=sweep)
+    thread.start()
+    deadline = time.monotonic() + 120.0
+    while not _trials_on(node) and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert _trials_on(node) == 1, "no trial ran on the node to be removed"
+    cluster.remove_node(node)  # its raylet and workers die with their trial
+    thread.join(timeout=300.0)
+    result = box["result"]
+    assert not result.errors
+    assert sorted(r["trial_id"] for r in result.rows) == ["000000", "000001", "000002"]
