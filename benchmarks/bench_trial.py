@@ -37,7 +37,8 @@ TARGET_RATIO = 1.5
 FRAME_MS = 1e3 / 30.0
 
 
-def _ideal(roll_deg: float) -> Environment:
+def ideal_environment(roll_deg: float) -> Environment:
+    """No friction, backlash, hysteresis or roll creep; the given roll (hunting and noise kept)."""
     return Environment(
         name=f"ideal-roll{roll_deg:g}",
         roll_deg=roll_deg,
@@ -76,7 +77,9 @@ def main() -> None:
     if "--threads" not in sys.argv[1:]:
         cv2.setNumThreads(1)
     cases = {
-        "ideal, roll 135 deg": TrialConfig(env=_ideal(135.0), alpha=0.9, seconds=10.0, seed=1),
+        "ideal, roll 135 deg": TrialConfig(
+            env=ideal_environment(135.0), alpha=0.9, seconds=10.0, seed=1
+        ),
         "one-bend preset": TrialConfig(env="one-bend", alpha=0.9, seconds=10.0, seed=1),
     }
     for label, config in cases.items():

@@ -25,8 +25,10 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -36,7 +38,10 @@ from continuum_servo.experiments.outcome import classify_trial
 from continuum_servo.experiments.summary import _final_truth_fields
 from continuum_servo.experiments.trial import TrialConfig, run_trial
 from continuum_servo.loop import LoopConfig
-from continuum_servo.sim import Environment, FrictionConfig
+from continuum_servo.sim import Environment
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_trial import ideal_environment
 
 # (label, TrackerConfig update): the session-3 default first, the ratio's reference
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -50,20 +55,11 @@ ROLLS_DEG = tuple(range(-135, 181, 45))
 SEEDS = (0, 1, 2)
 
 
-def _ideal(roll_deg: float) -> Environment:
-    return Environment(
-        name=f"ideal-roll{roll_deg:g}",
-        roll_deg=roll_deg,
-        roll_drift_deg_per_s=0.0,
-        friction=FrictionConfig(mu=0.0, backlash_mm=0.0, hysteresis_mm=0.0),
-    )
-
-
 def _trial(job: tuple[str, str, float, int, float]) -> dict[str, Any]:
     variant, env, roll, seed, seconds = job
     cv2.setNumThreads(1)
     tracker = LoopConfig().tracker.model_copy(update=VARIANTS[variant])
-    environment: str | Environment = _ideal(roll) if env == "ideal" else env
+    environment: str | Environment = ideal_environment(roll) if env == "ideal" else env
     alpha = 0.9 if env == "ideal" else 0.95
     config = TrialConfig(env=environment, alpha=alpha, seconds=seconds, seed=seed, tracker=tracker)
     start = time.process_time()
