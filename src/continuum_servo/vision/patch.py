@@ -144,6 +144,11 @@ class PatchConfig(FrozenModel):
     refine_px : float
         When the alignment moved the centre this far from the prediction, it runs once
         more from its result.
+    max_jump_px : float
+        A fix farther than this from its prediction (the last centre plus the last
+        motion) is lost, and the view it was tracked in is kept for re-acquisition: a
+        patch moves a few px per frame, and a larger jump is its corners sliding onto
+        something else (an occluder's edge) with a correlation that still passes.
     lost_ncc : float
         Below this correlation with the template the patch is lost.
     anchor_ncc : float
@@ -171,6 +176,7 @@ class PatchConfig(FrozenModel):
     pyramid_levels: int = Field(1, ge=0, le=4)
     margin_px: int = Field(10, ge=2, le=64)
     refine_px: float = Field(1.5, gt=0.0)
+    max_jump_px: float = Field(12.0, gt=0.0)
     lost_ncc: float = Field(0.45, gt=-1.0, lt=1.0)
     anchor_ncc: float = Field(0.85, gt=-1.0, lt=1.0)
     reacquire_ncc: float = Field(0.75, gt=-1.0, lt=1.0)
@@ -400,12 +406,11 @@ class PatchTracker:
         if self.lost:
             return self._reacquire(gray)
         prev = self._centre()
+        seen = self.affine.copy()
         guess = self.affine.copy()
         guess[:, 2] += self._velocity
         if not self._align(gray, guess, self.cfg.lost_ncc):
-            self.lost = True
-            self._velocity[:] = 0.0
-            return TargetFix.lost()
+            return self._lose(seen)
         centre = self._centre()
         if np.hypot(*(centre - prev - self._velocity)) > self.cfg.refine_px:
             # A poor prediction also misplaced the light's quadrants: align once more.
@@ -413,11 +418,20 @@ class PatchTracker:
             if not self._align(gray, self.affine.copy(), self.cfg.lost_ncc):
                 self.affine, self.ncc, self.n_inliers = first
             centre = self._centre()
+        if np.hypot(*(centre - prev - self._velocity)) > self.cfg.max_jump_px:
+            return self._lose(seen)
         self._velocity = centre - prev
         confidence = max(0.0, self.ncc)
         if self.ncc < self.cfg.anchor_ncc:
             self._reanchor(gray)
         return TargetFix(centre, 0, confidence)
+
+    def _lose(self, seen: NDArray[np.float64]) -> TargetFix:
+        """Lost: re-acquisition starts from ``seen``, the map of the last good frame."""
+        self.affine = seen
+        self.lost = True
+        self._velocity[:] = 0.0
+        return TargetFix.lost()
 
     def reset(self) -> None:
         """Forget the motion prediction (tracking restarts after a gap); the template stays."""
