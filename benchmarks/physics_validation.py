@@ -202,7 +202,7 @@ def _capstan(stiffnesses: list[float]) -> dict[str, dict[str, float]]:
     x, q = plant.state[0], plant.state[2]
     n_t = model.betas.size
     n_pre, m, c_n = mech.chain_size(q.shape[2], model.first)
-    pts = model.tendon_points(x, q)
+    turns = model.tendon_turns(x, q)
     out = {}
     for stick in stiffnesses:
         tens = (
@@ -221,15 +221,7 @@ def _capstan(stiffnesses: list[float]) -> dict[str, dict[str, float]]:
                 x, q, model.rod.rest_lengths, model.rod.mass, model.betas, np.zeros(n_t), 0.0,
                 par, forces, torques, tens, np.zeros(n_t), work,
             )  # fmt: skip
-        law = []
-        for i in range(n_t):
-            u = np.diff(pts[i], axis=1)
-            u /= np.linalg.norm(u, axis=0)
-            incoming = np.concatenate([q[2, :, :1], u[:, :-1]], axis=1)
-            turns = 2 * np.arctan2(
-                np.linalg.norm(incoming - u, axis=0), np.linalg.norm(incoming + u, axis=0)
-            )
-            law.append(math.exp(-par[mech.P_MU_T] * (par[mech.P_W0] + turns.sum())))
+        law = [math.exp(-par[mech.P_MU_T] * (par[mech.P_W0] + w)) for w in turns]
         out[f"k_s {stick:g}"] = {
             "tip_fraction": [round(float(v), 4) for v in tens[2][:, -1]],
             "capstan_law": [round(v, 4) for v in law],

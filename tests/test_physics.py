@@ -148,16 +148,11 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
         )  # fmt: skip
     pre_t, seg_t, mode = tens[1], tens[2], tens[5]
     assert np.all(mode[:, 1:] == mech.SLIP_IN)
-    # Independently: the turning angles of each tendon's polyline, T_tip = exp(-mu W).
-    pts = model.tendon_points(x, q)  # (n, 3, M + 1)
+    # Independently of the kernel: the turning angles of each tendon's polyline,
+    # T_tip = exp(-mu W).
+    turns = model.tendon_turns(x, q)
     for i in range(n_t):
-        u = np.diff(pts[i], axis=1)
-        u /= np.linalg.norm(u, axis=0)
-        incoming = np.concatenate([q[2, :, :1], u[:, :-1]], axis=1)
-        turns = 2 * np.arctan2(
-            np.linalg.norm(incoming - u, axis=0), np.linalg.norm(incoming + u, axis=0)
-        )
-        wrap = par[mech.P_W0] + turns.sum()
+        wrap = par[mech.P_W0] + turns[i]
         assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-9)
     # The bend costs the tendons on its inside and outside alike: 110 deg of wrap or more.
     assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))

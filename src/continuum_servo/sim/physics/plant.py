@@ -244,6 +244,26 @@ class RodModel:
         c, s = np.cos(self.betas), np.sin(self.betas)
         return base[None] + r * (c[:, None, None] * d1[None] + s[:, None, None] * d2[None])
 
+    def tendon_turns(self, x: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+        r"""Each tendon's total turning angle along its lumen points, (n,) rad.
+
+        .. math:: W_i = \sum_k 2 \operatorname{atan2}(|t_{k-1} - t_k|, |t_{k-1} + t_k|)
+
+        over the unit chords ``t_k`` of :meth:`tendon_points`, the first one turning from
+        the rod's axis at the entry node (``d3`` of element ``first``): the wrap angle of
+        the capstan law ``T_tip = T_0 exp(-mu (W_0 + W_i))``, computed from the geometry
+        alone (no kernel state), so that tests and benchmarks check the tendon solve
+        against it.
+        """
+        pts = self.tendon_points(x, q)
+        u = np.diff(pts, axis=2)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        entry = np.broadcast_to(q[2, :, self.first][None, :, None], (u.shape[0], 3, 1))
+        incoming = np.concatenate([entry, u[:, :, :-1]], axis=2)
+        return 2.0 * np.arctan2(
+            np.linalg.norm(incoming - u, axis=1), np.linalg.norm(incoming + u, axis=1)
+        ).sum(axis=1)
+
 
 def build_rod_model(env: Environment) -> RodModel:
     """The :class:`RodModel` of an environment (bad physics input: InputError)."""
