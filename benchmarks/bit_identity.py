@@ -11,7 +11,7 @@ environment with JPEG, noise and anisotropy set, injected faults, a patch target
 sequence and track tasks) is run once; its digest is the SHA-256 of every array of its
 :class:`~continuum_servo.experiments.trial.TrialRecord` (bytes, dtype and shape; every
 NaN as one NaN), its ``reason`` and ``faults`` texts, and the CSV rows the study's log
-writes (:func:`~continuum_servo.logs.step_row` through
+writes (the study's columns, :func:`~continuum_servo.logs.step_row` through
 :class:`~continuum_servo.logs.TrialCsvWriter`). ``--check`` prints each trial's verdict
 and exits 1 if any digest differs. ``tests/test_bit_identity.py`` holds a few short trials'
 digests against which the suite checks the same.
@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from continuum_servo.experiments.study import EXTRA_CSV_COLUMNS
 from continuum_servo.experiments.sweep import environment_for
 from continuum_servo.experiments.trial import Trial, TrialConfig
 from continuum_servo.logs import TrialCsvWriter, motor_columns, step_row, trial_csv_columns
@@ -69,10 +70,7 @@ def trial_digest(config: TrialConfig) -> str:
     """SHA-256 of a trial's record (every array and text) and of its CSV log."""
     trial = Trial(config)
     n = trial.env.section.n_tendons
-    columns = trial_csv_columns(n, ["held", "reason", "flow_valid", "flow_quality"])
-    columns += ["true_target_x_px", "true_target_y_px", "faults", *motor_columns(n)]
-    columns += ["scale_hat", "anisotropy_hat", "target_index"]
-    columns += ["true_rotation_deg", "true_scale", "true_anisotropy"]
+    columns = trial_csv_columns(n, (*EXTRA_CSV_COLUMNS, *motor_columns(n)))  # the study's
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.csv"
         with TrialCsvWriter(path, columns) as log:

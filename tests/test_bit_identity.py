@@ -2,8 +2,10 @@
 
 Each digest (``benchmarks/bit_identity.py``: every array of the
 :class:`~continuum_servo.experiments.trial.TrialRecord`, its texts, and the CSV rows of
-the study's log) was computed on main at 4bbdb13, before the per-frame speed-ups of
-session 5. A change that is meant to keep behaviour must keep them; a change meant to
+the study's log, in the study's own columns) was recomputed on main at 54a5c59, whose
+outputs for these trials equal those of 4bbdb13, before the per-frame speed-ups of
+session 5 (the earlier digests, over the same records and a hand-built column list,
+matched there). A change that is meant to keep behaviour must keep them; a change meant to
 alter behaviour (a new default, a model change) updates them, says so in its commit
 message, and states its measured effect (docs/results.md). The trials exclude the
 estimators of :mod:`continuum_servo.correction` (auto, vector, affine), which are still
@@ -21,15 +23,15 @@ ROOT = Path(__file__).resolve().parent.parent
 SECONDS = 2.0
 
 EXPECTED = {
-    "one-bend/iir": "a8571d8ad44e8591bb7645c371710d19970bf46af4a4f0bccf3fa3754f37b141",
-    "two-bend/kalman": "88f238dc2301ccc0f7c5daf5ec6b8095963ea1dfb2322c34ec38266dfa3a6d80",
-    "no-bend/none": "792203a8ca0567366dded6df2be3cd083f7bcc71c3973906f97decf079921416",
-    "two-bend/broyden": "9329c7ebc18b4f8f58499cd6cf475b6027e940b613b0b47f250c2bd71352b2a0",
-    "sweep/iir": "1b28560001d66b1dba7392fe09c8031ab3fb4c6dd38a596977dd4cad9b135cb2",
-    "faults/iir": "917cfef09c7825367d1a2a00e5726fb2d7dc5d75debfab3e3b7efb4e07d992eb",
-    "patch/iir": "5d217dfac0a154847a555c22987f0969fe7325a0d12eabae19ebb11a78d825ac",
-    "sequence/iir": "04cbe46aac5236d9a1adb0b4b34816e390a3472cad877b25eff75bdb62d20b4e",
-    "track/iir": "a8492f22560c9385968df09edb5c76a017842b7d11c7fd2ae9e6cb6ca8a38c01",
+    "one-bend/iir": "c6392f1f46a02ea1e4b9fcb1580fdde72423882db18b0d4cce0549f1e3e9960c",
+    "two-bend/kalman": "4151926f72ad22530261fc84a62b5c10f223f2c5f0d4bafebe9d723b077dfee9",
+    "no-bend/none": "ef43e14d980c1042916ffc9e0193300f65c2073e067ebc4d28bfabb9308d3fd5",
+    "two-bend/broyden": "e1d1c08ff1231ae66fa5c9042c2121d9b5f4d158bfc3bb159dcc6052d4fcfb2a",
+    "sweep/iir": "6a3f2c6088cf4861d2231b76fd0b58bc488f5c7a120b5b07b388e31a8e430fee",
+    "faults/iir": "bc97954e7ec44fcdb83b65a10d0367b2f3f28970b167170c611ece43a84f4abe",
+    "patch/iir": "11af77d45cbb7dc99e324adbe32cab3c7f6c022b2c00e46e94696cbd273cb28c",
+    "sequence/iir": "5239c6e6262b541e67a31a2ddd67e7a1a91b01a1af0f1d54847ea789f03929b9",
+    "track/iir": "f4389dc44729dd330e5ab11a896ef1c1e7abcda946e795d5d12036d1184a1add",
 }
 
 
