@@ -5,7 +5,8 @@ For the three fixtures and both tendon routings, and beside them the effect mode
 - the small-signal ``M`` (rotation, scale, anisotropy) at rest and under a 0.5 mm pull of
   each pair, for positive and negative probe steps (:mod:`continuum_servo.sim.physics.probe`);
 - the roll of the shaft at the exit and the tension reaching the tip when each tendon is
-  pulled alone by 0.8 mm (lumen routing, and a braided shaft);
+  pulled alone by 0.8 mm (and a braided shaft in lumen routing), beside the capstan law
+  ``exp(-mu W)`` over the pulled rod's tendon polyline (with the sheath in coil routing);
 - the hysteresis loop of pair 0 under a 0.8 mm triangle at 1 mm/s: its width (tip angle
   at the zero crossings) and the dead band after the reversal (motor travel, % of 2 A,
   before the tip has moved 2 % of the loop's height back);
@@ -92,9 +93,19 @@ def _roll_rows(sim: SimulatedCatheter) -> list[dict[str, float]]:
                 "roll_deg": round(math.degrees(plant.shaft_roll_rad), 1),
                 "motor_tension_n": round(float(plant.motor_tension_n[i]), 3),
                 "tip_fraction": round(float(plant.tension_n[i] / plant.motor_tension_n[i]), 3),
+                "capstan_law": round(_capstan_law(plant)[i], 3),
             }
         )
     return rows
+
+
+def _capstan_law(plant) -> list[float]:  # type: ignore[no-untyped-def]
+    """``exp(-mu (W_0 + W_i))`` per tendon over the rod's current polyline (and sheath)."""
+    from continuum_servo.sim.physics import mechanics as mech
+
+    par = plant.model.params
+    turns = plant.model.tendon_turns(plant.state[0], plant.state[2])
+    return [math.exp(-par[mech.P_MU_T] * (par[mech.P_W0] + w)) for w in turns]
 
 
 def _loop(sim: SimulatedCatheter) -> dict[str, float]:
@@ -302,15 +313,16 @@ def markdown(results: dict) -> str:  # type: ignore[type-arg]
                 f"| {key} | {point} | {p['rotation_deg']} / {m['rotation_deg']} | "
                 f"{p['scale']} / {m['scale']} | {p['anisotropy']} / {m['anisotropy']} |"
             )
-    lines += ["", "| plant | roll per tendon 0..3 (deg) | motor tension (N) | tip / motor |"]
-    lines.append("| --- | --- | --- | --- |")
+    lines += ["", "| plant | roll per tendon 0..3 (deg) | motor tension (N) | tip / motor | law |"]
+    lines.append("| --- | --- | --- | --- | --- |")
     for key, entry in results.items():
         if "roll" in entry:
             rows = entry["roll"]
             roll = ", ".join(f"{r['roll_deg']:+.1f}" for r in rows)
             tension = ", ".join(f"{r['motor_tension_n']:.2f}" for r in rows)
             frac = ", ".join(f"{r['tip_fraction']:.2f}" for r in rows)
-            lines.append(f"| {key} | {roll} | {tension} | {frac} |")
+            law = ", ".join(f"{r['capstan_law']:.2f}" for r in rows)
+            lines.append(f"| {key} | {roll} | {tension} | {frac} | {law} |")
     lines += ["", "| plant | loop width (deg) | loop height (deg) | dead band (% of 2A) |"]
     lines.append("| --- | --- | --- | --- |")
     for key, entry in results.items():

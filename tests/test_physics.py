@@ -122,12 +122,20 @@ def _tendon_state(model, x, q, t_motor: float, tension_n: float):
     )  # fmt: skip
 
 
-def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
+@pytest.fixture(scope="module")
+def one_bend_coil_plant() -> PhysicsPlant:
+    return PhysicsPlant(_physics("one-bend", tendon_routing="coil"))
+
+
+@pytest.mark.parametrize("routing", ["lumen", "coil"])
+def test_monotonic_pull_obeys_the_capstan_law(routing: str, request: pytest.FixtureRequest):
     # The rod settled in one bend and held still; every tendon loaded from slack to 1 N at
     # the motor, slowly (50 steps), with friction springs stiff enough that the stretch
     # carries every point past its pre-sliding distance (gross slip everywhere): each
-    # point slips toward the motor at the capstan ratio.
-    plant = one_bend_plant
+    # point slips toward the motor at the capstan ratio. In coil routing the sheath's
+    # wrap (the shaft's 90 deg) acts at its end, on the section's base node.
+    name = "one_bend_plant" if routing == "lumen" else "one_bend_coil_plant"
+    plant: PhysicsPlant = request.getfixturevalue(name)
     plant.reset()
     model = plant.model
     x, q = plant.state[0], plant.state[2]
@@ -154,6 +162,10 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     for i in range(n_t):
         wrap = par[mech.P_W0] + turns[i]
         assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-9)
+    if routing == "coil":  # the sheath's 90 deg, and its end takes the sheath's side
+        assert turns.min() > math.radians(90.0)
+        np.testing.assert_allclose(forces.sum(axis=1), 0.0, atol=1e-9)
+        return
     # The bend costs the tendons on its inside and outside alike: 110 deg of wrap or more.
     assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))
     # The loads on the rod are internal to it but for the motor's pull on the entry.

@@ -47,13 +47,13 @@ class PhysicsConfig(FrozenModel):
     tendon_damping_n_s_per_m: float = Field(default=0.25, ge=0.0, le=1e3)
     pretension_n: float = Field(default=0.5, ge=0.0, le=50.0)
     mount_roll_deg: float | None = Field(default=None, gt=-180.0, le=180.0)
-    dt_s: float = Field(default=1.4e-5, gt=1e-8, le=1e-2)
+    dt_s: float = Field(default=1.35e-5, gt=1e-8, le=1e-2)
     inertia_scale: float = Field(default=100.0, ge=1.0, le=1e4)
     shaft_axial_scale: float = Field(default=1.0, gt=0.0, le=1.0)
     damping_per_s: float = Field(default=300.0, ge=0.0, le=1e5)
     rotational_damping_per_s: float = Field(default=60.0, ge=0.0, le=1e5)
     settle_s: float = Field(default=0.6, ge=0.0, le=30.0)
-    tendon_stick_n_per_m2: float = Field(default=1e5, gt=0.0, le=1e9)
+    tendon_stick_n_per_m2: float = Field(default=2e6, gt=0.0, le=1e9)
 
     @property
     def shaft_torsion_factor(self) -> float:

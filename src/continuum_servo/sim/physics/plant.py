@@ -250,19 +250,26 @@ class RodModel:
         .. math:: W_i = \sum_k 2 \operatorname{atan2}(|t_{k-1} - t_k|, |t_{k-1} + t_k|)
 
         over the unit chords ``t_k`` of :meth:`tendon_points`, the first one turning from
-        the rod's axis at the entry node (``d3`` of element ``first``): the wrap angle of
-        the capstan law ``T_tip = T_0 exp(-mu (W_0 + W_i))``, computed from the geometry
-        alone (no kernel state), so that tests and benchmarks check the tendon solve
-        against it.
+        the rod's axis at the entry node (``d3`` of element ``first``), and in coil routing
+        (``first > 0``) the sheath's wrap before it, the turning of the shaft's tangents
+        ``d3`` from element 0 to element ``first`` (the same for every tendon): the wrap
+        angle of the capstan law ``T_tip = T_0 exp(-mu (W_0 + W_i))``, computed from the
+        geometry alone (no kernel state), so that tests and benchmarks check the tendon
+        solve against it.
         """
+
+        def turning(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+            return 2.0 * np.arctan2(
+                np.linalg.norm(a - b, axis=-2), np.linalg.norm(a + b, axis=-2)
+            ).sum(axis=-1)
+
         pts = self.tendon_points(x, q)
         u = np.diff(pts, axis=2)
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         entry = np.broadcast_to(q[2, :, self.first][None, :, None], (u.shape[0], 3, 1))
         incoming = np.concatenate([entry, u[:, :, :-1]], axis=2)
-        return 2.0 * np.arctan2(
-            np.linalg.norm(incoming - u, axis=1), np.linalg.norm(incoming + u, axis=1)
-        ).sum(axis=1)
+        tangents = q[2, :, : self.first + 1]
+        return turning(incoming, u) + turning(tangents[:, :-1], tangents[:, 1:])
 
 
 def build_rod_model(env: Environment) -> RodModel:
