@@ -6,7 +6,11 @@ the time this process ran) and of wall time, and the cost of one fused step. The
 step of PyElastica's own ``CosseratRod`` + ``PositionVerlet`` on a rod of the same size
 (no contact, no tendons), to show what the fused step saves.
 
-    PYTHONPATH=src python benchmarks/bench_physics.py [--seconds 1.0]
+    PYTHONPATH=src python benchmarks/bench_physics.py [--seconds 1.0] [--physics KEY=VALUE ...]
+
+``--physics`` overrides fields of the ``[physics]`` table for every case (for example
+``--physics tendon_stick_n_per_m2=1e5 --physics dt_s=1.4e-5``, the defaults before
+session 6), to time another setting beside the defaults in the same run.
 """
 
 from __future__ import annotations
@@ -20,12 +24,13 @@ from continuum_servo.sim import load_environment
 from continuum_servo.sim.physics.plant import PhysicsPlant
 
 
-def plant_rate(env_name: str, routing: str, seconds: float) -> tuple[float, float, float, int]:
+def plant_rate(
+    env_name: str, routing: str, seconds: float, physics: dict[str, float] | None = None
+) -> tuple[float, float, float, int]:
     """(sim s per CPU s, sim s per wall s, us per fused step, elements) over a pull."""
     env = load_environment(env_name).with_plant("physics")
-    env = env.model_copy(
-        update={"physics": env.physics.model_copy(update={"tendon_routing": routing})}
-    )
+    update = {"tendon_routing": routing, **(physics or {})}
+    env = env.model_copy(update={"physics": env.physics.model_copy(update=update)})
     plant = PhysicsPlant(env)
     frames = round(seconds * 30)
     sub = env.robot.substeps
@@ -34,7 +39,7 @@ def plant_rate(env_name: str, routing: str, seconds: float) -> tuple[float, floa
     for _ in range(frames * sub):
         plant.substep(target, 1.0 / 30 / sub)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    steps = frames * sub * round(1.0 / 30 / sub / env.physics.dt_s)
+    steps = frames * sub * round(1.0 / 30 / sub / plant.model.dt_s)
     return seconds / cpu, seconds / wall, 1e6 * cpu / steps, plant.model.rod.n_elements
 
 
@@ -66,12 +71,18 @@ def pyelastica_step_us(n_elements: int, steps: int = 300) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="simulated time per case")
+    parser.add_argument(
+        "--physics", action="append", default=[], help="KEY=VALUE of [physics] (repeatable)"
+    )
     args = parser.parse_args()
+    physics = {k: float(v) for k, v in (item.split("=", 1) for item in args.physics)}
+    if physics:
+        print("physics overrides:", physics)
     print("env        routing  elements  RTF(cpu)  RTF(wall)  us/step")
     n_el = 0
     for env_name in ("no-bend", "one-bend", "two-bend"):
         for routing in ("coil", "lumen"):
-            cpu_rate, wall_rate, us, n_el = plant_rate(env_name, routing, args.seconds)
+            cpu_rate, wall_rate, us, n_el = plant_rate(env_name, routing, args.seconds, physics)
             row = f"{env_name:<10} {routing:<8} {n_el:>8}  {cpu_rate:8.2f}  {wall_rate:9.2f}"
             print(f"{row}  {us:7.1f}")
     print("(RTF: simulated seconds per second; 1.0 is real time, 0.25 is 4 x slower)")

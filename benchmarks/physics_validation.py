@@ -192,7 +192,7 @@ def _chatter(stick: float | None) -> dict[str, dict[str, float]]:
                 kinetic.append(_kinetic_j(plant))
             dev = np.array(tip) - np.mean(tip, axis=0)
             spectrum = np.abs(np.fft.rfft(dev[:, 2]))[1:]
-            freqs = np.fft.rfftfreq(len(dev), plant.model.cfg.dt_s)[1:]
+            freqs = np.fft.rfftfreq(len(dev), plant.model.dt_s)[1:]
             out[f"{routing}, {label}"] = {
                 "tip_excursion_um": float(f"{1e6 * float(np.linalg.norm(dev, axis=1).max()):.3g}"),
                 "axial_peak_hz": round(float(freqs[spectrum.argmax()]), 0),

@@ -14,7 +14,7 @@ from continuum_servo.sim import SimulatedCatheter, load_environment
 pytest.importorskip("numba", reason="the physics plant needs the physics extra (numba)")
 
 from continuum_servo.sim.physics import mechanics as mech
-from continuum_servo.sim.physics.plant import PhysicsPlant
+from continuum_servo.sim.physics.plant import PhysicsPlant, build_rod_model
 from continuum_servo.sim.physics.rod import (
     RodArrays,
     dynamic_update,
@@ -280,6 +280,21 @@ def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     assert worst < 0.1 * gap  # at most 40 um into the 3.0 mm bore's wall
     assert plant.bending_rad @ plant.bending_rad > 0.3**2  # and it did bend
     plant.reset()
+
+
+@pytest.mark.parametrize("dt_s", [1.35e-5, 1.4e-5, 1e-5, 1 / 300 / 250])
+def test_a_frame_integrates_exactly_one_frame_of_rod_time(dt_s: float):
+    # The rod's step is the largest one not above physics.dt_s that divides the motor
+    # sub-step: 1 / (30 fps x 10 sub-steps) = 3.333 ms is 247 steps of 13.495 us at the
+    # default 13.5 us (round(3.333 ms / 13.5 us) steps of 13.5 us would integrate 3.3345).
+    env = _physics("no-bend")
+    env = env.model_copy(update={"physics": env.physics.model_copy(update={"dt_s": dt_s})})
+    model = build_rod_model(env)
+    sub_s = 1.0 / (env.camera.fps * env.robot.substeps)
+    steps = sub_s / model.dt_s
+    assert model.dt_s <= dt_s and steps == pytest.approx(round(steps), abs=1e-9)
+    assert round(steps) == math.ceil(sub_s / dt_s - 1e-9)
+    assert model.params[mech.P_DT] == model.dt_s
 
 
 def test_same_seed_same_frames():

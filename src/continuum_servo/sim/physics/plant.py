@@ -30,7 +30,12 @@ _SETTLED: dict[str, tuple[NDArray[np.float64], ...]] = {}  # settled rest states
 
 
 class RodModel:
-    """Everything the fused step needs, built from an environment (SI units)."""
+    """Everything the fused step needs, built from an environment (SI units).
+
+    Its step ``dt_s`` is the largest not above ``physics.dt_s`` that divides the motor
+    sub-step ``1 / (fps substeps)`` exactly (13.495 us at the defaults' 13.5), so that a
+    camera frame integrates exactly ``1 / fps`` s of the rod's time.
+    """
 
     def __init__(self, env: Environment) -> None:
         cfg: PhysicsConfig = env.physics
@@ -71,6 +76,10 @@ class RodModel:
         self.mount_roll_rad = math.radians(
             PHYSICS.base_roll_deg if cfg.mount_roll_deg is None else cfg.mount_roll_deg
         )
+        # The largest step not above dt_s that divides the motor sub-step exactly, so
+        # that a camera frame integrates exactly 1 / fps s of the rod's time.
+        sub_s = 1.0 / (env.camera.fps * env.robot.substeps)
+        self.dt_s = sub_s / math.ceil(sub_s / cfg.dt_s * (1.0 - 1e-12))
         self.params = self._params(env, radius)
         centres = np.cumsum(lengths) - 0.5 * lengths
         self.hints = np.array([piece_at(self.tube.pieces, s) for s in centres[:n_shaft]])
@@ -80,9 +89,9 @@ class RodModel:
         par = np.zeros(mech.N_PARAMS)
         prox_m = (cfg.catheter_length_mm - cfg.modelled_length_mm) * _MM
         g_shaft = cfg.shaft_modulus_mpa * 1e6 / (2.0 * (1.0 + cfg.poisson))
-        par[mech.P_DT] = cfg.dt_s
-        par[mech.P_DAMP_V] = math.exp(-cfg.damping_per_s * cfg.dt_s)
-        par[mech.P_DAMP_W] = math.exp(-cfg.rotational_damping_per_s * cfg.dt_s)
+        par[mech.P_DT] = self.dt_s
+        par[mech.P_DAMP_V] = math.exp(-cfg.damping_per_s * self.dt_s)
+        par[mech.P_DAMP_W] = math.exp(-cfg.rotational_damping_per_s * self.dt_s)
         par[mech.P_GAP] = 0.5 * cfg.bore_mm * _MM - radius
         par[mech.P_KN] = 2e6  # N/m per metre of rod: 40 um at 0.5 N on a 6 mm element
         par[mech.P_CN] = 100.0
@@ -207,7 +216,7 @@ class RodModel:
         if key not in _SETTLED:
             state = self.initial_state(self.cfg.pretension_n)
             zeros = np.zeros(self.betas.size)
-            steps = round(self.cfg.settle_s / self.cfg.dt_s / 4)
+            steps = round(self.cfg.settle_s / self.dt_s / 4)
             for _ in range(3):
                 self.run(state, zeros, zeros, steps, tension_control=True)
                 # Push the catheter in by what the pretension compressed it: the
@@ -408,7 +417,7 @@ class PhysicsPlant:
         if self._hunting is not None:
             q = q + self._hunting.advance(dt_s)
         q_new = np.where(self.slack, self._q_rod_m, q * _MM)
-        n_steps = max(1, round(dt_s / self.model.cfg.dt_s))
+        n_steps = max(1, round(dt_s / self.model.dt_s))
         self.model.run(self.state, self._q_rod_m, q_new, n_steps)
         if not np.all(np.isfinite(self.state[0])):
             raise FloatingPointError("the rod diverged (lower physics.dt_s)")
