@@ -6,7 +6,9 @@ For the three fixtures and both tendon routings, and beside them the effect mode
   each pair, for positive and negative probe steps (:mod:`continuum_servo.sim.physics.probe`);
 - the roll of the shaft at the exit and the tension reaching the tip when each tendon is
   pulled alone by 0.8 mm (and a braided shaft in lumen routing), beside the capstan law
-  ``exp(-mu W)`` over the pulled rod's tendon polyline (with the sheath in coil routing);
+  ``exp(-mu W)`` over the rod's tendon polyline (with the sheath in coil routing), both
+  while the motor still pulls (frame 5, all points slipping) and after 25 frames
+  (``--roll-only``: only these);
 - the hysteresis loop of pair 0 under a 0.8 mm triangle at 1 mm/s: its width (tip angle
   at the zero crossings) and the dead band after the reversal (motor travel, % of 2 A,
   before the tip has moved 2 % of the loop's height back);
@@ -25,6 +27,10 @@ For the three fixtures and both tendon routings, and beside them the effect mode
     PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--stick K] [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --capstan 1e5 1e6 2e6 [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
+
+``--physics KEY=VALUE`` (repeatable) sets fields of every physics environment's
+``[physics]`` table, for example ``--physics tendon_stick_n_per_m2=1e5 --physics
+dt_s=1.4e-5`` (the defaults before session 6).
 """
 
 from __future__ import annotations
@@ -47,8 +53,14 @@ from continuum_servo.sim.physics.probe import (
 ENVS = ("no-bend", "one-bend", "two-bend")
 
 
+OVERRIDES: dict[str, float] = {}
+"""``--physics KEY=VALUE``: fields of every physics environment's ``[physics]`` table."""
+
+
 def _env(name: str, plant: str, **physics: object):  # type: ignore[no-untyped-def]
     env = load_environment(name).with_plant(plant)
+    if plant == "physics":
+        physics = {**OVERRIDES, **physics}
     if physics:
         env = env.model_copy(update={"physics": env.physics.model_copy(update=physics)})
     return env
@@ -85,8 +97,16 @@ def _roll_rows(sim: SimulatedCatheter) -> list[dict[str, float]]:
         twin = quiet_copy(sim)
         q = np.zeros(sim.section.n_tendons)
         q[i] = 0.8
-        step_frames(twin, q, 25)
+        # While the motor still reels in (4 mm/s: 0.8 mm after 6 frames), every point
+        # slips; once it holds, the rod settles with the points stuck.
+        step_frames(twin, q, 5)
         plant = twin._plant
+        pulling = {
+            "motor_mm": round(float(plant.q_motor_mm[i]), 3),
+            "tip_fraction": round(float(plant.tension_n[i] / plant.motor_tension_n[i]), 3),
+            "capstan_law": round(_capstan_law(plant)[i], 3),
+        }
+        step_frames(twin, q, 20)
         rows.append(
             {
                 "tendon": i,
@@ -94,6 +114,7 @@ def _roll_rows(sim: SimulatedCatheter) -> list[dict[str, float]]:
                 "motor_tension_n": round(float(plant.motor_tension_n[i]), 3),
                 "tip_fraction": round(float(plant.tension_n[i] / plant.motor_tension_n[i]), 3),
                 "capstan_law": round(_capstan_law(plant)[i], 3),
+                "pulling": pulling,
             }
         )
     return rows
@@ -254,12 +275,17 @@ def main() -> None:
     parser.add_argument("--markdown", default=None, help="only print the tables of this JSON")
     parser.add_argument("--m-only", action="store_true", help="only the small-signal M")
     parser.add_argument("--no-m", action="store_true", help="everything but the M")
+    parser.add_argument("--roll-only", action="store_true", help="only the single-tendon pulls")
     parser.add_argument("--env", action="append", default=None, help="fixtures (repeatable)")
     parser.add_argument(
         "--routing", action="append", default=None, help="tendon routings (default both)"
     )
     parser.add_argument("--stability-only", action="store_true", help="only the 70 s run")
+    parser.add_argument(
+        "--physics", action="append", default=[], help="KEY=VALUE of [physics] (repeatable)"
+    )
     args = parser.parse_args()
+    OVERRIDES.update({k: float(v) for k, v in (item.split("=", 1) for item in args.physics)})
     if args.chatter or args.capstan:
         alone = _chatter(args.stick) if args.chatter else _capstan(args.capstan)
         if args.out:
@@ -281,10 +307,15 @@ def main() -> None:
                 results[f"{name} {routing}"] = {"M": _m_rows(sim)}
                 print(name, routing, json.dumps(results[f"{name} {routing}"]), flush=True)
             continue
-        results[f"{name} effects"] = {"M": _m_rows(effects, args.no_m), "loop": _loop(effects)}
-        print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
+        if not args.roll_only:
+            results[f"{name} effects"] = {"M": _m_rows(effects, args.no_m), "loop": _loop(effects)}
+            print(name, "effects", json.dumps(results[f"{name} effects"]), flush=True)
         for routing in routings:
             sim = SimulatedCatheter(_env(name, "physics", tendon_routing=routing), seed=0)
+            if args.roll_only:
+                results[f"{name} {routing}"] = {"roll": _roll_rows(sim)}
+                print(name, routing, json.dumps(results[f"{name} {routing}"]), flush=True)
+                continue
             entry = {"M": _m_rows(sim, args.no_m), "roll": _roll_rows(sim), "loop": _loop(sim)}
             results[f"{name} {routing}"] = entry
             print(name, routing, json.dumps(entry), flush=True)

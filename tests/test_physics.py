@@ -325,6 +325,40 @@ def test_bad_physics_input_names_the_field(update: dict, field: str):
         env.with_plant("physics")
 
 
+def test_a_section_of_fewer_than_11_elements_is_refused(tmp_path):
+    # Fewer elements in the 20 mm section make the tendons bowstring between their lumen
+    # points (issue 17): the file is refused, naming the field.
+    toml = tmp_path / "coarse.toml"
+    toml.write_text("[physics]\nsection_elements = 10\n")
+    with pytest.raises(InputError, match=r"physics\.section_elements") as exc:
+        load_environment(toml)
+    assert "\n" not in str(exc.value)
+    toml.write_text("[physics]\nsection_elements = 11\n")
+    assert load_environment(toml).physics.section_elements == 11
+
+
+@pytest.mark.parametrize(("shaft", "factor"), [("polymer", 1.0), ("braided", 10.0), (4.5, 4.5)])
+def test_shaft_sets_the_proximal_twist_spring(shaft: str | float, factor: float):
+    # The straight proximal shaft's torsional spring is factor G J / L_p (docs/physics.md).
+    env = _physics("one-bend", shaft=shaft)
+    model = build_rod_model(env)
+    cfg = env.physics
+    radius = 0.5e-3 * cfg.shaft_diameter_mm
+    g = cfg.shaft_modulus_mpa * 1e6 / (2 * (1 + cfg.poisson))
+    l_p = 1e-3 * (cfg.catheter_length_mm - cfg.modelled_length_mm)
+    expected = factor * g * math.pi * radius**4 / 2 / l_p
+    assert model.params[mech.P_K_TW] == pytest.approx(expected, rel=1e-12)
+    # ... and the modelled shaft in the tube twists as stiffly; the section does not.
+    # (Couples on the Voronoi domains between elements k and k + 1: n_shaft - 1 of them
+    # inside the shaft, one across its end.)
+    polymer = build_rod_model(_physics("one-bend")).rod.bend
+    n = model.n_shaft
+    scaled = factor * polymer[2, : n - 1]
+    np.testing.assert_allclose(model.rod.bend[2, : n - 1], scaled, rtol=1e-12)
+    np.testing.assert_array_equal(model.rod.bend[2, n:], polymer[2, n:])
+    np.testing.assert_array_equal(model.rod.bend[:2], polymer[:2])
+
+
 def test_cli_rejects_a_tube_tighter_than_the_bore(tmp_path, capsys):
     from continuum_servo.cli import main
 
@@ -376,3 +410,65 @@ def test_run_rejects_an_unknown_plant(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--plant" in err[0]
+
+
+@pytest.mark.parametrize("command", ["run", "reproduce", "sweep", "fake-robot", "snapshot"])
+def test_plant_physics_checks_its_input_before_any_trial(command: str, tmp_path, capsys):
+    # A bend tighter than the bore is fine for the effect model and impossible for the rod:
+    # every command that takes --plant refuses it in one line naming the field, exit 2,
+    # before a trial (or a server, or a frame) starts.
+    from continuum_servo.cli import main
+
+    toml = tmp_path / "tight.toml"
+    toml.write_text("[[bends]]\nangle_deg = 90\nradius_mm = 2\n")
+    out = tmp_path / "out"
+    env, once = ["--env", str(toml)], ["--seconds", "1", "--no-progress"]
+    argv = {
+        "run": ["run", *env, *once, "--out", str(out)],
+        "reproduce": ["reproduce", *env, *once, "--jobs", "1", "--out", str(out)],
+        "sweep": [
+            "sweep",
+            *env,
+            *once,
+            "--param",
+            "roll_deg=0,60",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+        ],
+        "fake-robot": ["fake-robot", "--listen", "127.0.0.1:0", *env, "--seconds", "1"],
+        "snapshot": ["snapshot", *env, "--out", str(out / "view.png")],
+    }[command]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--plant", "physics"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bends.0.radius_mm" in err[0]
+    written = [p for p in out.rglob("*") if p.suffix in (".csv", ".jsonl", ".png")]
+    assert written == []
+    # The effect model takes the same file.
+    assert load_environment(toml).with_plant("effects").bends[0].radius_mm == 2.0
+
+
+def test_run_with_plant_physics_closes_the_loop_one_frame_per_step(tmp_path):
+    # `run --plant physics`: the servo on the rod, one row per camera frame at exactly
+    # k / 30 s of simulated time, the tendons moved by the controller.
+    import csv
+    import json
+
+    from continuum_servo.cli import main
+
+    out = tmp_path / "run"
+    argv = ["run", "--env", "one-bend", "--plant", "physics", "--seconds", "0.5"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--no-progress", "--out", str(out)])
+    assert exc.value.code == 0
+    assert json.loads((out / "study.json").read_text())["plant"] == "physics"
+    (trial,) = (out / "trials").glob("*.csv")
+    with trial.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 16  # frame 0 and 15 steps of 1/30 s
+    np.testing.assert_allclose([float(r["t_s"]) for r in rows], np.arange(16) / 30, atol=1e-6)
+    assert max(abs(float(r["q1_motor_mm"])) for r in rows) > 0.01
+    assert float(rows[0]["true_roll_deg"]) == pytest.approx(60.0, abs=0.5)  # the mount's

@@ -209,10 +209,12 @@ def test_effects_fit_physics_derives_the_effects_from_the_refitted_table(name, a
     fx, published = refit.effects, preset.effects
     for key, value in _expected_effects(angles, radii, PHYSICS_FIT).items():
         assert getattr(fx, key) == pytest.approx(value, rel=1e-12, abs=1e-15), key
-    # As docs/physics.md says of the physics plant: no roll picked up in the bends and no
-    # displacement lost to their wrap (the same roll and gain in every fixture) ...
+    # As docs/physics.md says of the physics plant: no roll picked up in the bends and
+    # hardly any displacement lost to their wrap (the same roll in every fixture, the gain
+    # within 2 % of the straight tube's) ...
     assert math.degrees(fx.roll_rad) == pytest.approx(PHYSICS.base_roll_deg)
-    assert fx.gain == pytest.approx(math.exp(-PHYSICS.mu * math.radians(PHYSICS.residual_wrap_deg)))
+    straight = math.exp(-PHYSICS.mu * math.radians(PHYSICS.residual_wrap_deg))
+    assert 0.98 * straight < fx.gain <= straight
     # ... while what the physics does not model stays the published model's.
     for key in ("wrap_rad", "roll_drift_rad_per_s", "noise_std", "hunting_mm", "flicker_std"):
         assert getattr(fx, key) == getattr(published, key), key

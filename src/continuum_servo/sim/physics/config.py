@@ -39,7 +39,7 @@ class PhysicsConfig(FrozenModel):
     poisson: float = Field(default=0.45, ge=0.0, le=0.5)
     density_kg_m3: float = Field(default=1200.0, gt=10.0, le=2e4)
     straight_mm: float = Field(default=30.0, ge=0.0, le=1000.0)
-    section_elements: int = Field(default=12, ge=3, le=200)
+    section_elements: int = Field(default=12, ge=11, le=200)
     shaft_element_mm: float = Field(default=6.0, gt=0.2, le=100.0)
     tip_mass_g: float = Field(default=0.05, ge=0.0, le=100.0)
     wall_friction: float = Field(default=0.2, ge=0.0, le=2.0)
