@@ -265,8 +265,14 @@ def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     plant = one_bend_plant
     plant.reset()
     target = np.array([1.0, 0.6, -1.0, -0.6])
+    q_prev, fastest = plant.q_motor_mm.copy(), 0.0
     for _ in range(10 * 12):  # 0.4 s: the motors reach the limit at 4 mm/s
         plant.substep(plant.clip_setpoint(target), 1 / 300)
+        # The step set-point is ramped (rate limit), so the tip never whips.
+        assert np.abs(plant.q_motor_mm - q_prev).max() <= plant.rate_limit_mm_s / 300 + 1e-12
+        q_prev = plant.q_motor_mm.copy()
+        fastest = max(fastest, float(np.linalg.norm(plant.state[1], axis=0).max()))
+    assert fastest < WHIP_M_S
     x = plant.state[0]
     model = plant.model
     gap = model.params[mech.P_GAP]
