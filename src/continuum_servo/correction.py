@@ -39,7 +39,7 @@ import cmath
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -75,6 +75,14 @@ def _vec(z: complex) -> NDArray[np.float64]:
     return np.array([z.real, z.imag])
 
 
+WidthPx = Annotated[float, Field(ge=0.0, le=1e4, allow_inf_nan=False)]
+"""A candidate dead-band width, px of command."""
+TAKE_UP_WIDTHS_PX: tuple[float, ...] = (0.0, 8.0, 16.0, 24.0, 32.0, 48.0, 64.0, 96.0)
+"""``auto``'s candidate dead-band widths, px of command (:class:`PlayModel`): 0 (none) to
+96, past the widest of the presets (two-bend's pairs: about 58 px of backlash and
+hysteresis, +-30 % per tendon)."""
+
+
 @dataclass(frozen=True)
 class WindowPair:
     """A closed measurement window: summed command and flow, travel, dither flag.
@@ -96,6 +104,9 @@ class WindowPair:
         For a dither measurement, the residual variance per axis of one frame's flow
         about its least-squares map, ``sigma^2 = (sum |v_k|^2 - tr(A B^-1 A^T)) /
         (2 n - 4)``, px^2 (:class:`MeasurementWindow`); 0 (unknown) for a window of moves.
+    taken_up : bool
+        A window of moves made while a command axis was crossing its dead band
+        (:class:`PlayModel`): its motion is shrunk and bent.
     """
 
     command_px: NDArray[np.float64]
@@ -105,6 +116,76 @@ class WindowPair:
     frames: int
     gain: float = 1.0
     noise_px2: float = 0.0
+    taken_up: bool = False
+    engaged_px: NDArray[np.float64] | None = None
+
+
+class PlayModel:
+    r"""Where each command axis is in its dead band, the band's width learnt from the flow.
+
+    The tendon pairs of the 4-tendon layout move along the command's image axes (the
+    model Jacobian's pair directions), and each pair has a dead band (backlash plus the
+    hysteresis ramp) that the plant crosses after every reversal before the tip follows.
+    Per axis ``j`` and candidate width ``w`` this keeps the summed command
+    :math:`x_j = \sum_k c_{k,j}` and a play element centred at the start, as the
+    plant's friction is, whose output steps are the command's *engaged* part:
+
+    .. math:: y_j \leftarrow \operatorname{clip}(y_j,\; x_j - w/2,\; x_j + w/2),
+              \qquad e_k = \Delta y
+
+    The width in use is the candidate whose engaged commands explain the flows best by
+    a similarity (rotation and gain, the Procrustes residual
+    :math:`\sum |v|^2 - |\sum \bar e v|^2 / \sum |e|^2` over every frame so far): the
+    band is a property of the rig (5 to 80 px of command on the presets), not a tuning,
+    so it is measured, not set. Before any axis leaves the widest band, width 0 (the
+    raw command) explains the flow best, so nothing is assumed at the start.
+
+    Parameters
+    ----------
+    widths_px : tuple of float
+        Candidate full widths ``w``, px of command (empty: off, ``e = c``).
+    """
+
+    def __init__(self, widths_px: tuple[float, ...]) -> None:
+        self.widths_px = np.asarray(widths_px, dtype=np.float64)
+        k = len(self.widths_px)
+        self._x = np.zeros(2)
+        self._y = np.zeros((k, 2))
+        self._see = np.zeros(k)
+        self._sev = np.zeros(k, dtype=complex)
+        self._svv = 0.0
+        self._best = int(np.argmin(self.widths_px)) if k else 0
+        self.last_engaged_px = np.zeros(2)
+
+    @property
+    def width_px(self) -> float:
+        """The width in use, px (0 when off)."""
+        return float(self.widths_px[self._best]) if len(self.widths_px) else 0.0
+
+    def advance(self, command_px: NDArray[np.float64], flow_px: NDArray[np.float64]) -> bool:
+        """Add one frame's pair; True if its command was mostly inside the band in use.
+
+        The frame's engaged command (the band in use) is :attr:`last_engaged_px`.
+        """
+        if not len(self.widths_px):
+            self.last_engaged_px = command_px
+            return False
+        half = 0.5 * self.widths_px[:, None]
+        y0 = self._y
+        self._x = self._x + command_px
+        self._y = np.clip(y0, self._x - half, self._x + half)
+        steps = self._y - y0
+        self.last_engaged_px = steps[self._best]
+        v = complex(flow_px[0], flow_px[1])
+        e = steps[:, 0] + 1j * steps[:, 1]
+        self._see += np.abs(e) ** 2
+        self._sev += np.conj(e) * v
+        self._svv += abs(v) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            resid = self._svv - np.where(self._see > 0, np.abs(self._sev) ** 2 / self._see, 0.0)
+        self._best = int(np.argmin(resid))  # the first of equals: the narrowest
+        travel = math.hypot(command_px[0], command_px[1])
+        return math.hypot(*self.last_engaged_px) < 0.5 * travel
 
 
 class MeasurementWindow:
@@ -137,12 +218,20 @@ class MeasurementWindow:
         Commanded travel skipped after a reversal, px.
     """
 
-    def __init__(self, frames: int, dither_frames: int, settle_px: float = 0.0) -> None:
+    def __init__(
+        self,
+        frames: int,
+        dither_frames: int,
+        settle_px: float = 0.0,
+        *,
+        take_up_widths_px: tuple[float, ...] = (),
+    ) -> None:
         self.frames = frames
         self.dither_frames = dither_frames
         self.settle_px = settle_px
         self._since_reversal_px = 0.0
         self._last_command: NDArray[np.float64] | None = None
+        self.play = PlayModel(take_up_widths_px)
         self.clear()
 
     def clear(self) -> None:
@@ -155,6 +244,8 @@ class MeasurementWindow:
         self._v = np.zeros(2)
         self._travel = 0.0
         self._n = 0
+        self._taking_up = False
+        self._e = np.zeros(2)
 
     def _clear_dither(self) -> None:
         self._a = np.zeros((2, 2))
@@ -179,7 +270,15 @@ class MeasurementWindow:
         return pairs
 
     def _close_moves(self) -> WindowPair:
-        pair = WindowPair(self._c.copy(), self._v.copy(), self._travel, False, self._n)
+        pair = WindowPair(
+            self._c.copy(),
+            self._v.copy(),
+            self._travel,
+            False,
+            self._n,
+            taken_up=self._taking_up,
+            engaged_px=self._e.copy(),
+        )
         self._clear_moves()
         return pair
 
@@ -197,6 +296,7 @@ class MeasurementWindow:
         """
         closed = []
         travel = math.hypot(command_px[0], command_px[1])
+        taking_up = self.play.advance(command_px, flow_px)
         if not measure:
             if self._n:
                 closed.append(self._close_moves())
@@ -222,8 +322,11 @@ class MeasurementWindow:
         if self._since_reversal_px <= self.settle_px:
             self._clear_moves()
             return closed
-        if self._n and float(command_px @ self._c) < 0.0:
+        reversed_ = self._n and float(command_px @ self._c) < 0.0
+        if reversed_ or (self._n and taking_up != self._taking_up):
             closed.append(self._close_moves())
+        self._taking_up = taking_up
+        self._e += self.play.last_engaged_px
         self._c += command_px
         self._v += flow_px
         self._travel += travel
@@ -244,6 +347,12 @@ class CorrectionParams(FrozenModel):
         Commanded travel not measured after a reversal and at the start, px (0 by
         default: at the start the estimate is what is unknown, and the first frames'
         measurements are what turns the loop toward the target).
+    take_up_widths_px : tuple of float
+        Candidate widths of the tendon pairs' dead bands, px of command (:class:`PlayModel`;
+        empty, the default here: no take-up model, every window is engaged). With
+        candidates, a window of moves made while an axis carrying its command was inside
+        the band (the learnt width) is marked ``taken_up``; ``vector`` and ``affine`` drop
+        those, ``auto`` weighs them by ``take_up_noise_deg``.
     min_command_px : float
         A window is used only if its summed command ``|C|`` exceeds this, px.
     min_flow_px : float
@@ -278,6 +387,7 @@ class CorrectionParams(FrozenModel):
 
     window_frames: int = Field(4, ge=1, le=1000)
     settle_px: float = Field(0.0, ge=0.0, le=1e4)
+    take_up_widths_px: tuple[WidthPx, ...] = Field((), max_length=32)
     min_command_px: float = Field(0.5, ge=0.0, allow_inf_nan=False)
     min_flow_px: float = Field(0.0, ge=0.0, allow_inf_nan=False)
     min_gain: float = Field(0.4, ge=0.0, le=1.0)
@@ -306,6 +416,7 @@ class CorrectionEstimator(ABC):
     """
 
     params: CorrectionParams
+    _fuses_take_up = False  # windows of a dead band's take-up: dropped unless True
 
     def __init__(self, params: CorrectionParams) -> None:
         self.params = params
@@ -414,6 +525,8 @@ class CorrectionEstimator(ABC):
         if self.dither is not None and not self.dither.engaged:
             closed = [w for w in closed if not w.dithered]  # still inside a dead band
         closed = self._dither_directions(closed)
+        if not self._fuses_take_up:
+            closed = [w for w in closed if not w.taken_up]
         for pair in self._grouped(closed):
             c_len, v_len = math.hypot(*pair.command_px), math.hypot(*pair.flow_px)
             expected = float(np.linalg.norm(self.matrix @ pair.command_px))
@@ -509,7 +622,12 @@ class CorrectionEstimator(ABC):
     def reset(self) -> None:
         """Back to the initial estimate; open window, dither and measurement cleared."""
         p = self.params
-        self._window = MeasurementWindow(p.window_frames, 2 * p.dither.period_frames, p.settle_px)
+        self._window = MeasurementWindow(
+            p.window_frames,
+            2 * p.dither.period_frames,
+            p.settle_px,
+            take_up_widths_px=p.take_up_widths_px,
+        )
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
         if self.dither is not None:
@@ -803,6 +921,26 @@ class AutoParams(CorrectionParams):
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).
+    min_gain : float
+        As for the others, 0.2 here (0.4 for ``vector`` and ``affine``): the take-up
+        windows that the gate used to drop are now recognised and down-weighted instead,
+        and their shrunk gain is what paces the first approach.
+    take_up_widths_px : tuple of float
+        Default :data:`TAKE_UP_WIDTHS_PX`, 0 to 96 px: ``auto`` learns the dead band's
+        width (:class:`PlayModel`) and measures a window's angle against its engaged
+        command, the part of ``C`` that left the bands (an axis still inside its band
+        does not move the tip, so the motion is that of the other axis's column).
+    take_up_noise_deg : float or None
+        A take-up window (:class:`PlayModel`) is fused with an angle noise of at least
+        this, deg (20: its motion is bent by tens of degrees while the pairs re-engage),
+        so it steers the first approach but cannot outweigh the engaged windows; its
+        residual enters no noise statistic. None: take-up windows dropped.
+    move_noise_floor_deg : float
+        The least angle noise of a window of moves, deg (5). ``r / (s^2 |C|^2)`` says a
+        16 px window is good to 0.8 deg, but the windows of an approach scatter by 3 to
+        10 deg about the probe (hysteresis, the motors' lag, the perspective across the
+        view); with the floor the first windows cannot set the estimate to within a
+        degree and freeze it there.
     """
 
     p0_rad2: float = Field(math.pi**2 / 3.0, gt=0.0, allow_inf_nan=False)
@@ -818,6 +956,10 @@ class AutoParams(CorrectionParams):
     dither_q0_per_frame: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     gain_measure: Literal["projection", "length"] = "projection"
     angle_weight: Literal["predicted", "measured"] = "predicted"
+    min_gain: float = Field(0.2, ge=0.0, le=1.0)
+    take_up_widths_px: tuple[WidthPx, ...] = Field(TAKE_UP_WIDTHS_PX, max_length=32)
+    take_up_noise_deg: float | None = Field(20.0, gt=0.0, le=180.0, allow_inf_nan=False)
+    move_noise_floor_deg: float = Field(5.0, ge=0.0, le=90.0)
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:
@@ -868,7 +1010,9 @@ class AutoEstimator(CorrectionEstimator):
     params: AutoParams
 
     def __init__(self, params: AutoParams | None = None) -> None:
-        super().__init__(params or AutoParams())
+        params = params or AutoParams()
+        self._fuses_take_up = params.take_up_noise_deg is not None
+        super().__init__(params)
 
     def _reset_state(self) -> None:
         p = self.params
@@ -960,9 +1104,11 @@ class AutoEstimator(CorrectionEstimator):
         if pair.dithered and self.params.dither_noise == "fit" and pair.noise_px2 > 0.0:
             signal = v2 - 2.0 * pair.noise_px2
             return pair.noise_px2 / signal if signal > 0.0 else None
+        floor = math.radians(self.params.move_noise_floor_deg) ** 2
         if not pair.dithered and self.params.angle_weight == "predicted":
-            return r_noise / (abs(self.m_hat) ** 2 * float(pair.command_px @ pair.command_px))
-        return r_noise / v2
+            c2 = float(pair.command_px @ pair.command_px)
+            return max(r_noise / (abs(self.m_hat) ** 2 * c2), floor)
+        return max(r_noise / v2, 0.0 if pair.dithered else floor)
 
     def _fuse(self, pair: WindowPair) -> bool:
         prm = self.params
@@ -971,12 +1117,21 @@ class AutoEstimator(CorrectionEstimator):
         if not (v2 > 0.0 and math.isfinite(v2) and abs(c) > 0.0):
             return False
         ratio = v / c
+        if pair.engaged_px is not None and prm.take_up_widths_px:
+            e = _cplx(pair.engaged_px)  # the angle against what left the dead bands
+            if abs(e) > 0.0:
+                ratio = abs(ratio) * cmath.exp(1j * cmath.phase(v / e))
         kind = pair.dithered
         q_d = math.exp(self._log_q[kind]) * pair.frames
         r_noise = self._r_dither if pair.dithered else self._r
         r_meas = self._angle_noise(pair, v2, r_noise)
         if r_meas is None:
             return False  # a dither fit with no signal above its own noise
+        if pair.taken_up:
+            ok = self._fuse_take_up(ratio, q_d, r_meas)
+            if ok:  # its gain, shrunk by the band, as every window's: the approach's pace
+                self._fuse_gain(c, ratio, q_d, r_noise, r_meas)
+            return ok
         # angle
         p_prior = self._var_psi + q_d
         innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
@@ -1006,6 +1161,24 @@ class AutoEstimator(CorrectionEstimator):
         self._psi, self._var_psi = psi, var_psi
         if not pair.dithered:  # the log-gain, from windows without dither
             self._fuse_gain(c, ratio, q_d, r_noise, r_meas)
+        return True
+
+    def _fuse_take_up(self, ratio: complex, q_d: float, r_meas: float) -> bool:
+        """A take-up window's angle, with noise at least ``take_up_noise_deg`` squared.
+
+        Only the angle, and no noise statistics: its motion is bent by the pairs'
+        re-engagement (tens of degrees on the presets), which is what the estimate
+        knows nothing better than at the start, and nothing the engaged windows'
+        noise or the roll's drift are measured by.
+        """
+        floor = math.radians(float(self.params.take_up_noise_deg or 0.0)) ** 2
+        p_prior = self._var_psi + q_d
+        innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
+        gain = p_prior / (p_prior + max(r_meas, floor))
+        psi = float(wrap_angle(self._psi + gain * innov))
+        if not math.isfinite(psi):
+            return False
+        self._psi, self._var_psi = psi, (1.0 - gain) * p_prior
         return True
 
     def _fuse_gain(
