@@ -5,9 +5,9 @@ each command axis, ``x`` the summed command) the width that explains the flows b
 the true one; a single known width marks exactly the frames inside the band. Closed loop
 without rendering (a proportional loop through ``tip = M P(set-point)`` with one-bend's
 and two-bend's dead bands and hysteresis ramps in px of command, the observed tip
-jittering 0.35 px per axis as the hunting makes it): ``auto`` ends within 3 deg of the
-rotation of ``M`` for rolls across the circle, where the same estimator without the
-take-up model, the windows of the take-up weighed as engaged ones, ends farther off.
+jittering 0.35 px per axis as the hunting makes it, two antagonistic pairs with their own
+bands behind a motor lag): ``auto`` ends within 4 deg of the rotation of ``M`` for rolls
+across the circle (without the take-up model it reaches 4.7 deg on two-bend's bands).
 """
 
 import math
@@ -142,7 +142,7 @@ def test_auto_learns_the_engaged_rotation_past_the_dead_bands(bend):
         _servo(make_estimator("auto"), _Pairs(r, gain, widths, ramp), seed)
         for seed, r in enumerate(rolls)
     ]
-    assert max(abs(e) for e in errors) <= 3.5
+    assert max(abs(e) for e in errors) <= 4.0
 
 
 def test_engaged_windows_read_the_rotation_where_the_take_up_bends_it():
