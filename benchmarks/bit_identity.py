@@ -5,16 +5,25 @@ machine::
 
     python benchmarks/bit_identity.py --save /tmp/before.json   # on the old code
     python benchmarks/bit_identity.py --check /tmp/before.json  # on the new code
+    python benchmarks/bit_identity.py --committed 9             # against docs/robustness/
 
 Each trial (every estimator on the three presets, Broyden's Jacobian, a sweep-style
-environment with JPEG, noise and anisotropy set, injected faults, a patch target, the
-sequence and track tasks) is run once; its digest is the SHA-256 of every array of its
+environment with JPEG, noise and anisotropy set, trials of the committed sweep's design
+built the sweep's way with all of its parameters, MJPEG quality 30 to 95 included,
+injected faults, a patch target, the sequence and track tasks) is run once; its digest
+is the SHA-256 of every array of its
 :class:`~continuum_servo.experiments.trial.TrialRecord` (bytes, dtype and shape; every
 NaN as one NaN), its ``reason`` and ``faults`` texts, and the CSV rows the study's log
 writes (the study's columns, :func:`~continuum_servo.logs.step_row` through
 :class:`~continuum_servo.logs.TrialCsvWriter`). ``--check`` prints each trial's verdict
 and exits 1 if any digest differs. ``tests/test_bit_identity.py`` holds a few short trials'
 digests against which the suite checks the same.
+
+``--committed N`` runs N trials of the committed sweep's design at their full 15 s
+(:data:`COMMITTED_TRIALS`, one per estimator variant, in turn) through
+:func:`~continuum_servo.experiments.sweep.run_sweep_trial`, as a sweep worker does, and
+compares each row with the committed ``docs/robustness/rows.jsonl`` in every column but
+``wall_s``: the check that the committed sweep is still what the code computes.
 """
 
 from __future__ import annotations
@@ -32,12 +41,32 @@ import cv2
 import numpy as np
 
 from continuum_servo.experiments.study import EXTRA_CSV_COLUMNS
-from continuum_servo.experiments.sweep import environment_for
+from continuum_servo.experiments.sweep import (
+    SweepDesign,
+    SweepTrial,
+    design_from_file,
+    environment_for,
+    read_rows,
+    run_sweep_trial,
+    sweep_trial_config,
+    sweep_trials,
+)
 from continuum_servo.experiments.trial import Trial, TrialConfig
 from continuum_servo.logs import TrialCsvWriter, motor_columns, step_row, trial_csv_columns
 from continuum_servo.sim import faults_from_spec, load_environment
 
 SECONDS = 10.0
+ROBUSTNESS = Path(__file__).resolve().parents[1] / "docs" / "robustness"
+DESIGN_TRIALS = (0, 1000, 1500, 2000, 2500)
+"""Trials of the committed design in the digests: iir 0.95 and 0.5, none, kalman, broyden."""
+COMMITTED_TRIALS = (0, 480, 960, 1440, 1920, 2400, 2880, 3360, 3840)
+"""``--committed``: the first trial of each of the design's nine variants, in order."""
+
+
+def design_trials() -> list[SweepTrial]:
+    """Every trial of the committed sweep's design (``docs/robustness/robustness.toml``)."""
+    design = SweepDesign.model_validate(design_from_file(ROBUSTNESS / "robustness.toml"))
+    return sweep_trials(design)
 
 
 def trial_configs(seconds: float = SECONDS) -> dict[str, TrialConfig]:
@@ -53,6 +82,11 @@ def trial_configs(seconds: float = SECONDS) -> dict[str, TrialConfig]:
     sweep_env = environment_for("one-bend", point)
     for est in ("iir", "auto", "kalman"):
         configs[f"sweep/{est}"] = TrialConfig(env=sweep_env, estimator=est, seconds=seconds, seed=5)
+    every = design_trials()
+    for index in DESIGN_TRIALS:  # the sweep's own path: every parameter, its MJPEG quality
+        trial = every[index]
+        cfg = sweep_trial_config(trial)[1].model_copy(update={"seconds": seconds})
+        configs[f"design/{trial.trial_id}"] = cfg
     base = load_environment("two-bend")
     faulty = base.model_copy(
         update={"faults": faults_from_spec("drop=0.05,freeze=0.02,blank=3-3.3,occlude=5-6")}
@@ -90,14 +124,42 @@ def trial_digest(config: TrialConfig) -> str:
     return digest.hexdigest()
 
 
+def committed_differences(trial: SweepTrial) -> dict[str, tuple[object, object]]:
+    """The columns (but ``wall_s``) where the trial's row differs from the committed one."""
+    committed = read_rows(ROBUSTNESS)[trial.trial_id]
+    row = run_sweep_trial(trial)
+    return {
+        c: (committed.get(c), row[c])
+        for c in row
+        if c != "wall_s" and json.dumps(row[c]) != json.dumps(committed.get(c))
+    }
+
+
+def check_committed(n: int) -> int:
+    """Run ``n`` of :data:`COMMITTED_TRIALS`; 1 if any row differs from the committed one."""
+    every = design_trials()
+    bad = 0
+    for index in COMMITTED_TRIALS[:n]:
+        trial = every[index]
+        diff = committed_differences(trial)
+        bad += bool(diff)
+        label = f"{trial.trial_id} {trial.estimator} {trial.alpha:g}"
+        print(f"{label:<22s} {'identical' if not diff else f'DIFFERENT {diff}'}")
+    print(f"{min(n, len(COMMITTED_TRIALS)) - bad} rows identical to docs/robustness/rows.jsonl")
+    return 1 if bad else 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--save", type=Path, help="write the digests to this JSON file")
     group.add_argument("--check", type=Path, help="compare with the digests of this JSON file")
+    group.add_argument("--committed", type=int, help="compare N committed sweep rows (15 s each)")
     parser.add_argument("--seconds", type=float, default=SECONDS)
     args = parser.parse_args()
     cv2.setNumThreads(1)
+    if args.committed is not None:
+        return check_committed(args.committed)
     start = time.process_time()
     digests = {name: trial_digest(cfg) for name, cfg in trial_configs(args.seconds).items()}
     print(f"{len(digests)} trials of {args.seconds:g} s in {time.process_time() - start:.1f} s CPU")

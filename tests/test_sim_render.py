@@ -10,7 +10,12 @@ import pytest
 from continuum_servo.geometry import signed_angle
 from continuum_servo.kinematics import image_jacobian, tendons_from_bending
 from continuum_servo.sim import PRESETS, Environment, SimulatedCatheter, load_environment
-from continuum_servo.sim.render import _standard_normals, distort_normalized, undistort_normalized
+from continuum_servo.sim.render import (
+    _noise_parts,
+    _standard_normals,
+    distort_normalized,
+    undistort_normalized,
+)
 from continuum_servo.sim.scene import build_fixture
 
 NO_FRICTION = {"mu": 0.0, "backlash_mm": 0.0, "hysteresis_mm": 0.0}
@@ -151,6 +156,19 @@ def test_per_process_caches_give_what_a_fresh_build_gives(tmp_path: Path):
     cv2.imwrite(str(path), np.full((64, 64), 160, np.uint8))
     after = SimulatedCatheter(textured, seed=0).fixture.texture
     assert before[5, 5] == 90 and after[5, 5] == 160
+
+
+@pytest.mark.parametrize("noise_std", [0.001, 0.5, 1.0, 2.0, 2.954280940975298, 7.9, 40.0, 300.0])
+def test_noise_parts_are_numpys_clipped_rounded_noise(noise_std):
+    """The saturating conversion gives NumPy's ``clip(+-rint(s z), 0, 255)`` byte for byte,
+    ties (x.5, rounded half to even) and values beyond 255 included."""
+    ties = np.array([0.5, 1.5, 2.5, -0.5, -1.5, -2.5, 127.5, 254.5, 255.5, -255.5]) / noise_std
+    z = np.concatenate([np.random.default_rng(3).standard_normal(200_000), ties])
+    noise = np.rint(noise_std * z)
+    pos, neg = _noise_parts(z, noise_std)
+    assert pos.dtype == neg.dtype == np.uint8 and pos.shape == neg.shape == z.shape
+    assert np.array_equal(pos, np.clip(noise, 0, 255).astype(np.uint8))
+    assert np.array_equal(neg, np.clip(-noise, 0, 255).astype(np.uint8))
 
 
 def test_marker_is_off_centre_and_sized_like_the_paper_view():

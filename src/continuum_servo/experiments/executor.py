@@ -189,8 +189,10 @@ class LocalExecutor(Executor):
                             workers[conn] = proc
                             feed(conn)
                         continue
-                    yield Completed(index, value, error, attempts[index])
+                    # the worker's next item first: it runs while the caller handles
+                    # this result (a sweep appends and fsyncs its row, a few ms)
                     feed(conn)
+                    yield Completed(index, value, error, attempts[index])
             finished = True
         finally:
             self.busy_pids = ()

@@ -544,14 +544,16 @@ def run_sweep_trial(trial: SweepTrial) -> dict[str, Any]:
     The trial is the study's (:func:`~continuum_servo.experiments.study.trial_summary`
     classifies it), in the environment with the point's parameters.
     ``theta_hat_error_final_deg`` is the signed wrapped ``theta_hat - (-psi)`` on the
-    last frame.
+    last frame. The plant's true ``M`` is probed on the last probe frame only: the row
+    reads no other (:attr:`~continuum_servo.experiments.trial.Trial.last_probe_frame`).
     """
-    from continuum_servo.experiments.trial import run_trial
+    from continuum_servo.experiments.trial import Trial
 
     started = time.perf_counter()
     spec, cfg = sweep_trial_config(trial)
     env = cfg.env
-    record = run_trial(cfg)
+    run = Trial(cfg)
+    record = run.run(truth_from_frame=run.last_probe_frame)  # the row reads the last probe
     summary = trial_summary(spec, record, env.camera.fps)
     error = summary.get("theta_hat_error_final_deg")
     if error is None and summary["theta_hat_final_deg"] is not None:

@@ -425,14 +425,32 @@ class Trial:
         self.wall_s = 0.0
         self.render_s = 0.0
 
+    @property
+    def last_probe_frame(self) -> int:
+        """The last frame on which the plant's ``M`` is probed (0 without probes).
+
+        The probe at frame ``k`` reads the plant's state and changes nothing
+        (:func:`~continuum_servo.sim.truth.probe_true_matrix` steps a copy), so a trial
+        that needs only the final truth (a sweep's row) can probe from here on alone.
+        """
+        every = self.config.truth_every_frames
+        return (self.n_frames - 1) // every * every if every else 0
+
     def run(
-        self, on_frame: FrameCallback | None = None, *, stop: Callable[[], bool] | None = None
+        self,
+        on_frame: FrameCallback | None = None,
+        *,
+        stop: Callable[[], bool] | None = None,
+        truth_from_frame: int = 0,
     ) -> TrialRecord:
         """Run every period (see :func:`run_trial`); returns :meth:`record`.
 
         ``stop()`` (e.g. :func:`continuum_servo.signals.stop_on_signals`'s) is asked after
         each period's ``on_frame``: True ends the trial there, at a period boundary, so
         that the record and whatever ``on_frame`` wrote hold the same periods.
+        ``truth_from_frame`` skips the probes of the true ``M`` before that frame (their
+        rows hold NaN, and no signal of the loop changes): :attr:`last_probe_frame` keeps
+        only the last probe, which is all that the summary's final truth reads.
         """
         sim, clock = self.sim, time.perf_counter
         q = np.zeros(self.env.section.n_tendons)
@@ -448,7 +466,7 @@ class Trial:
                 _patch_truth(self.target, sim)
                 if isinstance(self.target, SequenceTarget):  # the truth follows the task
                     sim.sim.set_target_marker(self.target.index_at(step.t_s))
-                if every and k % every == 0:
+                if every and k % every == 0 and k >= truth_from_frame:
                     jac = self.loop.controller.jacobian.matrix(q, step.target_px)
                     true_m = probe_true_matrix(sim.sim, jac)
                 truth = FrameTruth(
