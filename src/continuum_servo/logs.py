@@ -106,6 +106,10 @@ class FrameTruth:
     true_matrix : ndarray, shape (2, 2), or None
         The plant's small-signal ``M`` from the latest probe
         (:func:`continuum_servo.sim.truth.probe_true_matrix`), None if never probed.
+    true_polar : (float, float, float), optional
+        :func:`~continuum_servo.geometry.polar_parts` of ``true_matrix``, when the
+        caller computed them once for the probe (a trial's frames share one probe for a
+        second); None: :func:`step_row` computes them.
     """
 
     true_roll_rad: float
@@ -113,6 +117,7 @@ class FrameTruth:
     q_motor_mm: NDArray[np.float64]
     faults: str = ""
     true_matrix: NDArray[np.float64] | None = None
+    true_polar: tuple[float, float, float] | None = None
 
 
 def _finite(value: float | None) -> float | None:
@@ -190,7 +195,8 @@ def _true_polar(truth: FrameTruth | None) -> dict[str, float | None]:
     """``true_rotation_deg``, ``true_scale``, ``true_anisotropy`` of the probed ``M``."""
     if truth is None or truth.true_matrix is None:
         return dict.fromkeys(TRUTH_COLUMNS)
-    phi, scale, aniso = polar_parts(truth.true_matrix)
+    polar = truth.true_polar
+    phi, scale, aniso = polar_parts(truth.true_matrix) if polar is None else polar
     return {
         "true_rotation_deg": math.degrees(phi),
         "true_scale": _finite(scale),
@@ -208,6 +214,8 @@ def finite_or_none(value: Any) -> Any:
 
 
 def _cell(value: Any) -> str:
+    if value.__class__ is float:  # most cells: the general path's verdict, sooner
+        return f"{value:.6g}" if math.isfinite(value) else ""
     value = finite_or_none(value)
     if value is None:
         return ""

@@ -45,7 +45,7 @@ from continuum_servo.experiments.fields import (
     TargetText,
     Task,
 )
-from continuum_servo.geometry import polar_parts, wrap_angle
+from continuum_servo.geometry import all_finite, polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
@@ -460,6 +460,7 @@ class Trial:
             self.render_s += clock() - start
             every = self.config.truth_every_frames
             true_m: NDArray[np.float64] | None = None
+            true_polar: tuple[float, float, float] | None = None
             for k in range(self.n_frames):
                 step = self.loop.step(sim.t_s, delivery, q)
                 q = step.q_setpoint_mm
@@ -469,12 +470,18 @@ class Trial:
                 if every and k % every == 0 and k >= truth_from_frame:
                     jac = self.loop.controller.jacobian.matrix(q, step.target_px)
                     true_m = probe_true_matrix(sim.sim, jac)
+                    # once per probe, not once per logged frame (step_row reads them);
+                    # a non-finite M is left to step_row, as before
+                    true_polar = None
+                    if true_m is not None and all_finite(true_m):
+                        true_polar = polar_parts(true_m)
                 truth = FrameTruth(
                     true_roll_rad=sim.true_roll_rad,
                     true_target_px=sim.target_px(),
                     q_motor_mm=np.asarray(sim.q_motor_mm, dtype=np.float64),  # a copy already
                     faults="+".join(sim.active),
                     true_matrix=true_m,
+                    true_polar=true_polar,
                 )
                 # kept without its frame: a 70 s trial's frames would hold 320 MB (960 in
                 # colour), and the fresh pages of each new frame cost the kernel time
