@@ -24,6 +24,8 @@ digests against which the suite checks the same.
 :func:`~continuum_servo.experiments.sweep.run_sweep_trial`, as a sweep worker does, and
 compares each row with the committed ``docs/robustness/rows.jsonl`` in every column but
 ``wall_s``: the check that the committed sweep is still what the code computes.
+``--folder DIR`` compares every row of a sweep run into ``DIR`` (``continuum-servo sweep
+docs/robustness/robustness.toml --max-trials N --out DIR``) with the committed one.
 """
 
 from __future__ import annotations
@@ -149,17 +151,36 @@ def check_committed(n: int) -> int:
     return 1 if bad else 0
 
 
+def check_folder(folder: Path) -> int:
+    """Compare every row of a sweep folder's ``rows.jsonl`` with the committed one."""
+    committed = read_rows(ROBUSTNESS)
+    rows = read_rows(folder)
+    differ = [
+        trial_id
+        for trial_id, row in rows.items()
+        if {k: v for k, v in row.items() if k != "wall_s"}
+        != {k: v for k, v in committed.get(trial_id, {}).items() if k != "wall_s"}
+    ]
+    for trial_id in differ[:10]:
+        print(f"{trial_id} DIFFERENT")
+    print(f"{len(rows) - len(differ)} of {len(rows)} rows identical to docs/robustness/rows.jsonl")
+    return 1 if differ or not rows else 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--save", type=Path, help="write the digests to this JSON file")
     group.add_argument("--check", type=Path, help="compare with the digests of this JSON file")
     group.add_argument("--committed", type=int, help="compare N committed sweep rows (15 s each)")
+    group.add_argument("--folder", type=Path, help="compare a sweep folder's rows with docs'")
     parser.add_argument("--seconds", type=float, default=SECONDS)
     args = parser.parse_args()
     cv2.setNumThreads(1)
     if args.committed is not None:
         return check_committed(args.committed)
+    if args.folder is not None:
+        return check_folder(args.folder)
     start = time.process_time()
     digests = {name: trial_digest(cfg) for name, cfg in trial_configs(args.seconds).items()}
     print(f"{len(digests)} trials of {args.seconds:g} s in {time.process_time() - start:.1f} s CPU")
