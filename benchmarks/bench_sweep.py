@@ -12,7 +12,11 @@ turn) three ways:
   saves;
 - through a local Ray with one CPU (wall time over the in-process one).
 
-On a shared machine the wall times include the others' load; the CPU times do not.
+On a shared machine the wall times include the others' load; the CPU times do not
+fully either (a loaded machine's caches stretch them by 10 % and more). Measured
+figures, and what each speed-up of a sweep trial saved: docs/robustness.md ("Wall
+time"); ``benchmarks/bit_identity.py --committed`` checks that the rows stay the
+committed ones.
 """
 
 from __future__ import annotations
