@@ -8,6 +8,8 @@ the frames actually run (so a shorter ``--seconds`` gives a comparable ratio). P
   imports, the worker pool, summaries, figures) and its frames per second;
 - where it went: start-up (interpreter and imports, up to the study's first line),
   trials (net of summaries), summaries, figures, and the rest (the command's report);
+- the slowest trial (its wall time and ms per frame against the others': a trial that
+  diverges searches the whole frame for its lost marker on every frame);
 - the ratio of the trials' wall time to ``frames x floor per frame / cores``, the
   floor being the cv2 calls of a frame replayed on a trial's own frames
   (``benchmarks/floor.py``, measured here in the same run, OpenCV single-threaded as in
@@ -92,6 +94,10 @@ def main() -> None:
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         ended = time.time()
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        per_trial = [
+            json.loads(path.read_text(encoding="utf-8"))
+            for path in sorted(Path(out, "trials").glob("*.json"))
+        ]
     cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     wall = ended - started
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("PHASES ")]
@@ -120,6 +126,15 @@ def main() -> None:
         f"{ideal:.1f} s; trials / that = {ph['trials'] / ideal:.2f}, wall / that = "
         f"{wall / ideal:.2f}"
     )
+    if per_trial:  # the slowest trial (a diverged one searches the whole frame each frame)
+        per_trial.sort(key=lambda t: -float(t["wall_s"]))
+        slow, others = per_trial[0], per_trial[1:]
+        rest_ms = [1e3 * float(t["wall_s"]) / max(int(t["frames"]), 1) for t in others]
+        print(
+            f"  slowest trial {slow['id']} ({slow['outcome']}): {float(slow['wall_s']):.1f} s, "
+            f"{1e3 * float(slow['wall_s']) / max(int(slow['frames']), 1):.2f} ms/frame wall; "
+            f"the others {min(rest_ms, default=0):.2f} to {max(rest_ms, default=0):.2f}"
+        )
     print(
         f"CPU time {cpu:.1f} s (workers included), {1e3 * cpu / frames:.2f} ms per frame; "
         f"floor {floor_cpu:.2f} ms/frame in CPU time: CPU / (frames x floor) = "
