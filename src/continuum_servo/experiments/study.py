@@ -409,7 +409,11 @@ def run_study(
 
 @contextmanager
 def _progress(show: bool, total_frames: int, n_trials: int) -> Iterator[Callable[[int], None]]:
-    """A rich progress bar over frames; yields ``advance(n_frames)``."""
+    """A rich progress bar over frames; yields ``advance(n_frames)``.
+
+    Redrawn twice a second: at rich's default ten a second, drawing it in a terminal took
+    1.9 % of a core (0.5 % at two), CPU that the trials beside it on a 2-core machine share.
+    """
     if not show:
         yield lambda n: None
         return
@@ -430,6 +434,7 @@ def _progress(show: bool, total_frames: int, n_trials: int) -> Iterator[Callable
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         transient=False,
+        refresh_per_second=2,
     ) as bar:
         task = bar.add_task("frames", total=total_frames)
         yield lambda n: bar.advance(task, n)
