@@ -4,8 +4,11 @@ Run: ``python benchmarks/bench_sweep.py [N]``. Runs N (default 4) trials of 15 s
 committed sweep's design (docs/robustness/robustness.toml, its estimator variants in
 turn) three ways:
 
-- in this process: the CPU seconds per trial, and the wall time that 1,000 trials would
-  take on 2 idle cores (CPU per trial x 1000 / 2: a projection from CPU time);
+- in this process, OpenCV single-threaded as in the workers: the CPU seconds per trial,
+  and the wall time that 1,000 trials would take on 2 idle cores (CPU per trial x 1000 /
+  2: a projection from CPU time; before session 6 this ran with OpenCV's own threads,
+  whose CPU, 3.26 s a trial against 1.55 in the worker at 03:42 UTC, made the projection
+  twice too long);
 - through the local executor with one worker, twice on the same executor: the first call
   starts the worker (spawn, imports, per-process caches), the second reuses it; the
   worker's CPU time (psutil) per trial in each call gives the start-up cost that reuse
@@ -25,6 +28,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import psutil
 
 from continuum_servo.experiments.executor import LocalExecutor, RayExecutor
@@ -51,6 +55,7 @@ def _worker_cpu(ex: LocalExecutor) -> float:
 
 
 def main(n: int = 4) -> None:
+    cv2.setNumThreads(1)  # as in the workers (executor._pipe_worker)
     design = SweepDesign.model_validate(design_from_file(DESIGN))
     every = sweep_trials(design)
     trials = every[:: max(1, len(every) // n)][:n]
