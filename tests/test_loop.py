@@ -96,3 +96,23 @@ def test_controller_needs_an_explicit_centre():
     cam = PinholeCamera(200, 100)
     ctrl = ServoController(ControllerConfig(), jac, make_estimator("none"), camera=cam)
     np.testing.assert_array_equal(ctrl.centre_px, [99.5, 49.5])
+
+
+def test_the_gate_hands_the_trackers_contrast_on():
+    """An accepted grey frame's Admission carries the contrast that the tracker's texture
+    check computes itself (the same rows, the same number); a colour frame's does not."""
+    from continuum_servo.safety import SafetyMonitor
+    from continuum_servo.vision import FeatureTracker, texture_stats
+
+    env = load_environment("one-bend")
+    sim = SimulatedCatheter(env, seed=4)
+    monitor = SafetyMonitor()
+    grey = [sim.reset(seed=4)] + [sim.step(np.full(4, 0.01 * k)) for k in range(1, 4)]
+    handed, own = FeatureTracker(), FeatureTracker()
+    for k, frame in enumerate(grey):
+        verdict = monitor.admit(k / 30.0, (k / 30.0, frame))
+        assert verdict.accepted and verdict.contrast == texture_stats(frame)[0]
+        a, b = handed.update(frame, contrast=verdict.contrast), own.update(frame)
+        assert a.valid == b.valid and np.array_equal(a.flow, b.flow)
+    colour = np.repeat(grey[-1][..., None], 3, axis=2)
+    assert SafetyMonitor().admit(0.0, (0.0, colour)).contrast is None

@@ -331,7 +331,8 @@ class ServoLoop:
             if hold is None:
                 fix = self.target.locate(frame, t_s)  # type: ignore[arg-type]
             t_fix = clock()
-            motion = self.tracker.update(frame)  # type: ignore[arg-type]
+            # the gate's contrast of the same rows: the tracker's texture check needs it
+            motion = self.tracker.update(frame, contrast=verdict.contrast)  # type: ignore[arg-type]
         t_track = clock()
         if motion is not None and hold is None:
             out = self.controller.step(fix.px, motion, q_now_mm)

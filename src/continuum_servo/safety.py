@@ -48,6 +48,7 @@ from pydantic import Field
 
 from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControlOutput, ServoController
+from continuum_servo.vision.image import CONTRAST_ROW_STRIDE
 
 __all__ = [
     "Admission",
@@ -72,7 +73,6 @@ GateReason = Literal[
 
 # Every 4th row: the statistics cost some 20 us on a 400 x 380 frame and still average
 # over ~38 000 pixels.
-_ROW_STRIDE = 4
 _DIGEST_ROW_STRIDE = 8
 
 
@@ -117,6 +117,8 @@ class FrameGate:
         """Forget the accepted frames (shape, timestamps, contents)."""
         self._shape: tuple[int, ...] | None = None
         self._last_timestamp_s = -math.inf
+        # the last accepted grey frame's intensity std on every CONTRAST_ROW_STRIDE-th row
+        self.contrast: float | None = None
         self._recent: deque[tuple[int, NDArray[np.uint8]]] = deque(
             maxlen=self.config.duplicate_window
         )
@@ -154,9 +156,12 @@ class FrameGate:
             return "non_finite"
         if t <= self._last_timestamp_s:
             return "out_of_order"
-        exposure = _exposure_reason(frame, self.config)
+        exposure, contrast = _exposure_reason(frame, self.config)
         if exposure is not None:
             return exposure
+        # a grey frame's contrast is the tracker's too (the same rows); a colour frame's
+        # rows were converted here, so the tracker takes its own
+        accepted_contrast = contrast if frame.ndim == 2 else None
         frame = np.ascontiguousarray(frame)
         # A digest of every 8th row finds the candidates (a sixth of a whole frame's crc32);
         # the full comparison decides, so the verdict is exact.
@@ -166,6 +171,7 @@ class FrameGate:
                 return "duplicate_frame"
         self._shape = frame.shape
         self._last_timestamp_s = t
+        self.contrast = accepted_contrast
         recent = self._recent
         if len(recent) == recent.maxlen:  # the oldest copy's buffer takes the new one
             _, kept = recent.popleft()
@@ -176,22 +182,26 @@ class FrameGate:
         return None
 
 
-def _exposure_reason(frame: NDArray[np.uint8], config: SafetyConfig) -> GateReason | None:
-    """``saturated_frame`` or ``blank_frame`` from every 4th row, None if exposed."""
-    rows = frame[::_ROW_STRIDE]
+def _exposure_reason(
+    frame: NDArray[np.uint8], config: SafetyConfig
+) -> tuple[GateReason | None, float]:
+    """``saturated_frame`` or ``blank_frame`` from every 4th row, None if exposed; and the
+    intensity std of those rows (:data:`~continuum_servo.vision.image.CONTRAST_ROW_STRIDE`)."""
+    rows = frame[::CONTRAST_ROW_STRIDE]
     if rows.ndim == 3:
         rows = cv2.cvtColor(np.ascontiguousarray(rows), cv2.COLOR_BGR2GRAY)
     mean, std = cv2.meanStdDev(rows)
     # A fraction f of the pixels at 255 makes the mean at least 255 f: below that (the
     # margin absorbs rounding) there is nothing to count.
     fraction = config.max_saturated_fraction
+    contrast = float(std[0, 0])
     if float(mean[0, 0]) >= 255.0 * fraction - 1e-6 and (
         np.count_nonzero(rows == 255) >= fraction * rows.size
     ):
-        return "saturated_frame"
-    if float(std[0, 0]) < config.min_contrast:
-        return "blank_frame"
-    return None
+        return "saturated_frame", contrast
+    if contrast < config.min_contrast:
+        return "blank_frame", contrast
+    return None, contrast
 
 
 class Watchdog:
@@ -240,11 +250,16 @@ class Admission:
         has passed, whatever the gate said).
     resumed : bool
         Accepted after the watchdog fired: the loop resets its tracker and controller.
+    contrast : float or None
+        An accepted grey frame's intensity std on every
+        :data:`~continuum_servo.vision.image.CONTRAST_ROW_STRIDE`-th row, which the gate
+        measured and the tracker's texture check needs (None otherwise).
     """
 
     accepted: bool
     reason: GateReason | Literal[""]
     resumed: bool = False
+    contrast: float | None = None
 
 
 class SafetyMonitor:
@@ -297,7 +312,7 @@ class SafetyMonitor:
             resumed = self._fired or self.watchdog.expired(now_s)
             self._fired = False
             self.watchdog.feed(now_s)
-            return Admission(True, "", resumed)
+            return Admission(True, "", resumed, self.gate.contrast)
         if self.watchdog.expired(now_s):
             self._fired = True
             reason = "watchdog"

@@ -10,11 +10,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["as_gray", "texture_stats"]
+__all__ = ["CONTRAST_ROW_STRIDE", "as_gray", "texture_stats"]
 
-# Rows sampled by texture_stats: every 4th row keeps the statistic's cost near 10 us on a
-# 400 x 380 frame while still averaging over ~38 000 horizontal neighbour pairs.
-_ROW_STRIDE = 4
+CONTRAST_ROW_STRIDE = 4
+"""Rows sampled by :func:`texture_stats` and by the safety gate's exposure check: every 4th
+row keeps the statistic's cost near 10 us on a 400 x 380 frame while still averaging over
+~38 000 horizontal neighbour pairs. The gate hands its contrast of these rows on to the
+tracker (:class:`~continuum_servo.safety.Admission`), which then does not compute it again."""
 
 
 def as_gray(frame: NDArray[np.uint8], name: str = "frame") -> NDArray[np.uint8]:
@@ -53,7 +55,7 @@ def as_gray(frame: NDArray[np.uint8], name: str = "frame") -> NDArray[np.uint8]:
     return gray
 
 
-def texture_stats(gray: NDArray[np.uint8]) -> tuple[float, float]:
+def texture_stats(gray: NDArray[np.uint8], contrast: float | None = None) -> tuple[float, float]:
     r"""Contrast and horizontal neighbour correlation of a grayscale frame.
 
     On every 4th row, with :math:`\sigma^2` the intensity variance and
@@ -72,6 +74,9 @@ def texture_stats(gray: NDArray[np.uint8]) -> tuple[float, float]:
     Parameters
     ----------
     gray : ndarray of uint8, shape (H, W)
+    contrast : float, optional
+        :math:`\sigma` of these rows when the caller has it already (``cv2.meanStdDev``
+        of ``gray[::CONTRAST_ROW_STRIDE]``, as the safety gate takes it); None computes it.
 
     Returns
     -------
@@ -81,9 +86,11 @@ def texture_stats(gray: NDArray[np.uint8]) -> tuple[float, float]:
     neighbour_correlation : float
         :math:`\rho` in [-1, 1]; 0 when the frame has no contrast.
     """
-    rows = gray[::_ROW_STRIDE]  # a strided view; OpenCV reads it without a copy
-    _, std = cv2.meanStdDev(rows)
-    sigma = float(std[0, 0])
+    rows = gray[::CONTRAST_ROW_STRIDE]  # a strided view; OpenCV reads it without a copy
+    if contrast is None:
+        _, std = cv2.meanStdDev(rows)
+        contrast = float(std[0, 0])
+    sigma = float(contrast)
     if sigma <= 0.0:
         return 0.0, 0.0
     n_pairs = rows.shape[0] * (rows.shape[1] - 1)

@@ -182,7 +182,13 @@ class FeatureTracker:
         return self._ids.copy()
 
     # -- per frame ------------------------------------------------------------------------
-    def update(self, frame: NDArray[np.uint8], exclude: Exclusion | None = None) -> ImageMotion:
+    def update(
+        self,
+        frame: NDArray[np.uint8],
+        exclude: Exclusion | None = None,
+        *,
+        contrast: float | None = None,
+    ) -> ImageMotion:
         """Track into ``frame`` and measure the image motion since the previous frame.
 
         Parameters
@@ -192,6 +198,11 @@ class FeatureTracker:
         exclude : ndarray, shape (H, W), or sequence of (centre_px, radius_px), optional
             Regions where no new corners are detected (e.g. the target marker): a mask
             whose nonzero pixels are excluded, or circles ``((x, y), r)`` in px.
+        contrast : float, optional
+            The grey frame's intensity std on every
+            :data:`~continuum_servo.vision.image.CONTRAST_ROW_STRIDE`-th row, when the
+            caller measured it (the safety gate's :class:`~continuum_servo.safety.
+            Admission`); None: the tracker measures it (:func:`texture_stats`).
 
         Returns
         -------
@@ -209,7 +220,7 @@ class FeatureTracker:
             raise ValueError(f"frame shape changed from {self._prev.shape} to {gray.shape}")
         self.n_frames += 1
         c = self.config
-        contrast, rho = texture_stats(gray)
+        contrast, rho = texture_stats(gray, contrast)
         if contrast < c.min_contrast:
             self.reset()
             return invalid_motion(f"low contrast ({contrast:.1f} grey levels): blank or saturated")
