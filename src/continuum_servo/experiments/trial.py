@@ -45,7 +45,7 @@ from continuum_servo.experiments.fields import (
     TargetText,
     Task,
 )
-from continuum_servo.geometry import polar_parts, wrap_angle
+from continuum_servo.geometry import all_finite, polar_parts, wrap_angle
 from continuum_servo.hardware.rig import controller_for
 from continuum_servo.jacobians import BroydenJacobian, JacobianProvider, ModelJacobian
 from continuum_servo.kinematics import image_jacobian
@@ -425,14 +425,32 @@ class Trial:
         self.wall_s = 0.0
         self.render_s = 0.0
 
+    @property
+    def last_probe_frame(self) -> int:
+        """The last frame on which the plant's ``M`` is probed (0 without probes).
+
+        The probe at frame ``k`` reads the plant's state and changes nothing
+        (:func:`~continuum_servo.sim.truth.probe_true_matrix` steps a copy), so a trial
+        that needs only the final truth (a sweep's row) can probe from here on alone.
+        """
+        every = self.config.truth_every_frames
+        return (self.n_frames - 1) // every * every if every else 0
+
     def run(
-        self, on_frame: FrameCallback | None = None, *, stop: Callable[[], bool] | None = None
+        self,
+        on_frame: FrameCallback | None = None,
+        *,
+        stop: Callable[[], bool] | None = None,
+        truth_from_frame: int = 0,
     ) -> TrialRecord:
         """Run every period (see :func:`run_trial`); returns :meth:`record`.
 
         ``stop()`` (e.g. :func:`continuum_servo.signals.stop_on_signals`'s) is asked after
         each period's ``on_frame``: True ends the trial there, at a period boundary, so
         that the record and whatever ``on_frame`` wrote hold the same periods.
+        ``truth_from_frame`` skips the probes of the true ``M`` before that frame (their
+        rows hold NaN, and no signal of the loop changes): :attr:`last_probe_frame` keeps
+        only the last probe, which is all that the summary's final truth reads.
         """
         sim, clock = self.sim, time.perf_counter
         q = np.zeros(self.env.section.n_tendons)
@@ -442,21 +460,28 @@ class Trial:
             self.render_s += clock() - start
             every = self.config.truth_every_frames
             true_m: NDArray[np.float64] | None = None
+            true_polar: tuple[float, float, float] | None = None
             for k in range(self.n_frames):
                 step = self.loop.step(sim.t_s, delivery, q)
                 q = step.q_setpoint_mm
                 _patch_truth(self.target, sim)
                 if isinstance(self.target, SequenceTarget):  # the truth follows the task
                     sim.sim.set_target_marker(self.target.index_at(step.t_s))
-                if every and k % every == 0:
+                if every and k % every == 0 and k >= truth_from_frame:
                     jac = self.loop.controller.jacobian.matrix(q, step.target_px)
                     true_m = probe_true_matrix(sim.sim, jac)
+                    # once per probe, not once per logged frame (step_row reads them);
+                    # a non-finite M is left to step_row, as before
+                    true_polar = None
+                    if true_m is not None and all_finite(true_m):
+                        true_polar = polar_parts(true_m)
                 truth = FrameTruth(
                     true_roll_rad=sim.true_roll_rad,
                     true_target_px=sim.target_px(),
                     q_motor_mm=np.asarray(sim.q_motor_mm, dtype=np.float64),  # a copy already
                     faults="+".join(sim.active),
                     true_matrix=true_m,
+                    true_polar=true_polar,
                 )
                 # kept without its frame: a 70 s trial's frames would hold 320 MB (960 in
                 # colour), and the fresh pages of each new frame cost the kernel time
