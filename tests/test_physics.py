@@ -24,6 +24,7 @@ from continuum_servo.sim.physics.rod import (
 from continuum_servo.sim.physics.tube import closest_on_tube
 
 DATA = Path(__file__).parent / "data"
+WHIP_M_S = 0.2  # ramped pull to the limits: 0.069 m/s at most; the same step unramped, 1.9
 
 
 def _physics(env_name: str, **physics: object):
@@ -261,6 +262,21 @@ def test_coil_routing_is_at_rest_after_the_settle():
     assert worst < 1e-3  # m/s: the settle's last creep, no chatter
 
 
+def _fastest_node_m_s(plant: PhysicsPlant, target, *, rate_limit_mm_s: float, tau_s: float):
+    """The largest node speed over 0.4 s toward ``target`` with these motors, from a copy."""
+    import copy
+
+    twin = copy.copy(plant)
+    twin.state = tuple(a.copy() for a in plant.state)
+    twin.rate_limit_mm_s, twin.motor_tau_s = rate_limit_mm_s, tau_s
+    twin.reset()
+    fastest = 0.0
+    for _ in range(10 * 12):
+        twin.substep(twin.clip_setpoint(target), 1 / 300)
+        fastest = max(fastest, float(np.linalg.norm(twin.state[1], axis=0).max()))
+    return fastest
+
+
 def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     plant = one_bend_plant
     plant.reset()
@@ -273,6 +289,8 @@ def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
         q_prev = plant.q_motor_mm.copy()
         fastest = max(fastest, float(np.linalg.norm(plant.state[1], axis=0).max()))
     assert fastest < WHIP_M_S
+    # (The bound can fail: the same step set-point without the motors' ramp whips the tip.)
+    assert _fastest_node_m_s(plant, target, rate_limit_mm_s=1e6, tau_s=0.0) > WHIP_M_S
     x = plant.state[0]
     model = plant.model
     gap = model.params[mech.P_GAP]
@@ -444,14 +462,14 @@ def test_plant_physics_checks_its_input_before_any_trial(command: str, tmp_path,
             str(out),
         ],
         "fake-robot": ["fake-robot", "--listen", "127.0.0.1:0", *env, "--seconds", "1"],
-        "snapshot": ["snapshot", *env, "--out", str(out / "view.png")],
+        "snapshot": ["snapshot", *env, "--out", str(tmp_path / "view.png")],
     }[command]
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--plant", "physics"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bends.0.radius_mm" in err[0]
-    written = [p for p in out.rglob("*") if p.suffix in (".csv", ".jsonl", ".png")]
+    written = [p for p in tmp_path.rglob("*") if p.suffix in (".csv", ".jsonl", ".png")]
     assert written == []
     # The effect model takes the same file.
     assert load_environment(toml).with_plant("effects").bends[0].radius_mm == 2.0
@@ -474,7 +492,7 @@ def test_run_with_plant_physics_closes_the_loop_one_frame_per_step(tmp_path):
     (trial,) = (out / "trials").glob("*.csv")
     with trial.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 16  # frame 0 and 15 steps of 1/30 s
-    np.testing.assert_allclose([float(r["t_s"]) for r in rows], np.arange(16) / 30, atol=1e-6)
+    assert len(rows) == 15  # 0.5 s: frame 0 and 14 steps of 1/30 s
+    np.testing.assert_allclose([float(r["t_s"]) for r in rows], np.arange(15) / 30, atol=1e-6)
     assert max(abs(float(r["q1_motor_mm"])) for r in rows) > 0.01
     assert float(rows[0]["true_roll_deg"]) == pytest.approx(60.0, abs=0.5)  # the mount's
