@@ -144,8 +144,9 @@ def _noise_parts(
 
     ``clip(rint(s z), 0, 255)`` and ``clip(-rint(s z), 0, 255)`` in one saturating
     conversion each: OpenCV rounds the product ``z s`` half to even, as ``np.rint`` does,
-    and ``rint(-x) = -rint(x)``, so the parts are the same bytes at a quarter of NumPy's
-    cost (the construction's largest share, once per trial).
+    and ``rint(-x) = -rint(x)``, so the parts are the same bytes for about a tenth of
+    NumPy's CPU time (1.2 against 13.8 ms for a grey pool of 8 frames of 400 x 380: the
+    largest share of a renderer's construction, once per trial).
     """
     s = float(noise_std)
     pos = cv2.multiply(z, s, dtype=cv2.CV_8U).reshape(-1)
