@@ -43,7 +43,7 @@ from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import Field, FiniteFloat, model_validator
+from pydantic import Field, FiniteFloat, field_validator, model_validator
 
 from continuum_servo.config import FrozenModel, model_from_mapping
 from continuum_servo.errors import InputError
@@ -216,6 +216,19 @@ class MeasurementWindow:
         Dithered pairs per dither measurement.
     settle_px : float
         Commanded travel skipped after a reversal, px.
+    take_up_widths_px : tuple of float
+        Candidate dead-band widths of the take-up model (:class:`PlayModel`).
+    dither_fit : {"flow", "position"}
+        ``flow``: the sums above, over per-frame commands and flows. ``position``: the
+        same map fitted between the summed command and the summed flow since the
+        measurement's first frame, ``P_k = m D_k + b + delta k`` (an offset and a drift
+        beside it, which take up the loop's own slow motion), so that the tip's
+        jitter, white in position, is not differenced into every frame's flow at twice
+        its variance while the dither's flow is ``2 pi / N`` of its excursion (at the
+        dither's ``E* = 0.5`` px the flow's fit has no signal above its own noise on the
+        presets). The pairs handed on carry ``B`` as the positions' command scatter
+        after the offset and the drift, and ``sigma^2`` as the positions' residual
+        variance (``2 n - 8`` degrees of freedom).
     """
 
     def __init__(
@@ -225,8 +238,10 @@ class MeasurementWindow:
         settle_px: float = 0.0,
         *,
         take_up_widths_px: tuple[float, ...] = (),
+        dither_fit: Literal["flow", "position"] = "flow",
     ) -> None:
         self.frames = frames
+        self.dither_fit = dither_fit
         self.dither_frames = dither_frames
         self.settle_px = settle_px
         self._since_reversal_px = 0.0
@@ -253,8 +268,12 @@ class MeasurementWindow:
         self._vv = 0.0
         self._d_travel = 0.0
         self._nd = 0
+        self._d_pos: list[NDArray[np.float64]] = []  # position fit: (D_k, P_k) per frame
+        self._d_cum = np.zeros(4)
 
     def _close_dither(self) -> list[WindowPair]:
+        if self.dither_fit == "position":
+            return self._close_dither_positions()
         b_vals, b_vecs = np.linalg.eigh(self._b)
         pairs = []
         if b_vals[0] > 1e-9 * b_vals[1] and np.all(np.isfinite(self._a)):
@@ -266,6 +285,37 @@ class MeasurementWindow:
             for b_i, e_i in zip(b_vals, b_vecs.T, strict=True):
                 c = math.sqrt(b_i) * e_i
                 pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain, noise))
+        self._clear_dither()
+        return pairs
+
+    def _close_dither_positions(self) -> list[WindowPair]:
+        """Close a dither measurement fitted on positions (``dither_fit="position"``)."""
+        pairs = []
+        n = len(self._d_pos)
+        rows = np.array(self._d_pos)
+        if n >= 6 and np.all(np.isfinite(rows)):
+            k = np.arange(n, dtype=np.float64)
+            x = np.column_stack([rows[:, :2], np.ones(n), k - k.mean()])
+            y = rows[:, 2:]
+            xtx = x.T @ x
+            try:
+                cov = np.linalg.inv(xtx)
+            except np.linalg.LinAlgError:
+                self._clear_dither()
+                return pairs
+            coef = cov @ (x.T @ y)
+            resid = y - x @ coef
+            m = coef[:2].T
+            b = np.linalg.inv(cov[:2, :2])  # the commands' scatter after offset and drift
+            b = 0.5 * (b + b.T)
+            b_vals, b_vecs = np.linalg.eigh(b)
+            if b_vals[0] > 1e-9 * b_vals[1] and np.all(np.isfinite(m)):
+                share = self._d_travel / 2.0
+                gain = math.sqrt(abs(float(np.linalg.det(m))))
+                noise = float(np.sum(resid**2)) / max(2 * n - 8, 1)
+                for b_i, e_i in zip(b_vals, b_vecs.T, strict=True):
+                    c = math.sqrt(b_i) * e_i
+                    pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain, noise))
         self._clear_dither()
         return pairs
 
@@ -311,6 +361,9 @@ class MeasurementWindow:
             self._vv += float(flow_px @ flow_px)
             self._d_travel += travel
             self._nd += 1
+            if self.dither_fit == "position":
+                self._d_cum = self._d_cum + np.concatenate([command_px, flow_px])
+                self._d_pos.append(self._d_cum)
             if self._nd >= self.dither_frames:
                 closed += self._close_dither()
             return closed
@@ -383,6 +436,9 @@ class CorrectionParams(FrozenModel):
         Run the :class:`~continuum_servo.excitation.Dither` near the target.
     dither : DitherParams
         Its parameters (on the command line ``dither.period_frames=...``).
+    dither_fit : {"flow", "position"}
+        How a circle dither's measurement is fitted (:class:`MeasurementWindow`):
+        ``flow`` (``vector``, ``affine``) or ``position`` (``auto``'s default).
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
@@ -399,6 +455,7 @@ class CorrectionParams(FrozenModel):
     scale_max: float = Field(2.5, gt=0.0, allow_inf_nan=False)
     excitation: bool = True
     dither: DitherParams = DitherParams()
+    dither_fit: Literal["flow", "position"] = "flow"
 
     @model_validator(mode="after")
     def _scale_bounds(self) -> CorrectionParams:
@@ -627,6 +684,7 @@ class CorrectionEstimator(ABC):
             2 * p.dither.period_frames,
             p.settle_px,
             take_up_widths_px=p.take_up_widths_px,
+            dither_fit=p.dither_fit,
         )
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
@@ -881,6 +939,11 @@ class AffineEstimator(CorrectionEstimator):
         return True
 
 
+AUTO_RELEASE_NOISE_FACTOR = 1.5
+"""``auto``'s :attr:`DitherParams.release_noise_factor`: half the engaging factor, well
+below the excursion ``E*`` that the dither's amplitude loop holds."""
+
+
 class AutoParams(CorrectionParams):
     """Parameters of :class:`AutoEstimator` (initial values; it tunes its own noises).
 
@@ -960,6 +1023,16 @@ class AutoParams(CorrectionParams):
     take_up_widths_px: tuple[WidthPx, ...] = Field(TAKE_UP_WIDTHS_PX, max_length=32)
     take_up_noise_deg: float | None = Field(20.0, gt=0.0, le=180.0, allow_inf_nan=False)
     move_noise_floor_deg: float = Field(5.0, ge=0.0, le=90.0)
+    dither: DitherParams = DitherParams(release_noise_factor=AUTO_RELEASE_NOISE_FACTOR)
+    dither_fit: Literal["flow", "position"] = "position"
+
+    @field_validator("dither", mode="before")
+    @classmethod
+    def _dither_release(cls, value: object) -> object:
+        """A ``dither`` given as fields keeps ``auto``'s release unless it names one."""
+        if isinstance(value, dict) and "release_noise_factor" not in value:
+            return {**value, "release_noise_factor": AUTO_RELEASE_NOISE_FACTOR}
+        return value
 
     @model_validator(mode="after")
     def _q_bounds(self) -> AutoParams:

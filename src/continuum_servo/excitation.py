@@ -74,6 +74,14 @@ class DitherParams(FrozenModel):
         :attr:`Dither.engaged` needs each axis's excursion to clear this many times the
         lock-in's noise floor over a measurement's two cycles (``square``: this many
         times the noise of its hold-averaged excursion).
+    release_noise_factor : float or None
+        ``circle``: once engaged, :attr:`Dither.engaged` stays true until an axis's
+        excursion falls below this many times the noise floor (or below ``E* / 3``);
+        None: no hysteresis, the test is ``engage_noise_factor``'s alone. The amplitude
+        loop holds each excursion at ``E*``, which is only 1.1 to 1.6 times
+        ``engage_noise_factor``'s floor on the presets (lock-in noise 0.12 to 0.28 px):
+        without a lower release the test reads the amplitude loop's own regulation
+        noise and flickers.
     shape : {"circle", "square"}
         ``circle``: the ellipse above. ``square``: the offset visits the corners
         ``(+-A_x, +-A_y)`` of a rectangle in turn, one axis flipping at a time, and holds
@@ -105,6 +113,7 @@ class DitherParams(FrozenModel):
     step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
     engage_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
+    release_noise_factor: float | None = Field(None, ge=0.0, le=100.0)
     shape: Literal["circle", "square"] = "circle"
     settle_frames: int = Field(4, ge=0, le=1000)
     max_step_px: float = Field(20.0, gt=0.0, allow_inf_nan=False)
@@ -117,6 +126,9 @@ class DitherParams(FrozenModel):
         start = self.min_px if self.start_px is None else self.start_px
         if not self.min_px <= start <= self.max_px:
             raise ValueError("need min_px <= start_px <= max_px")
+        release = self.release_noise_factor
+        if release is not None and release > self.engage_noise_factor:
+            raise ValueError("need release_noise_factor <= engage_noise_factor")
         if self.shape == "square" and self.settle_frames + 2 > self.period_frames // 4:
             raise ValueError("need settle_frames + 2 <= period_frames / 4 for shape 'square'")
         return self
@@ -148,6 +160,7 @@ class Dither:
         self.last_axis_excursion_px: NDArray[np.float64] | None = None
         self.last_noise_px: float | None = None
         self._recent: list[tuple[NDArray[np.float64], float]] = []
+        self._circle_engaged = False
         self.active = False
         self._offset = np.zeros(2)
         self._cycle = 0
@@ -174,15 +187,25 @@ class Dither:
         (``sigma`` the rms of a cycle's path about its line and fundamental: the
         jitter): below that it is tracking noise, and a dither measurement of a circle
         that one pair's dead band still swallows is a noisy, biased line, not a map.
+        With ``release_noise_factor``, once true it stays true until an axis falls
+        below that factor's floor (or ``E* / 3``); it is decided once per cycle
+        (:meth:`_end_cycle`).
         """
         if self.params.shape == "square":
             return self._square_engaged
+        return self._circle_engaged
+
+    def _engagement(self) -> bool:
+        """The circle's engagement after a cycle (see :attr:`engaged`)."""
         if len(self._recent) < 2:
             return False
+        prm = self.params
         e = np.mean([r[0] for r in self._recent], axis=0)
         noise = float(np.mean([r[1] for r in self._recent])) / math.sqrt(2.0)
-        floor = self.params.engage_noise_factor * noise
-        return bool(np.min(e) >= max(self.params.target_px / 3.0, floor))
+        factor = prm.engage_noise_factor
+        if self._circle_engaged and prm.release_noise_factor is not None:
+            factor = prm.release_noise_factor
+        return bool(np.min(e) >= max(prm.target_px / 3.0, factor * noise))
 
     def _start_cycle(self) -> None:
         self._k = 0
@@ -450,6 +473,7 @@ class Dither:
             gains = np.linalg.norm(self._matrix, axis=0)
             self.last_axis_excursion_px = np.abs(b) * gains
             self._recent = [*self._recent[-1:], (self.last_axis_excursion_px, self.last_noise_px)]
+            self._circle_engaged = self._engagement()
             self.amplitude_px = np.array(
                 [
                     self._adapted(float(a), float(e), float(g))
