@@ -14,7 +14,7 @@ from continuum_servo.sim import SimulatedCatheter, load_environment
 pytest.importorskip("numba", reason="the physics plant needs the physics extra (numba)")
 
 from continuum_servo.sim.physics import mechanics as mech
-from continuum_servo.sim.physics.plant import PhysicsPlant
+from continuum_servo.sim.physics.plant import PhysicsPlant, build_rod_model
 from continuum_servo.sim.physics.rod import (
     RodArrays,
     dynamic_update,
@@ -24,6 +24,7 @@ from continuum_servo.sim.physics.rod import (
 from continuum_servo.sim.physics.tube import closest_on_tube
 
 DATA = Path(__file__).parent / "data"
+WHIP_M_S = 0.2  # ramped pull to the limits: 0.069 m/s at most; the same step unramped, 1.9
 
 
 def _physics(env_name: str, **physics: object):
@@ -122,12 +123,20 @@ def _tendon_state(model, x, q, t_motor: float, tension_n: float):
     )  # fmt: skip
 
 
-def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
+@pytest.fixture(scope="module")
+def one_bend_coil_plant() -> PhysicsPlant:
+    return PhysicsPlant(_physics("one-bend", tendon_routing="coil"))
+
+
+@pytest.mark.parametrize("routing", ["lumen", "coil"])
+def test_monotonic_pull_obeys_the_capstan_law(routing: str, request: pytest.FixtureRequest):
     # The rod settled in one bend and held still; every tendon loaded from slack to 1 N at
     # the motor, slowly (50 steps), with friction springs stiff enough that the stretch
     # carries every point past its pre-sliding distance (gross slip everywhere): each
-    # point slips toward the motor at the capstan ratio.
-    plant = one_bend_plant
+    # point slips toward the motor at the capstan ratio. In coil routing the sheath's
+    # wrap (the shaft's 90 deg) acts at its end, on the section's base node.
+    name = "one_bend_plant" if routing == "lumen" else "one_bend_coil_plant"
+    plant: PhysicsPlant = request.getfixturevalue(name)
     plant.reset()
     model = plant.model
     x, q = plant.state[0], plant.state[2]
@@ -154,6 +163,10 @@ def test_monotonic_pull_obeys_the_capstan_law(one_bend_plant: PhysicsPlant):
     for i in range(n_t):
         wrap = par[mech.P_W0] + turns[i]
         assert seg_t[i, -1] == pytest.approx(math.exp(-par[mech.P_MU_T] * wrap), rel=1e-9)
+    if routing == "coil":  # the sheath's 90 deg, and its end takes the sheath's side
+        assert turns.min() > math.radians(90.0)
+        np.testing.assert_allclose(forces.sum(axis=1), 0.0, atol=1e-9)
+        return
     # The bend costs the tendons on its inside and outside alike: 110 deg of wrap or more.
     assert seg_t[:, -1].max() < math.exp(-0.2 * math.radians(110.0))
     # The loads on the rod are internal to it but for the motor's pull on the entry.
@@ -249,12 +262,35 @@ def test_coil_routing_is_at_rest_after_the_settle():
     assert worst < 1e-3  # m/s: the settle's last creep, no chatter
 
 
+def _fastest_node_m_s(plant: PhysicsPlant, target, *, rate_limit_mm_s: float, tau_s: float):
+    """The largest node speed over 0.4 s toward ``target`` with these motors, from a copy."""
+    import copy
+
+    twin = copy.copy(plant)
+    twin.state = tuple(a.copy() for a in plant.state)
+    twin.rate_limit_mm_s, twin.motor_tau_s = rate_limit_mm_s, tau_s
+    twin.reset()
+    fastest = 0.0
+    for _ in range(10 * 12):
+        twin.substep(twin.clip_setpoint(target), 1 / 300)
+        fastest = max(fastest, float(np.linalg.norm(twin.state[1], axis=0).max()))
+    return fastest
+
+
 def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     plant = one_bend_plant
     plant.reset()
     target = np.array([1.0, 0.6, -1.0, -0.6])
+    q_prev, fastest = plant.q_motor_mm.copy(), 0.0
     for _ in range(10 * 12):  # 0.4 s: the motors reach the limit at 4 mm/s
         plant.substep(plant.clip_setpoint(target), 1 / 300)
+        # The step set-point is ramped (rate limit), so the tip never whips.
+        assert np.abs(plant.q_motor_mm - q_prev).max() <= plant.rate_limit_mm_s / 300 + 1e-12
+        q_prev = plant.q_motor_mm.copy()
+        fastest = max(fastest, float(np.linalg.norm(plant.state[1], axis=0).max()))
+    assert fastest < WHIP_M_S
+    # (The bound can fail: the same step set-point without the motors' ramp whips the tip.)
+    assert _fastest_node_m_s(plant, target, rate_limit_mm_s=1e6, tau_s=0.0) > WHIP_M_S
     x = plant.state[0]
     model = plant.model
     gap = model.params[mech.P_GAP]
@@ -268,6 +304,21 @@ def test_rod_stays_in_the_bore_while_pulled(one_bend_plant: PhysicsPlant):
     assert worst < 0.1 * gap  # at most 40 um into the 3.0 mm bore's wall
     assert plant.bending_rad @ plant.bending_rad > 0.3**2  # and it did bend
     plant.reset()
+
+
+@pytest.mark.parametrize("dt_s", [1.35e-5, 1.4e-5, 1e-5, 1 / 300 / 250])
+def test_a_frame_integrates_exactly_one_frame_of_rod_time(dt_s: float):
+    # The rod's step is the largest one not above physics.dt_s that divides the motor
+    # sub-step: 1 / (30 fps x 10 sub-steps) = 3.333 ms is 247 steps of 13.495 us at the
+    # default 13.5 us (round(3.333 ms / 13.5 us) steps of 13.5 us would integrate 3.3345).
+    env = _physics("no-bend")
+    env = env.model_copy(update={"physics": env.physics.model_copy(update={"dt_s": dt_s})})
+    model = build_rod_model(env)
+    sub_s = 1.0 / (env.camera.fps * env.robot.substeps)
+    steps = sub_s / model.dt_s
+    assert model.dt_s <= dt_s and steps == pytest.approx(round(steps), abs=1e-9)
+    assert round(steps) == math.ceil(sub_s / dt_s - 1e-9)
+    assert model.params[mech.P_DT] == model.dt_s
 
 
 def test_same_seed_same_frames():
@@ -296,6 +347,40 @@ def test_bad_physics_input_names_the_field(update: dict, field: str):
     env = env.model_copy(update={"physics": env.physics.model_copy(update=update)})
     with pytest.raises(InputError, match=f"field '{field}"):
         env.with_plant("physics")
+
+
+def test_a_section_of_fewer_than_11_elements_is_refused(tmp_path):
+    # Fewer elements in the 20 mm section make the tendons bowstring between their lumen
+    # points (issue 17): the file is refused, naming the field.
+    toml = tmp_path / "coarse.toml"
+    toml.write_text("[physics]\nsection_elements = 10\n")
+    with pytest.raises(InputError, match=r"physics\.section_elements") as exc:
+        load_environment(toml)
+    assert "\n" not in str(exc.value)
+    toml.write_text("[physics]\nsection_elements = 11\n")
+    assert load_environment(toml).physics.section_elements == 11
+
+
+@pytest.mark.parametrize(("shaft", "factor"), [("polymer", 1.0), ("braided", 10.0), (4.5, 4.5)])
+def test_shaft_sets_the_proximal_twist_spring(shaft: str | float, factor: float):
+    # The straight proximal shaft's torsional spring is factor G J / L_p (docs/physics.md).
+    env = _physics("one-bend", shaft=shaft)
+    model = build_rod_model(env)
+    cfg = env.physics
+    radius = 0.5e-3 * cfg.shaft_diameter_mm
+    g = cfg.shaft_modulus_mpa * 1e6 / (2 * (1 + cfg.poisson))
+    l_p = 1e-3 * (cfg.catheter_length_mm - cfg.modelled_length_mm)
+    expected = factor * g * math.pi * radius**4 / 2 / l_p
+    assert model.params[mech.P_K_TW] == pytest.approx(expected, rel=1e-12)
+    # ... and the modelled shaft in the tube twists as stiffly; the section does not.
+    # (Couples on the Voronoi domains between elements k and k + 1: n_shaft - 1 of them
+    # inside the shaft, one across its end.)
+    polymer = build_rod_model(_physics("one-bend")).rod.bend
+    n = model.n_shaft
+    scaled = factor * polymer[2, : n - 1]
+    np.testing.assert_allclose(model.rod.bend[2, : n - 1], scaled, rtol=1e-12)
+    np.testing.assert_array_equal(model.rod.bend[2, n:], polymer[2, n:])
+    np.testing.assert_array_equal(model.rod.bend[:2], polymer[:2])
 
 
 def test_cli_rejects_a_tube_tighter_than_the_bore(tmp_path, capsys):
@@ -349,3 +434,65 @@ def test_run_rejects_an_unknown_plant(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--plant" in err[0]
+
+
+@pytest.mark.parametrize("command", ["run", "reproduce", "sweep", "fake-robot", "snapshot"])
+def test_plant_physics_checks_its_input_before_any_trial(command: str, tmp_path, capsys):
+    # A bend tighter than the bore is fine for the effect model and impossible for the rod:
+    # every command that takes --plant refuses it in one line naming the field, exit 2,
+    # before a trial (or a server, or a frame) starts.
+    from continuum_servo.cli import main
+
+    toml = tmp_path / "tight.toml"
+    toml.write_text("[[bends]]\nangle_deg = 90\nradius_mm = 2\n")
+    out = tmp_path / "out"
+    env, once = ["--env", str(toml)], ["--seconds", "1", "--no-progress"]
+    argv = {
+        "run": ["run", *env, *once, "--out", str(out)],
+        "reproduce": ["reproduce", *env, *once, "--jobs", "1", "--out", str(out)],
+        "sweep": [
+            "sweep",
+            *env,
+            *once,
+            "--param",
+            "roll_deg=0,60",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+        ],
+        "fake-robot": ["fake-robot", "--listen", "127.0.0.1:0", *env, "--seconds", "1"],
+        "snapshot": ["snapshot", *env, "--out", str(tmp_path / "view.png")],
+    }[command]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--plant", "physics"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bends.0.radius_mm" in err[0]
+    written = [p for p in tmp_path.rglob("*") if p.suffix in (".csv", ".jsonl", ".png")]
+    assert written == []
+    # The effect model takes the same file.
+    assert load_environment(toml).with_plant("effects").bends[0].radius_mm == 2.0
+
+
+def test_run_with_plant_physics_closes_the_loop_one_frame_per_step(tmp_path):
+    # `run --plant physics`: the servo on the rod, one row per camera frame at exactly
+    # k / 30 s of simulated time, the tendons moved by the controller.
+    import csv
+    import json
+
+    from continuum_servo.cli import main
+
+    out = tmp_path / "run"
+    argv = ["run", "--env", "one-bend", "--plant", "physics", "--seconds", "0.5"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--no-progress", "--out", str(out)])
+    assert exc.value.code == 0
+    assert json.loads((out / "study.json").read_text())["plant"] == "physics"
+    (trial,) = (out / "trials").glob("*.csv")
+    with trial.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 15  # 0.5 s: frame 0 and 14 steps of 1/30 s
+    np.testing.assert_allclose([float(r["t_s"]) for r in rows], np.arange(15) / 30, atol=1e-6)
+    assert max(abs(float(r["q1_motor_mm"])) for r in rows) > 0.01
+    assert float(rows[0]["true_roll_deg"]) == pytest.approx(60.0, abs=0.5)  # the mount's
