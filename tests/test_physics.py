@@ -128,13 +128,17 @@ def one_bend_coil_plant() -> PhysicsPlant:
     return PhysicsPlant(_physics("one-bend", tendon_routing="coil"))
 
 
-@pytest.mark.parametrize("routing", ["lumen", "coil"])
-def test_monotonic_pull_obeys_the_capstan_law(routing: str, request: pytest.FixtureRequest):
+@pytest.mark.parametrize(("routing", "stick"), [("lumen", 1e9), ("coil", 1e9), ("lumen", None)])
+def test_monotonic_pull_obeys_the_capstan_law(
+    routing: str, stick: float | None, request: pytest.FixtureRequest
+):
     # The rod settled in one bend and held still; every tendon loaded from slack to 1 N at
     # the motor, slowly (50 steps), with friction springs stiff enough that the stretch
     # carries every point past its pre-sliding distance (gross slip everywhere): each
     # point slips toward the motor at the capstan ratio. In coil routing the sheath's
-    # wrap (the shaft's 90 deg) acts at its end, on the section's base node.
+    # wrap (the shaft's 90 deg) acts at its end, on the section's base node. At the
+    # default k_s (2e6, None here) the lumen tendons do so too: that is why it is the
+    # default (at session 5's 1e5 the tip kept 0.90 of the tension for the law's 0.68).
     name = "one_bend_plant" if routing == "lumen" else "one_bend_coil_plant"
     plant: PhysicsPlant = request.getfixturevalue(name)
     plant.reset()
@@ -144,7 +148,8 @@ def test_monotonic_pull_obeys_the_capstan_law(routing: str, request: pytest.Fixt
     tens = _tendon_state(model, x, q, 0.0, 0.0)
     par = model.params.copy()
     par[mech.P_TENSION_CONTROL] = 1.0
-    par[mech.P_K_STICK] = 1e9  # N/m per metre: pre-sliding distances of nanometres
+    if stick is not None:
+        par[mech.P_K_STICK] = stick  # N/m per metre: pre-sliding distances of nanometres
     forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
     work = mech.tendon_workspace(n_t, q.shape[2], model.first, tens[1].shape[1])
     for k in range(50):
