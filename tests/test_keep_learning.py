@@ -130,3 +130,22 @@ def test_auto_follows_a_creeping_roll_at_the_set_point(seed):
     # the roll moved 14 deg after 60 s; the estimate moved with it
     assert abs(math.degrees(wrap_angle(est.theta_hat_rad - theta0))) > 7.0
     assert abs(errors[-1]) < 7.0
+
+
+def test_fitted_dither_columns_read_the_maps_polar_rotation():
+    # a dither map shrunk 5:1 along one command axis by its dead band, rotated 0.7 rad,
+    # measured with unequal amplitudes: the pairs handed on read R(0.7) exactly
+    from continuum_servo.correction import WindowPair
+
+    m_d = 0.05 * rotation_matrix(0.7) @ np.diag([1.0, 0.2])
+    est = make_estimator("auto", dither_columns="fitted")
+    pairs = [
+        WindowPair(c, m_d @ c, 10.0, True, 30, 0.02, 0.1)
+        for c in (np.array([40.0, 0.0]), np.array([0.0, 9.0]))
+    ]
+    out = est._dither_directions(pairs)
+    assert len(out) == 2 and all(w.dithered for w in out)
+    ratio = sum(complex(*w.command_px).conjugate() * complex(*w.flow_px) for w in out)
+    assert np.angle(ratio) == pytest.approx(0.7, abs=1e-12)
+    total = sum(float(w.command_px @ w.command_px) for w in out)
+    assert total == pytest.approx(40.0**2 + 9.0**2)

@@ -439,6 +439,10 @@ class CorrectionParams(FrozenModel):
     dither_fit : {"flow", "position"}
         How a circle dither's measurement is fitted (:class:`MeasurementWindow`):
         ``flow`` (``vector``, ``affine``) or ``position`` (``auto``'s default).
+    dither_columns : {"model", "fitted"}
+        ``model`` (default): a dither map's column lengths taken from ``M_hat``
+        (:meth:`CorrectionEstimator._dither_directions`); ``fitted``: the map as fitted,
+        its polar rotation read (:meth:`CorrectionEstimator._fitted_dither_pairs`).
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
@@ -456,6 +460,7 @@ class CorrectionParams(FrozenModel):
     excitation: bool = True
     dither: DitherParams = DitherParams()
     dither_fit: Literal["flow", "position"] = "flow"
+    dither_columns: Literal["model", "fitted"] = "model"
 
     @model_validator(mode="after")
     def _scale_bounds(self) -> CorrectionParams:
@@ -660,6 +665,9 @@ class CorrectionEstimator(ABC):
         v = np.array([w.flow_px for w in dither]).T
         with np.errstate(all="ignore"):
             m_d = v @ np.linalg.pinv(c)
+        if self.params.dither_columns == "fitted":
+            return moves + self._fitted_dither_pairs(m_d, dither)
+        with np.errstate(all="ignore"):
             norms = np.linalg.norm(m_d, axis=0)
             shape = np.linalg.norm(self.matrix, axis=0) / max(self.scale, 1e-300)
             m = m_d * (dither[0].gain * shape / norms)
@@ -670,6 +678,29 @@ class CorrectionEstimator(ABC):
                 w.command_px, m @ w.command_px, w.travel_px, True, w.frames, w.gain, w.noise_px2
             )
             for w in dither
+        ]
+
+    @staticmethod
+    def _fitted_dither_pairs(
+        m_d: NDArray[np.float64], dither: list[WindowPair]
+    ) -> list[WindowPair]:
+        r"""The dither's fitted map as it is (``dither_columns="fitted"``), as two pairs.
+
+        ``C_j = sqrt(|C_1|^2 + |C_2|^2) / sqrt 2 e_j`` along the command axes, ``V_j =
+        M_d C_j``: the same total command scatter, weighed equally per axis, so that a
+        Procrustes ratio of the two reads the polar rotation of ``M_d`` (for a 2 x 2
+        map the angle of ``(m_11 + m_22) + i (m_21 - m_12)``), whatever the dead bands
+        made of its column lengths. A map that is not finite or is zero is dropped.
+        """
+        if not (np.all(np.isfinite(m_d)) and np.any(m_d)):
+            return []
+        size = math.sqrt(sum(float(w.command_px @ w.command_px) for w in dither) / 2.0)
+        first = dither[0]
+        return [
+            WindowPair(c, m_d @ c, w.travel_px, True, w.frames, first.gain, first.noise_px2)
+            for c, w in zip(
+                (size * np.array([1.0, 0.0]), size * np.array([0.0, 1.0])), dither, strict=True
+            )
         ]
 
     @abstractmethod
