@@ -21,15 +21,13 @@ the committed ``docs/robustness/rows.jsonl`` (trial 000000, its full 15 s).
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmark_module import load_benchmark
 from continuum_servo.experiments.trial import Trial
 
-ROOT = Path(__file__).resolve().parent.parent
 SECONDS = 2.0
 
 EXPECTED = {
@@ -50,17 +48,7 @@ EXPECTED = {
 }
 
 
-def _digest_module():
-    spec = importlib.util.spec_from_file_location(
-        "bit_identity", ROOT / "benchmarks" / "bit_identity.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-BIT = _digest_module()
+BIT = load_benchmark("bit_identity")
 CONFIGS = BIT.trial_configs(SECONDS)
 
 

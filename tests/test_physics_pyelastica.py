@@ -11,28 +11,15 @@ take some 25 s of CPU to compile in a fresh process.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _reference_module():
-    spec = importlib.util.spec_from_file_location(
-        "pyelastica_reference", ROOT / "benchmarks" / "pyelastica_reference.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from benchmark_module import load_benchmark
 
 
 def test_live_pyelastica_reproduces_the_stored_reference():
     pytest.importorskip("elastica", reason="PyElastica is the reference (extra physics)")
-    ref = _reference_module()
+    ref = load_benchmark("pyelastica_reference")
     stored = np.load(ref.OUT)
     inputs = {key: stored[key] for key in ref.INPUTS}
     for key, value in ref.INPUTS.items():  # the stored run is the documented one
