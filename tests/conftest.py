@@ -21,15 +21,32 @@ by default it would order them by their number of tests). The groups that take l
 are collected first, so that they start at once and the many short ones fill in at the
 end (longest first), instead of one long group starting last while the other worker
 idles.
+
+Some groups mostly wait: the Ray group on Ray's daemons and workers, the real-time
+servos of ``test_hardware_processes.py`` and ``test_hardware_dynamixel.py`` on the clock
+(:data:`WAITING_FILES`). On a worker of their own they wait beside the CPU-bound tests
+instead of in their place: ``-n auto`` starts one worker more than xdist would (one a
+core); the last worker runs the waiting groups first and then any, the others never run
+them. The others also run at a lower priority (``nice`` :data:`CPU_WORKER_NICE`, which
+acts between the processes of one session), so that the real-time servos, which need a
+fraction of a core but need it on time, are not starved by the suite's own CPU-bound
+tests. With fewer than three workers (``-n 2``, say) the groups are scheduled as plain
+``loadgroup`` does and no worker is niced.
 """
 
 from __future__ import annotations
 
+import os
+
 import pytest
+from xdist.scheduler import LoadGroupScheduling
 
 RAY_FILES = frozenset({"test_executor.py", "test_executor_cluster.py"})
 BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.py"})
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
+# The groups that mostly wait (module doc): the Ray group and the real-time servos.
+WAITING_FILES = RAY_FILES | {"test_hardware_processes.py", "test_hardware_dynamixel.py"}
+CPU_WORKER_NICE = 5
 # Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
 # measured on the shared machine. The physics kernels compile for 30-40 s on a fresh
 # clone; the Ray group is mostly Ray starting up and shutting down. The files not named
@@ -79,3 +96,75 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
     items.sort(key=_rank)  # stable: a file's tests keep their order
+
+
+def _waits(scope: str) -> bool:
+    """Whether an xdist scope (a group name, or an ungrouped test's node id) mostly waits."""
+    if scope == "ray":
+        return True
+    return scope.split("::", 1)[0].rsplit("/", 1)[-1] in WAITING_FILES
+
+
+class WaitingApartScheduling(LoadGroupScheduling):
+    """``loadgroup`` with the waiting groups on the last worker (module doc).
+
+    Each worker takes the first group in collection order (longest first) that it may
+    run: the last worker a waiting one while any is left, then any; the others only
+    groups that do not wait, and they stop when none is left. Should the last worker
+    be gone (crashed), any worker takes any group.
+    """
+
+    def _apart(self, node) -> bool:
+        return node.gateway.id == f"gw{self.numnodes - 1}"
+
+    def _eligible(self, node) -> str | None:
+        if not any(self._apart(n) for n in self.nodes):
+            return next(iter(self.workqueue))
+        if self._apart(node):
+            waiting = [scope for scope in self.workqueue if _waits(scope)]
+            return waiting[0] if waiting else next(iter(self.workqueue))
+        return next((scope for scope in self.workqueue if not _waits(scope)), None)
+
+    def _assign_work_unit(self, node) -> None:
+        scope = self._eligible(node)
+        assert scope is not None
+        self.workqueue.move_to_end(scope, last=False)  # the base class pops the first
+        super()._assign_work_unit(node)
+
+    def _reschedule(self, node) -> None:
+        if (
+            self.workqueue
+            and not node.shutting_down
+            and node in self.registered_collections
+            and self._eligible(node) is None
+        ):
+            # Only waiting groups are left, the last worker's. A worker runs its last
+            # test once it knows no next one comes: tell it now.
+            node.shutdown()
+            return
+        super()._reschedule(node)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_xdist_auto_num_workers(config: pytest.Config):
+    """``-n auto``: xdist's count (one a core) and one worker for the waiting groups."""
+    workers = yield
+    return workers + 1
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log):
+    """The ``loadgroup`` schedule with three workers or more: waiting groups apart."""
+    if config.getvalue("dist") != "loadgroup":
+        return None
+    scheduler = WaitingApartScheduling(config, log)
+    return scheduler if scheduler.numnodes >= 3 else None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """On the workers that do not run the waiting groups: a lower priority (module doc)."""
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is None or not getattr(config.option, "loadgroup", False):
+        return  # not an xdist worker, or not the loadgroup schedule (a worker's dist is "no")
+    count = int(workerinput["workercount"])
+    if count >= 3 and workerinput["workerid"] != f"gw{count - 1}":
+        os.nice(CPU_WORKER_NICE)
