@@ -38,7 +38,7 @@ from __future__ import annotations
 import cmath
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
@@ -107,6 +107,12 @@ class WindowPair:
     taken_up : bool
         A window of moves made while a command axis was crossing its dead band
         (:class:`PlayModel`): its motion is shrunk and bent.
+    engaged_px : ndarray, shape (2,), or None
+        The part of ``C`` that left the dead bands (:class:`PlayModel`).
+    angle_rad, angle_var_rad2 : float or None
+        A dither measurement fitted with its lag (``dither_fit="position_lag"``,
+        :func:`dither_direction_angle`): the rotation its columns' directions read and
+        its variance, rad and rad^2; None otherwise.
     """
 
     command_px: NDArray[np.float64]
@@ -118,6 +124,78 @@ class WindowPair:
     noise_px2: float = 0.0
     taken_up: bool = False
     engaged_px: NDArray[np.float64] | None = None
+    angle_rad: float | None = None
+    angle_var_rad2: float | None = None
+
+
+def dither_direction_angle(
+    in_phase: NDArray[np.float64],
+    in_phase_var: NDArray[np.float64],
+    quadrature: NDArray[np.float64] | None = None,
+    quadrature_var: NDArray[np.float64] | None = None,
+) -> tuple[float, float] | None:
+    r"""The rotation read from a dither map's columns' directions, with its variance.
+
+    Per command axis ``j`` (a tendon pair) the tip answers the dither along one image
+    direction, the plant's column ``M e_j``: the pair's dead band and the motors' lag
+    shrink and delay its response, they do not turn it. The in-phase column ``m_j``
+    of the fit (and, if given, the lag's column ``q_j``, whose sign is minus the
+    direction for a lag) lies along it, so the direction is the principal axis
+
+    .. math:: u_j = \operatorname{argmax}_{|u| = 1}\;
+              \frac{(u^\top m_j)^2}{\sigma_{m,j}^2} + \frac{(u^\top q_j)^2}{\sigma_{q,j}^2}
+
+    (``m_j`` itself without ``q_j``), oriented along ``m_j / sigma_m - q_j / sigma_q``,
+    and axis ``j``'s angle is ``a_j = arg u_j - j pi / 2``. Its information is the
+    debiased signal-to-noise :math:`P_j = |m_j|^2 / \sigma_{m,j}^2 + |q_j|^2 /
+    \sigma_{q,j}^2 - n_j` (``n_j`` = 2 or 4: the noise's own share), and the angle is
+    the circular mean :math:`\arg \sum_j P_j e^{i a_j}`, variance :math:`1 / \sum_j
+    P_j`: the axis whose dead band lets more through decides, and the column lengths,
+    which are the dead bands' and not the plant's, do not enter.
+
+    Parameters
+    ----------
+    in_phase : ndarray, shape (2, 2)
+        Columns ``m_j``, px of tip per px of command.
+    in_phase_var : ndarray, shape (2,)
+        Variance per component of each ``m_j``.
+    quadrature : ndarray, shape (2, 2), optional
+        Columns ``q_j`` in the same units (the lag's coefficients times ``2 pi / N``).
+    quadrature_var : ndarray, shape (2,), optional
+        Variance per component of each ``q_j``.
+
+    Returns
+    -------
+    tuple of float or None
+        ``(angle_rad, variance_rad2)``; None where no column has signal above its noise
+        or a value is not finite.
+    """
+    angles, infos = [], []
+    for j in range(2):
+        m_j, v_m = in_phase[:, j], float(in_phase_var[j])
+        if quadrature is None or quadrature_var is None:
+            q_j, v_q = np.zeros(2), 1.0
+        else:
+            q_j, v_q = quadrature[:, j], float(quadrature_var[j])
+        if not (v_m > 0.0 and v_q > 0.0):
+            return None
+        scatter = np.outer(m_j, m_j) / v_m + np.outer(q_j, q_j) / v_q
+        if not np.all(np.isfinite(scatter)):
+            return None
+        u = np.linalg.eigh(scatter)[1][:, 1]
+        if float(u @ m_j) / math.sqrt(v_m) - float(u @ q_j) / math.sqrt(v_q) < 0.0:
+            u = -u
+        own_noise = 2.0 if quadrature is None else 4.0
+        info = float(m_j @ m_j) / v_m + float(q_j @ q_j) / v_q - own_noise
+        if info > 0.0:
+            angles.append(math.atan2(u[1], u[0]) - 0.5 * math.pi * j)
+            infos.append(info)
+    if not infos:
+        return None
+    z = sum(w * cmath.exp(1j * a) for w, a in zip(infos, angles, strict=True))
+    if z == 0:
+        return None
+    return float(wrap_angle(cmath.phase(z))), 1.0 / sum(infos)
 
 
 class PlayModel:
@@ -228,7 +306,14 @@ class MeasurementWindow:
         dither's ``E* = 0.5`` px the flow's fit has no signal above its own noise on the
         presets). The pairs handed on carry ``B`` as the positions' command scatter
         after the offset and the drift, and ``sigma^2`` as the positions' residual
-        variance (``2 n - 8`` degrees of freedom).
+        variance (``2 n - 8`` degrees of freedom). ``position_lag``: the per-frame
+        command ``c_k`` beside them, ``P_k = m D_k + Q c_k + b + delta k``, so the lag
+        of the tip behind the command (the motors' and the dead band's) is fitted, not
+        left in ``m``; the pairs then also carry the angle of ``m``'s columns'
+        directions (:func:`dither_direction_angle`) and its variance (``2 n - 12``
+        degrees of freedom).
+    dither_quadrature : bool
+        ``position_lag``: read the directions from ``Q`` as well as ``m``.
     """
 
     def __init__(
@@ -238,9 +323,11 @@ class MeasurementWindow:
         settle_px: float = 0.0,
         *,
         take_up_widths_px: tuple[float, ...] = (),
-        dither_fit: Literal["flow", "position"] = "flow",
+        dither_fit: Literal["flow", "position", "position_lag"] = "flow",
+        dither_quadrature: bool = False,
     ) -> None:
         self.frames = frames
+        self.dither_quadrature = dither_quadrature
         self.dither_fit = dither_fit
         self.dither_frames = dither_frames
         self.settle_px = settle_px
@@ -272,7 +359,7 @@ class MeasurementWindow:
         self._d_cum = np.zeros(4)
 
     def _close_dither(self) -> list[WindowPair]:
-        if self.dither_fit == "position":
+        if self.dither_fit != "flow":
             return self._close_dither_positions()
         b_vals, b_vecs = np.linalg.eigh(self._b)
         pairs = []
@@ -293,9 +380,12 @@ class MeasurementWindow:
         pairs = []
         n = len(self._d_pos)
         rows = np.array(self._d_pos)
-        if n >= 6 and np.all(np.isfinite(rows)):
+        lag = self.dither_fit == "position_lag"
+        if n >= (12 if lag else 6) and np.all(np.isfinite(rows)):
             k = np.arange(n, dtype=np.float64)
-            x = np.column_stack([rows[:, :2], np.ones(n), k - k.mean()])
+            d = rows[:, :2]
+            lag_cols = [np.diff(d, axis=0, prepend=np.zeros((1, 2)))] if lag else []
+            x = np.column_stack([d, *lag_cols, np.ones(n), k - k.mean()])
             y = rows[:, 2:]
             xtx = x.T @ x
             try:
@@ -312,10 +402,25 @@ class MeasurementWindow:
             if b_vals[0] > 1e-9 * b_vals[1] and np.all(np.isfinite(m)):
                 share = self._d_travel / 2.0
                 gain = math.sqrt(abs(float(np.linalg.det(m))))
-                noise = float(np.sum(resid**2)) / max(2 * n - 8, 1)
+                noise = float(np.sum(resid**2)) / max(2 * n - 2 * x.shape[1], 1)
+                angle: tuple[float, float] | None = None
+                if lag:
+                    kappa = 2.0 * math.pi / max(self.dither_frames // 2, 1)
+                    angle = dither_direction_angle(
+                        m,
+                        noise * np.diag(cov)[:2],
+                        kappa * coef[2:4].T if self.dither_quadrature else None,
+                        noise * kappa**2 * np.diag(cov)[2:4],
+                    )
+                    if angle is None:
+                        self._clear_dither()
+                        return pairs
                 for b_i, e_i in zip(b_vals, b_vecs.T, strict=True):
                     c = math.sqrt(b_i) * e_i
-                    pairs.append(WindowPair(c, m @ c, share, True, self._nd // 2, gain, noise))
+                    pair = WindowPair(c, m @ c, share, True, self._nd // 2, gain, noise)
+                    if angle is not None:
+                        pair = replace(pair, angle_rad=angle[0], angle_var_rad2=angle[1])
+                    pairs.append(pair)
         self._clear_dither()
         return pairs
 
@@ -361,7 +466,7 @@ class MeasurementWindow:
             self._vv += float(flow_px @ flow_px)
             self._d_travel += travel
             self._nd += 1
-            if self.dither_fit == "position":
+            if self.dither_fit != "flow":
                 self._d_cum = self._d_cum + np.concatenate([command_px, flow_px])
                 self._d_pos.append(self._d_cum)
             if self._nd >= self.dither_frames:
@@ -436,9 +541,15 @@ class CorrectionParams(FrozenModel):
         Run the :class:`~continuum_servo.excitation.Dither` near the target.
     dither : DitherParams
         Its parameters (on the command line ``dither.period_frames=...``).
-    dither_fit : {"flow", "position"}
+    dither_fit : {"flow", "position", "position_lag"}
         How a circle dither's measurement is fitted (:class:`MeasurementWindow`):
-        ``flow`` (``vector``, ``affine``) or ``position`` (``auto``'s default).
+        ``flow`` (``vector``, ``affine``), ``position``, or ``position_lag``
+        (``auto``'s default): on positions with the per-frame command beside them, the
+        angle read from the columns' directions (:func:`dither_direction_angle`).
+    dither_quadrature : bool
+        ``position_lag``: read the directions from the lagging part of the response as
+        well (False, the default: measured 11 to 25 deg off the probe on one command
+        axis of the bent presets, docs/method.md).
     dither_columns : {"model", "fitted"}
         ``model`` (default): a dither map's column lengths taken from ``M_hat``
         (:meth:`CorrectionEstimator._dither_directions`); ``fitted``: the map as fitted,
@@ -459,7 +570,8 @@ class CorrectionParams(FrozenModel):
     scale_max: float = Field(2.5, gt=0.0, allow_inf_nan=False)
     excitation: bool = True
     dither: DitherParams = DitherParams()
-    dither_fit: Literal["flow", "position"] = "flow"
+    dither_fit: Literal["flow", "position", "position_lag"] = "flow"
+    dither_quadrature: bool = False
     dither_columns: Literal["model", "fitted"] = "model"
 
     @model_validator(mode="after")
@@ -661,6 +773,8 @@ class CorrectionEstimator(ABC):
         moves = [w for w in pairs if not w.dithered]
         if len(dither) != 2:
             return moves
+        if dither[0].angle_rad is not None:
+            return pairs  # read from its columns' directions already
         c = np.array([w.command_px for w in dither]).T
         v = np.array([w.flow_px for w in dither]).T
         with np.errstate(all="ignore"):
@@ -716,6 +830,7 @@ class CorrectionEstimator(ABC):
             p.settle_px,
             take_up_widths_px=p.take_up_widths_px,
             dither_fit=p.dither_fit,
+            dither_quadrature=p.dither_quadrature,
         )
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
@@ -973,6 +1088,9 @@ class AffineEstimator(CorrectionEstimator):
 AUTO_RELEASE_NOISE_FACTOR = 1.5
 """``auto``'s :attr:`DitherParams.release_noise_factor`: half the engaging factor, well
 below the excursion ``E*`` that the dither's amplitude loop holds."""
+AUTO_ADAPT_CYCLES = 2
+"""``auto``'s :attr:`DitherParams.adapt_cycles`: the amplitudes held over the two cycles of
+each dither measurement (docs/method.md, "Why the circle's measurements were biased")."""
 
 
 class AutoParams(CorrectionParams):
@@ -1011,7 +1129,25 @@ class AutoParams(CorrectionParams):
     dither_gate : float or None
         A dither measurement whose innovation exceeds this many standard deviations of
         ``p^- + R`` is not fused (an outlier: the approach's tail read as the dither's
-        response); None (default): no gate.
+        response, or one of the few 30 to 90 deg off that no-bend's fits make); 3 by
+        default (None: no gate).
+    dither_q_max_per_frame : float or None
+        Upper bound of the dither measurements' tuned process noise, rad^2 per frame
+        (1e-6: a random walk of 2.4 deg a minute; None: ``q_max_per_frame``). A steady
+        creep is the rate's (``rate_p0_rad_per_frame``), so the whiteness test, which
+        reads a measurement bias that persists as a drift, cannot raise the gain of
+        measurements noisy by 5 to 15 deg each above what averages them.
+    rate_p0_rad_per_frame : float or None
+        Prior standard deviation of the roll's rate ``omega``, rad per frame (0.25 deg/s
+        at 30 fps); None: no rate state, the random walk alone (as before session 7).
+        ``omega`` is fused from every window but the take-up's (:meth:`AutoEstimator.
+        _correct_angle`) and carries the angle between windows
+        (:meth:`AutoEstimator._advance`).
+    rate_q_per_frame : float
+        Process noise of the rate, rad^2 per frame^3: its standard deviation grows by
+        0.06 deg/s a minute (a creep's rate changes slowly).
+    rate_max_rad_per_frame : float
+        Bound on ``|omega|`` (2 deg/s at 30 fps).
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).
@@ -1046,23 +1182,38 @@ class AutoParams(CorrectionParams):
     memory: int = Field(50, ge=2, le=100_000)
     q_step: float = Field(0.5, gt=0.0, le=10.0)
     dither_noise: Literal["fit", "matched"] = "fit"
-    dither_gate: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    dither_gate: float | None = Field(3.0, gt=0.0, allow_inf_nan=False)
     dither_q0_per_frame: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    dither_q_max_per_frame: float | None = Field(1e-6, gt=0.0, allow_inf_nan=False)
     gain_measure: Literal["projection", "length"] = "projection"
     angle_weight: Literal["predicted", "measured"] = "predicted"
     min_gain: float = Field(0.2, ge=0.0, le=1.0)
     take_up_widths_px: tuple[WidthPx, ...] = Field(TAKE_UP_WIDTHS_PX, max_length=32)
     take_up_noise_deg: float | None = Field(20.0, gt=0.0, le=180.0, allow_inf_nan=False)
     move_noise_floor_deg: float = Field(5.0, ge=0.0, le=90.0)
-    dither: DitherParams = DitherParams(release_noise_factor=AUTO_RELEASE_NOISE_FACTOR)
-    dither_fit: Literal["flow", "position"] = "position"
+    rate_p0_rad_per_frame: float | None = Field(
+        math.radians(0.25) / 30.0, gt=0.0, le=0.1, allow_inf_nan=False
+    )
+    rate_q_per_frame: float = Field(
+        (math.radians(0.06) / 30.0) ** 2 / 1800.0, ge=0.0, le=1e-3, allow_inf_nan=False
+    )
+    rate_max_rad_per_frame: float = Field(math.radians(2.0) / 30.0, gt=0.0, le=0.1)
+    dither: DitherParams = DitherParams(
+        release_noise_factor=AUTO_RELEASE_NOISE_FACTOR, adapt_cycles=AUTO_ADAPT_CYCLES
+    )
+    dither_fit: Literal["flow", "position", "position_lag"] = "position_lag"
 
     @field_validator("dither", mode="before")
     @classmethod
     def _dither_release(cls, value: object) -> object:
-        """A ``dither`` given as fields keeps ``auto``'s release unless it names one."""
-        if isinstance(value, dict) and "release_noise_factor" not in value:
-            return {**value, "release_noise_factor": AUTO_RELEASE_NOISE_FACTOR}
+        """A ``dither`` given as fields keeps ``auto``'s release and amplitude holding
+        unless it names them."""
+        if isinstance(value, dict):
+            defaults = {
+                "release_noise_factor": AUTO_RELEASE_NOISE_FACTOR,
+                "adapt_cycles": AUTO_ADAPT_CYCLES,
+            }
+            return {**defaults, **value}
         return value
 
     @model_validator(mode="after")
@@ -1072,6 +1223,9 @@ class AutoParams(CorrectionParams):
             raise ValueError(
                 "need q_min_per_frame <= q0_per_frame, dither_q0_per_frame <= q_max_per_frame"
             )
+        d_max = self.dither_q_max_per_frame
+        if d_max is not None and not self.q_min_per_frame <= d_max <= self.q_max_per_frame:
+            raise ValueError("need q_min_per_frame <= dither_q_max_per_frame <= q_max_per_frame")
         return self
 
 
@@ -1109,6 +1263,14 @@ class AutoEstimator(CorrectionEstimator):
 
     No alpha and no schedule: the gain follows ``p^- / (p^- + R)``, large while the
     estimate is uncertain, small once the innovations are white and the roll still.
+
+    The angle also carries a rate (session 7, ``rate_p0_rad_per_frame``): the state is
+    ``(psi, omega)``, carried to each window's frame by :meth:`_advance` (``psi +=
+    omega Delta``), and a window's innovation updates both with the gains
+    ``K = (p^-, p_{psi omega}) / (p^- + R)`` (:meth:`_correct_angle`), so a roll that
+    creeps at a steady rate is followed without the random walk's lag of about
+    ``rate / K`` per measurement. A dither measurement fitted with its lag brings its
+    own angle and variance (``WindowPair.angle_rad``, :func:`dither_direction_angle`).
     """
 
     params: AutoParams
@@ -1123,19 +1285,80 @@ class AutoEstimator(CorrectionEstimator):
         m0 = self._m0()
         self._psi, self._log_gain = cmath.phase(m0), math.log(abs(m0))
         self._var_psi, self._var_gain = p.p0_rad2, p.gain_p0
+        # the roll's rate (rad per frame) and its covariance with the angle
+        self._omega, self._cov_pw = 0.0, 0.0
+        rate0 = p.rate_p0_rad_per_frame
+        self._var_w = 0.0 if rate0 is None else rate0 * rate0
+        self._frame = 0  # frames seen (update calls)
+        self._t_fuse = 0  # the frame the state (psi, omega) refers to
         self._r = p.r0_px2
         self._r_dither = p.r0_px2
         # per kind of measurement (key: dithered): the approach's windows and the
         # dither's see the roll through different errors, so each has its own q
         q0_dither = p.q0_per_frame if p.dither_q0_per_frame is None else p.dither_q0_per_frame
+        if p.dither_q_max_per_frame is not None:
+            q0_dither = min(q0_dither, p.dither_q_max_per_frame)
         self._log_q = {False: math.log(p.q0_per_frame), True: math.log(q0_dither)}
         self._rho = 0.0
         self._prev_innov: dict[bool, float | None] = {False: None, True: None}
 
     @property
     def m_hat(self) -> complex:
-        """Learned ``m`` (gain bounded)."""
-        return self._bounded(cmath.rect(math.exp(self._log_gain), self._psi))
+        """Learned ``m`` (gain bounded), its angle carried to this frame by the rate."""
+        psi = self._psi + self._omega * (self._frame - self._t_fuse)
+        return self._bounded(cmath.rect(math.exp(self._log_gain), psi))
+
+    @property
+    def rate_rad_per_frame(self) -> float:
+        """The learned rate of the roll's angle ``psi``, rad per frame (0 without)."""
+        return self._omega
+
+    def update(
+        self,
+        *,
+        command_px: ArrayLike,
+        flow_px: ArrayLike,
+        valid: bool = True,
+        quality: float = 1.0,
+    ) -> bool:
+        """As :meth:`CorrectionEstimator.update`; also counts the frame (the rate's clock)."""
+        self._frame += 1
+        return super().update(command_px=command_px, flow_px=flow_px, valid=valid, quality=quality)
+
+    def _advance(self) -> None:
+        r"""Carry the angle and its covariance to this frame by the rate (constant-velocity
+        prediction over the ``Delta`` frames since the last fused window):
+
+        .. math:: \psi \leftarrow \psi + \omega \Delta, \quad
+                  P \leftarrow F P F^\top + \operatorname{diag}(0, q_\omega \Delta),
+                  \quad F = \begin{pmatrix} 1 & \Delta \\ 0 & 1 \end{pmatrix}
+        """
+        delta = self._frame - self._t_fuse
+        if delta <= 0:
+            return
+        self._psi = float(wrap_angle(self._psi + self._omega * delta))
+        self._var_psi += delta * (2.0 * self._cov_pw + delta * self._var_w)
+        self._cov_pw += delta * self._var_w
+        if self.params.rate_p0_rad_per_frame is not None:
+            self._var_w += self.params.rate_q_per_frame * delta
+        self._t_fuse = self._frame
+
+    def _correct_angle(self, innov: float, p_prior: float, r_meas: float, rate: bool) -> bool:
+        """Fuse an angle innovation into ``(psi, omega)``; ``rate=False`` leaves ``omega``."""
+        s = p_prior + r_meas
+        k_psi = p_prior / s
+        k_w = self._cov_pw / s if rate else 0.0
+        psi = float(wrap_angle(self._psi + k_psi * innov))
+        bound = self.params.rate_max_rad_per_frame
+        omega = min(max(self._omega + k_w * innov, -bound), bound)
+        var_psi = (1.0 - k_psi) * p_prior
+        cov_pw = (1.0 - k_psi) * self._cov_pw
+        var_w = max(self._var_w - k_w * self._cov_pw, 0.0)
+        if not all(math.isfinite(x) for x in (psi, omega, var_psi, cov_pw, var_w)):
+            return False
+        self._psi, self._omega = psi, omega
+        self._var_psi, self._cov_pw, self._var_w = var_psi, cov_pw, var_w
+        return True
 
     @property
     def matrix(self) -> NDArray[np.float64]:
@@ -1180,6 +1403,8 @@ class AutoEstimator(CorrectionEstimator):
             frames,
             dither[0].gain,
             dither[0].noise_px2,
+            angle_rad=dither[0].angle_rad,
+            angle_var_rad2=dither[0].angle_var_rad2,
         )
         return [*moves, merged]
 
@@ -1221,16 +1446,23 @@ class AutoEstimator(CorrectionEstimator):
         if not (v2 > 0.0 and math.isfinite(v2) and abs(c) > 0.0):
             return False
         ratio = v / c
-        if pair.engaged_px is not None and prm.take_up_widths_px:
+        if pair.angle_rad is not None:  # a dither measurement read from its directions
+            ratio = abs(ratio) * cmath.exp(1j * pair.angle_rad)
+        elif pair.engaged_px is not None and prm.take_up_widths_px:
             e = _cplx(pair.engaged_px)  # the angle against what left the dead bands
             if abs(e) > 0.0:
                 ratio = abs(ratio) * cmath.exp(1j * cmath.phase(v / e))
         kind = pair.dithered
         q_d = math.exp(self._log_q[kind]) * pair.frames
         r_noise = self._r_dither if pair.dithered else self._r
-        r_meas = self._angle_noise(pair, v2, r_noise)
+        r_meas = (
+            self._angle_noise(pair, v2, r_noise)
+            if pair.angle_var_rad2 is None
+            else pair.angle_var_rad2
+        )
         if r_meas is None:
             return False  # a dither fit with no signal above its own noise
+        self._advance()
         if pair.taken_up:
             ok = self._fuse_take_up(ratio, q_d, r_meas)
             if ok:  # its gain, shrunk by the band, as every window's: the approach's pace
@@ -1242,11 +1474,11 @@ class AutoEstimator(CorrectionEstimator):
         gate = prm.dither_gate
         if pair.dithered and gate is not None and innov * innov > gate**2 * (p_prior + r_meas):
             return False  # a dither measurement its own noise does not explain: an outlier
-        gain = p_prior / (p_prior + r_meas)
-        psi = float(wrap_angle(self._psi + gain * innov))
-        var_psi = (1.0 - gain) * p_prior
+        if not self._correct_angle(innov, p_prior, r_meas, rate=True):
+            return False
+        psi, var_psi = self._psi, self._var_psi
         resid = float(wrap_angle(cmath.phase(ratio) - psi))
-        if not all(math.isfinite(x) for x in (psi, var_psi, resid)):
+        if not math.isfinite(resid):
             return False
         w = 1.0 / prm.memory
         r_new = max((1 - w) * r_noise + w * v2 * (resid * resid + var_psi), 1e-12)
@@ -1259,10 +1491,12 @@ class AutoEstimator(CorrectionEstimator):
         if prev is not None:
             product = max(min(norm * prev, 3.0), -3.0)
             self._rho = (1 - w) * self._rho + w * product
-            lo, hi = math.log(prm.q_min_per_frame), math.log(prm.q_max_per_frame)
+            q_max = prm.q_max_per_frame
+            if kind and prm.dither_q_max_per_frame is not None:
+                q_max = prm.dither_q_max_per_frame
+            lo, hi = math.log(prm.q_min_per_frame), math.log(q_max)
             self._log_q[kind] = min(max(self._log_q[kind] + prm.q_step * product, lo), hi)
         self._prev_innov[kind] = norm
-        self._psi, self._var_psi = psi, var_psi
         if not pair.dithered:  # the log-gain, from windows without dither
             self._fuse_gain(c, ratio, q_d, r_noise, r_meas)
         return True
@@ -1278,12 +1512,7 @@ class AutoEstimator(CorrectionEstimator):
         floor = math.radians(float(self.params.take_up_noise_deg or 0.0)) ** 2
         p_prior = self._var_psi + q_d
         innov = float(wrap_angle(cmath.phase(ratio) - self._psi))
-        gain = p_prior / (p_prior + max(r_meas, floor))
-        psi = float(wrap_angle(self._psi + gain * innov))
-        if not math.isfinite(psi):
-            return False
-        self._psi, self._var_psi = psi, (1.0 - gain) * p_prior
-        return True
+        return self._correct_angle(innov, p_prior, max(r_meas, floor), rate=False)
 
     def _fuse_gain(
         self, c: complex, ratio: complex, q_d: float, r_noise: float, r_meas: float
