@@ -1,12 +1,12 @@
-"""``auto``'s dither measurement with its lag fitted, its held amplitudes, and its roll rate.
+"""``auto``'s dither measurement with its lag fitted, and its roll rate.
 
 A dither measurement's columns are the plant's directions shrunk by each tendon pair's
 dead band; read as directions (``dither_direction_angle``) the better-excited pair
 decides and the shrunk lengths do not enter. Fitted with the per-frame command beside
 the positions (``dither_fit="position_lag"``) a lag of the tip behind the command is
-not left in the map when the two cycles' amplitudes differ; ``auto`` holds them over
-both cycles anyway (``adapt_cycles=2``). A constant-velocity state follows a roll that
-creeps at a steady rate, where the random walk alone lags.
+not left in the map when the two cycles' amplitudes differ (the dither adapts them after
+every cycle). A constant-velocity state follows a roll that creeps at a steady rate,
+where the random walk alone lags.
 """
 
 from __future__ import annotations
@@ -18,9 +18,7 @@ import pytest
 
 from continuum_servo.adaptation import make_estimator
 from continuum_servo.correction import MeasurementWindow, dither_direction_angle
-from continuum_servo.excitation import Dither, DitherParams
 from continuum_servo.geometry import polar_parts, rotation_matrix, wrap_angle
-from continuum_servo.sim.plant import PlayHysteresis
 
 
 @pytest.mark.parametrize("psi_deg", [-170.0, -60.0, 0.0, 100.0])
@@ -93,42 +91,6 @@ def test_lag_fit_reads_the_rotation_where_the_cycles_amplitudes_differ():
     c = np.array([w.command_px for w in same]).T
     v = np.array([w.flow_px for w in same]).T
     assert abs(wrap_angle(polar_parts(v @ np.linalg.inv(c))[0] - psi)) < math.radians(0.2)
-
-
-def _amplitudes_per_cycle(dither: Dither, seed: int, cycles: int = 40):
-    """``dither.amplitude_px`` during each cycle and ``dither.engaged`` after the one
-    before it, through a 16 px dead band at gain 0.7, the tip jittering 0.3 px rms per
-    axis (white)."""
-    rng, play = np.random.default_rng(seed), PlayHysteresis(2, 16.0, 0.0)
-    command, tip, flow, amps, engaged = np.zeros(2), np.zeros(2), np.zeros(2), [], []
-    period = dither.params.period_frames
-    for k in range(cycles * period):
-        dither.observe(flow)
-        command = command + dither.offset_step([0.0, 0.0], 0.7)
-        if k % period == 0:
-            amps.append(np.array(dither.amplitude_px))
-            engaged.append(dither.engaged)
-        new_tip = 0.7 * play(command) + 0.3 * rng.standard_normal(2)
-        flow, tip = new_tip - tip, new_tip
-    return np.array(amps), np.array(engaged)
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_auto_dither_holds_its_amplitudes_over_a_measurements_two_cycles(seed):
-    auto = make_estimator("auto").dither
-    assert auto.params.adapt_cycles == 2
-    amps, engaged = _amplitudes_per_cycle(auto, seed)
-    # amps[i] runs cycle i + 1 of the run: once engaged, cycles 2 j + 1 and 2 j + 2 (one
-    # measurement) run at one amplitude; it still moves between measurements, and it grew
-    # out of the 16 px band (half-width 8 px) before, adapting every cycle
-    held = [i for i in range(1, len(amps), 2) if engaged[i]]
-    assert len(held) >= 8
-    assert all(np.array_equal(amps[i], amps[i - 1]) for i in held)
-    assert any(not np.array_equal(amps[i + 1], amps[i]) for i in held if i + 1 < len(amps))
-    assert np.all(amps[-1] > 8.0)
-    every, _ = _amplitudes_per_cycle(Dither(DitherParams()), seed)
-    moved = [i for i in range(1, len(every), 2) if not np.array_equal(every[i], every[i - 1])]
-    assert len(moved) >= 5
 
 
 def _creeping_roll_error_deg(rate_deg_per_s: float, seed: int, **params) -> tuple[float, float]:

@@ -1088,9 +1088,6 @@ class AffineEstimator(CorrectionEstimator):
 AUTO_RELEASE_NOISE_FACTOR = 1.5
 """``auto``'s :attr:`DitherParams.release_noise_factor`: half the engaging factor, well
 below the excursion ``E*`` that the dither's amplitude loop holds."""
-AUTO_ADAPT_CYCLES = 2
-"""``auto``'s :attr:`DitherParams.adapt_cycles`: the amplitudes held over the two cycles of
-each dither measurement (docs/method.md, "Why the circle's measurements were biased")."""
 
 
 class AutoParams(CorrectionParams):
@@ -1198,22 +1195,15 @@ class AutoParams(CorrectionParams):
         (math.radians(0.06) / 30.0) ** 2 / 1800.0, ge=0.0, le=1e-3, allow_inf_nan=False
     )
     rate_max_rad_per_frame: float = Field(math.radians(2.0) / 30.0, gt=0.0, le=0.1)
-    dither: DitherParams = DitherParams(
-        release_noise_factor=AUTO_RELEASE_NOISE_FACTOR, adapt_cycles=AUTO_ADAPT_CYCLES
-    )
+    dither: DitherParams = DitherParams(release_noise_factor=AUTO_RELEASE_NOISE_FACTOR)
     dither_fit: Literal["flow", "position", "position_lag"] = "position_lag"
 
     @field_validator("dither", mode="before")
     @classmethod
     def _dither_release(cls, value: object) -> object:
-        """A ``dither`` given as fields keeps ``auto``'s release and amplitude holding
-        unless it names them."""
-        if isinstance(value, dict):
-            defaults = {
-                "release_noise_factor": AUTO_RELEASE_NOISE_FACTOR,
-                "adapt_cycles": AUTO_ADAPT_CYCLES,
-            }
-            return {**defaults, **value}
+        """A ``dither`` given as fields keeps ``auto``'s release unless it names one."""
+        if isinstance(value, dict) and "release_noise_factor" not in value:
+            return {**value, "release_noise_factor": AUTO_RELEASE_NOISE_FACTOR}
         return value
 
     @model_validator(mode="after")

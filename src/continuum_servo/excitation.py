@@ -103,15 +103,6 @@ class DitherParams(FrozenModel):
     noise_floor_px : float
         ``square``: the least per-frame noise a hold's mean is weighted by, px (the
         tracker's own error when the tip does not jitter).
-    adapt_cycles : int
-        ``circle``: once :attr:`Dither.engaged`, the amplitudes change only after every
-        ``adapt_cycles``-th cycle of a run, from the excursions averaged over those
-        cycles, the growth step scaled by their number (1: after every cycle, as before;
-        before the engagement always after every cycle, since no measurement is used
-        then). 2 holds them over the pair of cycles a dither measurement spans: a pair
-        whose two senses run at different amplitudes leaves the difference of the
-        responses, which the sense alternation then no longer cancels, in the
-        measurement (docs/method.md, "`auto`'s dither measurement, session 7").
     """
 
     period_frames: int = Field(30, ge=4, le=10_000)
@@ -129,7 +120,6 @@ class DitherParams(FrozenModel):
     centre_play: bool = True
     max_chi2: float = Field(13.8, gt=0.0, allow_inf_nan=False)
     noise_floor_px: float = Field(0.1, gt=0.0, allow_inf_nan=False)
-    adapt_cycles: int = Field(1, ge=1, le=100)
 
     @model_validator(mode="after")
     def _ordered(self) -> DitherParams:
@@ -174,7 +164,6 @@ class Dither:
         self.active = False
         self._offset = np.zeros(2)
         self._cycle = 0
-        self._run_cycles = 0  # cycles since this run of the dither started
         self._matrix = np.eye(2)
         # square: a play model of the command along each axis (x: the summed command,
         # y: where its dead band's middle is), the holds' averages, the measurement
@@ -273,7 +262,6 @@ class Dither:
             self._offset = np.zeros(2)
             if self.active:  # interrupted: the next run starts a fresh cycle
                 self._start_cycle()
-                self._run_cycles = 0
                 self._holds, self._holds_since = [], 0
             self.active = False
             if square:
@@ -486,47 +474,34 @@ class Dither:
             self.last_axis_excursion_px = np.abs(b) * gains
             self._recent = [*self._recent[-1:], (self.last_axis_excursion_px, self.last_noise_px)]
             self._circle_engaged = self._engagement()
-            every = self.params.adapt_cycles
-            self._run_cycles += 1
-            if every == 1 or not self._circle_engaged:  # a measurement is used engaged only
-                excursion = self.last_axis_excursion_px
-                every = 1
-            elif self._run_cycles % every == 0:
-                recent = self._recent[-min(every, len(self._recent)) :]
-                excursion = np.mean([r[0] for r in recent], axis=0)
-            else:
-                excursion = None
-            if excursion is not None:
-                self.amplitude_px = np.array(
-                    [
-                        self._adapted(float(a), float(e), float(g), every)
-                        for a, e, g in zip(self.amplitude_px, excursion, gains, strict=True)
-                    ]
-                )
+            self.amplitude_px = np.array(
+                [
+                    self._adapted(float(a), float(e), float(g))
+                    for a, e, g in zip(
+                        self.amplitude_px, self.last_axis_excursion_px, gains, strict=True
+                    )
+                ]
+            )
         self._cycle += 1
         self._start_cycle()
 
-    def _adapted(
-        self, amplitude_px: float, excursion_px: float, gain: float, cycles: int = 1
-    ) -> float:
+    def _adapted(self, amplitude_px: float, excursion_px: float, gain: float) -> float:
         """One axis's next amplitude from its excursion ``E`` (see the module docstring).
 
         Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
         by ``min(A / 5, step_px)`` per cycle; past it the tip's radius grows as
         ``s (A - r)``, so a Newton step ``(E* - E) / (2 s)`` (no larger) closes half the
         gap; above ``E*`` a Newton step ``(E* - E) / s`` back, at most half of ``A``
-        (``s`` the axis's learned gain). After ``cycles`` cycles at one amplitude
-        (``adapt_cycles``) the growth limits are ``cycles`` times as large.
+        (``s`` the axis's learned gain).
         """
         prm = self.params
         a = amplitude_px
-        grow, step = 0.2 * cycles, prm.step_px * cycles
         if excursion_px > prm.target_px:
             a -= min(0.5 * a, (excursion_px - prm.target_px) / gain)
         elif excursion_px < prm.target_px / 3.0:
-            a += min(grow * a, step)
+            a += min(0.2 * a, prm.step_px)
         else:
-            a += min(grow * a, step, 0.5 * (prm.target_px - excursion_px) / gain)
+            a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / gain)
         return min(max(a, prm.min_px), prm.max_px)
 
     @staticmethod
