@@ -339,6 +339,32 @@ def test_same_seed_same_frames():
     np.testing.assert_array_equal(frames[0][1], frames[1][1])
 
 
+def test_a_frame_is_one_call_of_the_fused_kernel(monkeypatch):
+    # The ten motor sub-steps of a frame run in one numba call, and give exactly what ten
+    # sub-step calls give (the motors, the hunting and the rod's ramps are the same
+    # operations).
+    env = _physics("one-bend")
+    stepped, framed = PhysicsPlant(env), PhysicsPlant(env)
+    rng = np.random.default_rng(0)
+    stepped.reset(np.random.default_rng(5))
+    framed.reset(np.random.default_rng(5))
+    calls = []
+    kernel = mech.advance
+    monkeypatch.setattr(mech, "advance", lambda *args: calls.append(1) or kernel(*args))
+    n_sub, dt = env.robot.substeps, 1.0 / env.camera.fps / env.robot.substeps
+    for _ in range(2):
+        target = stepped.clip_setpoint(rng.uniform(-0.6, 0.6, 4))
+        for _ in range(n_sub):
+            stepped.substep(target, dt)
+        calls.clear()
+        framed.substeps(target, dt, n_sub)
+        assert len(calls) == 1
+    for a, b in zip(stepped.state, framed.state, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(stepped.q_motor_mm, framed.q_motor_mm)
+    assert stepped.t_s == framed.t_s
+
+
 @pytest.mark.parametrize(
     ("update", "field"),
     [

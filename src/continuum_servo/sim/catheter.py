@@ -227,18 +227,12 @@ class SimulatedCatheter:
             picks = np.linspace(n_sub - n_exposed, n_sub - 1, cam.blur_samples)
             keep = {int(i) for i in picks.round()}
         poses = []
-        if isinstance(self._plant, TendonPlant):
-            done = 0  # runs of sub-steps up to each pose the exposure keeps
-            for i in sorted(keep):
-                self._plant.substeps(target, dt, i + 1 - done)
-                poses.append(self.tip2base)
-                done = i + 1
-            self._plant.substeps(target, dt, n_sub - done)
-        else:
-            for i in range(n_sub):
-                self._plant.substep(target, dt)
-                if i in keep:
-                    poses.append(self.tip2base)
+        done = 0  # runs of sub-steps up to each pose the exposure keeps (one run: one call)
+        for i in sorted(keep):
+            self._plant.substeps(target, dt, i + 1 - done)
+            poses.append(self.tip2base)
+            done = i + 1
+        self._plant.substeps(target, dt, n_sub - done)
         self._frames += 1
         self._move_scene()
         if not poses:

@@ -546,12 +546,14 @@ def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps):  # type: ignore[no-untyped-def]
-    """``n_steps`` fused steps, the motors ramped linearly from ``q_start`` to ``q_end`` (m).
+def advance(state, rod, tube_pieces, hints, betas, par, q_path, n_steps):  # type: ignore[no-untyped-def]
+    """``len(q_path) - 1`` motor sub-steps of ``n_steps`` fused steps each, in one call.
 
-    ``state`` = (x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch,
-    anchor, mode, slack); ``rod`` = (rest_l, rest_vl, mass, shear, bend, inertia); ``base``
-    holds x0, axis, d1_rest and the last axial shift.
+    In sub-step ``k`` the motors are ramped linearly from ``q_path[k]`` to
+    ``q_path[k + 1]`` (m; ``q_path`` shape (K + 1, n)). ``state`` = (x, v, q, w, stick,
+    t_motor, pre_t, seg_t, contact, paths, base, stretch, anchor, mode, slack); ``rod`` =
+    (rest_l, rest_vl, mass, shear, bend, inertia); ``base`` holds x0, axis, d1_rest and
+    the last axial shift.
     """
     x, v, q, w, stick, t_motor, pre_t, seg_t, contact, paths, base, stretch, anchor, mode, slack = (
         state
@@ -563,26 +565,32 @@ def advance(state, rod, tube_pieces, hints, betas, par, q_start, q_end, n_steps)
     torques = np.zeros((3, n))
     dil = np.empty(n)
     x0, axis, d1_rest = base[0:3], base[3:6], base[6:9]
-    q_now = np.empty_like(q_start)
+    n_t = q_path.shape[1]
+    q_now = np.empty(n_t)
     n_pre = pre_t.shape[1]
     work = tendon_workspace(betas.shape[0], n, int(par[P_FIRST]), n_pre)
     tens = (t_motor, pre_t, seg_t, stretch, anchor, mode, slack)
-    for s in range(n_steps):
-        frac = (s + 1.0) / n_steps
-        for i in range(q_now.shape[0]):
-            q_now[i] = q_start[i] + frac * (q_end[i] - q_start[i])
-        kinematic_half_step(x, v, q, w, 0.5 * dt)
-        _constrain_base(x, v, q, w, x0, axis)
-        forces[:] = 0.0
-        torques[:] = 0.0
-        internal_loads(x, v, q, w, rest_l, rest_vl, shear, bend, inertia, forces, torques, dil)
-        wall_contact(x, v, q, w, rest_l, tube_pieces, hints, stick, par, forces, torques, contact)
-        shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
-        base[9] = shift
-        tendon_step(
-            x, q, rest_l, mass, betas, q_now, shift, par, forces, torques, tens, paths, work
-        )
-        dynamic_update(v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W])
-        _constrain_base(x, v, q, w, x0, axis)
-        kinematic_half_step(x, v, q, w, 0.5 * dt)
-        _constrain_base(x, v, q, w, x0, axis)
+    for k in range(q_path.shape[0] - 1):
+        for s in range(n_steps):
+            frac = (s + 1.0) / n_steps
+            for i in range(n_t):
+                q_now[i] = q_path[k, i] + frac * (q_path[k + 1, i] - q_path[k, i])
+            kinematic_half_step(x, v, q, w, 0.5 * dt)
+            _constrain_base(x, v, q, w, x0, axis)
+            forces[:] = 0.0
+            torques[:] = 0.0
+            internal_loads(x, v, q, w, rest_l, rest_vl, shear, bend, inertia, forces, torques, dil)
+            wall_contact(
+                x, v, q, w, rest_l, tube_pieces, hints, stick, par, forces, torques, contact
+            )
+            shift = proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques)
+            base[9] = shift
+            tendon_step(
+                x, q, rest_l, mass, betas, q_now, shift, par, forces, torques, tens, paths, work
+            )
+            dynamic_update(
+                v, w, forces, torques, mass, inertia, dil, dt, par[P_DAMP_V], par[P_DAMP_W]
+            )
+            _constrain_base(x, v, q, w, x0, axis)
+            kinematic_half_step(x, v, q, w, 0.5 * dt)
+            _constrain_base(x, v, q, w, x0, axis)

@@ -192,6 +192,23 @@ class RodModel:
         tension_control: bool = False,
     ) -> None:
         """Advance ``state`` in place by ``n_steps`` fused steps (motors ramped, m)."""
+        path = np.stack([q_start_m, q_end_m])
+        self.run_path(state, path, n_steps, tension_control=tension_control)
+
+    def run_path(
+        self,
+        state: tuple[NDArray[np.float64], ...],
+        q_path_m: NDArray[np.float64],
+        n_steps: int,
+        *,
+        tension_control: bool = False,
+    ) -> None:
+        """Advance ``state`` in place through ``len(q_path_m) - 1`` motor sub-steps.
+
+        Sub-step ``k`` is ``n_steps`` fused steps with the motors ramped linearly from
+        ``q_path_m[k]`` to ``q_path_m[k + 1]`` (m, shape (K + 1, n)), all in one call of
+        the fused kernel.
+        """
         self.params[mech.P_TENSION_CONTROL] = 1.0 if tension_control else 0.0
         mech.advance(
             state,
@@ -200,8 +217,7 @@ class RodModel:
             self.hints,
             self.betas,
             self.params,
-            q_start_m,
-            q_end_m,
+            np.ascontiguousarray(q_path_m, dtype=np.float64),
             n_steps,
         )
 
@@ -410,19 +426,33 @@ class PhysicsPlant:
 
     def substep(self, target_mm: NDArray[np.float64], dt_s: float) -> None:
         """Motors one lag sub-step toward ``target_mm``, the rod ``dt_s`` behind them."""
-        self.q_motor_mm = motor_substep(
-            self.q_motor_mm, target_mm, dt_s, self.motor_tau_s, self.rate_limit_mm_s
-        )
-        q = self.q_motor_mm
-        if self._hunting is not None:
-            q = q + self._hunting.advance(dt_s)
-        q_new = np.where(self.slack, self._q_rod_m, q * _MM)
+        self.substeps(target_mm, dt_s, 1)
+
+    def substeps(self, target_mm: NDArray[np.float64], dt_s: float, count: int) -> None:
+        """``count`` sub-steps toward ``target_mm`` in one call of the fused kernel.
+
+        The motors (and the hunting) advance sub-step by sub-step, as in ``count``
+        :meth:`substep` calls, and the rod follows their path: the same operations, so
+        the same result, with one numba call per camera frame instead of one per sub-step.
+        """
+        if count <= 0:
+            return
+        path = np.empty((count + 1, self.q_motor_mm.size))
+        path[0] = self._q_rod_m
+        for k in range(count):
+            self.q_motor_mm = motor_substep(
+                self.q_motor_mm, target_mm, dt_s, self.motor_tau_s, self.rate_limit_mm_s
+            )
+            q = self.q_motor_mm
+            if self._hunting is not None:
+                q = q + self._hunting.advance(dt_s)
+            path[k + 1] = np.where(self.slack, path[k], q * _MM)
+            self.t_s += dt_s
         n_steps = max(1, round(dt_s / self.model.dt_s))
-        self.model.run(self.state, self._q_rod_m, q_new, n_steps)
+        self.model.run_path(self.state, path, n_steps)
         if not np.all(np.isfinite(self.state[0])):
             raise FloatingPointError("the rod diverged (lower physics.dt_s)")
-        self._q_rod_m = q_new
-        self.t_s += dt_s
+        self._q_rod_m = path[-1].copy()
 
     # -- outputs -----------------------------------------------------------------------
     def _section_lengths(
