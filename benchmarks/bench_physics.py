@@ -36,8 +36,8 @@ def plant_rate(
     sub = env.robot.substeps
     target = plant.clip_setpoint(np.array([0.6, 0.3, -0.6, -0.3]))
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    for _ in range(frames * sub):
-        plant.substep(target, 1.0 / 30 / sub)
+    for _ in range(frames):  # as SimulatedCatheter.step: a frame's sub-steps in one call
+        plant.substeps(target, 1.0 / 30 / sub, sub)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     steps = frames * sub * round(1.0 / 30 / sub / plant.model.dt_s)
     return seconds / cpu, seconds / wall, 1e6 * cpu / steps, plant.model.rod.n_elements
