@@ -139,7 +139,11 @@ class WaitingApartScheduling(LoadGroupScheduling):
 
     def _assign_work_unit(self, node) -> None:
         scope = self._eligible(node)
-        assert scope is not None
+        if scope is None:
+            # Only waiting groups are left at the first distribution (a selection of a
+            # few files): this worker has nothing to run.
+            node.shutdown()
+            return
         self.workqueue.move_to_end(scope, last=False)  # the base class pops the first
         super()._assign_work_unit(node)
 
