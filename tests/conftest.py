@@ -26,8 +26,7 @@ Some groups mostly wait: the Ray group on Ray's daemons and workers, the real-ti
 servos of ``test_hardware_processes.py`` and ``test_hardware_dynamixel.py`` on the clock
 (:data:`WAITING_FILES`). On a worker of their own they wait beside the CPU-bound tests
 instead of in their place: ``-n auto`` starts one worker more than xdist would (one a
-core); the workers past the cores (the last one with ``-n auto``, the last two with two
-more workers than cores) run the waiting groups first and then any, the others never run
+core); the last worker runs the waiting groups first and then any, the others never run
 them. The others also run at a lower priority (``nice`` :data:`CPU_WORKER_NICE`, which
 acts between the processes of one session), so that the real-time servos, which need a
 fraction of a core but need it on time, are not starved by the suite's own CPU-bound
@@ -106,28 +105,17 @@ def _waits(scope: str) -> bool:
     return scope.split("::", 1)[0].rsplit("/", 1)[-1] in WAITING_FILES
 
 
-def _cores() -> int:
-    """The cores this session may use (what ``-n auto`` counts)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def _is_apart(worker_id: str, count: int) -> bool:
-    """Whether worker ``gwK`` of ``count`` runs the waiting groups: the workers past the
-    cores (at least the last one)."""
-    return int(worker_id.removeprefix("gw")) >= min(_cores(), count - 1)
-
-
 class WaitingApartScheduling(LoadGroupScheduling):
-    """``loadgroup`` with the waiting groups on the workers past the cores (module doc).
+    """``loadgroup`` with the waiting groups on the last worker (module doc).
 
     Each worker takes the first group in collection order (longest first) that it may
-    run: a worker past the cores a waiting one while any is left, then any; the others
-    only groups that do not wait, and they stop when none is left. Should the workers
-    past the cores be gone (crashed), any worker takes any group.
+    run: the last worker a waiting one while any is left, then any; the others only
+    groups that do not wait, and they stop when none is left. Should the last worker
+    be gone (crashed), any worker takes any group.
     """
 
     def _apart(self, node) -> bool:
-        return _is_apart(node.gateway.id, self.numnodes)
+        return node.gateway.id == f"gw{self.numnodes - 1}"
 
     def _eligible(self, node) -> str | None:
         if not any(self._apart(n) for n in self.nodes):
@@ -182,5 +170,5 @@ def pytest_configure(config: pytest.Config) -> None:
     if workerinput is None or not getattr(config.option, "loadgroup", False):
         return  # not an xdist worker, or not the loadgroup schedule (a worker's dist is "no")
     count = int(workerinput["workercount"])
-    if count >= 3 and not _is_apart(workerinput["workerid"], count):
+    if count >= 3 and workerinput["workerid"] != f"gw{count - 1}":
         os.nice(CPU_WORKER_NICE)
