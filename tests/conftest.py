@@ -7,8 +7,9 @@ runs on one worker:
 - a file's tests form one group, because many of them share expensive results cached
   at module level (closed-loop trials, rendered sequences) that a second worker would
   compute again;
-- every file that starts a local Ray joins the group ``ray``, so that at most one local
-  Ray cluster runs at a time;
+- every test that needs a local Ray (a fixture of :data:`RAY_FIXTURES`) joins the group
+  ``ray``, so that at most one local Ray cluster runs at a time; the other tests of those
+  files (spawned local workers, no Ray) form their file's group;
 - a file that alone takes a large share of the suite would cap the speed-up of two
   workers, so its tests are grouped by test function instead (the parametrized cases of
   a function share their cached trials; a trial two functions share is computed on each
@@ -22,7 +23,7 @@ are collected first, so that they start at once and the many short ones fill in 
 end (longest first), instead of one long group starting last while the other worker
 idles.
 
-Some groups mostly wait: the Ray group on Ray's daemons and workers, the real-time
+Some groups mostly wait: the group ``ray`` on Ray's daemons and workers, the real-time
 servos of ``test_hardware_processes.py`` and ``test_hardware_dynamixel.py`` on the clock
 (:data:`WAITING_FILES`). On a worker of their own they wait beside the CPU-bound tests
 instead of in their place: ``-n auto`` starts one worker more than xdist would (one a
@@ -42,10 +43,12 @@ import pytest
 from xdist.scheduler import LoadGroupScheduling
 
 RAY_FILES = frozenset({"test_executor.py", "test_executor_cluster.py"})
+# The fixtures that start Ray, and the local run a Ray test compares its table with.
+RAY_FIXTURES = frozenset({"local_ray", "cluster", "local_killed"})
 BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.py"})
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
 # The groups that mostly wait (module doc): the Ray group and the real-time servos.
-WAITING_FILES = RAY_FILES | {"test_hardware_processes.py", "test_hardware_dynamixel.py"}
+WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixel.py"})
 CPU_WORKER_NICE = 5
 # Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
 # measured on the shared machine. The physics kernels compile for 30-40 s on a fresh
@@ -71,10 +74,15 @@ LONGEST_FIRST = (
 _RANK = {name: rank for rank, name in enumerate(LONGEST_FIRST)}
 
 
+def _uses_ray(item: pytest.Item) -> bool:
+    """Whether a test needs a local Ray (module doc)."""
+    return item.path.name in RAY_FILES and not RAY_FIXTURES.isdisjoint(item.fixturenames)
+
+
 def _group(item: pytest.Item) -> str | None:
     """The xdist group of a test (None: any worker)."""
     name = item.path.name
-    if name in RAY_FILES:
+    if _uses_ray(item):
         return "ray"
     if name in UNGROUPED_FILES:
         return None
@@ -85,8 +93,7 @@ def _group(item: pytest.Item) -> str | None:
 
 def _rank(item: pytest.Item) -> int:
     """Where a test's group comes in the schedule (see :data:`LONGEST_FIRST`)."""
-    name = item.path.name
-    return _RANK.get("ray" if name in RAY_FILES else name, len(LONGEST_FIRST))
+    return _RANK.get("ray" if _uses_ray(item) else item.path.name, len(LONGEST_FIRST))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
