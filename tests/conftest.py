@@ -49,7 +49,11 @@ BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.p
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
 # The groups that mostly wait (module doc): the Ray group and the real-time servos.
 WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixel.py"})
-CPU_WORKER_NICE = 5
+# 19, not 5: the waiting worker's groups are the suite's critical path (quiet fresh clone
+# of main 5c3744a, nice 5: that worker ended at 117 s, the others at 108 s; Ray's group
+# took 66 s there against 42 s on -n 2 beside one busy worker), so the CPU-bound workers
+# take the cycles it leaves.
+CPU_WORKER_NICE = 19
 # Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
 # measured on the shared machine. The physics kernels compile for 30-40 s on a fresh
 # clone; the Ray group is mostly Ray starting up and shutting down. The files not named
