@@ -1128,6 +1128,13 @@ class AutoParams(CorrectionParams):
         ``p^- + R`` is not fused (an outlier: the approach's tail read as the dither's
         response, or one of the few 30 to 90 deg off that no-bend's fits make); 3 by
         default (None: no gate).
+    dither_noise_memory : int or None
+        Dither measurements over which the scale ``lambda`` of their fitted angle noise
+        is matched to their innovations (:meth:`AutoEstimator._match_dither_noise`):
+        ``R = lambda R_fit``, ``lambda >= 1``; 10 by default (about 20 s of
+        measurements). None: the fit's own noise as it is (as before session 8).
+    dither_noise_scale_max : float
+        Upper bound of ``lambda``.
     dither_q_max_per_frame : float or None
         Upper bound of the dither measurements' tuned process noise, rad^2 per frame
         (1e-6: a random walk of 2.4 deg a minute; None: ``q_max_per_frame``). A steady
@@ -1182,6 +1189,8 @@ class AutoParams(CorrectionParams):
     dither_gate: float | None = Field(3.0, gt=0.0, allow_inf_nan=False)
     dither_q0_per_frame: float | None = Field(None, gt=0.0, allow_inf_nan=False)
     dither_q_max_per_frame: float | None = Field(1e-6, gt=0.0, allow_inf_nan=False)
+    dither_noise_memory: int | None = Field(10, ge=1, le=100_000)
+    dither_noise_scale_max: float = Field(100.0, ge=1.0, le=1e6, allow_inf_nan=False)
     gain_measure: Literal["projection", "length"] = "projection"
     angle_weight: Literal["predicted", "measured"] = "predicted"
     min_gain: float = Field(0.2, ge=0.0, le=1.0)
@@ -1291,6 +1300,7 @@ class AutoEstimator(CorrectionEstimator):
         self._log_q = {False: math.log(p.q0_per_frame), True: math.log(q0_dither)}
         self._rho = 0.0
         self._prev_innov: dict[bool, float | None] = {False: None, True: None}
+        self._dither_scale = 1.0  # lambda: the dither measurements' R over their fit's
 
     @property
     def m_hat(self) -> complex:
@@ -1363,6 +1373,7 @@ class AutoEstimator(CorrectionEstimator):
             "q_per_frame": math.exp(self._log_q[False]),
             "q_dither_per_frame": math.exp(self._log_q[True]),
             "p_rad2": self._var_psi,
+            "dither_noise_scale": self._dither_scale,
         }
 
     def _undo(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -1452,6 +1463,9 @@ class AutoEstimator(CorrectionEstimator):
         )
         if r_meas is None:
             return False  # a dither fit with no signal above its own noise
+        r_fit = r_meas
+        if pair.dithered and prm.dither_noise_memory is not None:
+            r_meas = self._dither_scale * r_fit
         self._advance()
         if pair.taken_up:
             ok = self._fuse_take_up(ratio, q_d, r_meas)
@@ -1464,6 +1478,8 @@ class AutoEstimator(CorrectionEstimator):
         gate = prm.dither_gate
         if pair.dithered and gate is not None and innov * innov > gate**2 * (p_prior + r_meas):
             return False  # a dither measurement its own noise does not explain: an outlier
+        if pair.dithered:
+            self._match_dither_noise(innov, p_prior, r_fit)
         if not self._correct_angle(innov, p_prior, r_meas, rate=True):
             return False
         psi, var_psi = self._psi, self._var_psi
@@ -1490,6 +1506,34 @@ class AutoEstimator(CorrectionEstimator):
         if not pair.dithered:  # the log-gain, from windows without dither
             self._fuse_gain(c, ratio, q_d, r_noise, r_meas)
         return True
+
+    def _match_dither_noise(self, innov: float, p_prior: float, r_fit: float) -> None:
+        r"""Match the scale ``lambda`` of the dither's fitted angle noise to its innovations.
+
+        A dither measurement's fit gives its angle noise ``R_fit`` from its own
+        residuals (:meth:`_angle_noise`, :func:`dither_direction_angle`), but what its
+        residuals cannot see, it does not count: on no-bend the normalised errors
+        against the probe have an rms of 1.2 to 1.75, so the filter trusted each
+        measurement two to three times too much and the last 10 s's estimate wandered
+        by up to 1.8 deg. With ``R = lambda R_fit``, an innovation has ``E eps^2 = p^- +
+        lambda R_fit``, so by covariance matching (Mehra, 1972; Myers and Tapley, 1976)
+
+        .. math:: \lambda \leftarrow \operatorname{clip}\Big((1 - w) \lambda + w\,
+                  \frac{\epsilon^2 - p^-}{R_\mathrm{fit}},\; 1,\; \lambda_\max\Big),
+                  \qquad w = 1 / \texttt{dither\_noise\_memory},
+
+        updated after the measurement is weighed with the ``lambda`` before it (a
+        measurement does not discount itself) and only for measurements the gate
+        passed. The floor 1 keeps the fit's own noise as the least: a run of lucky
+        innovations cannot make the filter trust the dither more than its fit says.
+        """
+        memory = self.params.dither_noise_memory
+        if memory is None or not r_fit > 0.0:
+            return
+        w = 1.0 / memory
+        scale = (1.0 - w) * self._dither_scale + w * (innov * innov - p_prior) / r_fit
+        if math.isfinite(scale):
+            self._dither_scale = min(max(scale, 1.0), self.params.dither_noise_scale_max)
 
     def _fuse_take_up(self, ratio: complex, q_d: float, r_meas: float) -> bool:
         """A take-up window's angle, with noise at least ``take_up_noise_deg`` squared.
