@@ -122,6 +122,11 @@ def test_parameters_reach_the_environment():
     with pytest.raises(InputError, match=r"^params mu: field 'friction.mu'") as err:
         environment_for("one-bend", {"mu": 5.0})
     assert _user_message(err.value).startswith("--param mu: field 'friction.mu'")
+    # valid parameters before and after the bad one: the bad one is named (the point is
+    # validated once, and parameter by parameter only when that fails)
+    bad = {"roll_deg": 30.0, "noise_std": 3.0, "jpeg_quality": 101, "mu": 0.2}
+    with pytest.raises(InputError, match=r"^params jpeg_quality: field 'camera.jpeg_quality'"):
+        environment_for("one-bend", bad)
     with pytest.raises(InputError, match=r"^params texture: ") as err:
         environment_for("one-bend", {"texture": "no-such-file.png"})
     assert _user_message(err.value).startswith("--param texture: texture '")

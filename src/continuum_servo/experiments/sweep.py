@@ -46,7 +46,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 
 from continuum_servo.config import FrozenModel, load_toml, model_from_mapping
 from continuum_servo.errors import InputError, mention
@@ -504,6 +504,7 @@ def environment_for(env: str, point: Mapping[str, Any], plant: str | None = None
     base = load_environment(env)
     data = base.model_dump()
     texture = None
+    values: list[tuple[str, SweepParameter, Any]] = []
     for name, value in point.items():
         param = PARAMETERS[name]
         if param.kind == "text":
@@ -511,11 +512,22 @@ def environment_for(env: str, point: Mapping[str, Any], plant: str | None = None
             continue
         if param.angle:  # the environment holds (-180, 180]
             value = 180.0 if _wrap_deg(value) == -180.0 else _wrap_deg(value)
-        one = json.loads(json.dumps(data))
-        _set(one, param.field, value)
-        model_from_mapping(Environment, one, field="params", value=name)  # names the culprit
+        values.append((name, param, value))
+    for _, param, value in values:
         _set(data, param.field, value)
-    out = model_from_mapping(Environment, data, field="params")
+    try:
+        out = Environment.model_validate(data)
+    except ValidationError:
+        # Name the culprit: the first parameter whose value, set on top of those before
+        # it, fails. No validator ties two swept fields, so the point is valid exactly
+        # when each of these steps is: one validation per parameter, on failure only.
+        partial = base.model_dump()
+        for name, param, value in values:
+            one = json.loads(json.dumps(partial))
+            _set(one, param.field, value)
+            model_from_mapping(Environment, one, field="params", value=name)
+            _set(partial, param.field, value)
+        out = model_from_mapping(Environment, data, field="params")
     if texture is not None and texture != "generated":
         try:
             out = out.with_texture(Path(texture).resolve())
