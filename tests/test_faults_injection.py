@@ -225,6 +225,21 @@ def test_same_seed_same_faults_and_kinds_are_independent():
         faulty = _faulty(s, seed=9)
         runs.append([(faulty.step_delivery(np.zeros(N)), faulty.active)[1] for _ in range(90)])
     assert runs[0] == runs[1]
+    # built without its reset, then reset with the seed: the same deliveries and faults
+    late = FaultyCatheter(
+        SimulatedCatheter(ENV, seed=9, reset_now=False),
+        faults_from_spec(spec),
+        seed=9,
+        reset_now=False,
+    )
+    early = _faulty(spec, seed=9)
+    for a, b in [(early.reset_delivery(9), late.reset_delivery(9))] + [
+        (early.step_delivery(np.zeros(N)), late.step_delivery(np.zeros(N))) for _ in range(60)
+    ]:
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a[0] == b[0] and np.array_equal(a[1], b[1])
+        assert early.active == late.active
     # switching drop, freeze and blur on does not move the blank frames
     assert [("blank" in a) for a in runs[0]] == [("blank" in a) for a in runs[2]]
     assert any("drop" in a for a in runs[0]) and any("blank" in a for a in runs[2])

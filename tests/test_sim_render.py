@@ -126,6 +126,10 @@ def test_same_seed_and_commands_give_identical_frames():
         frames = [sim.reset(seed=11)] + [sim.step(q) for q in commands]
         runs.append(np.stack(frames))
     assert np.array_equal(runs[0], runs[1])
+    # built without its reset (a trial's way: it resets with its seed first), the same
+    late = SimulatedCatheter(env, seed=11, reset_now=False)
+    frames = [late.reset(seed=11)] + [late.step(q) for q in commands]
+    assert np.array_equal(np.stack(frames), runs[0])
     other = SimulatedCatheter(env, seed=12)
     assert not np.array_equal(other.reset(seed=12), runs[0][0])
     # reset without a seed continues the constructor's generator, reproducibly

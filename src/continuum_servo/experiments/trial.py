@@ -416,8 +416,12 @@ class Trial:
             self.target = SequenceTarget(n_targets, config.dwell_s, env.scene.marker_id)
         self.loop = ServoLoop(controller, self.target, config.loop)
         motion = parse_motion(config.motion).offset_px if config.task == "track" else None
+        # no reset here: run() resets with the trial's seed first (two renders fewer)
         self.sim = FaultyCatheter(
-            SimulatedCatheter(env, seed=config.seed, motion=motion), env.faults, seed=config.seed
+            SimulatedCatheter(env, seed=config.seed, motion=motion, reset_now=False),
+            env.faults,
+            seed=config.seed,
+            reset_now=False,
         )
         self.n_frames = max(1, round(config.seconds * env.camera.fps))
         self.steps: list[LoopStep] = []

@@ -78,6 +78,11 @@ class SimulatedCatheter:
         and target together, shifts in its plane by ``o(t) D / f`` mm (``D`` the fixture
         distance, ``f`` the focal length; at rest the camera's x and y are the plane's),
         taken at each frame's time (one shift over a blurred frame's exposure).
+    reset_now : bool
+        Reset (and render the frame at rest) in the constructor, as by default. False
+        leaves it to the caller's first :meth:`reset`, which must come before any
+        :meth:`step`: a caller that resets with its own seed anyway (a trial) saves the
+        construction's render.
 
     Notes
     -----
@@ -99,6 +104,8 @@ class SimulatedCatheter:
         env: Environment,
         seed: int | None = 0,
         motion: Callable[[float], NDArray[np.float64]] | None = None,
+        *,
+        reset_now: bool = True,
     ) -> None:
         self.env = env
         self.motion = motion
@@ -137,7 +144,8 @@ class SimulatedCatheter:
         self._renderer_cache: tuple[int, EndoscopeRenderer] | None = None
         self._frames = 0
         self._poses: list[NDArray[np.float64]] = []
-        self.reset(seed=seed)
+        if reset_now:
+            self.reset(seed=seed)
 
     # -- episode ----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> NDArray[np.uint8]:

@@ -78,6 +78,10 @@ class FaultyCatheter:
         Seed of the simulator (its reset) and of the fault generators (one per fault
         kind, one for the noise of injected image content, one for the timestamp jitter);
         the same seed and set-points give the same faults.
+    reset_now : bool
+        Reset in the constructor (:meth:`reset_delivery` with ``seed``), as by default.
+        False leaves it to the caller's first :meth:`reset_delivery`, which must come
+        before any :meth:`step_delivery` (and before :attr:`frame_shape` exists).
 
     Notes
     -----
@@ -99,7 +103,9 @@ class FaultyCatheter:
         A slack tendon the robot does not have.
     """
 
-    def __init__(self, sim: SimulatedCatheter, faults: FaultConfig, seed: int = 0) -> None:
+    def __init__(
+        self, sim: SimulatedCatheter, faults: FaultConfig, seed: int = 0, *, reset_now: bool = True
+    ) -> None:
         problem = missing_slack_tendon(faults, sim.section.n_tendons)
         if problem is not None:
             raise InputError(f"faults: field 'slack': {problem}")
@@ -113,7 +119,8 @@ class FaultyCatheter:
         self.active: tuple[str, ...] = ()
         # the faults that can strike at all: the others cost nothing per frame
         self._live = tuple(k for k in CAMERA_FAULTS if getattr(faults, k).enabled)
-        self.reset_delivery(seed)
+        if reset_now:
+            self.reset_delivery(seed)
 
     # -- episode ----------------------------------------------------------------------
     def reset_delivery(self, seed: int = 0) -> Delivery | None:
