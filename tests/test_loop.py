@@ -116,3 +116,32 @@ def test_the_gate_hands_the_trackers_contrast_on():
         assert a.valid == b.valid and np.array_equal(a.flow, b.flow)
     colour = np.repeat(grey[-1][..., None], 3, axis=2)
     assert SafetyMonitor().admit(0.0, (0.0, colour)).contrast is None
+
+
+def test_the_tracker_keeps_the_gates_copy_and_tracks_the_same():
+    """The gate's kept copy of an accepted frame (the same pixels) goes to the tracker,
+    which keeps it without a copy of its own: the same motions as a tracker that copies
+    every frame, while the caller writes over its array after each call. A window of 1
+    (the copy is overwritten by the next frame's) hands none."""
+    from continuum_servo.safety import SafetyConfig, SafetyMonitor
+    from continuum_servo.vision import FeatureTracker
+
+    env = load_environment("one-bend")
+    sim = SimulatedCatheter(env, seed=6)
+    frames = [sim.reset(seed=6)] + [sim.step(np.full(4, 0.02 * k)) for k in range(1, 12)]
+    monitor = SafetyMonitor()
+    keeps, copies = FeatureTracker(), FeatureTracker()
+    scratch = np.empty_like(frames[0])  # the caller's one array, rewritten every frame
+    for k, frame in enumerate(frames):
+        np.copyto(scratch, frame)
+        verdict = monitor.admit(k / 30.0, (k / 30.0, scratch))
+        kept = verdict.kept_frame
+        assert kept is not None and kept is not scratch and np.array_equal(kept, frame)
+        a = keeps.update(kept, contrast=verdict.contrast, owned=True)
+        b = copies.update(scratch)
+        assert a.valid == b.valid and np.array_equal(a.flow, b.flow) and a.quality == b.quality
+        assert keeps._prev is kept  # no copy
+        scratch.fill(0)  # the caller reuses its array: the copying tracker is unaffected
+    assert a.valid
+    one = SafetyMonitor(SafetyConfig(duplicate_window=1))
+    assert one.admit(0.0, (0.0, frames[0])).kept_frame is None

@@ -331,8 +331,14 @@ class ServoLoop:
             if hold is None:
                 fix = self.target.locate(frame, t_s)  # type: ignore[arg-type]
             t_fix = clock()
-            # the gate's contrast of the same rows: the tracker's texture check needs it
-            motion = self.tracker.update(frame, contrast=verdict.contrast)  # type: ignore[arg-type]
+            # the gate's contrast of the same rows (the tracker's texture check needs it),
+            # and its kept copy of the frame, which the tracker keeps without a copy
+            kept = verdict.kept_frame
+            motion = self.tracker.update(
+                frame if kept is None else kept,  # type: ignore[arg-type]
+                contrast=verdict.contrast,
+                owned=kept is not None,
+            )
         t_track = clock()
         if motion is not None and hold is None:
             out = self.controller.step(fix.px, motion, q_now_mm)

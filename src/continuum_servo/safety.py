@@ -119,6 +119,8 @@ class FrameGate:
         self._last_timestamp_s = -math.inf
         # the last accepted grey frame's intensity std on every CONTRAST_ROW_STRIDE-th row
         self.contrast: float | None = None
+        # the gate's copy of the last accepted frame (see :attr:`kept_frame`)
+        self._kept: NDArray[np.uint8] | None = None
         self._recent: deque[tuple[int, NDArray[np.uint8]]] = deque(
             maxlen=self.config.duplicate_window
         )
@@ -179,7 +181,20 @@ class FrameGate:
         else:
             kept = frame.copy()
         recent.append((digest, kept))
+        self._kept = kept
         return None
+
+    @property
+    def kept_frame(self) -> NDArray[np.uint8] | None:
+        """The gate's own copy of the last accepted frame, when it stays unwritten until
+        the next frame is accepted; else None.
+
+        The gate keeps its last ``duplicate_window`` copies and writes a new one into the
+        buffer of the oldest, so with a window of 2 or more the copy of the last accepted
+        frame is still intact while the next one is checked: the tracker may keep it as
+        its previous frame instead of copying the frame again.
+        """
+        return self._kept if self.config.duplicate_window >= 2 else None
 
 
 def _exposure_reason(
@@ -254,12 +269,17 @@ class Admission:
         An accepted grey frame's intensity std on every
         :data:`~continuum_servo.vision.image.CONTRAST_ROW_STRIDE`-th row, which the gate
         measured and the tracker's texture check needs (None otherwise).
+    kept_frame : ndarray or None
+        An accepted frame's copy that the gate keeps unwritten until the next frame is
+        accepted (:attr:`FrameGate.kept_frame`), the same pixels as the frame: the
+        tracker keeps it without a copy of its own. None otherwise.
     """
 
     accepted: bool
     reason: GateReason | Literal[""]
     resumed: bool = False
     contrast: float | None = None
+    kept_frame: NDArray[np.uint8] | None = None
 
 
 class SafetyMonitor:
@@ -312,7 +332,7 @@ class SafetyMonitor:
             resumed = self._fired or self.watchdog.expired(now_s)
             self._fired = False
             self.watchdog.feed(now_s)
-            return Admission(True, "", resumed, self.gate.contrast)
+            return Admission(True, "", resumed, self.gate.contrast, self.gate.kept_frame)
         if self.watchdog.expired(now_s):
             self._fired = True
             reason = "watchdog"

@@ -188,6 +188,7 @@ class FeatureTracker:
         exclude: Exclusion | None = None,
         *,
         contrast: float | None = None,
+        owned: bool = False,
     ) -> ImageMotion:
         """Track into ``frame`` and measure the image motion since the previous frame.
 
@@ -203,6 +204,11 @@ class FeatureTracker:
             :data:`~continuum_servo.vision.image.CONTRAST_ROW_STRIDE`-th row, when the
             caller measured it (the safety gate's :class:`~continuum_servo.safety.
             Admission`); None: the tracker measures it (:func:`texture_stats`).
+        owned : bool
+            The caller leaves ``frame`` unwritten until the next call (the safety gate's
+            kept copy, :attr:`~continuum_servo.safety.Admission.kept_frame`): the
+            tracker keeps it as its previous frame without copying it. False (default):
+            the tracker copies a grey frame, so the caller may reuse its array.
 
         Returns
         -------
@@ -227,7 +233,8 @@ class FeatureTracker:
         if rho < c.min_neighbour_correlation:
             self.reset()
             return invalid_motion(f"noise-like frame (neighbour correlation {rho:.2f})")
-        gray = self._own(gray, frame)
+        if not owned:
+            gray = self._own(gray, frame)
         if self._prev is None:
             self._setup(gray.shape)
             self._redetect(gray, exclude)
