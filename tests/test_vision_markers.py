@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from continuum_servo.errors import InputError
+from continuum_servo.loop import MarkerTarget
 from continuum_servo.vision import (
     ArucoMarkerDetector,
     DotMarkerDetector,
+    MarkerSearch,
     make_marker_detector,
     quad_centre,
 )
@@ -196,3 +198,101 @@ def test_roi_threshold_option_is_validated() -> None:
     for bad in (2, 12, 1):
         with pytest.raises(InputError, match="roi_threshold_px"):
             ArucoMarkerDetector(roi_threshold_px=bad)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cheap_whole_frame_search_finds_the_full_sweeps_centre(seed: int) -> None:
+    """``sweep=False`` (windows 3 and 13 px) on markers 56-90 px wide: the same centre."""
+    rng = np.random.default_rng(seed)
+    det = ArucoMarkerDetector()
+    for name in ("astronaut", "camera", "coffee", "brick"):
+        background = crop(photo(name))
+        assert det.detect(background, sweep=False) is None
+        for _ in range(3):
+            image, centre = paste_aruco(background, 0, random_quad(rng, 0.1))
+            full, cheap = det.detect(image), det.detect(image, sweep=False)
+            assert full is not None and cheap is not None
+            np.testing.assert_allclose(cheap, full, atol=0.05)
+            # a hint far away: the window misses, the cheap whole-frame search finds it
+            far = det.detect(image, roi_hint=(W - 1 - centre[0], H - 1 - centre[1]), sweep=False)
+            assert far is not None and np.linalg.norm(far - centre) < 0.5
+
+
+class ScriptedDetector:
+    """A detector that finds the marker on the frames a script says and records each call."""
+
+    def __init__(self, found: list[bool]) -> None:
+        self.found = found
+        self.calls: list[tuple[object, bool]] = []
+
+    def detect(self, frame, roi_hint=None, *, sweep=True):
+        hint = None if roi_hint is None else tuple(np.asarray(roi_hint).tolist())
+        self.calls.append((hint, sweep))
+        k = len(self.calls) - 1
+        return np.array([float(k), 2.0 * k]) if self.found[k] else None
+
+
+def test_marker_search_sweeps_in_full_without_a_fix_and_on_every_tenth_lost_frame() -> None:
+    # frames 0-1 without the marker (no fix yet), found on 2, lost on 3-25, found on 26,
+    # lost on 27-28, then reset and lost again
+    script = [False, False, True] + [False] * 23 + [True, False, False, False, False]
+    det = ScriptedDetector(script)
+    search = MarkerSearch(det, full_sweep_every=10)
+    frame = np.zeros((H, W), np.uint8)
+    for k in range(29):
+        found = search.find(frame)
+        assert (found is not None) == script[k]
+    search.reset()
+    assert search.last_px is None
+    for _ in range(2):
+        search.find(frame)
+    hints = [hint for hint, _ in det.calls]
+    sweeps = [sweep for _, sweep in det.calls]
+    # the hint is the last fix (frame 2's, then frame 26's), none before a fix or after reset
+    assert hints[:3] == [None, None, None]
+    assert hints[3:27] == [(2.0, 4.0)] * 24
+    assert hints[27:29] == [(26.0, 52.0)] * 2
+    assert hints[29:] == [None, None]
+    # full sweeps: no fix yet (0-2), lost frames 1, 11, 21 after a fix (3, 13, 23; not 26,
+    # lost frame 24, where it is found again), the first lost frame after the new fix (27),
+    # and after reset
+    full = [k for k, sweep in enumerate(sweeps) if sweep]
+    assert full == [0, 1, 2, 3, 13, 23, 27, 29, 30]
+    every = ScriptedDetector([True] + [False] * 5)
+    search = MarkerSearch(every, full_sweep_every=1)
+    for _ in range(6):
+        search.find(frame)
+    assert all(sweep for _, sweep in every.calls)
+    with pytest.raises(InputError, match="full_sweep_every"):
+        MarkerSearch(every, full_sweep_every=0)
+
+
+def test_marker_target_searches_through_marker_search() -> None:
+    det = ScriptedDetector([True, False, False, True, False])
+    target = MarkerTarget(det)
+    frame = np.zeros((H, W), np.uint8)
+    fixes = [target.locate(frame, 0.0).px for _ in range(3)]
+    target.reset()
+    fixes += [target.locate(frame, 0.0).px for _ in range(2)]
+    assert [fix is not None for fix in fixes] == [True, False, False, True, False]
+    # lost frame 2 searches cheaply; after reset the whole frame in full
+    assert det.calls == [(None, True), ((0.0, 0.0), True), ((0.0, 0.0), False), (None, True),
+                         ((3.0, 6.0), True)]  # fmt: skip
+
+
+def test_a_marker_only_the_full_sweep_finds_is_found_within_ten_lost_frames() -> None:
+    background = crop(photo("astronaut"))
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    first, _ = paste_aruco(background, 0, np.array([100.0, 100.0]) + 30.0 * square)
+    small, centre = paste_aruco(background, 0, np.array([W / 2, H / 2]) + 9.0 * square)
+    det = ArucoMarkerDetector()
+    # the premise: this 18 px marker is found by the full sweep only
+    assert det.detect(small, sweep=False) is None
+    assert np.linalg.norm(det.detect(small) - centre) < 0.5
+    search = MarkerSearch(det)
+    assert search.find(first) is not None
+    assert search.find(background) is None  # lost frame 1: a full sweep, nothing there
+    # lost frames 2-10 search cheaply and miss it; lost frame 11 sweeps in full
+    found = [search.find(small) is not None for _ in range(10)]
+    assert found == [False] * 9 + [True]
+    assert np.linalg.norm(search.last_px - centre) < 0.5

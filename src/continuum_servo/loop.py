@@ -42,7 +42,7 @@ from continuum_servo.config import FrozenModel
 from continuum_servo.control import ControlOutput, ServoController
 from continuum_servo.safety import Admission, SafetyConfig, SafetyMonitor, hold_without_frame
 from continuum_servo.vision import FeatureTracker, ImageMotion, TrackerConfig, make_marker_detector
-from continuum_servo.vision.markers import MarkerDetector
+from continuum_servo.vision.markers import MarkerDetector, MarkerSearch
 from continuum_servo.vision.motion import invalid_motion
 from continuum_servo.vision.patch import PatchTracker, parse_target
 from continuum_servo.vision.target import TargetFix
@@ -78,6 +78,9 @@ class TargetProvider(Protocol):
 class MarkerTarget:
     """A marker detector as a :class:`TargetProvider`, searching near the last fix first.
 
+    The search across frames is a :class:`~continuum_servo.vision.MarkerSearch` (cheaper
+    whole-frame searches while the marker stays lost, a full one every tenth lost frame).
+
     Parameters
     ----------
     detector : MarkerDetector or str
@@ -87,19 +90,16 @@ class MarkerTarget:
 
     def __init__(self, detector: MarkerDetector | str) -> None:
         self.detector = make_marker_detector(detector) if isinstance(detector, str) else detector
-        self._last_px: NDArray[np.float64] | None = None
+        self._search = MarkerSearch(self.detector)
 
     def locate(self, frame: NDArray[np.uint8], t_s: float) -> TargetFix:
         """Detect the marker (confidence 1 when found, a lost fix otherwise)."""
-        found = self.detector.detect(frame, roi_hint=self._last_px)
-        if found is None:
-            return TargetFix.lost()
-        self._last_px = found
-        return TargetFix(found)
+        found = self._search.find(frame)
+        return TargetFix.lost() if found is None else TargetFix(found)
 
     def reset(self) -> None:
         """Search the whole next frame."""
-        self._last_px = None
+        self._search.reset()
 
 
 def make_target(target: str, marker: str = "aruco", *, seed: int = 0) -> TargetProvider:

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from continuum_servo.errors import InputError, checked_by
-from continuum_servo.vision.markers import ArucoMarkerDetector
+from continuum_servo.vision.markers import ArucoMarkerDetector, MarkerSearch
 
 __all__ = [
     "DEFAULT_MOTION",
@@ -91,7 +91,7 @@ class SequenceTarget:
         self.dwell_s = float(dwell_s)
         self.detectors = [ArucoMarkerDetector(marker_id=first_id + i) for i in range(n_targets)]
         self._index = 0
-        self._last_px: NDArray[np.float64] | None = None
+        self._search = MarkerSearch(self.detectors[0])
 
     def index_at(self, t_s: float) -> int:
         """Index of the active target at time ``t_s``."""
@@ -102,17 +102,16 @@ class SequenceTarget:
         from continuum_servo.loop import TargetFix
 
         index = self.index_at(t_s)
-        if index != self._index:
-            self._index, self._last_px = index, None  # search the whole frame for it
-        found = self.detectors[index].detect(frame, roi_hint=self._last_px)
+        if index != self._index:  # search the whole frame for the next marker
+            self._index, self._search = index, MarkerSearch(self.detectors[index])
+        found = self._search.find(frame)
         if found is None:
             return TargetFix(None, index=index, confidence=0.0)
-        self._last_px = found
         return TargetFix(found, index=index)
 
     def reset(self) -> None:
         """Search the whole next frame."""
-        self._last_px = None
+        self._search.reset()
 
 
 def path_efficiency(true_px: ArrayLike, start: int, end: int, *, every: int = 5) -> float | None:

@@ -8,6 +8,7 @@ from continuum_servo.vision.markers import (
     ArucoMarkerDetector,
     DotMarkerDetector,
     MarkerDetector,
+    MarkerSearch,
     make_marker_detector,
     quad_centre,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "ImageFolderSource",
     "ImageMotion",
     "MarkerDetector",
+    "MarkerSearch",
     "SimilarityFit",
     "SimulatorSource",
     "TrackerConfig",

@@ -10,7 +10,9 @@ Two detectors share one interface, ``detect(frame, roi_hint=None) -> (2,) px or 
   image moments) for BGR frames, an intensity threshold on grayscale frames.
 
 With ``roi_hint`` (e.g. the last centre) the search runs in a window around it first and
-falls back to the whole frame, which keeps a 30 fps loop cheap.
+falls back to the whole frame, which keeps a 30 fps loop cheap. :class:`MarkerSearch` is
+that search across frames: near the last fix first, and while the marker stays lost a
+cheaper whole-frame search (``sweep=False``) between full ones.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ __all__ = [
     "ArucoMarkerDetector",
     "DotMarkerDetector",
     "MarkerDetector",
+    "MarkerSearch",
     "make_marker_detector",
     "quad_centre",
 ]
@@ -38,9 +41,13 @@ class MarkerDetector(Protocol):
     """What the controller needs from a marker detector."""
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
-        """Marker centre ``(x, y)`` px, shape (2,), or None when not visible."""
+        """Marker centre ``(x, y)`` px, shape (2,), or None when not visible.
+
+        ``sweep=False`` allows a cheaper whole-frame search that may miss a marker the full
+        one finds (:class:`MarkerSearch` uses it while the marker stays lost).
+        """
         ...
 
 
@@ -91,13 +98,21 @@ def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
     return np.array([x0 + a * d0x, y0 + a * d0y])
 
 
-def _aruco_parameters(threshold_px: int | None = None) -> cv2.aruco.DetectorParameters:
-    """Sub-pixel corners; ``threshold_px`` fixes the adaptive-threshold window (odd px)."""
+def _aruco_parameters(
+    threshold_px: int | None = None, max_threshold_px: int | None = None
+) -> cv2.aruco.DetectorParameters:
+    """Sub-pixel corners and OpenCV's adaptive-threshold windows 3, 13, 23 px, or fewer.
+
+    ``threshold_px`` fixes one window (odd px); ``max_threshold_px`` keeps the default
+    windows up to it (13: 3 and 13 px).
+    """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     if threshold_px is not None:
         params.adaptiveThreshWinSizeMin = threshold_px
         params.adaptiveThreshWinSizeMax = threshold_px
+    if max_threshold_px is not None:
+        params.adaptiveThreshWinSizeMax = max_threshold_px
     return params
 
 
@@ -156,11 +171,16 @@ class ArucoMarkerDetector:
         self._roi_detector = cv2.aruco.ArucoDetector(
             self.dictionary, _aruco_parameters(roi_threshold_px)
         )
+        # detect(sweep=False): the sweep without its 23 px window (MarkerSearch's search of
+        # a lost marker; on lost frames it found what the full sweep found, docs/vision.md)
+        self._lost_detector = cv2.aruco.ArucoDetector(
+            self.dictionary, _aruco_parameters(max_threshold_px=13)
+        )
         self.marker_id = marker_id
         self.roi_half_px = roi_half_px
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
         """Centre of marker ``marker_id``, shape (2,) px, or None when it is not visible.
 
@@ -169,6 +189,11 @@ class ArucoMarkerDetector:
         frame : ndarray of uint8, shape (H, W) or (H, W, 3)
         roi_hint : array_like, shape (2,), optional
             Where the marker probably is (last centre), px.
+        sweep : bool
+            Whether the whole-frame search (without a hint, or after the window's missed)
+            sweeps OpenCV's adaptive-threshold windows 3, 13 and 23 px (True: a marker of
+            any size), or 3 and 13 px only (False: about two thirds of the cost, and not
+            bound to give the full sweep's result; on lost markers it did, docs/vision.md).
         """
         gray = as_gray(frame)
         window = _roi(gray.shape, roi_hint, self.roi_half_px)
@@ -179,7 +204,7 @@ class ArucoMarkerDetector:
             if found is not None:
                 found += (x0, y0)  # quad_centre's array is a new one
                 return found
-        return self._find(gray, self._detector)
+        return self._find(gray, self._detector if sweep else self._lost_detector)
 
     def corners(
         self, frame: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector | None = None
@@ -263,7 +288,7 @@ class DotMarkerDetector:
         self.roi_half_px = int(roi_half_px)
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
         """Dot centre, shape (2,) px, or None when no blob is large enough.
 
@@ -273,6 +298,9 @@ class DotMarkerDetector:
             BGR uses the HSV range, grayscale the intensity threshold.
         roi_hint : array_like, shape (2,), optional
             Where the dot probably is (last centre), px.
+        sweep : bool
+            The interface's (:class:`MarkerDetector`); a dot's whole-frame search is one
+            threshold, the same either way.
         """
         as_gray(frame)  # validates dtype and shape
         h, w = frame.shape[:2]
@@ -320,6 +348,67 @@ class DotMarkerDetector:
             return None
         x, y, bw, bh = (int(v) for v in stats[best + 1, :4])
         return np.asarray(centroids[best + 1], dtype=np.float64), (x, y, x + bw, y + bh)
+
+
+class MarkerSearch:
+    """A marker followed across frames: near its last fix first, cheaply while it is lost.
+
+    Each frame is searched with :meth:`MarkerDetector.detect` around the last fix (the
+    whole frame when there is none). While the marker stays lost, the whole-frame search
+    after the window's is the detector's cheaper one (``sweep=False``, for ArUco two
+    adaptive-threshold windows instead of three) except on the first lost frame and every
+    ``full_sweep_every``-th after it (lost frames 1, 11, 21, ... by default), which sweep
+    in full; a frame without a fix yet (the first, or after :meth:`reset`) always sweeps in
+    full. A lost marker (a diverged trial) thus costs about two thirds of a full search a
+    frame (docs/vision.md), and one the cheap search misses is found within
+    ``full_sweep_every`` frames.
+
+    Parameters
+    ----------
+    detector : MarkerDetector
+    full_sweep_every : int
+        Lost frames from one full sweep to the next (>= 1; 1 sweeps every frame in full).
+
+    Raises
+    ------
+    InputError
+        ``full_sweep_every`` below 1.
+    """
+
+    def __init__(self, detector: MarkerDetector, full_sweep_every: int = 10) -> None:
+        if full_sweep_every < 1:
+            raise InputError(
+                f"marker search 'full_sweep_every': must be >= 1, got {full_sweep_every}"
+            )
+        self.detector = detector
+        self.full_sweep_every = int(full_sweep_every)
+        self._last_px: NDArray[np.float64] | None = None
+        self._lost = 0
+
+    @property
+    def last_px(self) -> NDArray[np.float64] | None:
+        """The last fix, shape (2,) px, or None (none yet, or since :meth:`reset`)."""
+        return self._last_px
+
+    def find(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+        """The marker's centre in ``frame``, shape (2,) px, or None when it is not found.
+
+        Parameters
+        ----------
+        frame : ndarray of uint8, shape (H, W) or (H, W, 3)
+        """
+        sweep = self._last_px is None or self._lost % self.full_sweep_every == 0
+        found = self.detector.detect(frame, roi_hint=self._last_px, sweep=sweep)
+        if found is None:
+            if self._last_px is not None:
+                self._lost += 1
+            return None
+        self._last_px, self._lost = found, 0
+        return found
+
+    def reset(self) -> None:
+        """Forget the last fix: the next frame is searched whole, in full."""
+        self._last_px, self._lost = None, 0
 
 
 def make_marker_detector(kind: str, **options: object) -> ArucoMarkerDetector | DotMarkerDetector:
