@@ -198,6 +198,26 @@ def test_roi_threshold_option_is_validated() -> None:
     for bad in (2, 12, 1):
         with pytest.raises(InputError, match="roi_threshold_px"):
             ArucoMarkerDetector(roi_threshold_px=bad)
+    with pytest.raises(InputError, match="min_perimeter_px"):
+        make_marker_detector("aruco", min_perimeter_px=3)
+
+
+def test_short_contours_are_dropped_from_the_window_and_the_lost_search_only() -> None:
+    """A marker 16 px wide (64 contour points < 80): the full sweep finds it, they do not."""
+    background = crop(photo("camera"))
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    image, centre = paste_aruco(background, 0, np.array([W / 2, H / 2]) + 8.0 * square)
+    det = ArucoMarkerDetector()
+    assert np.linalg.norm(det.detect(image) - centre) < 0.5
+    assert det.detect(image, sweep=False) is None
+    x0, y0, x1, y1 = search_window(image.shape, centre, det.roi_half_px)
+    assert det.corners(image[y0:y1, x0:x1], det._roi_detector) is None
+    # the window misses it and the full sweep after it finds it
+    assert np.linalg.norm(det.detect(image, roi_hint=centre) - centre) < 0.5
+    # with a lower bound both find it
+    low = ArucoMarkerDetector(min_perimeter_px=32)
+    assert np.linalg.norm(low.detect(image, sweep=False) - centre) < 0.5
+    assert low.corners(image[y0:y1, x0:x1], low._roi_detector) is not None
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -99,12 +99,16 @@ def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
 
 
 def _aruco_parameters(
-    threshold_px: int | None = None, max_threshold_px: int | None = None
+    threshold_px: int | None = None,
+    max_threshold_px: int | None = None,
+    min_perimeter_rate: float | None = None,
 ) -> cv2.aruco.DetectorParameters:
     """Sub-pixel corners and OpenCV's adaptive-threshold windows 3, 13, 23 px, or fewer.
 
     ``threshold_px`` fixes one window (odd px); ``max_threshold_px`` keeps the default
-    windows up to it (13: 3 and 13 px).
+    windows up to it (13: 3 and 13 px); ``min_perimeter_rate`` is OpenCV's
+    ``minMarkerPerimeterRate``: contours of fewer points than it times the searched
+    image's longer side are dropped before they are decoded (OpenCV's default 0.03).
     """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -113,6 +117,8 @@ def _aruco_parameters(
         params.adaptiveThreshWinSizeMax = threshold_px
     if max_threshold_px is not None:
         params.adaptiveThreshWinSizeMax = max_threshold_px
+    if min_perimeter_rate is not None:
+        params.minMarkerPerimeterRate = min_perimeter_rate
     return params
 
 
@@ -135,11 +141,19 @@ class ArucoMarkerDetector:
         about one bit cell of a 4x4 marker 60-80 px wide), 2-3 times cheaper with the same
         corners (docs/vision.md). A marker it misses is still found by the whole-frame
         search that follows.
+    min_perimeter_px : int
+        Shortest contour (its points, px) that the window search and the search of a
+        lost marker (``detect(..., sweep=False)``) decode (default 80: about 4 x the side
+        of a marker 20 px wide seen square-on, 2.8 x at 45 deg; the study's markers are
+        55-90 px wide). Shorter contours, most of the texture's, are dropped before they
+        are decoded, which halves the window search's cost with the same corners
+        (docs/vision.md); the full sweep keeps OpenCV's 0.03 x the frame's longer side,
+        so a smaller marker is still found there.
 
     Raises
     ------
     InputError
-        Unknown dictionary or an id outside it.
+        Unknown dictionary, an id outside it, or a bad option.
     """
 
     def __init__(
@@ -148,6 +162,7 @@ class ArucoMarkerDetector:
         marker_id: int = 0,
         roi_half_px: int = 60,
         roi_threshold_px: int = 13,
+        min_perimeter_px: int = 80,
     ) -> None:
         code = getattr(cv2.aruco, dictionary, None) if dictionary.startswith("DICT_") else None
         if not isinstance(code, int):
@@ -164,20 +179,28 @@ class ArucoMarkerDetector:
             raise InputError(
                 f"marker option 'roi_threshold_px': must be odd and >= 3, got {roi_threshold_px}"
             )
+        if min_perimeter_px < 4:
+            raise InputError(
+                f"marker option 'min_perimeter_px': must be >= 4, got {min_perimeter_px}"
+            )
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, _aruco_parameters())
         # The window search thresholds at one scale only (see roi_threshold_px): the
         # default sweep's 3 px window turns the texture into hundreds of candidate
-        # contours, and filtering them, not the pixel count, is what a search costs.
+        # contours, and filtering them, not the pixel count, is what a search costs; the
+        # short ones go before they are decoded (min_perimeter_px over the window's side).
         self._roi_detector = cv2.aruco.ArucoDetector(
-            self.dictionary, _aruco_parameters(roi_threshold_px)
+            self.dictionary,
+            _aruco_parameters(
+                roi_threshold_px, min_perimeter_rate=min_perimeter_px / (2 * roi_half_px + 1)
+            ),
         )
-        # detect(sweep=False): the sweep without its 23 px window (MarkerSearch's search of
-        # a lost marker; on lost frames it found what the full sweep found, docs/vision.md)
-        self._lost_detector = cv2.aruco.ArucoDetector(
-            self.dictionary, _aruco_parameters(max_threshold_px=13)
-        )
+        # detect(sweep=False), by the frame's longer side: the sweep without its 23 px
+        # window and without short contours (MarkerSearch's search of a lost marker; on
+        # lost frames it found what the full sweep found, docs/vision.md)
+        self._lost_detectors: dict[int, cv2.aruco.ArucoDetector] = {}
         self.marker_id = marker_id
         self.roi_half_px = roi_half_px
+        self.min_perimeter_px = min_perimeter_px
 
     def detect(
         self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
@@ -192,8 +215,9 @@ class ArucoMarkerDetector:
         sweep : bool
             Whether the whole-frame search (without a hint, or after the window's missed)
             sweeps OpenCV's adaptive-threshold windows 3, 13 and 23 px (True: a marker of
-            any size), or 3 and 13 px only (False: about two thirds of the cost, and not
-            bound to give the full sweep's result; on lost markers it did, docs/vision.md).
+            any size), or 3 and 13 px only on contours of ``min_perimeter_px`` or more
+            (False: about half the cost, and not bound to give the full sweep's result;
+            on lost markers it did, docs/vision.md).
         """
         gray = as_gray(frame)
         window = _roi(gray.shape, roi_hint, self.roi_half_px)
@@ -204,7 +228,18 @@ class ArucoMarkerDetector:
             if found is not None:
                 found += (x0, y0)  # quad_centre's array is a new one
                 return found
-        return self._find(gray, self._detector if sweep else self._lost_detector)
+        return self._find(gray, self._detector if sweep else self._lost_detector(gray.shape))
+
+    def _lost_detector(self, shape: tuple[int, ...]) -> cv2.aruco.ArucoDetector:
+        """The search of a lost marker in a frame of ``shape`` (made once per longer side)."""
+        side = max(shape[:2])
+        detector = self._lost_detectors.get(side)
+        if detector is None:
+            params = _aruco_parameters(
+                max_threshold_px=13, min_perimeter_rate=self.min_perimeter_px / side
+            )
+            detector = self._lost_detectors[side] = cv2.aruco.ArucoDetector(self.dictionary, params)
+        return detector
 
     def corners(
         self, frame: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector | None = None
@@ -356,11 +391,11 @@ class MarkerSearch:
     Each frame is searched with :meth:`MarkerDetector.detect` around the last fix (the
     whole frame when there is none). While the marker stays lost, the whole-frame search
     after the window's is the detector's cheaper one (``sweep=False``, for ArUco two
-    adaptive-threshold windows instead of three) except on the first lost frame and every
-    ``full_sweep_every``-th after it (lost frames 1, 11, 21, ... by default), which sweep
-    in full; a frame without a fix yet (the first, or after :meth:`reset`) always sweeps in
-    full. A lost marker (a diverged trial) thus costs about two thirds of a full search a
-    frame (docs/vision.md), and one the cheap search misses is found within
+    adaptive-threshold windows instead of three, and no short contours) except on the
+    first lost frame and every ``full_sweep_every``-th after it (lost frames 1, 11, 21,
+    ... by default), which sweep in full; a frame without a fix yet (the first, or after
+    :meth:`reset`) always sweeps in full. A lost marker (a diverged trial) thus costs about half a full search a frame
+    (docs/vision.md), and one the cheap search misses is found within
     ``full_sweep_every`` frames.
 
     Parameters
