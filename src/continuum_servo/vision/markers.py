@@ -394,9 +394,9 @@ class MarkerSearch:
     adaptive-threshold windows instead of three, and no short contours) except on the
     first lost frame and every ``full_sweep_every``-th after it (lost frames 1, 11, 21,
     ... by default), which sweep in full; a frame without a fix yet (the first, or after
-    :meth:`reset`) always sweeps in full. A lost marker (a diverged trial) thus costs about half a full search a frame
-    (docs/vision.md), and one the cheap search misses is found within
-    ``full_sweep_every`` frames.
+    :meth:`reset`) always sweeps in full. A lost marker (a diverged trial) thus costs
+    about half a full search a frame (docs/vision.md), and one the cheap search misses is
+    found within ``full_sweep_every`` frames.
 
     Parameters
     ----------
