@@ -11,7 +11,9 @@ import time
 
 import pytest
 
+import continuum_servo.experiments.study as study_module
 from continuum_servo.cli import main
+from continuum_servo.experiments.plots import import_matplotlib
 from continuum_servo.experiments.study import StudyConfig, TrialSpec, run_study, trial_specs
 
 SUMMARY_FIELDS = {
@@ -103,7 +105,14 @@ def test_run_writes_summary_csv_and_figures(tmp_path, capsys):
     assert "no-bend" in (out / "summary.md").read_text()
 
 
-def test_reproduce_in_parallel_then_resume_skips_done_trials(tmp_path, capsys):
+def test_reproduce_in_parallel_then_resume_skips_done_trials(tmp_path, capsys, monkeypatch):
+    imports: list[str] = []  # the figures' imports: started once, when the last trial runs alone
+
+    def counted() -> None:
+        imports.append(threading.current_thread().name)
+        import_matplotlib()
+
+    monkeypatch.setattr(study_module, "import_matplotlib", counted)
     out = tmp_path / "s"
     code, _, _ = _cli(
         [
@@ -125,6 +134,7 @@ def test_reproduce_in_parallel_then_resume_skips_done_trials(tmp_path, capsys):
         capsys,
     )
     assert code == 0
+    assert imports == ["prefetch"]
     recs = json.loads((out / "summary.json").read_text())["trials"]
     assert sorted(r["alpha"] for r in recs) == [0.95, 1.0]
     assert all(not r["interrupted"] for r in recs)

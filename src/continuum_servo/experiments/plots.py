@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "TrialSeries",
+    "import_matplotlib",
     "plot_distance",
     "plot_sequence_paths",
     "plot_target_path",
@@ -74,6 +75,20 @@ class TrialSeries(Protocol):
 
     @property
     def image_size_px(self) -> tuple[int, int]: ...  # (width, height)
+
+
+def import_matplotlib() -> None:
+    """Import what the figures draw with (the figure, and the Agg canvas with its fonts).
+
+    About 0.3 s of CPU, paid by the first figure otherwise: :func:`~continuum_servo.
+    experiments.study.run_study` calls it in a thread while the last trials run on fewer
+    workers than cores, so that the figures that follow start without it.
+    """
+    import importlib
+
+    # the figure, and savefig's canvas (which loads the font list)
+    for name in ("matplotlib.figure", "matplotlib.backends.backend_agg"):
+        importlib.import_module(name)
 
 
 def _figure(figsize: tuple[float, float]) -> Figure:

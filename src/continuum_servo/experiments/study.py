@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -31,6 +32,7 @@ from pydantic import Field
 
 from continuum_servo.config import FrozenModel
 from continuum_servo.errors import InputError
+from continuum_servo.experiments.plots import import_matplotlib
 from continuum_servo.experiments.pool import run_pool
 from continuum_servo.experiments.specs import (
     PAPER_ALPHAS,
@@ -322,6 +324,7 @@ def run_study(
 
     frames = 0
     summaries_s = 0.0
+    prefetch = _Prefetch(import_matplotlib)
 
     def summarize() -> list[dict[str, Any]]:
         nonlocal summaries_s
@@ -371,10 +374,13 @@ def run_study(
                 kind, trial_id, payload = event
                 if kind == "progress":
                     advance(int(payload))
-                elif kind == "error":
+                    return
+                if kind == "error":
                     errors[trial_id] = str(payload)
                 else:
                     finished(trial_id, *payload)
+                if len(todo) - len(ran) - len(errors) < jobs:  # a core is idle from now on
+                    prefetch.start_once()
 
             task = functools.partial(
                 _pool_task,
@@ -388,6 +394,7 @@ def run_study(
     trials_end, summaries_during_trials_s = time.perf_counter(), summaries_s
     records = summarize()
     figures_start = time.perf_counter()
+    prefetch.join()
     figures = [] if interrupted else [str(p) for p in make_figures(out, specs, results)]
     end = time.perf_counter()
     return StudyResult(
@@ -405,6 +412,23 @@ def run_study(
             "figures": end - figures_start,
         },
     )
+
+
+class _Prefetch:
+    """``fn`` run once in a thread (the figures' imports while a core is idle); joinable."""
+
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self._thread = threading.Thread(target=fn, name="prefetch", daemon=True)
+
+    def start_once(self) -> None:
+        """Start ``fn`` unless it has started."""
+        if self._thread.ident is None:
+            self._thread.start()
+
+    def join(self) -> None:
+        """Wait for ``fn`` if it started."""
+        if self._thread.ident is not None:
+            self._thread.join()
 
 
 @contextmanager
