@@ -192,14 +192,14 @@ def _chain_cycle(amplitude_m: float, steps: int = 400):
     # Every segment at 1 N, the friction springs relaxed, the motor holding its end.
     anchor = np.cumsum((lam0 * (1.0 - 6e-5 * 1.0))[::-1])[::-1].copy()
     mode, slack = np.zeros(6), np.zeros(6)
-    sys, a, t = np.empty((4, 6)), np.empty(6), np.empty(6)
-    mech.tendon_chain(lam0, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+    a, t = np.empty(6), np.empty(6)
+    mech.tendon_chain(lam0, g, kf, anchor, mode, slack, -1.0, 1.0, par, a, t)
     t0 = t.copy()
     work, lam_prev, t_prev = 0.0, lam0.copy(), t.copy()
     for k in range(1, steps + 1):
         lam = lam0.copy()
         lam[3] += amplitude_m * math.sin(2 * math.pi * k / steps)
-        mech.tendon_chain(lam, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, -1.0, t[-1], par, a, t)
         work -= 0.5 * (t + t_prev) @ (lam - lam_prev)
         lam_prev, t_prev = lam, t.copy()
     return work, np.abs(t - t0).max(), t0, mode
@@ -236,15 +236,15 @@ def test_a_slip_that_reverses_sticks_in_the_same_step():
     par[mech.P_COMPLIANCE] = comp
     anchor = np.array([0.95, 0.6 * (1.0 - comp)])  # the distal segment at 1 N
     mode, slack = np.zeros(2), np.zeros(2)
-    sys, a, t = np.empty((4, 2)), np.empty(2), np.empty(2)
+    a, t = np.empty(2), np.full(2, 1.0)
     for k in range(20):  # pulled by 1 um a step: slips past its 4 um pre-sliding window
         lam[1] = 0.6 + 1e-6 * k
-        mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, t[-1], par, a, t)
     assert mode[1] == mech.SLIP_OUT
     assert t[1] == pytest.approx(g1, rel=1e-9)
     d, k1 = 3e-7, 1.0 / (comp * lam[1])
     lam[1] -= d
-    mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+    mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, t[-1], par, a, t)
     k1_after = 1.0 / (comp * lam[1])
     expected = k1_after * kf1 / (k1_after + kf1) * (g1 * (1.0 / k1 + 1.0 / kf1) - d)
     assert mode[1] == mech.STICK

@@ -30,7 +30,9 @@ material, held by the motor):
 of point ``c``, ``abar_c`` its rest point, ``phi_c`` the turning angle). A stuck point is
 within the capstan cone ``T_{c-1} e^{-\mu\varphi} <= T_c <= T_{c-1} e^{\mu\varphi}``; a
 slipping one sits on it and drags ``abar_c`` along (friction dissipates).
-The point states are found per step by an active-set iteration, each a tridiagonal solve
+The step's point states and tensions are its exact solution: the chain is fixed by the
+tip's tension, point by point toward the motor (each point's friction returned onto its
+cone), and the motor's end is monotone in it, so a scalar Newton solve finds it
 (:func:`tendon_chain`). Material is conserved; while stuck the tendon is elastic (its
 energy a function of the ``l_c``), so it does no work over a closed cycle. The loads on
 the rod at point ``j`` are ``T_j u_j - T_{j-1} u_{j-1}`` (the turn and the friction's
@@ -208,7 +210,6 @@ def tendon_workspace(n_tendons, n_elements, first, n_pre):  # type: ignore[no-un
         np.ones(c_n),  # capstan factors at the point before each segment
         np.empty(c_n),  # tensions (signed)
         np.empty(m),  # a tension buffer
-        np.empty((4, c_n)),  # the tridiagonal system: sub, diagonal, super, right side
         np.empty(c_n),  # material coordinates a_c
         np.empty((n_tendons, 3, n_elements + 1)),  # nodal loads of a unit tension
         np.empty((n_tendons, 3, n_elements)),  # their torques
@@ -295,103 +296,135 @@ STICK, SLIP_IN, SLIP_OUT = 0.0, 1.0, -1.0  # a point's state (SLIP_IN: toward th
 
 
 @numba.njit(cache=True)
-def _tensions(lam, kk, a, t_fixed, out):  # type: ignore[no-untyped-def]
-    """``T_c = k_c (l_c - a_c + a_{c+1})`` (``a_C = 0``); ``t_fixed >= 0`` holds ``T_0``."""
-    c_n = lam.shape[0]
-    for c in range(c_n):
-        nxt = a[c + 1] if c + 1 < c_n else 0.0
-        out[c] = kk[c] * (lam[c] - a[c] + nxt)
-    if t_fixed >= 0.0:
-        out[0] = t_fixed
+def _chain_sweep(lam, g, kf, anchor, comp, t_tip, t, a, state):  # type: ignore[no-untyped-def]
+    """The chain from the tip to the motor for a tip tension ``t_tip >= 0``: ``t``, ``a``, states.
 
-
-@numba.njit(cache=True)
-def _solve_chain(lam, kk, kf, g, anchor, mode, t_fixed, sys, a):  # type: ignore[no-untyped-def]
-    """The massless tendon's material coordinates ``a_1 .. a_{C-1}`` for a set of point states.
-
-    At point ``c``: stuck, ``T_{c-1} - T_c = k_f (abar_c - a_c)`` (the friction spring);
-    slipping toward the motor, ``T_{c-1} = g T_c``; away from it, ``T_c = g T_{c-1}``.
-    ``a_0`` (the motor's end) is given, or ``T_0 = t_fixed``. Thomas' algorithm: the
-    system is diagonally dominant, strictly in its last row.
+    Segment ``c`` at tension ``T_c`` holds ``a_c - a_{c+1} = l_c (1 - c' T_c)`` of
+    material. At point ``c`` the friction spring's trial tension ``T_c + k_f (abar_c -
+    a_c)`` is returned onto the capstan cone ``[T_c / g, g T_c]``: inside it the point
+    sticks; above it, it slips toward the motor; below, away from it. Every ``T_c`` is
+    then nondecreasing and every ``a_c`` decreasing in ``t_tip``, piecewise linearly.
+    Returns ``(a_0, T_0, da_0 / dt_tip, dT_0 / dt_tip, changed)``, ``changed`` the number
+    of points whose state differs from ``state``'s (which it overwrites).
     """
     c_n = lam.shape[0]
-    for c in range(1, c_n):
-        p, r, f = 1.0, 1.0, kf[c]
-        if mode[c] == SLIP_IN:
-            p, r, f = 1.0, g[c], 0.0
-        elif mode[c] == SLIP_OUT:
-            p, r, f = g[c], 1.0, 0.0
-        sub, diag = -p * kk[c - 1], p * kk[c - 1] + r * kk[c] + f
-        rhs = -p * kk[c - 1] * lam[c - 1] + r * kk[c] * lam[c] + f * anchor[c]
-        if c == 1:
-            if t_fixed >= 0.0:  # T_0 given: no a_0 in the row
-                diag -= p * kk[0]
-                rhs += p * kk[0] * lam[0] - p * t_fixed
-            else:
-                rhs -= sub * anchor[0]
-            sub = 0.0
-        sys[0, c], sys[1, c], sys[3, c] = sub, diag, rhs
-        sys[2, c] = -r * kk[c] if c + 1 < c_n else 0.0
-    for c in range(2, c_n):  # forward elimination
-        w = sys[0, c] / sys[1, c - 1]
-        sys[1, c] -= w * sys[2, c - 1]
-        sys[3, c] -= w * sys[3, c - 1]
-    a[0] = anchor[0]
-    a[c_n - 1] = sys[3, c_n - 1] / sys[1, c_n - 1]
-    for c in range(c_n - 2, 0, -1):
-        a[c] = (sys[3, c] - sys[2, c] * a[c + 1]) / sys[1, c]
-    if t_fixed >= 0.0:  # the motor's end where T_0 puts it
-        a[0] = lam[0] + a[1] - t_fixed / kk[0]
+    tc, dtc = t_tip, 1.0
+    an, dan = 0.0, 0.0
+    changed = 0
+    for c in range(c_n - 1, 0, -1):
+        cl = comp * lam[c]
+        an += lam[c] - tc * cl
+        dan -= dtc * cl
+        t[c] = tc
+        a[c] = an
+        tr = tc + kf[c] * (anchor[c] - an)
+        dtr = dtc - kf[c] * dan
+        gc = g[c]
+        now = STICK
+        if tr > tc * gc:
+            tr, dtr, now = tc * gc, dtc * gc, SLIP_IN
+        elif tr < tc / gc:
+            tr, dtr, now = tc / gc, dtc / gc, SLIP_OUT
+        if state[c] != now:
+            changed += 1
+            state[c] = now
+        tc, dtc = tr, dtr
+    cl = comp * lam[0]
+    an += lam[0] - tc * cl
+    dan -= dtc * cl
+    t[0] = tc
+    a[0] = an
+    return an, tc, dan, dtc, changed
 
 
 @numba.njit(cache=True)
-def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, par, sys, a, t):  # type: ignore[no-untyped-def]
-    """One tendon's tensions ``t`` (C,) by an active-set solve of stick and slip (docs/physics.md).
+def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, t_guess, par, a, t):  # type: ignore[no-untyped-def]
+    """One tendon's tensions ``t`` (C,): the exact stick/slip solution of the step (docs/physics.md).
 
     ``anchor[0]`` is the material length from the tip to the motor (m, fixed while the
     motor holds position), ``anchor[c]`` the rest point of friction spring ``c`` in the
-    material coordinate; ``mode`` each point's state and ``slack`` each segment's, both
-    carried from the last step and updated here. A stuck point keeps its anchor (the
-    tendon is elastic there: no work over a closed cycle); a slipping one takes the
-    capstan ratio ``g`` and drags its anchor in the slip's direction (friction dissipates).
-    A slipping point whose anchor would go back (its slip reversed) sticks in the same
-    step, its anchor where the slip left it; that is decided on the first solve only,
-    after which points only start slipping (or segments go slack), so the iteration ends
-    (reversals on every pass could cycle between stick and slip).
+    material coordinate; ``mode`` and ``slack`` each point's and segment's state (out).
+    The chain is one-dimensional: the tip's tension fixes it, point by point toward the
+    motor (:func:`_chain_sweep`, each point's friction returned onto its capstan cone),
+    and the motor's end ``a_0`` (under tension control, ``T_0``) is monotone and
+    piecewise linear in it. So the step's solution is the root of one scalar function:
+    Newton's method from ``t_guess`` (the last step's tip tension), exact once a step
+    stays on one linear piece, kept in a bracket (across one kink: the root of the piece
+    it lies on; else bisection). Stuck points keep their anchors (the tendon is elastic
+    there), slipping ones drag theirs onto the cone (friction dissipates). A tendon with
+    at least its path's length of material (or ``t_fixed <= 0``) is slack: no tension,
+    every point stuck where its material is. Returns the number of sweeps (0: slack).
     """
     c_n = lam.shape[0]
     comp = par[P_COMPLIANCE]
-    kk = np.empty(c_n)
-    for it in range(2 * c_n + 2):
+    mode[0] = STICK  # the motor's end: no point
+    if t_fixed >= 0.0:
+        f_zero = -t_fixed
+    else:
+        f_zero = anchor[0]
         for c in range(c_n):
-            kk[c] = 1.0 / (comp * lam[c])
-            if slack[c] > 0.5:  # a slack segment carries (almost) nothing
-                kk[c] *= 1e-9
-        _solve_chain(lam, kk, kf, g, anchor, mode, t_fixed, sys, a)
-        _tensions(lam, kk, a, t_fixed, t)
-        changed = False
+            f_zero -= lam[c]  # material less the path: the residual at no tension
+    if f_zero >= 0.0:  # slack: every segment at (or below) its rest length
         for c in range(c_n):
-            stretch = lam[c] - a[c] + (a[c + 1] if c + 1 < c_n else 0.0)
-            now = 1.0 if stretch < 0.0 and not (c == 0 and t_fixed >= 0.0) else 0.0
-            if now != slack[c]:
-                slack[c], changed = now, True
-        for c in range(1, c_n):
-            lo, hi = max(0.0, t[c - 1]), max(0.0, t[c])
-            if mode[c] == STICK:  # stuck points outside the cone slip
-                if lo > g[c] * hi:
-                    mode[c], changed = SLIP_IN, True
-                elif hi > g[c] * lo:
-                    mode[c], changed = SLIP_OUT, True
-            elif it == 0 and (a[c] + (t[c - 1] - t[c]) / kf[c] - anchor[c]) * mode[c] > 0.0:
-                # a slip whose anchor would go back: it sticks, its anchor where it is
-                # (first pass only: after it points only start slipping, so the loop ends)
-                mode[c], changed = STICK, True
-        if not changed:
+            t[c] = 0.0
+            a[c] = anchor[c]
+            mode[c] = STICK
+            slack[c] = 1.0
+        if t_fixed >= 0.0:
+            a[0] = lam[0] + a[1]
+            anchor[0] = a[0]
+        return 0
+    # Accepted: a Newton correction of 1e-12 N at the tip, or a residual of a few units
+    # in the last place of a_0 (or T_0), below which the sweep's rounding decides (points
+    # held on their cones put many kinks within 1e-11 N of the root); or a bracket that
+    # narrow.
+    tol = 1e-12
+    tol_f = 1e-15 * (t_fixed if t_fixed >= 0.0 else anchor[0])
+    x = max(0.0, t_guess)
+    x_lo, f_lo, s_lo = 0.0, f_zero, 0.0  # s_lo = 0: the slope there not yet known
+    x_hi, f_hi, s_hi = math.inf, 0.0, 0.0
+    for c in range(1, c_n):
+        mode[c] = math.nan  # unknown: every state counts as changed on the first sweep
+    newton = False
+    sweeps = 0
+    for _ in range(200):
+        a0, t0, da0, dt0, changed = _chain_sweep(lam, g, kf, anchor, comp, x, t, a, mode)
+        sweeps += 1
+        if t_fixed >= 0.0:
+            f, slope = t0 - t_fixed, dt0
+        else:
+            f, slope = anchor[0] - a0, -da0
+        if abs(f) <= tol * slope + tol_f or (newton and changed == 0):
             break
+        if f > 0.0:
+            x_hi, f_hi, s_hi = x, f, slope
+        else:
+            x_lo, f_lo, s_lo = x, f, slope
+        if x_hi - x_lo <= tol:
+            break
+        nxt = x - f / slope
+        newton = True
+        if x_hi < math.inf and s_lo > 0.0 and s_lo != s_hi:
+            # Two linear pieces meeting at a kink: the root is on the one that crosses 0.
+            kink = (f_hi - f_lo + s_lo * x_lo - s_hi * x_hi) / (s_lo - s_hi)
+            nxt = x_lo - f_lo / s_lo
+            if nxt > kink:
+                nxt = x_hi - f_hi / s_hi
+            newton = False
+        if not (x_lo < nxt < x_hi):
+            nxt = 0.5 * (x_lo + x_hi)
+            newton = False
+        if nxt == x:
+            break
+        x = nxt
     for c in range(1, c_n):
         if mode[c] != STICK:  # the anchor dragged on the cone, in the slip's direction
             anchor[c] = a[c] + (t[c - 1] - t[c]) / kf[c]
-    anchor[0] = a[0]
+    for c in range(c_n):
+        slack[c] = 0.0
+    if t_fixed >= 0.0:
+        anchor[0] = a[0]
+    return sweeps
 
 
 @numba.njit(cache=True)
@@ -404,7 +437,7 @@ def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques,
     every other load, which the tendons' damper needs (:func:`_tendon_damping`).
     """
     t_motor, pre_t, seg_t, stretch, anchor, mode, slack = tens
-    pts, u, lam, g, t, buf, sys, a, unit_f, unit_t, rate = work
+    pts, u, lam, g, t, buf, a, unit_f, unit_t, rate = work
     n_pre = pre_t.shape[1]
     m = u.shape[1]
     c_n = lam.shape[0]
@@ -422,7 +455,8 @@ def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques,
         for c in range(3, c_n):
             kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])
         t_fixed = t_motor[i] if control else -1.0
-        tendon_chain(lam, g, kf, anchor[i], mode[i], slack[i], t_fixed, par, sys, a, t)
+        t_tip = seg_t[i, m - 1]  # the last step's: the solve's start
+        tendon_chain(lam, g, kf, anchor[i], mode[i], slack[i], t_fixed, t_tip, par, a, t)
         # The stretch rate over the last step, the damper's (it loads the rod, never the
         # tendon's state); none under tension control or for a slack tendon.
         need = q_motor[i] + paths[i] + par[P_LPROX] - (shift if lumen else 0.0)
