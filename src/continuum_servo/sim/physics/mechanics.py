@@ -339,7 +339,7 @@ def _chain_sweep(lam, g, kf, anchor, comp, t_tip, t, a, state):  # type: ignore[
 
 @numba.njit(cache=True)
 def tendon_chain(lam, g, kf, anchor, mode, slack, t_fixed, t_guess, par, a, t):  # type: ignore[no-untyped-def]
-    """One tendon's tensions ``t`` (C,): the exact stick/slip solution of the step (docs/physics.md).
+    """One tendon's tensions ``t`` (C,), the step's exact stick/slip solution (docs/physics.md).
 
     ``anchor[0]`` is the material length from the tip to the motor (m, fixed while the
     motor holds position), ``anchor[c]`` the rest point of friction spring ``c`` in the
