@@ -15,6 +15,9 @@ For the three fixtures and both tendon routings, and beside them the effect mode
 - with ``--stability``, one-bend (lumen) for 70 s under a slow figure of eight;
 - with ``--chatter`` (alone), the tip's motion step by step with the motors held (both
   routings; ``--stick K`` sets the friction springs' ``tendon_stick_n_per_m2``);
+- with ``--slip`` (alone), why the lumen tendons perpendicular to the bend keep more
+  tension at the tip than the law: their point states, the law signed by the slips, and
+  the antagonist's tension and the section's bend under a single pull (:func:`_slip`);
 - with ``--capstan K ...`` (alone), the capstan loss under a pure stretch for each
   friction-spring stiffness ``K``: the settled one-bend rod (lumen) held still, every
   tendon loaded from slack to 1 N at the motor in 50 steps; the tension reaching the tip
@@ -26,6 +29,7 @@ For the three fixtures and both tendon routings, and beside them the effect mode
     PYTHONPATH=src python benchmarks/physics_validation.py --stability-only [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --chatter [--stick K] [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --capstan 1e5 1e6 2e6 [--out FILE.json]
+    PYTHONPATH=src python benchmarks/physics_validation.py --slip [--env NAME ...] [--out FILE.json]
     PYTHONPATH=src python benchmarks/physics_validation.py --markdown FILE.json
 
 ``--physics KEY=VALUE`` (repeatable) sets fields of every physics environment's
@@ -263,6 +267,78 @@ def _capstan(stiffnesses: list[float]) -> dict[str, dict[str, float]]:
     return out
 
 
+def _slip(names: list[str]) -> dict[str, dict[str, object]]:
+    """Why a lumen tendon perpendicular to the bend keeps more tension than the law.
+
+    For each fixture (lumen, polymer and braided shaft), tendon 0 (in the bend plane) and
+    tendon 1 (perpendicular) pulled alone by 0.8 mm, as in the roll table: at frame 5 (the
+    motor still reeling in) each chain point's state (``i``: slipping toward the motor,
+    ``o``: away from it, ``s``: stuck; motor to tip), the wraps of the points slipping
+    each way, the tip's share of the motor's tension beside the law ``exp(-mu W)`` and
+    the law signed by the slips, ``exp(-mu (W_in - W_out))``, bracketed by the stuck
+    points' cones (``exp(-+mu W_stuck)``); and from frame 1 to frame 8 the section's bend
+    toward the tendons (d1, d2), the shaft's roll, every tendon's tension at the motor
+    and at the tip, and the pulled tendon's path through the section.
+    """
+    from continuum_servo.sim.physics import mechanics as mech
+
+    names_of = {mech.SLIP_IN: "i", mech.SLIP_OUT: "o", mech.STICK: "s"}
+    out: dict[str, dict[str, object]] = {}
+    for name in names:
+        for shaft in ("polymer", "braided"):
+            env = _env(name, "physics", tendon_routing="lumen", shaft=shaft)
+            sim = SimulatedCatheter(env, seed=0)
+            for i in (0, 1):
+                twin = quiet_copy(sim)
+                plant, model = twin._plant, twin._plant.model
+                q = np.zeros(sim.section.n_tendons)
+                q[i] = 0.8
+                step_frames(twin, q, 1)
+                n_sec = model.rod.n_elements - model.n_shaft + 1  # the section's segments
+                path1 = float(
+                    model.segment_lengths(plant.state[0], plant.state[2])[i, -n_sec:].sum()
+                )
+                step_frames(twin, q, 4)
+                x, qq = plant.state[0], plant.state[2]
+                mode = plant.state[13][i]
+                pts = model.tendon_points(x, qq)[i]
+                u = np.diff(pts, axis=1)
+                u /= np.linalg.norm(u, axis=0)
+                inc = np.concatenate([qq[2, :, model.first][:, None], u[:, :-1]], axis=1)
+                turn = 2 * np.arctan2(
+                    np.linalg.norm(inc - u, axis=0), np.linalg.norm(inc + u, axis=0)
+                )
+                n_pre = plant.state[6].shape[1]
+                ang = np.r_[0.0, model.params[mech.P_W0], np.zeros(n_pre - 1), turn]
+                mu = model.params[mech.P_MU_T]
+                w_in, w_out = ang[mode == mech.SLIP_IN].sum(), ang[mode == mech.SLIP_OUT].sum()
+                w_st = ang[1:][mode[1:] == mech.STICK].sum()
+                signed = math.exp(-mu * (w_in - w_out))
+                share = float(plant.tension_n[i] / plant.motor_tension_n[i])
+                bracket = [signed * math.exp(-mu * w_st), signed * math.exp(mu * w_st)]
+                row: dict[str, object] = {
+                    "states_frame5": "".join(names_of[float(v)] for v in mode[1:]),
+                    "w_in_deg": round(math.degrees(w_in), 1),
+                    "w_out_deg": round(math.degrees(w_out), 1),
+                    "tip_fraction_frame5": round(share, 3),
+                    "capstan_law": round(math.exp(-mu * ang.sum()), 3),
+                    "signed_law": round(signed, 3),
+                    "signed_law_bracket": [round(v, 3) for v in bracket],
+                }
+                step_frames(twin, q, 3)
+                lengths = model.segment_lengths(plant.state[0], plant.state[2])
+                path8 = float(lengths[i, -n_sec:].sum())
+                bend = np.degrees(plant.bending_tendon_rad)
+                row["bend_toward_tendons_deg_frame8"] = np.round(bend, 2).tolist()
+                row["roll_deg_frame8"] = round(math.degrees(plant.shaft_roll_rad), 2)
+                row["motor_tension_n_frame8"] = np.round(plant.motor_tension_n, 3).tolist()
+                row["tip_tension_n_frame8"] = np.round(plant.tension_n, 3).tolist()
+                row["section_path_change_um_frames1_8"] = round(1e6 * (path8 - path1), 1)
+                out[f"{name} lumen {shaft} tendon {i}"] = row
+                print(name, shaft, i, json.dumps(row), flush=True)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write the results as JSON here")
@@ -282,12 +358,18 @@ def main() -> None:
     )
     parser.add_argument("--stability-only", action="store_true", help="only the 70 s run")
     parser.add_argument(
+        "--slip", action="store_true", help="only the perpendicular tendons' slip (lumen)"
+    )
+    parser.add_argument(
         "--physics", action="append", default=[], help="KEY=VALUE of [physics] (repeatable)"
     )
     args = parser.parse_args()
     OVERRIDES.update({k: float(v) for k, v in (item.split("=", 1) for item in args.physics)})
-    if args.chatter or args.capstan:
-        alone = _chatter(args.stick) if args.chatter else _capstan(args.capstan)
+    if args.chatter or args.capstan or args.slip:
+        if args.slip:
+            alone = _slip(args.env or ["one-bend", "two-bend"])
+        else:
+            alone = _chatter(args.stick) if args.chatter else _capstan(args.capstan)
         if args.out:
             with open(args.out, "w", encoding="utf-8") as fh:
                 json.dump(alone, fh, indent=1)

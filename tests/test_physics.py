@@ -178,6 +178,36 @@ def test_monotonic_pull_obeys_the_capstan_law(
     np.testing.assert_allclose(forces.sum(axis=1), -n_t * pre_t[0, 0] * q[2, :, 0], atol=1e-9)
 
 
+@pytest.mark.parametrize("sheath", [3e4, None])
+def test_a_stiff_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: float | None):
+    # Tendon 0 pulled alone (0.8 mm at the motor's 4 mm/s) in coil routing, one bend,
+    # the sheath's end tied by a spring of 3e4 N/m (a window of some 13 um at 1 N, far
+    # below the tendon's travel there as the section bends): at frame 5, while the motor
+    # still reels in, every point slips toward the motor, so the tip keeps the law's
+    # share exp(-mu (W_0 + W)) of the motor's tension, the sheath's wrap included
+    # (RodModel.tendon_turns, from the geometry alone; the chain was solved on the
+    # step's half-step geometry, hence 1e-4, not rounding). At the default end spring
+    # (k_s l / 2, 1.7 kN/m: a window of about 1 mm) the sheath's end is still stuck and
+    # the tip keeps more than the law.
+    from continuum_servo.sim.physics.probe import quiet_copy, step_frames
+
+    env = _physics("one-bend", tendon_routing="coil", sheath_stick_n_per_m=sheath)
+    sim = quiet_copy(SimulatedCatheter(env, seed=0))
+    plant = sim._plant
+    step_frames(sim, np.array([0.8, 0.0, 0.0, 0.0]), 5)
+    assert plant.q_motor_mm[0] < 0.79  # still pulling
+    par = plant.model.params
+    wrap = par[mech.P_W0] + plant.model.tendon_turns(plant.state[0], plant.state[2])[0]
+    share = plant.tension_n[0] / plant.motor_tension_n[0]
+    law = math.exp(-par[mech.P_MU_T] * wrap)
+    if sheath is None:
+        assert plant.state[13][0, 2] == mech.STICK  # the sheath's end
+        assert share > 1.05 * law
+        return
+    assert np.all(plant.state[13][0, 1:] == mech.SLIP_IN)
+    assert share == pytest.approx(law, rel=1e-4)
+
+
 def _chain_cycle(amplitude_m: float, steps: int = 400):
     """A 6-segment tendon held at the motor, segment 3's length cycled once (sine).
 
@@ -371,6 +401,9 @@ def test_a_frame_is_one_call_of_the_fused_kernel(monkeypatch):
         ({"shaft_diameter_mm": 3.0}, "physics.shaft_diameter_mm"),
         ({"dt_s": 1e-3}, "physics.dt_s"),
         ({"modelled_length_mm": 100.0}, "bends"),
+        # A coil sheath's end spring of 1.83e5 N/m on each of the four tendons puts the
+        # section's base node (17.5 mg) past 13.5 us: dt < 2 / sqrt((4 K + k) / m), 9.4 us.
+        ({"tendon_routing": "coil", "sheath_stick_n_per_m": 1.83e5}, "physics.dt_s"),
     ],
 )
 def test_bad_physics_input_names_the_field(update: dict, field: str):

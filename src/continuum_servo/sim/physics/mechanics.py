@@ -61,8 +61,8 @@ __all__ = ["advance", "chain_size", "tendon_chain", "tendon_step"]
 P_DT, P_DAMP_V, P_DAMP_W, P_GAP, P_KN, P_CN, P_KT, P_MU_W = 0, 1, 2, 3, 4, 5, 6, 7
 P_RADIUS, P_TENDON_R, P_MU_T, P_COMPLIANCE, P_LPROX, P_W0 = 8, 9, 10, 11, 12, 13
 P_K_AX, P_K_TW, P_LUMEN, P_FIRST, P_N_IN_TUBE, P_TENSION_CONTROL = 14, 15, 16, 17, 18, 19
-P_C_TENDON, P_K_STICK = 20, 21
-N_PARAMS = 22
+P_C_TENDON, P_K_STICK, P_K_SHEATH = 20, 21, 22
+N_PARAMS = 23
 
 
 @numba.njit(cache=True)
@@ -452,6 +452,8 @@ def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques,
         # the point is the rod's (the entry, the sheath's end: half the first segment).
         kf[1] = par[P_K_STICK] * 0.5 * (lam[0] + lam[1])
         kf[2] = par[P_K_STICK] * 0.5 * lam[2]
+        if par[P_K_SHEATH] > 0.0 and not lumen:  # coil: the sheath's end spring, given
+            kf[2] = par[P_K_SHEATH]
         for c in range(3, c_n):
             kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])
         t_fixed = t_motor[i] if control else -1.0

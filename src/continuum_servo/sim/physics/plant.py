@@ -109,6 +109,7 @@ class RodModel:
         par[mech.P_LUMEN] = 1.0 if cfg.tendon_routing == "lumen" else 0.0
         par[mech.P_FIRST] = self.first
         par[mech.P_K_STICK] = cfg.tendon_stick_n_per_m2
+        par[mech.P_K_SHEATH] = cfg.sheath_stick_n_per_m or 0.0  # 0: k_s l / 2 (coil)
         par[mech.P_N_IN_TUBE] = self.n_shaft
         return par
 
@@ -335,14 +336,18 @@ def stable_step_s(env: Environment) -> float:
             a * math.sqrt(rho * cfg.inertia_scale / (27 / 28 * g * s_ax)),
         )
     # The tendons in parallel (stiffness k) hold the tip's mass axially, and in coil
-    # routing the section's base node: dt < 2 / w. (Their damper is implicit in the step,
+    # routing the section's base node, with the sheath's end springs (stuck, each ties
+    # its tendon to the sheath there): dt < 2 / w. (Their damper is implicit in the step,
     # mechanics._tendon_damping: it does not lower the limit.)
     rho_a = rho * math.pi * a**2
     tip_m = cfg.tip_mass_g * 1e-3 + 0.5 * rho_a * ell
     base_m = 0.5 * rho_a * (ell + cfg.shaft_element_mm * _MM)
     k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
-    for m in (tip_m, base_m):
-        out = min(out, 2.0 / math.sqrt(k / m))
+    k_sheath = 0.0
+    if cfg.tendon_routing == "coil":
+        k_sheath = cfg.sheath_stick_n_per_m or cfg.tendon_stick_n_per_m2 * 0.5 * ell
+    for m, k_m in ((tip_m, k), (base_m, k + n_t * k_sheath)):
+        out = min(out, 2.0 / math.sqrt(k_m / m))
     return out
 
 
