@@ -187,7 +187,7 @@ def test_a_stiff_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: flo
     # share exp(-mu (W_0 + W)) of the motor's tension, the sheath's wrap included
     # (RodModel.tendon_turns, from the geometry alone; the chain was solved on the
     # step's half-step geometry, hence 1e-4, not rounding). At the default end spring
-    # (k_s l / 2, 1.7 kN/m: a window of about 1 mm) the sheath's end is still stuck and
+    # (k_s l / 2, 833 N/m: a window of about 0.5 mm at 1 N) the sheath's end is still stuck and
     # the tip keeps more than the law.
     from continuum_servo.sim.physics.probe import quiet_copy, step_frames
 

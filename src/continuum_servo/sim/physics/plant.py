@@ -345,7 +345,8 @@ def stable_step_s(env: Environment) -> float:
     k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
     k_sheath = 0.0
     if cfg.tendon_routing == "coil":
-        k_sheath = cfg.sheath_stick_n_per_m or cfg.tendon_stick_n_per_m2 * 0.5 * ell
+        # unset: k_s times the rod's half of its segment (half an element long)
+        k_sheath = cfg.sheath_stick_n_per_m or cfg.tendon_stick_n_per_m2 * 0.25 * ell
     for m, k_m in ((tip_m, k), (base_m, k + n_t * k_sheath)):
         out = min(out, 2.0 / math.sqrt(k_m / m))
     return out
