@@ -10,7 +10,9 @@ Two detectors share one interface, ``detect(frame, roi_hint=None) -> (2,) px or 
   image moments) for BGR frames, an intensity threshold on grayscale frames.
 
 With ``roi_hint`` (e.g. the last centre) the search runs in a window around it first and
-falls back to the whole frame, which keeps a 30 fps loop cheap.
+falls back to the whole frame, which keeps a 30 fps loop cheap. :class:`MarkerSearch` is
+that search across frames: near the last fix first, and while the marker stays lost a
+cheaper whole-frame search (``sweep=False``) between full ones.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ __all__ = [
     "ArucoMarkerDetector",
     "DotMarkerDetector",
     "MarkerDetector",
+    "MarkerSearch",
     "make_marker_detector",
     "quad_centre",
 ]
@@ -38,9 +41,13 @@ class MarkerDetector(Protocol):
     """What the controller needs from a marker detector."""
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
-        """Marker centre ``(x, y)`` px, shape (2,), or None when not visible."""
+        """Marker centre ``(x, y)`` px, shape (2,), or None when not visible.
+
+        ``sweep=False`` allows a cheaper whole-frame search that may miss a marker the full
+        one finds (:class:`MarkerSearch` uses it while the marker stays lost).
+        """
         ...
 
 
@@ -91,13 +98,27 @@ def quad_centre(corners_px: ArrayLike) -> NDArray[np.float64]:
     return np.array([x0 + a * d0x, y0 + a * d0y])
 
 
-def _aruco_parameters(threshold_px: int | None = None) -> cv2.aruco.DetectorParameters:
-    """Sub-pixel corners; ``threshold_px`` fixes the adaptive-threshold window (odd px)."""
+def _aruco_parameters(
+    threshold_px: int | None = None,
+    max_threshold_px: int | None = None,
+    min_perimeter_rate: float | None = None,
+) -> cv2.aruco.DetectorParameters:
+    """Sub-pixel corners and OpenCV's adaptive-threshold windows 3, 13, 23 px, or fewer.
+
+    ``threshold_px`` fixes one window (odd px); ``max_threshold_px`` keeps the default
+    windows up to it (13: 3 and 13 px); ``min_perimeter_rate`` is OpenCV's
+    ``minMarkerPerimeterRate``: contours of fewer points than it times the searched
+    image's longer side are dropped before they are decoded (OpenCV's default 0.03).
+    """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     if threshold_px is not None:
         params.adaptiveThreshWinSizeMin = threshold_px
         params.adaptiveThreshWinSizeMax = threshold_px
+    if max_threshold_px is not None:
+        params.adaptiveThreshWinSizeMax = max_threshold_px
+    if min_perimeter_rate is not None:
+        params.minMarkerPerimeterRate = min_perimeter_rate
     return params
 
 
@@ -120,11 +141,19 @@ class ArucoMarkerDetector:
         about one bit cell of a 4x4 marker 60-80 px wide), 2-3 times cheaper with the same
         corners (docs/vision.md). A marker it misses is still found by the whole-frame
         search that follows.
+    min_perimeter_px : int
+        Shortest contour (its points, px) that the window search and the search of a
+        lost marker (``detect(..., sweep=False)``) decode (default 80: about 4 x the side
+        of a marker 20 px wide seen square-on, 2.8 x at 45 deg; the study's markers are
+        55-90 px wide). Shorter contours, most of the texture's, are dropped before they
+        are decoded, which halves the window search's cost with the same corners
+        (docs/vision.md); the full sweep keeps OpenCV's 0.03 x the frame's longer side,
+        so a smaller marker is still found there.
 
     Raises
     ------
     InputError
-        Unknown dictionary or an id outside it.
+        Unknown dictionary, an id outside it, or a bad option.
     """
 
     def __init__(
@@ -133,6 +162,7 @@ class ArucoMarkerDetector:
         marker_id: int = 0,
         roi_half_px: int = 60,
         roi_threshold_px: int = 13,
+        min_perimeter_px: int = 80,
     ) -> None:
         code = getattr(cv2.aruco, dictionary, None) if dictionary.startswith("DICT_") else None
         if not isinstance(code, int):
@@ -149,18 +179,31 @@ class ArucoMarkerDetector:
             raise InputError(
                 f"marker option 'roi_threshold_px': must be odd and >= 3, got {roi_threshold_px}"
             )
+        if min_perimeter_px < 4:
+            raise InputError(
+                f"marker option 'min_perimeter_px': must be >= 4, got {min_perimeter_px}"
+            )
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, _aruco_parameters())
         # The window search thresholds at one scale only (see roi_threshold_px): the
         # default sweep's 3 px window turns the texture into hundreds of candidate
-        # contours, and filtering them, not the pixel count, is what a search costs.
+        # contours, and filtering them, not the pixel count, is what a search costs; the
+        # short ones go before they are decoded (min_perimeter_px over the window's side).
         self._roi_detector = cv2.aruco.ArucoDetector(
-            self.dictionary, _aruco_parameters(roi_threshold_px)
+            self.dictionary,
+            _aruco_parameters(
+                roi_threshold_px, min_perimeter_rate=min_perimeter_px / (2 * roi_half_px + 1)
+            ),
         )
+        # detect(sweep=False), by the frame's longer side: the sweep without its 23 px
+        # window and without short contours (MarkerSearch's search of a lost marker; on
+        # lost frames it found what the full sweep found, docs/vision.md)
+        self._lost_detectors: dict[int, cv2.aruco.ArucoDetector] = {}
         self.marker_id = marker_id
         self.roi_half_px = roi_half_px
+        self.min_perimeter_px = min_perimeter_px
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
         """Centre of marker ``marker_id``, shape (2,) px, or None when it is not visible.
 
@@ -169,6 +212,12 @@ class ArucoMarkerDetector:
         frame : ndarray of uint8, shape (H, W) or (H, W, 3)
         roi_hint : array_like, shape (2,), optional
             Where the marker probably is (last centre), px.
+        sweep : bool
+            Whether the whole-frame search (without a hint, or after the window's missed)
+            sweeps OpenCV's adaptive-threshold windows 3, 13 and 23 px (True: a marker of
+            any size), or 3 and 13 px only on contours of ``min_perimeter_px`` or more
+            (False: about half the cost, and not bound to give the full sweep's result;
+            on lost markers it did, docs/vision.md).
         """
         gray = as_gray(frame)
         window = _roi(gray.shape, roi_hint, self.roi_half_px)
@@ -179,7 +228,18 @@ class ArucoMarkerDetector:
             if found is not None:
                 found += (x0, y0)  # quad_centre's array is a new one
                 return found
-        return self._find(gray, self._detector)
+        return self._find(gray, self._detector if sweep else self._lost_detector(gray.shape))
+
+    def _lost_detector(self, shape: tuple[int, ...]) -> cv2.aruco.ArucoDetector:
+        """The search of a lost marker in a frame of ``shape`` (made once per longer side)."""
+        side = max(shape[:2])
+        detector = self._lost_detectors.get(side)
+        if detector is None:
+            params = _aruco_parameters(
+                max_threshold_px=13, min_perimeter_rate=self.min_perimeter_px / side
+            )
+            detector = self._lost_detectors[side] = cv2.aruco.ArucoDetector(self.dictionary, params)
+        return detector
 
     def corners(
         self, frame: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector | None = None
@@ -263,7 +323,7 @@ class DotMarkerDetector:
         self.roi_half_px = int(roi_half_px)
 
     def detect(
-        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None
+        self, frame: NDArray[np.uint8], roi_hint: ArrayLike | None = None, *, sweep: bool = True
     ) -> NDArray[np.float64] | None:
         """Dot centre, shape (2,) px, or None when no blob is large enough.
 
@@ -273,6 +333,9 @@ class DotMarkerDetector:
             BGR uses the HSV range, grayscale the intensity threshold.
         roi_hint : array_like, shape (2,), optional
             Where the dot probably is (last centre), px.
+        sweep : bool
+            The interface's (:class:`MarkerDetector`); a dot's whole-frame search is one
+            threshold, the same either way.
         """
         as_gray(frame)  # validates dtype and shape
         h, w = frame.shape[:2]
@@ -320,6 +383,67 @@ class DotMarkerDetector:
             return None
         x, y, bw, bh = (int(v) for v in stats[best + 1, :4])
         return np.asarray(centroids[best + 1], dtype=np.float64), (x, y, x + bw, y + bh)
+
+
+class MarkerSearch:
+    """A marker followed across frames: near its last fix first, cheaply while it is lost.
+
+    Each frame is searched with :meth:`MarkerDetector.detect` around the last fix (the
+    whole frame when there is none). While the marker stays lost, the whole-frame search
+    after the window's is the detector's cheaper one (``sweep=False``, for ArUco two
+    adaptive-threshold windows instead of three, and no short contours) except on the
+    first lost frame and every ``full_sweep_every``-th after it (lost frames 1, 11, 21,
+    ... by default), which sweep in full; a frame without a fix yet (the first, or after
+    :meth:`reset`) always sweeps in full. A lost marker (a diverged trial) thus costs
+    about half a full search a frame (docs/vision.md), and one the cheap search misses is
+    found within ``full_sweep_every`` frames.
+
+    Parameters
+    ----------
+    detector : MarkerDetector
+    full_sweep_every : int
+        Lost frames from one full sweep to the next (>= 1; 1 sweeps every frame in full).
+
+    Raises
+    ------
+    InputError
+        ``full_sweep_every`` below 1.
+    """
+
+    def __init__(self, detector: MarkerDetector, full_sweep_every: int = 10) -> None:
+        if full_sweep_every < 1:
+            raise InputError(
+                f"marker search 'full_sweep_every': must be >= 1, got {full_sweep_every}"
+            )
+        self.detector = detector
+        self.full_sweep_every = int(full_sweep_every)
+        self._last_px: NDArray[np.float64] | None = None
+        self._lost = 0
+
+    @property
+    def last_px(self) -> NDArray[np.float64] | None:
+        """The last fix, shape (2,) px, or None (none yet, or since :meth:`reset`)."""
+        return self._last_px
+
+    def find(self, frame: NDArray[np.uint8]) -> NDArray[np.float64] | None:
+        """The marker's centre in ``frame``, shape (2,) px, or None when it is not found.
+
+        Parameters
+        ----------
+        frame : ndarray of uint8, shape (H, W) or (H, W, 3)
+        """
+        sweep = self._last_px is None or self._lost % self.full_sweep_every == 0
+        found = self.detector.detect(frame, roi_hint=self._last_px, sweep=sweep)
+        if found is None:
+            if self._last_px is not None:
+                self._lost += 1
+            return None
+        self._last_px, self._lost = found, 0
+        return found
+
+    def reset(self) -> None:
+        """Forget the last fix: the next frame is searched whole, in full."""
+        self._last_px, self._lost = None, 0
 
 
 def make_marker_detector(kind: str, **options: object) -> ArucoMarkerDetector | DotMarkerDetector:
