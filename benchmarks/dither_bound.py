@@ -74,9 +74,12 @@ def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
     }
 
 
-def toy_loop(widths_px, hysteresis_px, gain, params: DitherParams, seed: int) -> list[float]:
-    """The true tip's largest distance from the target once first within 0.5 px, for the
-    first target and after the second (frames 0-1800, 1800-3000)."""
+def toy_loop(
+    widths_px, hysteresis_px, gain, params: DitherParams, seed: int, jitter_px: float = 0.35
+) -> tuple[list[float], Dither]:
+    """The true tip's largest distance from the target once first within 0.5 px (NaN if
+    never), for the first target and after the second (frames 0-1800, 1800-3000), and the
+    dither at the end; ``tests/test_square_dither.py`` checks the bound with it."""
     rng = np.random.default_rng(seed)
     play = PlayHysteresis(2, 1.0, hysteresis_px / max(np.mean(widths_px), 1e-9))
     play.set_tendon_scale(np.asarray(widths_px) if np.any(widths_px) else np.zeros(2))
@@ -87,7 +90,7 @@ def toy_loop(widths_px, hysteresis_px, gain, params: DitherParams, seed: int) ->
     for k in range(frames):
         if k == move_at:
             target = target + np.array([30.0, 10.0])
-        observed = tip + 0.35 * rng.standard_normal(2)
+        observed = tip + jitter_px * rng.standard_normal(2)
         if seen is not None and dither.active:
             dither.observe(observed - seen)
         seen = observed
@@ -99,8 +102,8 @@ def toy_loop(widths_px, hysteresis_px, gain, params: DitherParams, seed: int) ->
     worst = []
     for part in (distance[:move_at], distance[move_at:]):
         near = np.flatnonzero(part < 0.5)
-        worst.append(round(float(np.max(part[near[0] :])), 3) if len(near) else float("nan"))
-    return worst
+        worst.append(float(np.max(part[near[0] :])) if len(near) else float("nan"))
+    return worst, dither
 
 
 def main() -> None:
@@ -109,7 +112,10 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args()
     for case, (widths, hyst, gain) in CASES.items():
-        rows = [toy_loop(widths, hyst, gain, AutoParams().dither, seed) for seed in range(3)]
+        rows = [
+            [round(w, 3) for w in toy_loop(widths, hyst, gain, AutoParams().dither, seed)[0]]
+            for seed in range(3)
+        ]
         print(json.dumps({"kind": "toy", "case": case, "first_restart": rows}))
     jobs = [
         (env, seed, excitation, args.seconds)

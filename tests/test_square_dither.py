@@ -14,13 +14,14 @@ import math
 import numpy as np
 import pytest
 
+from benchmark_module import load_benchmark
 from continuum_servo.adaptation import make_estimator
-from continuum_servo.control import saturate
 from continuum_servo.excitation import Dither, DitherParams
 from continuum_servo.geometry import rotation_matrix
 from continuum_servo.sim.plant import PlayHysteresis
 
 SQUARE = DitherParams(shape="square", period_frames=48)
+BOUND = load_benchmark("dither_bound")
 
 
 def test_square_visits_the_corners_one_axis_at_a_time():
@@ -85,35 +86,6 @@ def test_square_measures_the_plants_column_directions_past_any_dead_band(dead_ba
         assert abs(np.mean(err)) < 3.0 * rms_sd / math.sqrt(len(meas))
 
 
-def _closed_loop(widths_px, hysteresis_px, gain, jitter_px, seed, frames=3000, move_at=1800):
-    """The true tip's largest distance from the target once first within 0.5 px of it,
-    for the first target and for a second one reached later (a restart of the dither
-    with its amplitude kept): a proportional loop through ``gain * P(set-point)``."""
-    rng = np.random.default_rng(seed)
-    play = PlayHysteresis(2, 1.0, hysteresis_px / max(np.mean(widths_px), 1e-9))
-    play.set_tendon_scale(np.asarray(widths_px) if np.any(widths_px) else np.zeros(2))
-    dither = Dither(SQUARE)
-    target, setpoint, tip, seen = np.array([-20.0, 15.0]), np.zeros(2), np.zeros(2), None
-    distance = np.zeros(frames)
-    for k in range(frames):
-        if k == move_at:
-            target = target + np.array([30.0, 10.0])
-        observed = tip + jitter_px * rng.standard_normal(2)
-        if seen is not None and dither.active:
-            dither.observe(observed - seen)
-        seen = observed
-        u = saturate(0.05 * (target - observed), 4.0)
-        c = u / gain
-        setpoint = setpoint + c + dither.offset_step(u, gain, gain * np.eye(2), command_px=c)
-        tip = gain * play(setpoint)
-        distance[k] = np.linalg.norm(tip - target)
-    worst = []
-    for part in (distance[:move_at], distance[move_at:]):
-        near = np.flatnonzero(part < 0.5)
-        worst.append(float(np.max(part[near[0] :])))
-    return worst, dither
-
-
 @pytest.mark.parametrize(
     ("widths_px", "hysteresis_px", "gain"),
     [((24.0, 30.0), 13.0, 0.68), ((40.0, 52.0), 21.0, 0.5)],
@@ -123,7 +95,10 @@ def test_square_keeps_the_true_tip_within_one_px(widths_px, hysteresis_px, gain,
     # one-bend's and two-bend's dead bands and hysteresis ramps in px of command, the
     # observed tip jittering 0.35 px per axis as the hunting makes it (without a dead
     # band, gain 0.9, the loop's own answer to the jitter takes it to 1.3 px: not met)
-    worst, dither = _closed_loop(widths_px, hysteresis_px, gain, 0.35, seed)
+    # the loop: benchmarks/dither_bound.py's toy_loop (a proportional loop through
+    # gain * P(set-point), a first target and, later, a second: a restart)
+    worst, dither = BOUND.toy_loop(widths_px, hysteresis_px, gain, SQUARE, seed, jitter_px=0.35)
+    assert np.all(np.isfinite(worst))  # both targets reached within 0.5 px
     assert max(worst) <= 1.0
     assert dither.engaged  # and it does move the tip past the dead bands
 
