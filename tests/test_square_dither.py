@@ -1,4 +1,4 @@
-"""The ``square`` dither (``auto``'s default): its schedule, its measurement, its bound.
+"""The ``square`` dither (an option; ``auto``'s default is the circle): schedule, fit, bound.
 
 The schedule and the measurement have known answers: the offset visits the corners of
 a rectangle one axis at a time, no faster than ``max_step_px``; through a plant
