@@ -178,6 +178,36 @@ def test_monotonic_pull_obeys_the_capstan_law(
     np.testing.assert_allclose(forces.sum(axis=1), -n_t * pre_t[0, 0] * q[2, :, 0], atol=1e-9)
 
 
+@pytest.mark.parametrize("sheath", [3e4, None])
+def test_a_stiff_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: float | None):
+    # Tendon 0 pulled alone (0.8 mm at the motor's 4 mm/s) in coil routing, one bend,
+    # the sheath's end tied by a spring of 3e4 N/m (a window of some 13 um at 1 N, far
+    # below the tendon's travel there as the section bends): at frame 5, while the motor
+    # still reels in, every point slips toward the motor, so the tip keeps the law's
+    # share exp(-mu (W_0 + W)) of the motor's tension, the sheath's wrap included
+    # (RodModel.tendon_turns, from the geometry alone; the chain was solved on the
+    # step's half-step geometry, hence 1e-4, not rounding). At the default end spring
+    # (k_s l / 2, 833 N/m: a window of about 0.5 mm at 1 N) the sheath's end is still stuck and
+    # the tip keeps more than the law.
+    from continuum_servo.sim.physics.probe import quiet_copy, step_frames
+
+    env = _physics("one-bend", tendon_routing="coil", sheath_stick_n_per_m=sheath)
+    sim = quiet_copy(SimulatedCatheter(env, seed=0))
+    plant = sim._plant
+    step_frames(sim, np.array([0.8, 0.0, 0.0, 0.0]), 5)
+    assert plant.q_motor_mm[0] < 0.79  # still pulling
+    par = plant.model.params
+    wrap = par[mech.P_W0] + plant.model.tendon_turns(plant.state[0], plant.state[2])[0]
+    share = plant.tension_n[0] / plant.motor_tension_n[0]
+    law = math.exp(-par[mech.P_MU_T] * wrap)
+    if sheath is None:
+        assert plant.state[13][0, 2] == mech.STICK  # the sheath's end
+        assert share > 1.05 * law
+        return
+    assert np.all(plant.state[13][0, 1:] == mech.SLIP_IN)
+    assert share == pytest.approx(law, rel=1e-4)
+
+
 def _chain_cycle(amplitude_m: float, steps: int = 400):
     """A 6-segment tendon held at the motor, segment 3's length cycled once (sine).
 
@@ -192,14 +222,14 @@ def _chain_cycle(amplitude_m: float, steps: int = 400):
     # Every segment at 1 N, the friction springs relaxed, the motor holding its end.
     anchor = np.cumsum((lam0 * (1.0 - 6e-5 * 1.0))[::-1])[::-1].copy()
     mode, slack = np.zeros(6), np.zeros(6)
-    sys, a, t = np.empty((4, 6)), np.empty(6), np.empty(6)
-    mech.tendon_chain(lam0, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+    a, t = np.empty(6), np.empty(6)
+    mech.tendon_chain(lam0, g, kf, anchor, mode, slack, -1.0, 1.0, par, a, t)
     t0 = t.copy()
     work, lam_prev, t_prev = 0.0, lam0.copy(), t.copy()
     for k in range(1, steps + 1):
         lam = lam0.copy()
         lam[3] += amplitude_m * math.sin(2 * math.pi * k / steps)
-        mech.tendon_chain(lam, g, kf, anchor, mode, slack, -1.0, par, sys, a, t)
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, -1.0, t[-1], par, a, t)
         work -= 0.5 * (t + t_prev) @ (lam - lam_prev)
         lam_prev, t_prev = lam, t.copy()
     return work, np.abs(t - t0).max(), t0, mode
@@ -236,15 +266,15 @@ def test_a_slip_that_reverses_sticks_in_the_same_step():
     par[mech.P_COMPLIANCE] = comp
     anchor = np.array([0.95, 0.6 * (1.0 - comp)])  # the distal segment at 1 N
     mode, slack = np.zeros(2), np.zeros(2)
-    sys, a, t = np.empty((4, 2)), np.empty(2), np.empty(2)
+    a, t = np.empty(2), np.full(2, 1.0)
     for k in range(20):  # pulled by 1 um a step: slips past its 4 um pre-sliding window
         lam[1] = 0.6 + 1e-6 * k
-        mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+        mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, t[-1], par, a, t)
     assert mode[1] == mech.SLIP_OUT
     assert t[1] == pytest.approx(g1, rel=1e-9)
     d, k1 = 3e-7, 1.0 / (comp * lam[1])
     lam[1] -= d
-    mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, par, sys, a, t)
+    mech.tendon_chain(lam, g, kf, anchor, mode, slack, 1.0, t[-1], par, a, t)
     k1_after = 1.0 / (comp * lam[1])
     expected = k1_after * kf1 / (k1_after + kf1) * (g1 * (1.0 / k1 + 1.0 / kf1) - d)
     assert mode[1] == mech.STICK
@@ -371,6 +401,9 @@ def test_a_frame_is_one_call_of_the_fused_kernel(monkeypatch):
         ({"shaft_diameter_mm": 3.0}, "physics.shaft_diameter_mm"),
         ({"dt_s": 1e-3}, "physics.dt_s"),
         ({"modelled_length_mm": 100.0}, "bends"),
+        # A coil sheath's end spring of 1.83e5 N/m on each of the four tendons puts the
+        # section's base node (17.5 mg) past 13.5 us: dt < 2 / sqrt((4 K + k) / m), 9.4 us.
+        ({"tendon_routing": "coil", "sheath_stick_n_per_m": 1.83e5}, "physics.dt_s"),
     ],
 )
 def test_bad_physics_input_names_the_field(update: dict, field: str):
