@@ -55,9 +55,9 @@ WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixe
 # take the cycles it leaves.
 CPU_WORKER_NICE = 19
 # Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
-# measured on the shared machine. The physics kernels compile for 30-40 s on a fresh
-# clone; the Ray group is mostly Ray starting up and shutting down. The files not named
-# here follow in file order.
+# measured on the shared machine. The physics kernels compile in about 21 s of CPU on a
+# fresh clone (session 8); the Ray group is mostly Ray starting up and shutting down. The
+# files not named here follow in file order.
 LONGEST_FIRST = (
     "test_physics.py",
     "test_physics_pyelastica.py",
