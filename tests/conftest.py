@@ -60,7 +60,6 @@ CPU_WORKER_NICE = 19
 # files not named here follow in file order.
 LONGEST_FIRST = (
     "test_physics.py",
-    "test_physics_pyelastica.py",
     "ray",
     "test_study_cli.py",
     "test_correction_closed_loop.py",
