@@ -36,14 +36,28 @@ def _free_port() -> int:
 CLIENT_PORT = _free_port()
 
 
+# Ray Client's proxier (on the head) starts a server for each new client with fork and
+# exec; gRPC's fork handlers, run in that child between the two, can kill it (a gRPC
+# poller race, ray-project/ray#63202: "Starting Ray client server failed"). A child that
+# execs needs no fork handlers, and GRPC_ENABLE_FORK_SUPPORT=0 turns them off in the
+# cluster's processes, which take this environment when they start. Measured here on
+# fresh clusters, one client join each, beside a busy core (session 9): 3 of 9 joins
+# lost without it, 0 of 10 with it; a lost join cost 44 s before the client's error
+# (the proxier waits 30 s for the dead server's channel, then retries its log stream).
+_CLUSTER_ENV = {"GRPC_ENABLE_FORK_SUPPORT": "0"}
+
+
 @pytest.fixture(scope="module")
 def cluster():
     ray = loopback_ray()
     from ray.cluster_utils import Cluster
 
     head = {"num_cpus": 1, "include_dashboard": False, "ray_client_server_port": CLIENT_PORT}
-    c = Cluster(initialize_head=True, head_node_args=head)
-    c.add_node(num_cpus=1)
+    with pytest.MonkeyPatch.context() as env:
+        for key, value in _CLUSTER_ENV.items():
+            env.setenv(key, value)
+        c = Cluster(initialize_head=True, head_node_args=head)
+        c.add_node(num_cpus=1)
     ray.init(address=c.address, log_to_driver=False)
     c.wait_for_nodes()
     # tests/ is not on the nodes' path: send this module by value
@@ -95,9 +109,8 @@ _SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
 _SWEEP_ARGS += ["--estimator", "iir", "--estimator", "kalman", "--seconds", "1", "--no-progress"]
 
 
-# Ray Client's proxier forks a server for each new client; that child can die in the fork
-# (a gRPC poller race, ray-project/ray#63202): the join then fails before anything runs.
-# Seen here about every other run while another worker kept the cores busy.
+# Should the fork race strike all the same (_CLUSTER_ENV), the join fails before anything
+# runs: it is tried again.
 _CLIENT_SERVER_DIED = ("Starting Ray client server failed", "ZombieProcess")
 
 
