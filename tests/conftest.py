@@ -33,6 +33,14 @@ acts between the processes of one session), so that the real-time servos, which 
 fraction of a core but need it on time, are not starved by the suite's own CPU-bound
 tests. With fewer than three workers (``-n 2``, say) the groups are scheduled as plain
 ``loadgroup`` does and no worker is niced.
+
+Every process that runs tests runs OpenCV on one thread, as the trials' pool workers do:
+OpenCV's own threads (one a core in each worker) only add CPU when the suite's workers
+already take both cores, and the committed results are one-thread runs' (the pool's
+workers, ``benchmarks/bit_identity.py``). Ten of the files
+(``test_bit_identity.py``, ``test_export.py`` and eight vision and task files), serially
+on one core, took 33.7 and 35.3 s of CPU with OpenCV's default and 29.0 and 27.7 s on
+one thread (alternated, load average 3 to 4, session 9).
 """
 
 from __future__ import annotations
@@ -175,8 +183,13 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """On the workers that do not run the waiting groups: a lower priority (module doc)."""
+    """OpenCV on one thread where tests run; on the workers that do not run the waiting
+    groups, a lower priority (module doc)."""
     workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None or not config.getoption("numprocesses", None):
+        import cv2  # not in the xdist controller, which runs no test
+
+        cv2.setNumThreads(1)
     if workerinput is None or not getattr(config.option, "loadgroup", False):
         return  # not an xdist worker, or not the loadgroup schedule (a worker's dist is "no")
     count = int(workerinput["workercount"])
