@@ -136,9 +136,12 @@ def test_monotonic_pull_obeys_the_capstan_law(
     # the motor, slowly (50 steps), with friction springs stiff enough that the stretch
     # carries every point past its pre-sliding distance (gross slip everywhere): each
     # point slips toward the motor at the capstan ratio. In coil routing the sheath's
-    # wrap (the shaft's 90 deg) acts at its end, on the section's base node. At the
-    # default k_s (2e6, None here) the lumen tendons do so too: that is why it is the
-    # default (at session 5's 1e5 the tip kept 0.90 of the tension for the law's 0.68).
+    # wrap (the shaft's 90 deg) acts at its end, on the section's base node, whose spring
+    # (P_K_SHEATH, N/m) is set as stiff. At the default k_s (2e6, None here) the lumen
+    # tendons do so too: that is why it is the default (at session 5's 1e5 the tip kept
+    # 0.90 of the tension for the law's 0.68). (The coil default's sheath end, 3e4 N/m, a
+    # window of some 13 um at 1 N, is not slipped by the section's stretch of about 1 um
+    # alone: the test below pulls.)
     name = "one_bend_plant" if routing == "lumen" else "one_bend_coil_plant"
     plant: PhysicsPlant = request.getfixturevalue(name)
     plant.reset()
@@ -150,6 +153,7 @@ def test_monotonic_pull_obeys_the_capstan_law(
     par[mech.P_TENSION_CONTROL] = 1.0
     if stick is not None:
         par[mech.P_K_STICK] = stick  # N/m per metre: pre-sliding distances of nanometres
+        par[mech.P_K_SHEATH] = stick  # N/m: a nanometre at 1 N (read in coil routing only)
     forces, torques = np.zeros_like(x), np.zeros((3, q.shape[2]))
     work = mech.tendon_workspace(n_t, q.shape[2], model.first, tens[1].shape[1])
     for k in range(50):
@@ -178,20 +182,22 @@ def test_monotonic_pull_obeys_the_capstan_law(
     np.testing.assert_allclose(forces.sum(axis=1), -n_t * pre_t[0, 0] * q[2, :, 0], atol=1e-9)
 
 
-@pytest.mark.parametrize("sheath", [3e4, None])
-def test_a_stiff_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: float | None):
+@pytest.mark.parametrize("sheath", [None, 2e6 * 0.25 * 0.02 / 12])
+def test_the_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: float | None):
     # Tendon 0 pulled alone (0.8 mm at the motor's 4 mm/s) in coil routing, one bend,
-    # the sheath's end tied by a spring of 3e4 N/m (a window of some 13 um at 1 N, far
-    # below the tendon's travel there as the section bends): at frame 5, while the motor
-    # still reels in, every point slips toward the motor, so the tip keeps the law's
-    # share exp(-mu (W_0 + W)) of the motor's tension, the sheath's wrap included
-    # (RodModel.tendon_turns, from the geometry alone; the chain was solved on the
-    # step's half-step geometry, hence 1e-4, not rounding). At the default end spring
-    # (k_s l / 2, 833 N/m: a window of about 0.5 mm at 1 N) the sheath's end is still stuck and
-    # the tip keeps more than the law.
+    # the sheath's end tied by the default spring, 3e4 N/m (None here: a window of some
+    # 13 um at 1 N, far below the tendon's travel there as the section bends): at frame
+    # 5, while the motor still reels in, every point slips toward the motor, so the tip
+    # keeps the law's share exp(-mu (W_0 + W)) of the motor's tension, the sheath's wrap
+    # included (RodModel.tendon_turns, from the geometry alone; the chain was solved on
+    # the step's half-step geometry, hence 1e-4, not rounding). At the end spring that was
+    # the default until session 9, the rod's half of its segment (k_s l / 2 = 2e6 x 1/4
+    # of a 20 mm / 12 element, 833 N/m: a window of about 0.5 mm at 1 N), the sheath's
+    # end is still stuck and the tip keeps more than the law.
     from continuum_servo.sim.physics.probe import quiet_copy, step_frames
 
-    env = _physics("one-bend", tendon_routing="coil", sheath_stick_n_per_m=sheath)
+    update = {} if sheath is None else {"sheath_stick_n_per_m": sheath}
+    env = _physics("one-bend", tendon_routing="coil", **update)
     sim = quiet_copy(SimulatedCatheter(env, seed=0))
     plant = sim._plant
     step_frames(sim, np.array([0.8, 0.0, 0.0, 0.0]), 5)
@@ -200,7 +206,7 @@ def test_a_stiff_coil_sheath_end_obeys_the_capstan_law_while_pulling(sheath: flo
     wrap = par[mech.P_W0] + plant.model.tendon_turns(plant.state[0], plant.state[2])[0]
     share = plant.tension_n[0] / plant.motor_tension_n[0]
     law = math.exp(-par[mech.P_MU_T] * wrap)
-    if sheath is None:
+    if sheath is not None:
         assert plant.state[13][0, 2] == mech.STICK  # the sheath's end
         assert share > 1.05 * law
         return

@@ -54,7 +54,7 @@ class PhysicsConfig(FrozenModel):
     rotational_damping_per_s: float = Field(default=60.0, ge=0.0, le=1e5)
     settle_s: float = Field(default=0.6, ge=0.0, le=30.0)
     tendon_stick_n_per_m2: float = Field(default=2e6, gt=0.0, le=1e9)
-    sheath_stick_n_per_m: float | None = Field(default=None, gt=0.0, le=1e9)
+    sheath_stick_n_per_m: float = Field(default=3e4, gt=0.0, le=1e9)
 
     @property
     def shaft_torsion_factor(self) -> float:

@@ -452,7 +452,7 @@ def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques,
         # the point is the rod's (the entry, the sheath's end: half the first segment).
         kf[1] = par[P_K_STICK] * 0.5 * (lam[0] + lam[1])
         kf[2] = par[P_K_STICK] * 0.5 * lam[2]
-        if par[P_K_SHEATH] > 0.0 and not lumen:  # coil: the sheath's end spring, given
+        if not lumen:  # coil: the sheath's end spring ([physics] sheath_stick_n_per_m)
             kf[2] = par[P_K_SHEATH]
         for c in range(3, c_n):
             kf[c] = par[P_K_STICK] * 0.5 * (lam[c - 1] + lam[c])

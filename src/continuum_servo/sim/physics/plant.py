@@ -109,7 +109,7 @@ class RodModel:
         par[mech.P_LUMEN] = 1.0 if cfg.tendon_routing == "lumen" else 0.0
         par[mech.P_FIRST] = self.first
         par[mech.P_K_STICK] = cfg.tendon_stick_n_per_m2
-        par[mech.P_K_SHEATH] = cfg.sheath_stick_n_per_m or 0.0  # 0: k_s l / 2 (coil)
+        par[mech.P_K_SHEATH] = cfg.sheath_stick_n_per_m  # coil only (the sheath's end)
         par[mech.P_N_IN_TUBE] = self.n_shaft
         return par
 
@@ -226,7 +226,8 @@ class RodModel:
         """The rod settled in the tube under the pretension, the tendons' material fixed.
 
         Computed once per model and process (the settle takes ``settle_s`` of simulated
-        time, the motors holding the pretension), then copied.
+        time, the motors holding the pretension; in coil routing a further quarter of it
+        held by the motors' position), then copied.
         """
         key = self.cfg.model_dump_json() + repr(self.tube.pieces.tobytes()) + repr(self.betas)
         key += repr(self.params.tobytes())
@@ -245,6 +246,12 @@ class RodModel:
             shift = state[10][9] if self.cfg.tendon_routing == "lumen" else 0.0
             # The stretch at q = 0 (the damper's reference: no rate at the start).
             state[11][:] = state[9] + self.params[mech.P_LPROX] - shift
+            if self.cfg.tendon_routing == "coil":
+                # Under tension control (the tendons' damper off) the coil rod does not
+                # come to rest with a stiff sheath end (3e4 N/m: node speeds of 0.8 m/s
+                # in one bend, 1.6 in two at the settle's end, docs/physics.md); held by
+                # the motors for a further quarter of settle_s it does.
+                self.run(state, zeros, zeros, steps)
             _SETTLED[key] = state
         return tuple(a.copy() for a in _SETTLED[key])
 
@@ -345,8 +352,7 @@ def stable_step_s(env: Environment) -> float:
     k = env.robot.n_tendons / (cfg.tendon_compliance_mm_per_n * _MM)
     k_sheath = 0.0
     if cfg.tendon_routing == "coil":
-        # unset: k_s times the rod's half of its segment (half an element long)
-        k_sheath = cfg.sheath_stick_n_per_m or cfg.tendon_stick_n_per_m2 * 0.25 * ell
+        k_sheath = cfg.sheath_stick_n_per_m
     for m, k_m in ((tip_m, k), (base_m, k + n_t * k_sheath)):
         out = min(out, 2.0 / math.sqrt(k_m / m))
     return out
