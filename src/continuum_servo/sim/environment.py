@@ -137,18 +137,19 @@ PHYSICS = PathPhysics()
 PHYSICS_FIT = replace(
     PHYSICS,
     roll_per_bend_deg_per_deg=0.0,
-    displacement_wrap_per_bend=0.02,
-    backlash_base_mm=0.005,
-    lumen_clearance_mm=0.0,
+    displacement_wrap_per_bend=0.0,
+    backlash_base_mm=0.0,
+    lumen_clearance_mm=0.005,
     hysteresis_per_loss_mm=0.02,
 )
 """The path model re-fitted to the physics plant (tendons in coil sheaths, position
-control; ``benchmarks/effects_fit.py`` on session 6's plant, docs/physics.md): no roll
-from the bends (the rotation of ``M`` at rest is the mount roll in every fixture), 2 % of
-the bends' wrap lost to displacement (the scale of ``M`` at rest falls from 0.919 in no
-bend to 0.902 in two), and the loops' widths and dead bands (a 0.005 mm backlash in every
-fixture and a small hysteresis). Creep, noise, hunting and flicker are not what the
-physics plant models: unchanged. Used by ``effects_fit = "physics"``."""
+control; ``benchmarks/effects_fit.py`` on session 9's plant, the coil sheath's end spring
+3e4 N/m, docs/physics.md): no roll from the bends (the rotation of ``M`` at rest is the
+mount roll in every fixture), no displacement lost to the bends (the scale of ``M`` at
+rest does not fall with them: 0.919, 0.929, 0.930 in no, one, two bends), and the loops'
+widths and dead bands (a clearance backlash ``2 c W``, c = 0.005 mm, growing with the
+wrap as the physics' loops do, and a small hysteresis). Creep, noise, hunting and
+flicker are not what the physics plant models: unchanged. Used by ``effects_fit = "physics"``."""
 
 
 class Bend(FrozenModel):
