@@ -42,7 +42,9 @@ def plant_rate(
     """(sim s per CPU s, sim s per wall s, us per fused step, elements) over a pull."""
     env = load_environment(env_name).with_plant("physics")
     update = {"tendon_routing": routing, **(physics or {})}
-    env = env.model_copy(update={"physics": env.physics.model_copy(update=update)})
+    # Validated (model_copy would not): a bad --physics value fails here, naming the field.
+    physics_cfg = type(env.physics).model_validate(env.physics.model_dump() | update)
+    env = env.model_copy(update={"physics": physics_cfg})
     plant = PhysicsPlant(env)
     frames = round(seconds * 30)
     sub = env.robot.substeps

@@ -66,7 +66,9 @@ def _env(name: str, plant: str, **physics: object):  # type: ignore[no-untyped-d
     if plant == "physics":
         physics = {**OVERRIDES, **physics}
     if physics:
-        env = env.model_copy(update={"physics": env.physics.model_copy(update=physics)})
+        # Validated (model_copy would not): a bad --physics value fails, naming the field.
+        physics_cfg = type(env.physics).model_validate(env.physics.model_dump() | physics)
+        env = env.model_copy(update={"physics": physics_cfg})
     return env
 
 
