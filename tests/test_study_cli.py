@@ -53,9 +53,12 @@ def test_paper_outcomes_in_short_trials_after_ctrl_c_and_resume(tmp_path, capsys
     assert proc.returncode == 130, err
     assert f"continuum-servo reproduce --resume {out}" in err
     assert 1 <= len(_finished(out)) < 9  # some trials done, some not: that is what --resume is for
-    # The resume through the same entry point in-process: only Ctrl-C needs a process.
+    # The resume through the same entry point in-process: only Ctrl-C needs a process,
+    # and the trials it runs in this process need no pool of spawned workers either
+    # (which trials a resume reruns does not depend on --jobs; test_study.py resumes a
+    # parallel run too).
     with pytest.raises(SystemExit) as done:
-        main(["reproduce", "--resume", str(out), "--jobs", "2", "--no-progress"])
+        main(["reproduce", "--resume", str(out), "--jobs", "1", "--no-progress"])
     assert done.value.code == 0, capsys.readouterr().err
     trials = json.loads((out / "summary.json").read_text())["trials"]
     outcome = {(t["env"], t["alpha"]): t["outcome"] for t in trials}
