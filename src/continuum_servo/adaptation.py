@@ -286,7 +286,7 @@ class OrientationEstimator(ABC):
         self._theta_hat_rad = float(wrap_angle(self._fuse(z, flow_norm, min(q, 1.0))))
         return True
 
-    def correct(self, u_px: ArrayLike) -> NDArray[np.float64]:
+    def correct(self, u_px: ArrayLike, jacobian: ArrayLike | None = None) -> NDArray[np.float64]:
         r"""The command handed to ``J^+`` for a wanted image motion ``u``.
 
         .. math:: c = R(\hat\theta)\, u
@@ -295,6 +295,10 @@ class OrientationEstimator(ABC):
         ----------
         u_px : array_like, shape (2,)
             Wanted image motion, px.
+        jacobian : array_like, shape (2, n), optional
+            The ``J`` the command is handed to; not used here (the gain-compensating
+            estimators' dither may read it, :meth:`continuum_servo.correction.
+            CorrectionEstimator.correct`).
 
         Returns
         -------

@@ -308,7 +308,8 @@ class ServoController:
         jac = np.asarray(self.jacobian.matrix(q_now, target), dtype=np.float64)
         if jac.shape != (2, n) or not all_finite(jac):
             return self._hold(q_now, theta, "non_finite", target)
-        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ self.estimator.correct(u)
+        command_px = self.estimator.correct(u, jacobian=jac)
+        dq = damped_pseudo_inverse(jac, cfg.damping_px_per_mm) @ command_px
 
         # 5. Rate limit (uniform scaling keeps the direction), then position limits.
         q_new, dq = limit_step(q_now, dq, cfg)

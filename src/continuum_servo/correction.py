@@ -64,6 +64,7 @@ __all__ = [
     "VectorParams",
     "WindowPair",
     "make_correction_estimator",
+    "tendon_pair_axes",
 ]
 
 
@@ -133,6 +134,7 @@ def dither_direction_angle(
     in_phase_var: NDArray[np.float64],
     quadrature: NDArray[np.float64] | None = None,
     quadrature_var: NDArray[np.float64] | None = None,
+    axis_angles_rad: tuple[float, float] = (0.0, 0.5 * math.pi),
 ) -> tuple[float, float] | None:
     r"""The rotation read from a dither map's columns' directions, with its variance.
 
@@ -146,7 +148,10 @@ def dither_direction_angle(
               \frac{(u^\top m_j)^2}{\sigma_{m,j}^2} + \frac{(u^\top q_j)^2}{\sigma_{q,j}^2}
 
     (``m_j`` itself without ``q_j``), oriented along ``m_j / sigma_m - q_j / sigma_q``,
-    and axis ``j``'s angle is ``a_j = arg u_j - j pi / 2``. Its information is the
+    and axis ``j``'s angle is ``a_j = arg u_j - beta_j``, ``beta_j`` the direction in
+    the image that the command axis ``j`` points along (``j pi / 2`` for the image's
+    own axes; the tendon pairs' directions, :func:`tendon_pair_axes`, for
+    ``dither_axes="tendons"``). Its information is the
     debiased signal-to-noise :math:`P_j = |m_j|^2 / \sigma_{m,j}^2 + |q_j|^2 /
     \sigma_{q,j}^2 - n_j` (``n_j`` = 2 or 4: the noise's own share), and the angle is
     the circular mean :math:`\arg \sum_j P_j e^{i a_j}`, variance :math:`1 / \sum_j
@@ -163,6 +168,8 @@ def dither_direction_angle(
         Columns ``q_j`` in the same units (the lag's coefficients times ``2 pi / N``).
     quadrature_var : ndarray, shape (2,), optional
         Variance per component of each ``q_j``.
+    axis_angles_rad : tuple of float
+        ``(beta_0, beta_1)``, rad.
 
     Returns
     -------
@@ -188,7 +195,7 @@ def dither_direction_angle(
         own_noise = 2.0 if quadrature is None else 4.0
         info = float(m_j @ m_j) / v_m + float(q_j @ q_j) / v_q - own_noise
         if info > 0.0:
-            angles.append(math.atan2(u[1], u[0]) - 0.5 * math.pi * j)
+            angles.append(math.atan2(u[1], u[0]) - axis_angles_rad[j])
             infos.append(info)
     if not infos:
         return None
@@ -196,6 +203,128 @@ def dither_direction_angle(
     if z == 0:
         return None
     return float(wrap_angle(cmath.phase(z))), 1.0 / sum(infos)
+
+
+def tendon_pair_axes(jacobian: ArrayLike | None) -> NDArray[np.float64] | None:
+    r"""The image directions of the 4-tendon layout's two antagonistic pairs, unit columns.
+
+    Column ``j`` is :math:`b_j = J (e_j - e_{j+2}) / |J (e_j - e_{j+2})|`, the image
+    motion the controller's ``J`` predicts for pair ``j`` (tendon ``j`` pulled, its
+    antagonist ``j + 2`` released). A command along ``b_j`` moves that pair alone:
+    ``J^+ J (e_j - e_{j+2})`` is ``e_j - e_{j+2}`` projected on ``J``'s row space, which
+    for the model Jacobian (``J = L T A^+``) is the span of ``A``'s columns, where it
+    lies already. The image axes are the pairs' only where ``J`` maps them there; at the
+    presets' converged poses they are a few degrees off (measured in docs/method.md), and
+    a dither along the image axes then moves both pairs, each through its own dead band.
+
+    Parameters
+    ----------
+    jacobian : array_like, shape (2, 4), or None
+        The controller's ``J`` for this frame, px/mm.
+
+    Returns
+    -------
+    ndarray, shape (2, 2), or None
+        ``[b_0, b_1]``; None for no ``J``, a ``J`` of another shape (no antagonistic
+        pairs to excite one at a time), or pairs whose directions are not finite or
+        less than 10 deg apart.
+    """
+    if jacobian is None:
+        return None
+    jac = np.asarray(jacobian, dtype=np.float64)
+    if jac.shape != (2, 4) or not np.all(np.isfinite(jac)):
+        return None
+    axes = jac[:, :2] - jac[:, 2:]
+    norms = np.linalg.norm(axes, axis=0)
+    if not np.all(norms > 0.0):
+        return None
+    axes = axes / norms
+    if not abs(float(np.linalg.det(axes))) > math.sin(math.radians(10.0)):
+        return None
+    return axes
+
+
+PLAY_FRACTIONS: tuple[float, ...] = (0.0, 0.5, 0.7, 0.8, 0.85, 0.9, 0.93, 0.96, 0.98)
+"""``dither_fit="position_play"``'s candidate half-widths of each axis's play, as fractions
+of that axis's command amplitude over the measurement (0: the linear map)."""
+
+
+def periodic_play(x: NDArray[np.float64], half_width: float) -> NDArray[np.float64]:
+    r"""A play (backlash) operator's output along a periodic input, shape (n,).
+
+    :math:`y_k = \operatorname{clip}(y_{k-1},\; x_k - r,\; x_k + r)`, started where a
+    periodic input puts it. ``x`` spans two periods (a dither measurement's two
+    cycles) of an input that may drift: one pass over it sets the element (an input
+    that spans more than ``2 r`` leaves it where the last extreme pushed it, whatever
+    its start), and the second pass starts from that end state less the input's drift
+    over the window, :math:`\delta = 2\,\overline{x_{k+P} - x_k}` (``P = n // 2``),
+    so that it continues the input as :math:`x_{k+n} = x_k + \delta`. ``r = 0`` returns
+    ``x``.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n,)
+        The input (a dither measurement's summed command along one axis), px.
+    half_width : float
+        ``r``, px.
+    """
+    if half_width <= 0.0:
+        return x.copy()
+    period = len(x) // 2
+    drift = 2.0 * float(np.mean(x[period:] - x[: len(x) - period])) if period else 0.0
+    xs = x.tolist()
+    y = xs[0]
+    for xk in xs:
+        y = min(max(y, xk - half_width), xk + half_width)
+    y -= drift
+    out = []
+    for xk in xs:
+        y = min(max(y, xk - half_width), xk + half_width)
+        out.append(y)
+    return np.array(out)
+
+
+def _inv_or_none(d: NDArray[np.float64], n: int) -> NDArray[np.float64] | None:
+    """``(X^T X)^-1`` of the linear design ``[D, 1, k]`` (None if singular)."""
+    k = np.arange(n, dtype=np.float64)
+    x = np.column_stack([d, np.ones(n), k - k.mean()])
+    try:
+        return np.linalg.inv(x.T @ x)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _bic(x: NDArray[np.float64], y: NDArray[np.float64]) -> float:
+    """Bayesian information criterion of the least-squares fit ``y ~ x`` (inf if singular)."""
+    coef, _, rank, _ = np.linalg.lstsq(x, y, rcond=None)
+    if rank < x.shape[1]:
+        return math.inf
+    n = y.size
+    rss = float(np.sum((y - x @ coef) ** 2))
+    return n * math.log(max(rss, 1e-300) / n) + y.shape[1] * x.shape[1] * math.log(n)
+
+
+def _play_design(d: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    r"""``dither_fit="position_play"``'s regressors: the model the positions choose.
+
+    Candidates, for the summed command ``D`` (n, 2) along the command axes and the
+    summed flow ``y`` (n, 2): the lag
+    model ``[D, c, 1, k]`` of ``position_lag``, and the play models ``[y_0, y_1, 1, k]``
+    with ``y_j`` the play of ``D_j`` of half-width ``f_j A_j`` (:func:`periodic_play`,
+    ``A_j`` half the range of ``D_j``, ``f_j`` in :data:`PLAY_FRACTIONS`). The one
+    chosen has the least Bayesian information criterion over the ``2 n`` position
+    components, :math:`2 n \log(\mathrm{RSS} / 2 n) + p \log(2 n)` (``p`` = 2 x its
+    columns), so the play's extra freedom is paid for. Returned with the axes' columns
+    first.
+    """
+    n = len(d)
+    k = np.arange(n, dtype=np.float64)
+    tail = [np.ones(n), k - k.mean()]
+    amp = 0.5 * np.ptp(d, axis=0)
+    plays = [[periodic_play(d[:, j], f * amp[j]) for f in PLAY_FRACTIONS] for j in range(2)]
+    cands = [np.column_stack([d, np.diff(d, axis=0, prepend=np.zeros((1, 2))), *tail])]
+    cands += [np.column_stack([y0, y1, *tail]) for y0 in plays[0] for y1 in plays[1]]
+    return min(cands, key=lambda x: _bic(x, y))
 
 
 class PlayModel:
@@ -296,7 +425,7 @@ class MeasurementWindow:
         Commanded travel skipped after a reversal, px.
     take_up_widths_px : tuple of float
         Candidate dead-band widths of the take-up model (:class:`PlayModel`).
-    dither_fit : {"flow", "position"}
+    dither_fit : {"flow", "position", "position_lag", "position_play"}
         ``flow``: the sums above, over per-frame commands and flows. ``position``: the
         same map fitted between the summed command and the summed flow since the
         measurement's first frame, ``P_k = m D_k + b + delta k`` (an offset and a drift
@@ -311,7 +440,12 @@ class MeasurementWindow:
         of the tip behind the command (the motors' and the dead band's) is fitted, not
         left in ``m``; the pairs then also carry the angle of ``m``'s columns'
         directions (:func:`dither_direction_angle`) and its variance (``2 n - 12``
-        degrees of freedom).
+        degrees of freedom). ``position_play``: as ``position_lag``, but the map is
+        fitted to each axis's play of its summed command where that explains the
+        positions better (:func:`_play_design`): past the amplitude that just clears a
+        tendon's dead band the tip follows the command only near its extremes, which a
+        linear map with a lag reads degrees off when the two cycles' amplitudes differ
+        (an option, docs/results.md, "Session 9: what biases the dither's readings").
     dither_quadrature : bool
         ``position_lag``: read the directions from ``Q`` as well as ``m``.
     """
@@ -323,7 +457,7 @@ class MeasurementWindow:
         settle_px: float = 0.0,
         *,
         take_up_widths_px: tuple[float, ...] = (),
-        dither_fit: Literal["flow", "position", "position_lag"] = "flow",
+        dither_fit: Literal["flow", "position", "position_lag", "position_play"] = "flow",
         dither_quadrature: bool = False,
     ) -> None:
         self.frames = frames
@@ -357,6 +491,7 @@ class MeasurementWindow:
         self._nd = 0
         self._d_pos: list[NDArray[np.float64]] = []  # position fit: (D_k, P_k) per frame
         self._d_cum = np.zeros(4)
+        self._d_axes = np.zeros((2, 2))  # summed command axes of the dithered frames
 
     def _close_dither(self) -> list[WindowPair]:
         if self.dither_fit != "flow":
@@ -380,13 +515,18 @@ class MeasurementWindow:
         pairs = []
         n = len(self._d_pos)
         rows = np.array(self._d_pos)
-        lag = self.dither_fit == "position_lag"
+        play = self.dither_fit == "position_play"
+        lag = play or self.dither_fit == "position_lag"  # both read directions
         if n >= (12 if lag else 6) and np.all(np.isfinite(rows)):
             k = np.arange(n, dtype=np.float64)
             d = rows[:, :2]
-            lag_cols = [np.diff(d, axis=0, prepend=np.zeros((1, 2)))] if lag else []
-            x = np.column_stack([d, *lag_cols, np.ones(n), k - k.mean()])
             y = rows[:, 2:]
+            lag_cols = [np.diff(d, axis=0, prepend=np.zeros((1, 2)))] if lag else []
+            x = (
+                _play_design(d, y)
+                if play
+                else np.column_stack([d, *lag_cols, np.ones(n), k - k.mean()])
+            )
             xtx = x.T @ x
             try:
                 cov = np.linalg.inv(xtx)
@@ -396,7 +536,13 @@ class MeasurementWindow:
             coef = cov @ (x.T @ y)
             resid = y - x @ coef
             m = coef[:2].T
-            b = np.linalg.inv(cov[:2, :2])  # the commands' scatter after offset and drift
+            # the commands' scatter after offset and drift (a play model's too: its pairs
+            # carry the commands' size, and the map of the plays' outputs)
+            scatter = cov if x.shape[1] != 4 or not play else _inv_or_none(d, n)
+            if scatter is None:
+                self._clear_dither()
+                return pairs
+            b = np.linalg.inv(scatter[:2, :2])
             b = 0.5 * (b + b.T)
             b_vals, b_vecs = np.linalg.eigh(b)
             if b_vals[0] > 1e-9 * b_vals[1] and np.all(np.isfinite(m)):
@@ -406,11 +552,17 @@ class MeasurementWindow:
                 angle: tuple[float, float] | None = None
                 if lag:
                     kappa = 2.0 * math.pi / max(self.dither_frames // 2, 1)
+                    axes: tuple[float, float] = (0.0, 0.5 * math.pi)
+                    if np.any(self._d_axes):  # the mean direction of each command axis
+                        a = self._d_axes
+                        axes = (math.atan2(a[1, 0], a[0, 0]), math.atan2(a[1, 1], a[0, 1]))
+                    quadrature = self.dither_quadrature and x.shape[1] == 6  # the lag model's
                     angle = dither_direction_angle(
                         m,
                         noise * np.diag(cov)[:2],
-                        kappa * coef[2:4].T if self.dither_quadrature else None,
+                        kappa * coef[2:4].T if quadrature else None,
                         noise * kappa**2 * np.diag(cov)[2:4],
+                        axes,
                     )
                     if angle is None:
                         self._clear_dither()
@@ -443,11 +595,17 @@ class MeasurementWindow:
         flow_px: NDArray[np.float64],
         dithered: bool,
         measure: bool = True,
+        axes: NDArray[np.float64] | None = None,
     ) -> list[WindowPair]:
         """Add one frame pair; return the windows it closed (zero, one or two).
 
         ``measure=False``: the pair is not measured here (a ``square`` dither's frame,
         which the dither measures itself); it only closes the open window of moves.
+        ``axes`` (shape (2, 2), unit columns; ``dither_fit="position_lag"`` only): a
+        dithered pair's command axes (:func:`tendon_pair_axes`): its command enters the
+        dither's fit as its coordinates ``w = [b_0 b_1]^-1 c`` along them, and the
+        columns' directions are read against the axes' mean directions over the
+        measurement (:func:`dither_direction_angle`).
         """
         closed = []
         travel = math.hypot(command_px[0], command_px[1])
@@ -461,13 +619,17 @@ class MeasurementWindow:
         if dithered:
             if self._n:
                 closed.append(self._close_moves())
-            self._a += np.outer(flow_px, command_px)
-            self._b += np.outer(command_px, command_px)
+            fit_c = command_px
+            if axes is not None:
+                fit_c = np.linalg.solve(axes, command_px)
+                self._d_axes = self._d_axes + axes
+            self._a += np.outer(flow_px, fit_c)
+            self._b += np.outer(fit_c, fit_c)
             self._vv += float(flow_px @ flow_px)
             self._d_travel += travel
             self._nd += 1
             if self.dither_fit != "flow":
-                self._d_cum = self._d_cum + np.concatenate([command_px, flow_px])
+                self._d_cum = self._d_cum + np.concatenate([fit_c, flow_px])
                 self._d_pos.append(self._d_cum)
             if self._nd >= self.dither_frames:
                 closed += self._close_dither()
@@ -541,11 +703,13 @@ class CorrectionParams(FrozenModel):
         Run the :class:`~continuum_servo.excitation.Dither` near the target.
     dither : DitherParams
         Its parameters (on the command line ``dither.period_frames=...``).
-    dither_fit : {"flow", "position", "position_lag"}
+    dither_fit : {"flow", "position", "position_lag", "position_play"}
         How a circle dither's measurement is fitted (:class:`MeasurementWindow`):
-        ``flow`` (``vector``, ``affine``), ``position``, or ``position_lag``
-        (``auto``'s default): on positions with the per-frame command beside them, the
-        angle read from the columns' directions (:func:`dither_direction_angle`).
+        ``flow`` (``vector``, ``affine``), ``position``, ``position_lag`` (``auto``'s
+        default): on positions with the per-frame command beside them, the angle read
+        from the columns' directions (:func:`dither_direction_angle`), or
+        ``position_play`` (an option): the same with each axis's play of its command
+        where the positions choose it.
     dither_quadrature : bool
         ``position_lag``: read the directions from the lagging part of the response as
         well (False, the default: measured 11 to 25 deg off the probe on one command
@@ -554,6 +718,14 @@ class CorrectionParams(FrozenModel):
         ``model`` (default): a dither map's column lengths taken from ``M_hat``
         (:meth:`CorrectionEstimator._dither_directions`); ``fitted``: the map as fitted,
         its polar rotation read (:meth:`CorrectionEstimator._fitted_dither_pairs`).
+    dither_axes : {"image", "tendons"}
+        The command axes the dither's ellipse runs along and its fit reads its columns
+        against: ``image`` (the default here), the image's x and y; ``tendons``, the
+        tendon pairs' image directions under the controller's ``J``
+        (:func:`tendon_pair_axes`, handed to :meth:`CorrectionEstimator.correct`; the
+        image axes for a frame without a usable ``J``), so that each axis moves one pair
+        through its own dead band. Needs ``dither_fit="position_lag"`` and
+        ``dither.shape="circle"``.
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
@@ -570,14 +742,22 @@ class CorrectionParams(FrozenModel):
     scale_max: float = Field(2.5, gt=0.0, allow_inf_nan=False)
     excitation: bool = True
     dither: DitherParams = DitherParams()
-    dither_fit: Literal["flow", "position", "position_lag"] = "flow"
+    dither_fit: Literal["flow", "position", "position_lag", "position_play"] = "flow"
     dither_quadrature: bool = False
     dither_columns: Literal["model", "fitted"] = "model"
+    dither_axes: Literal["image", "tendons"] = "image"
 
     @model_validator(mode="after")
     def _scale_bounds(self) -> CorrectionParams:
         if not self.scale_min <= self.scale0 <= self.scale_max:
             raise ValueError("need scale_min <= scale0 <= scale_max")
+        tendons = self.dither_axes == "tendons"
+        directions = self.dither_fit in ("position_lag", "position_play")
+        if tendons and (not directions or self.dither.shape != "circle"):
+            raise ValueError(
+                "dither_axes 'tendons' needs dither_fit 'position_lag' or 'position_play'"
+                " and dither.shape 'circle'"
+            )
         return self
 
 
@@ -624,19 +804,39 @@ class CorrectionEstimator(ABC):
         """Angle ``atan2(V x C, V . C)`` of the last accepted window, rad; None before."""
         return self._last_measurement_rad
 
-    def correct(self, u_px: ArrayLike) -> NDArray[np.float64]:
+    def correct(self, u_px: ArrayLike, jacobian: ArrayLike | None = None) -> NDArray[np.float64]:
         """Command to hand to ``J^+`` for the wanted image motion ``u``, shape (2,) px.
 
         ``c = M_hat^-1 u`` (:meth:`_undo`), plus this frame's dither step when the
         excitation runs. Call it once per command: it advances the dither.
+
+        Parameters
+        ----------
+        u_px : array_like, shape (2,)
+            Wanted image motion, px.
+        jacobian : array_like, shape (2, n), optional
+            The ``J`` the command is handed to (px/mm); read only with
+            ``dither_axes="tendons"`` (:func:`tendon_pair_axes`).
         """
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         c = self._undo(u)
         self._dithered_last = False
-        if self.dither is not None:
+        if self.dither is None:
+            return c
+        if self.params.dither_axes == "image":
             step = self.dither.offset_step(u, self.scale, self.matrix, command_px=c)
             self._dithered_last = self.dither.active
-            c = c + step
+            return c + step
+        # the dither runs in the pairs' coordinates w (c = B w); its offset is mapped
+        # by this frame's B, and the command moves by the change of the mapped offset
+        axes = tendon_pair_axes(jacobian)
+        b = np.eye(2) if axes is None else axes
+        self.dither.offset_step(u, self.scale, self.matrix @ b, command_px=np.linalg.solve(b, c))
+        offset = b @ self.dither.offset_px
+        c = c + (offset - self._dither_offset_px)
+        self._dither_offset_px = offset
+        self._dithered_last = self.dither.active
+        self._axes_last = b
         return c
 
     @abstractmethod
@@ -695,7 +895,8 @@ class CorrectionEstimator(ABC):
             closed = self._window.add(c, v, dithered=False, measure=False)
             closed += self._square_pairs(self.dither.take_measurement())
         else:
-            closed = self._window.add(c, v, dithered)
+            tendons = dithered and p.dither_axes == "tendons"
+            closed = self._window.add(c, v, dithered, axes=self._axes_last if tendons else None)
         if self.dither is not None and not self.dither.engaged:
             closed = [w for w in closed if not w.dithered]  # still inside a dead band
         closed = self._dither_directions(closed)
@@ -834,6 +1035,8 @@ class CorrectionEstimator(ABC):
         )
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
+        self._dither_offset_px = np.zeros(2)  # dither_axes="tendons": the offset sent
+        self._axes_last = np.eye(2)  # ... and the axes of the last command
         if self.dither is not None:
             self.dither.reset()
         self._reset_state()
@@ -1152,6 +1355,11 @@ class AutoParams(CorrectionParams):
         0.06 deg/s a minute (a creep's rate changes slowly).
     rate_max_rad_per_frame : float
         Bound on ``|omega|`` (2 deg/s at 30 fps).
+    dither_rate : bool
+        Whether a dither measurement updates the rate ``omega`` as well as the angle
+        (True, the default; False: the angle only, the rate learnt from the moves; an
+        option, measured in docs/results.md, "Session 9: what biases the dither's
+        readings").
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).
@@ -1204,8 +1412,9 @@ class AutoParams(CorrectionParams):
         (math.radians(0.06) / 30.0) ** 2 / 1800.0, ge=0.0, le=1e-3, allow_inf_nan=False
     )
     rate_max_rad_per_frame: float = Field(math.radians(2.0) / 30.0, gt=0.0, le=0.1)
+    dither_rate: bool = True
     dither: DitherParams = DitherParams(release_noise_factor=AUTO_RELEASE_NOISE_FACTOR)
-    dither_fit: Literal["flow", "position", "position_lag"] = "position_lag"
+    dither_fit: Literal["flow", "position", "position_lag", "position_play"] = "position_lag"
 
     @field_validator("dither", mode="before")
     @classmethod
@@ -1480,7 +1689,8 @@ class AutoEstimator(CorrectionEstimator):
             return False  # a dither measurement its own noise does not explain: an outlier
         if pair.dithered:
             self._match_dither_noise(innov, p_prior, r_fit)
-        if not self._correct_angle(innov, p_prior, r_meas, rate=True):
+        rate = not pair.dithered or prm.dither_rate
+        if not self._correct_angle(innov, p_prior, r_meas, rate=rate):
             return False
         psi, var_psi = self._psi, self._var_psi
         resid = float(wrap_angle(cmath.phase(ratio) - psi))
