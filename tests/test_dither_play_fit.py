@@ -118,28 +118,25 @@ def test_play_fit_keeps_a_linear_plant_linear():
     assert abs(err.mean()) < 0.3
 
 
-def test_auto_dither_runs_along_the_pairs_and_returns_to_the_set_point():
-    # with a J whose pairs point at 0 and 96 deg, each dither axis's offset is along one
-    # pair's direction; when the dither stops the command offset returns to zero
+def test_auto_fits_each_dithered_command_along_the_pairs_of_its_j():
+    # the dither runs along the image axes; each dithered command's fit axes are the
+    # pairs' directions of the J it was handed to (the image axes without a usable J)
     b1 = np.array([math.cos(math.radians(96)), math.sin(math.radians(96))])
     jac = 100.0 * np.column_stack([[1.0, 0.0], b1, [-1.0, 0.0], -b1])
-    est = make_estimator("auto", dither_axes="tendons")
-    total, offsets = np.zeros(2), []
-    for _ in range(45):  # one cycle and a half of dither (|u| below on_below_px)
-        total += est.correct(np.zeros(2), jacobian=jac)
-        offsets.append(total.copy())
-    w = np.linalg.solve(np.column_stack([[1.0, 0.0], b1]), np.array(offsets).T)
-    amp = est.dither.amplitude_px
-    # each pair's own radius (the frames nearest the sine's peak: sin(2 pi 7 / 30))
-    assert np.allclose(np.abs(w).max(axis=1), amp, rtol=6e-3)
-    total += est.correct(np.array([5.0, 0.0]), jacobian=jac) - est._undo(np.array([5.0, 0.0]))
-    assert np.allclose(total, 0.0, atol=1e-12)
+    est = make_estimator("auto", dither_fit="position_play", dither_axes="tendons")
+    image = make_estimator("auto", dither_fit="position_play")
+    c, c_image = est.correct(np.zeros(2), jacobian=jac), image.correct(np.zeros(2))
+    assert np.array_equal(c, c_image)  # the same dither
+    assert np.allclose(est._axes_last, np.column_stack([[1.0, 0.0], b1]))
+    est.correct(np.zeros(2), jacobian=np.ones((2, 3)))
+    assert np.array_equal(est._axes_last, np.eye(2))
+    assert image._axes_last is None
 
 
 @pytest.mark.parametrize("dither_rate", [True, False])
 def test_dither_rate_false_leaves_the_rate_to_the_moves(dither_rate):
-    # a dither measurement 0.3 rad off, 600 frames after the start: with the default it
-    # moves both psi and omega (the rate's prior makes a 20 s gap worth degrees), with
+    # a dither measurement 0.3 rad off, 600 frames after the start: by default it moves
+    # both psi and omega (the rate's prior makes a 20 s gap worth degrees), with
     # dither_rate=False psi alone
     est = make_estimator("auto", excitation=False, dither_rate=dither_rate)
     pair = WindowPair(

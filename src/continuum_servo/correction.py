@@ -719,13 +719,15 @@ class CorrectionParams(FrozenModel):
         (:meth:`CorrectionEstimator._dither_directions`); ``fitted``: the map as fitted,
         its polar rotation read (:meth:`CorrectionEstimator._fitted_dither_pairs`).
     dither_axes : {"image", "tendons"}
-        The command axes the dither's ellipse runs along and its fit reads its columns
-        against: ``image`` (the default here), the image's x and y; ``tendons``, the
-        tendon pairs' image directions under the controller's ``J``
-        (:func:`tendon_pair_axes`, handed to :meth:`CorrectionEstimator.correct`; the
-        image axes for a frame without a usable ``J``), so that each axis moves one pair
-        through its own dead band. Needs ``dither_fit="position_lag"`` and
-        ``dither.shape="circle"``.
+        The command axes a dither measurement is fitted along and its columns read
+        against: ``image`` (the default), the image's x and y; ``tendons`` (an
+        option, with ``dither_fit="position_play"``), the tendon pairs' image
+        directions under the controller's ``J`` (:func:`tendon_pair_axes`, handed to
+        :meth:`CorrectionEstimator.correct`; the image axes for a frame without a usable
+        ``J``): each dithered command enters the fit as its coordinates along them, so
+        each axis's column is one pair's response. The dither itself runs along the
+        image axes either way. Needs ``dither_fit`` ``position_lag`` or
+        ``position_play`` and ``dither.shape="circle"``.
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
@@ -821,22 +823,13 @@ class CorrectionEstimator(ABC):
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         c = self._undo(u)
         self._dithered_last = False
-        if self.dither is None:
-            return c
-        if self.params.dither_axes == "image":
+        if self.dither is not None:
             step = self.dither.offset_step(u, self.scale, self.matrix, command_px=c)
             self._dithered_last = self.dither.active
-            return c + step
-        # the dither runs in the pairs' coordinates w (c = B w); its offset is mapped
-        # by this frame's B, and the command moves by the change of the mapped offset
-        axes = tendon_pair_axes(jacobian)
-        b = np.eye(2) if axes is None else axes
-        self.dither.offset_step(u, self.scale, self.matrix @ b, command_px=np.linalg.solve(b, c))
-        offset = b @ self.dither.offset_px
-        c = c + (offset - self._dither_offset_px)
-        self._dither_offset_px = offset
-        self._dithered_last = self.dither.active
-        self._axes_last = b
+            c = c + step
+            if self.params.dither_axes == "tendons":  # what this command's fit reads along
+                axes = tendon_pair_axes(jacobian)
+                self._axes_last = np.eye(2) if axes is None else axes
         return c
 
     @abstractmethod
@@ -895,8 +888,8 @@ class CorrectionEstimator(ABC):
             closed = self._window.add(c, v, dithered=False, measure=False)
             closed += self._square_pairs(self.dither.take_measurement())
         else:
-            tendons = dithered and p.dither_axes == "tendons"
-            closed = self._window.add(c, v, dithered, axes=self._axes_last if tendons else None)
+            axes = self._axes_last if dithered else None
+            closed = self._window.add(c, v, dithered, axes=axes)
         if self.dither is not None and not self.dither.engaged:
             closed = [w for w in closed if not w.dithered]  # still inside a dead band
         closed = self._dither_directions(closed)
@@ -1035,8 +1028,7 @@ class CorrectionEstimator(ABC):
         )
         self._last_measurement_rad: float | None = None
         self._dithered_last = False
-        self._dither_offset_px = np.zeros(2)  # dither_axes="tendons": the offset sent
-        self._axes_last = np.eye(2)  # ... and the axes of the last command
+        self._axes_last: NDArray[np.float64] | None = None  # dither_axes="tendons"
         if self.dither is not None:
             self.dither.reset()
         self._reset_state()
@@ -1357,9 +1349,9 @@ class AutoParams(CorrectionParams):
         Bound on ``|omega|`` (2 deg/s at 30 fps).
     dither_rate : bool
         Whether a dither measurement updates the rate ``omega`` as well as the angle
-        (True, the default; False: the angle only, the rate learnt from the moves; an
-        option, measured in docs/results.md, "Session 9: what biases the dither's
-        readings").
+        (True, the default; False, an option: the angle only, the rate learnt from the
+        windows of moves; measured in docs/results.md, "Session 9: what biases the
+        dither's readings").
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).

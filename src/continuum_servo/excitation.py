@@ -178,11 +178,6 @@ class Dither:
         self._start_cycle()
 
     @property
-    def offset_px(self) -> NDArray[np.float64]:
-        """The offset after the last :meth:`offset_step`, shape (2,) (a copy)."""
-        return self._offset.copy()
-
-    @property
     def engaged(self) -> bool:
         """Whether the last two cycles moved the tip along both axes (past both dead bands).
 
