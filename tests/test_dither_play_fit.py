@@ -123,8 +123,9 @@ def test_auto_fits_each_dithered_command_along_the_pairs_of_its_j():
     # pairs' directions of the J it was handed to (the image axes without a usable J)
     b1 = np.array([math.cos(math.radians(96)), math.sin(math.radians(96))])
     jac = 100.0 * np.column_stack([[1.0, 0.0], b1, [-1.0, 0.0], -b1])
-    est = make_estimator("auto", dither_fit="position_play", dither_axes="tendons")
-    image = make_estimator("auto", dither_fit="position_play")
+    est = make_estimator("auto")
+    assert (est.params.dither_fit, est.params.dither_axes) == ("position_play", "tendons")
+    image = make_estimator("auto", dither_axes="image")
     c, c_image = est.correct(np.zeros(2), jacobian=jac), image.correct(np.zeros(2))
     assert np.array_equal(c, c_image)  # the same dither
     assert np.allclose(est._axes_last, np.column_stack([[1.0, 0.0], b1]))
@@ -135,9 +136,9 @@ def test_auto_fits_each_dithered_command_along_the_pairs_of_its_j():
 
 @pytest.mark.parametrize("dither_rate", [True, False])
 def test_dither_rate_false_leaves_the_rate_to_the_moves(dither_rate):
-    # a dither measurement 0.3 rad off, 600 frames after the start: by default it moves
-    # both psi and omega (the rate's prior makes a 20 s gap worth degrees), with
-    # dither_rate=False psi alone
+    # a dither measurement 0.3 rad off, 600 frames after the start: with dither_rate it
+    # moves both psi and omega (the rate's prior makes a 20 s gap worth degrees),
+    # without (the default) psi alone
     est = make_estimator("auto", excitation=False, dither_rate=dither_rate)
     pair = WindowPair(
         np.array([5.0, 0.0]),

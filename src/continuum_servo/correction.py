@@ -720,9 +720,9 @@ class CorrectionParams(FrozenModel):
         its polar rotation read (:meth:`CorrectionEstimator._fitted_dither_pairs`).
     dither_axes : {"image", "tendons"}
         The command axes a dither measurement is fitted along and its columns read
-        against: ``image`` (the default), the image's x and y; ``tendons`` (an
-        option, with ``dither_fit="position_play"``), the tendon pairs' image
-        directions under the controller's ``J`` (:func:`tendon_pair_axes`, handed to
+        against: ``image`` (the default; ``auto``'s is ``tendons``), the image's x
+        and y; ``tendons`` (with ``dither_fit="position_play"``), the tendon pairs'
+        image directions under the controller's ``J`` (:func:`tendon_pair_axes`, handed to
         :meth:`CorrectionEstimator.correct`; the image axes for a frame without a usable
         ``J``): each dithered command enters the fit as its coordinates along them, so
         each axis's column is one pair's response. The dither itself runs along the
@@ -1349,9 +1349,16 @@ class AutoParams(CorrectionParams):
         Bound on ``|omega|`` (2 deg/s at 30 fps).
     dither_rate : bool
         Whether a dither measurement updates the rate ``omega`` as well as the angle
-        (True, the default; False, an option: the angle only, the rate learnt from the
-        windows of moves; measured in docs/results.md, "Session 9: what biases the
-        dither's readings").
+        (False, the default since session 9: the angle only, the rate learnt from the
+        windows of moves; a dither reading's noise is 1.1 to 2.3 times what its fit
+        claims on the presets, and on no-bend, which does not creep, the first readings
+        after convergence taught rates of 0.1 to 0.2 deg/s that carried the estimate
+        away; docs/results.md, "Session 9: what biases the dither's readings").
+    dither_fit, dither_axes
+        ``position_play`` and ``tendons`` by default since session 9: the dither's
+        measurement fitted along the tendon pairs, each pair's response the play of its
+        command where the positions choose it (:class:`MeasurementWindow`,
+        :func:`tendon_pair_axes`); ``position_lag`` and ``image`` as before.
     angle_weight : {"predicted", "measured"}
         The length a window of moves is weighted by, ``s_hat |C|`` or ``|V|``
         (:meth:`AutoEstimator._angle_noise`).
@@ -1404,9 +1411,10 @@ class AutoParams(CorrectionParams):
         (math.radians(0.06) / 30.0) ** 2 / 1800.0, ge=0.0, le=1e-3, allow_inf_nan=False
     )
     rate_max_rad_per_frame: float = Field(math.radians(2.0) / 30.0, gt=0.0, le=0.1)
-    dither_rate: bool = True
+    dither_rate: bool = False
     dither: DitherParams = DitherParams(release_noise_factor=AUTO_RELEASE_NOISE_FACTOR)
-    dither_fit: Literal["flow", "position", "position_lag", "position_play"] = "position_lag"
+    dither_fit: Literal["flow", "position", "position_lag", "position_play"] = "position_play"
+    dither_axes: Literal["image", "tendons"] = "tendons"
 
     @field_validator("dither", mode="before")
     @classmethod
