@@ -8,7 +8,10 @@ Two measurements, printed as JSON lines (simulated quantities only):
   axis, whatever the dither does), paper task, seeds 0 to 2; over the frames after the
   first 10 s on which the dither ran, the largest distance of the marker's true image
   position from its rest (its mean over the trial's last 20 s), and the 99th percentile;
-  the same with ``excitation=false`` for the loop alone.
+  the same with ``excitation=false`` for the loop alone. ``local_max_px``: the largest
+  distance from its local rest instead, the centred mean over two dither cycles (2 s):
+  the loop's slow motion after convergence (re-centring a creeping roll) moves the rest
+  itself, which the first measure counts as distance, this one does not.
 - ``toy``: the closed loop without rendering of docs/method.md's table ("The dither's
   bound, measured in a closed loop without rendering"): a proportional loop through
   ``gain * P(set-point)`` (``P`` a play operator per axis), the observed tip jittering
@@ -63,6 +66,10 @@ def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
     sel = (t >= 10.0) & (np.array(active) if excitation else np.ones(len(t), bool))
     dist = np.linalg.norm(tip[sel] - rest, axis=1)
     dist = dist[np.isfinite(dist)]
+    local = np.linalg.norm(
+        tip - _centred_mean(tip, 2 * trial.estimator.params.dither.period_frames), axis=1
+    )[sel]
+    local = local[np.isfinite(local)]
     return {
         "kind": "sim",
         "env": env_name,
@@ -71,7 +78,19 @@ def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
         "frames": int(dist.size),
         "max_px": round(float(dist.max()), 3) if dist.size else None,
         "p99_px": round(float(np.percentile(dist, 99)), 3) if dist.size else None,
+        "local_max_px": round(float(local.max()), 3) if local.size else None,
     }
+
+
+def _centred_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Mean of ``x`` (T, 2) over ``window`` frames centred on each (NaN near the ends)."""
+    out = np.full_like(x, np.nan)
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+    half = window // 2
+    out[half : len(x) - half] = (c[window:] - c[: len(x) - window + 1])[
+        : len(x) - 2 * half
+    ] / window
+    return out
 
 
 def toy_loop(

@@ -706,10 +706,10 @@ class CorrectionParams(FrozenModel):
     dither_fit : {"flow", "position", "position_lag", "position_play"}
         How a circle dither's measurement is fitted (:class:`MeasurementWindow`):
         ``flow`` (``vector``, ``affine``), ``position``, ``position_lag`` (``auto``'s
-        default): on positions with the per-frame command beside them, the angle read
-        from the columns' directions (:func:`dither_direction_angle`), or
-        ``position_play`` (an option): the same with each axis's play of its command
-        where the positions choose it.
+        until session 9): on positions with the per-frame command beside them, the angle
+        read from the columns' directions (:func:`dither_direction_angle`), or
+        ``position_play`` (``auto``'s default): the same with each axis's play of its
+        command where the positions choose it.
     dither_quadrature : bool
         ``position_lag``: read the directions from the lagging part of the response as
         well (False, the default: measured 11 to 25 deg off the probe on one command
@@ -727,7 +727,8 @@ class CorrectionParams(FrozenModel):
         ``J``): each dithered command enters the fit as its coordinates along them, so
         each axis's column is one pair's response. The dither itself runs along the
         image axes either way. Needs ``dither_fit`` ``position_lag`` or
-        ``position_play`` and ``dither.shape="circle"``.
+        ``position_play``; a ``square`` dither's measurement is its own
+        (:meth:`Dither.take_measurement`), fitted along the image axes.
     """
 
     window_frames: int = Field(4, ge=1, le=1000)
@@ -754,11 +755,9 @@ class CorrectionParams(FrozenModel):
         if not self.scale_min <= self.scale0 <= self.scale_max:
             raise ValueError("need scale_min <= scale0 <= scale_max")
         tendons = self.dither_axes == "tendons"
-        directions = self.dither_fit in ("position_lag", "position_play")
-        if tendons and (not directions or self.dither.shape != "circle"):
+        if tendons and self.dither_fit not in ("position_lag", "position_play"):
             raise ValueError(
                 "dither_axes 'tendons' needs dither_fit 'position_lag' or 'position_play'"
-                " and dither.shape 'circle'"
             )
         return self
 
