@@ -284,10 +284,22 @@ def periodic_play(x: NDArray[np.float64], half_width: float) -> NDArray[np.float
     return np.array(out)
 
 
-def _inv_or_none(d: NDArray[np.float64], n: int) -> NDArray[np.float64] | None:
-    """``(X^T X)^-1`` of the linear design ``[D, 1, k]`` (None if singular)."""
+def _position_design(
+    axes_cols: NDArray[np.float64], d: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """The position fit's regressors ``[X, dD, 1, k]``, shape (n, p).
+
+    ``X`` the axes' columns (the summed command ``D``, or its plays), then the per-frame
+    command ``dD`` when ``d`` is given (the lag model's), an offset and a centred drift.
+    """
+    n = len(axes_cols)
     k = np.arange(n, dtype=np.float64)
-    x = np.column_stack([d, np.ones(n), k - k.mean()])
+    lag = [] if d is None else [np.diff(d, axis=0, prepend=np.zeros((1, 2)))]
+    return np.column_stack([axes_cols, *lag, np.ones(n), k - k.mean()])
+
+
+def _inv_or_none(x: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``(X^T X)^-1`` of a design ``X`` (None if singular)."""
     try:
         return np.linalg.inv(x.T @ x)
     except np.linalg.LinAlgError:
@@ -304,7 +316,9 @@ def _bic(x: NDArray[np.float64], y: NDArray[np.float64]) -> float:
     return n * math.log(max(rss, 1e-300) / n) + y.shape[1] * x.shape[1] * math.log(n)
 
 
-def _play_design(d: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+def _play_design(
+    d: NDArray[np.float64], y: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], bool]:
     r"""``dither_fit="position_play"``'s regressors: the model the positions choose.
 
     Candidates, for the summed command ``D`` (n, 2) along the command axes and the
@@ -315,16 +329,14 @@ def _play_design(d: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.f
     chosen has the least Bayesian information criterion over the ``2 n`` position
     components, :math:`2 n \log(\mathrm{RSS} / 2 n) + p \log(2 n)` (``p`` = 2 x its
     columns), so the play's extra freedom is paid for. Returned with the axes' columns
-    first.
+    first, and whether a play model was chosen.
     """
-    n = len(d)
-    k = np.arange(n, dtype=np.float64)
-    tail = [np.ones(n), k - k.mean()]
     amp = 0.5 * np.ptp(d, axis=0)
     plays = [[periodic_play(d[:, j], f * amp[j]) for f in PLAY_FRACTIONS] for j in range(2)]
-    cands = [np.column_stack([d, np.diff(d, axis=0, prepend=np.zeros((1, 2))), *tail])]
-    cands += [np.column_stack([y0, y1, *tail]) for y0 in plays[0] for y1 in plays[1]]
-    return min(cands, key=lambda x: _bic(x, y))
+    cands = [_position_design(d, d)]
+    cands += [_position_design(np.column_stack([y0, y1])) for y0 in plays[0] for y1 in plays[1]]
+    best = min(range(len(cands)), key=lambda i: _bic(cands[i], y))
+    return cands[best], best > 0
 
 
 class PlayModel:
@@ -518,19 +530,13 @@ class MeasurementWindow:
         play = self.dither_fit == "position_play"
         lag = play or self.dither_fit == "position_lag"  # both read directions
         if n >= (12 if lag else 6) and np.all(np.isfinite(rows)):
-            k = np.arange(n, dtype=np.float64)
             d = rows[:, :2]
             y = rows[:, 2:]
-            lag_cols = [np.diff(d, axis=0, prepend=np.zeros((1, 2)))] if lag else []
-            x = (
-                _play_design(d, y)
-                if play
-                else np.column_stack([d, *lag_cols, np.ones(n), k - k.mean()])
+            x, played = (
+                _play_design(d, y) if play else (_position_design(d, d if lag else None), False)
             )
-            xtx = x.T @ x
-            try:
-                cov = np.linalg.inv(xtx)
-            except np.linalg.LinAlgError:
+            cov = _inv_or_none(x)
+            if cov is None:
                 self._clear_dither()
                 return pairs
             coef = cov @ (x.T @ y)
@@ -538,7 +544,7 @@ class MeasurementWindow:
             m = coef[:2].T
             # the commands' scatter after offset and drift (a play model's too: its pairs
             # carry the commands' size, and the map of the plays' outputs)
-            scatter = cov if x.shape[1] != 4 or not play else _inv_or_none(d, n)
+            scatter = _inv_or_none(_position_design(d)) if played else cov
             if scatter is None:
                 self._clear_dither()
                 return pairs
@@ -556,7 +562,7 @@ class MeasurementWindow:
                     if np.any(self._d_axes):  # the mean direction of each command axis
                         a = self._d_axes
                         axes = (math.atan2(a[1, 0], a[0, 0]), math.atan2(a[1, 1], a[0, 1]))
-                    quadrature = self.dither_quadrature and x.shape[1] == 6  # the lag model's
+                    quadrature = self.dither_quadrature and not played  # the lag model's
                     angle = dither_direction_angle(
                         m,
                         noise * np.diag(cov)[:2],
