@@ -832,7 +832,8 @@ class CorrectionEstimator(ABC):
             step = self.dither.offset_step(u, self.scale, self.matrix, command_px=c)
             self._dithered_last = self.dither.active
             c = c + step
-            if self.params.dither_axes == "tendons":  # what this command's fit reads along
+            if self._dithered_last and self.params.dither_axes == "tendons":
+                # what this dithered command's fit reads along (read by update() only then)
                 axes = tendon_pair_axes(jacobian)
                 self._axes_last = np.eye(2) if axes is None else axes
         return c
