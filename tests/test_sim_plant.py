@@ -144,3 +144,27 @@ def test_a_frames_substeps_in_one_call_equal_one_call_each():
         assert one.t_s == many.t_s
         for name in ("q_motor_mm", "q_distal_mm"):
             assert np.array_equal(getattr(one, name), getattr(many, name)), (k, name)
+
+
+def test_play_operator_follows_a_path_as_one_call_per_step():
+    """``follow`` on (T, n) inputs equals T calls, bit for bit, monotone paths or not."""
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n, steps = int(rng.integers(1, 5)), int(rng.integers(1, 12))
+        one = PlayHysteresis(n, rng.uniform(0.0, 0.3), rng.uniform(0.0, 0.6))
+        one.set_tendon_scale(rng.uniform(0.5, 1.5, n))
+        path_op = copy.deepcopy(one)
+        for kind in ("monotone", "random", "flat"):
+            start = rng.normal(0.0, 0.5, (1, n))
+            if kind == "monotone":  # each tendon one way, some up, some down
+                moves = np.abs(rng.normal(0.0, 0.1, (steps, n))) * rng.choice([-1.0, 1.0], n)
+            elif kind == "random":
+                moves = rng.normal(0.0, 0.1, (steps, n))
+            else:
+                moves = np.zeros((steps, n))
+            path = start + np.cumsum(moves, axis=0)
+            for x in path:
+                out_one = one(x)
+            out_path = path_op.follow(path)
+            assert out_path.tobytes() == out_one.tobytes(), kind
+            assert path_op._state.tobytes() == one._state.tobytes(), kind

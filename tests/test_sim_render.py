@@ -1,5 +1,6 @@
 """The rendered endoscope view against closed-form pinhole geometry; roll; determinism."""
 
+import copy
 import math
 from pathlib import Path
 
@@ -228,6 +229,31 @@ def test_rays_beyond_the_horizon_see_the_dark_tube(auto_exposure):
     assert np.any(seen != round(25 * gain))  # the fixture, not the tube
     if auto_exposure:
         assert seen.std() > 5
+
+
+def test_horizon_quick_test_masks_as_the_exact_test():
+    """The quick all-corners-see-the-plane test changes no mask (bends near and past it)."""
+    from continuum_servo.kinematics import tip_pose_from_bending
+
+    sim = SimulatedCatheter(_ideal_env(noise_std=0.0), seed=0)
+    quick = sim._renderer
+    exact = copy.copy(quick)
+    exact._corner_reach = (math.inf, math.inf)  # nz - inf: never > 1e-6, the exact test runs
+    corners = np.array([[0, 0], [399, 0], [399, 379], [0, 379]]) - CENTRE
+    rays = np.column_stack([corners / F_PX, np.ones(4)])
+    rng = np.random.default_rng(7)
+    beyond = 0
+    for _ in range(200):  # bends to 1.6 rad: the horizon crosses 0 to 2 of the corners
+        angle, theta = rng.uniform(-math.pi, math.pi), rng.uniform(0.0, 1.6)
+        pose = tip_pose_from_bending(theta * np.array([math.cos(angle), math.sin(angle)]), L_MM)
+        a, b = np.full((380, 400), 128, np.uint8), np.full((380, 400), 128, np.uint8)
+        quick._mask_beyond_horizon(pose, a)
+        exact._mask_beyond_horizon(pose, b)
+        assert np.array_equal(a, b)
+        missed = bool(np.any(rays @ pose[2, :3] <= 0.0))  # a corner's ray misses the plane
+        assert missed == bool(np.any(b != 128))
+        beyond += missed
+    assert 20 < beyond < 180  # frames with and without a horizon in view
 
 
 def test_radial_distortion_moves_the_marker_corners_as_modelled():

@@ -127,12 +127,26 @@ class PlayHysteresis:
         """Advance through the inputs ``x_mm`` (T, n) in turn; the output after the last, (n,).
 
         The same element updates as ``T`` calls, with the bounds of all steps at once.
+        When every tendon's inputs are monotone (non-decreasing or non-increasing, as
+        a motor's lag toward one set-point is), only the first and the last step's
+        bounds can bind: with ``lo_t = x_t - r``, ``hi_t = x_t + r`` monotone in ``t``
+        (rounding is monotone too), ``clip(clip(y, lo_1, hi_1), lo_T, hi_T)`` is the
+        state after all ``T`` clips. A clip selects one of its operands, so this is
+        the same float, bit for bit, at two clips instead of ``T``.
         """
-        x = x_mm[:, :, None]
-        lows, highs = x - self.half_widths_mm, x + self.half_widths_mm
-        for low, high in zip(lows, highs, strict=True):
-            np.maximum(self._state, low, out=self._state)
-            np.minimum(self._state, high, out=self._state)
+        state, half = self._state, self.half_widths_mm
+        if len(x_mm) > 2 and all(
+            col == sorted(col) or col == sorted(col, reverse=True) for col in x_mm.T.tolist()
+        ):
+            for row in (x_mm[0], x_mm[-1]):
+                x = row[:, None]
+                np.maximum(state, x - half, out=state)
+                np.minimum(state, x + half, out=state)
+        else:
+            x = x_mm[:, :, None]
+            for low, high in zip(x - half, x + half, strict=True):
+                np.maximum(state, low, out=state)
+                np.minimum(state, high, out=state)
         return np.add.reduce(self._state, axis=1) / self._state.shape[1]
 
     def copy(self) -> PlayHysteresis:

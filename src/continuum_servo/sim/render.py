@@ -227,6 +227,10 @@ class EndoscopeRenderer:
             self._noise_pos = self._noise_neg = None
         self._warped = np.empty(self._shape, np.uint8)
         self._corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+        # the corners' largest normalized |x| and |y| (_mask_beyond_horizon's quick test)
+        cx, cy = camera.centre_px.tolist()
+        f = camera.focal_px
+        self._corner_reach = (max(cx, w - 1 - cx) / f, max(cy, h - 1 - cy) / f)
         self._start = (self._rng.bit_generator.state, self._flicker_rng.bit_generator.state)
         # The fixture's shift in its own plane, (X, Y) mm: the track task's scene motion.
         self.shift_mm = np.zeros(2)
@@ -331,7 +335,18 @@ class EndoscopeRenderer:
         return n[0] * xy_norm[..., 0] + n[1] * xy_norm[..., 1] + n[2]
 
     def _mask_beyond_horizon(self, tip2base: NDArray[np.float64], out: NDArray[np.uint8]) -> None:
-        """Fill the image half-plane whose rays miss the fixture plane (none near rest)."""
+        """Fill the image half-plane whose rays miss the fixture plane (none near rest).
+
+        With ``n = e_z^T R`` (the plane normal in the camera frame), a corner's ray
+        ``(x, y, 1)`` meets the plane where ``n_x x + n_y y + n_z > 0``; that holds at
+        every corner when ``n_z - |n_x| max|x| - |n_y| max|y|`` exceeds 1e-6, far
+        beyond the rounding of the exact test below (about 1e-15), which would then
+        find every corner inside as well: the same verdict without its array calls.
+        """
+        nx, ny, nz = tip2base[2, :3].tolist()
+        rx, ry = self._corner_reach
+        if nz - abs(nx) * rx - abs(ny) * ry > 1e-6:
+            return
         line = tip2base[2, :3] @ self._k_inv  # (a, b, c): a x + b y + c > 0 meets the plane
         corners = self._corners
         side = corners @ line[:2] + line[2]
