@@ -267,7 +267,8 @@ class FeatureTracker:
         h, w = shape
         b = self.config.border_px
         self._lo = float(b)
-        self._hi = np.array([w - 1 - b, h - 1 - b], dtype=np.float64)  # (x, y)
+        # (x, y); whole numbers, exact in float32: the float32 points compare without a cast
+        self._hi = np.array([w - 1 - b, h - 1 - b], dtype=np.float32)
         self._centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         self._border_mask = np.zeros(shape, dtype=np.uint8)
         self._border_mask[b : h - b, b : w - b] = 255
@@ -289,10 +290,11 @@ class FeatureTracker:
         inside = (pc >= self._lo) & (pc <= self._hi)  # inside the border, per coordinate
         good &= inside[:, 0]  # both columns: .all(axis=1)'s verdict without its dispatch
         good &= inside[:, 1]
-        pp = p0.reshape(-1, 2)[good]
-        pc = pc[good]
-        ids = self._ids[good]
-        fb_good = fb_err[good] if c.fb_check is not None else None
+        pp, ids = p0.reshape(-1, 2), self._ids
+        fb_good = fb_err if c.fb_check is not None else None
+        if not good.all():  # most frames keep every track: no copies then
+            pp, pc, ids = pp[good], pc[good], ids[good]
+            fb_good = fb_good[good] if fb_good is not None else None
         motion = self._measure(pp, pc, ids, fb_good)
         # keep what agrees with a valid fit; without one, agreement means nothing
         keep = motion.inliers if motion.valid else slice(None)
