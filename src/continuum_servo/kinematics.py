@@ -222,7 +222,7 @@ def tip_pose_from_bending(bending_rad: ArrayLike, length_mm: float) -> NDArray[n
     pose = np.empty((4, 4))
     pose[3] = _LAST_ROW
     pose[:3, :3] = _EYE3 + s * wx + a * (wx @ wx)
-    pose[:3, 3] = length_mm * np.array([a * bx, a * by, s])
+    pose[:3, 3] = (length_mm * (a * bx), length_mm * (a * by), length_mm * s)
     return pose
 
 

@@ -71,9 +71,11 @@ GateReason = Literal[
     "watchdog",
 ]
 
-# Every 4th row: the statistics cost some 20 us on a 400 x 380 frame and still average
-# over ~38 000 pixels.
-_DIGEST_ROW_STRIDE = 8
+# The duplicate check's digest reads every 32nd row (12 of a 400 x 380 frame's): about
+# 2.5 us of crc32 against 7 us for every 8th row and 41 us for the whole frame. It only
+# picks the candidates (a new frame's sensor noise changes every row); the full
+# comparison decides, so a coarser digest changes no verdict.
+_DIGEST_ROW_STRIDE = 32
 
 
 class SafetyConfig(FrozenModel):
@@ -165,8 +167,8 @@ class FrameGate:
         # rows were converted here, so the tracker takes its own
         accepted_contrast = contrast if frame.ndim == 2 else None
         frame = np.ascontiguousarray(frame)
-        # A digest of every 8th row finds the candidates (a sixth of a whole frame's crc32);
-        # the full comparison decides, so the verdict is exact.
+        # A digest of every _DIGEST_ROW_STRIDE-th row finds the candidates; the full
+        # comparison decides, so the verdict is exact.
         digest = zlib.crc32(np.ascontiguousarray(frame[::_DIGEST_ROW_STRIDE]).data)
         for d, f in self._recent:  # a loop, not any(genexpr): no generator per frame
             if d == digest and np.array_equal(f, frame):

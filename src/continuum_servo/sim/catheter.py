@@ -51,6 +51,12 @@ def project_from_pose(
     p_cam = (p - tip2base[:3, 3]) @ tip2base[:3, :3]
     if p_cam.ndim == 1:  # one point (the per-frame truth): the same divisions on floats
         x, y, z = p_cam.tolist()
+        if camera.k1 == 0.0:  # and the same products and sums: f x / z + c_x, f y / z + c_y
+            if not z > 1e-9:
+                return np.full(2, np.nan)
+            f = camera.focal_px
+            cx, cy = camera.centre_px.tolist()
+            return np.array([f * (x / z) + cx, f * (y / z) + cy])
         xy = np.array([x / z, y / z]) if z > 1e-9 else np.full(2, np.nan)
     else:
         z = p_cam[..., 2:3]
@@ -290,8 +296,8 @@ class SimulatedCatheter:
     @property
     def marker_base_mm(self) -> NDArray[np.float64]:
         """Marker centre in the base frame, shape (3,), mm (where the scene's motion has it)."""
-        x, y = self.fixture.marker_centre_mm + self.shift_mm
-        return np.array([x, y, self.plane_z_mm])
+        (x, y), (dx, dy) = self.fixture.marker_centre_mm.tolist(), self.shift_mm.tolist()
+        return np.array([x + dx, y + dy, self.plane_z_mm])  # the sums on floats, as on arrays
 
     def project_px(self, points_base_mm: ArrayLike) -> NDArray[np.float64]:
         """Image position of base-frame points in the current view (distortion included).
