@@ -227,7 +227,11 @@ class FaultyCatheter:
             delivery, delivered_by = (stamp, self._last_delivered.copy()), "freeze"
         else:
             delivery = (stamp, frame)
-        self.active = tuple(k for k in active if k not in _DELIVERY_FAULTS or k == delivered_by)
+        self.active = (
+            tuple(k for k in active if k not in _DELIVERY_FAULTS or k == delivered_by)
+            if active
+            else ()
+        )
         for kind in self.active:
             self.counts[kind] += 1
         if delivery is not None:

@@ -225,8 +225,9 @@ class ArucoMarkerDetector:
             x0, y0, x1, y1 = window
             # a view: OpenCV reads the window's rows in place (its row stride is the frame's)
             found = self._find(gray[y0:y1, x0:x1], self._roi_detector)
-            if found is not None:
-                found += (x0, y0)  # quad_centre's array is a new one
+            if found is not None:  # quad_centre's array is a new one: shifted in place
+                found[0] += x0  # (element by element: no array made of the offsets)
+                found[1] += y0
                 return found
         return self._find(gray, self._detector if sweep else self._lost_detector(gray.shape))
 
