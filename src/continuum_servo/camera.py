@@ -117,13 +117,13 @@ def interaction_matrix(
         Maps ``(v_x, v_y, v_z [mm/s], w_x, w_y, w_z [rad/s])`` to pixel velocity.
     """
     f = camera.focal_px
-    # Python floats: the same IEEE products as on NumPy scalars, without their overhead
-    x, y = ((np.asarray(pixel, dtype=np.float64) - camera.centre_px) / f).reshape(2).tolist()
+    # Python floats: the same IEEE operations as on the arrays, without their overhead
+    u, v = np.asarray(pixel, dtype=np.float64).reshape(2).tolist()
+    cx, cy = camera.centre_px.tolist()
+    x, y = (u - cx) / f, (v - cy) / f
     z = float(depth_mm)
-    lm = np.array(
-        [
-            [-1.0 / z, 0.0, x / z, x * y, -(1.0 + x * x), y],
-            [0.0, -1.0 / z, y / z, 1.0 + y * y, -x * y, -x],
-        ]
-    )
-    return f * lm
+    lm = [
+        [-1.0 / z, 0.0, x / z, x * y, -(1.0 + x * x), y],
+        [0.0, -1.0 / z, y / z, 1.0 + y * y, -x * y, -x],
+    ]
+    return f * np.array(lm)
