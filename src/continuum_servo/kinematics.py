@@ -238,19 +238,22 @@ def tip_twist_jacobian(bending_rad: ArrayLike, length_mm: float) -> NDArray[np.f
     bx, by = np.asarray(bending_rad, dtype=np.float64).reshape(2).tolist()  # Python floats
     theta = math.hypot(bx, by)
     s, a, c3, ds, da = _smooth_terms(theta)
-    # d/db of (a bx, a by, s), using d(theta)/db = b / theta.
-    dp = length_mm * np.array(
+    # d/db of (a bx, a by, s), using d(theta)/db = b / theta; L times each on floats
+    dp = np.array(
         [
-            [a + da * bx * bx, da * bx * by],
-            [da * bx * by, a + da * by * by],
-            [ds * bx, ds * by],
+            [length_mm * (a + da * bx * bx), length_mm * (da * bx * by)],
+            [length_mm * (da * bx * by), length_mm * (a + da * by * by)],
+            [length_mm * (ds * bx), length_mm * (ds * by)],
         ]
     )
     wx = _hat_planar(bx, by)
     wx2 = wx @ wx
     rot = _EYE3 + s * wx + a * wx2
     jr = _EYE3 - a * wx + c3 * wx2
-    return np.concatenate([rot.T @ dp, jr @ _DW_DB])
+    twist = np.empty((6, 2))  # both products written in place: no concatenation
+    np.matmul(rot.T, dp, out=twist[:3])
+    np.matmul(jr, _DW_DB, out=twist[3:])
+    return twist
 
 
 def project_point(
