@@ -250,7 +250,14 @@ class ArucoMarkerDetector:
         ``detector`` defaults to the whole-frame one (all threshold windows).
         """
         detector = self._detector if detector is None else detector
-        corners, ids, _ = detector.detectMarkers(as_gray(frame))
+        return self._quad(as_gray(frame), detector)
+
+    def _quad(
+        self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector
+    ) -> NDArray[np.float64] | None:
+        """:meth:`corners` of a grey image already checked (a window's view is passed as
+        it is: OpenCV copies its rows into the detector's own image either way)."""
+        corners, ids, _ = detector.detectMarkers(gray)
         if ids is None:
             return None
         found = ids.ravel().tolist()
@@ -261,7 +268,7 @@ class ArucoMarkerDetector:
     def _find(
         self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector
     ) -> NDArray[np.float64] | None:
-        quad = self.corners(gray, detector)
+        quad = self._quad(gray, detector)
         return None if quad is None else quad_centre(quad)
 
 
