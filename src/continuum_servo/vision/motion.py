@@ -48,9 +48,12 @@ _MIN_PAIR_BASELINE_PX = 8.0
 _EMPTY_POINTS = np.zeros((0, 2), dtype=np.float32)
 
 
-def _median(x: NDArray) -> NDArray[np.float64] | float:
-    """Median along axis 0 (same value as ``np.median``, a fifth of its overhead on N ~ 100)."""
-    s = x.copy()
+def _median(x: NDArray, *, scratch: bool = False) -> NDArray[np.float64] | float:
+    """Median along axis 0 (same value as ``np.median``, a fifth of its overhead on N ~ 100).
+
+    ``scratch``: ``x`` is a temporary the caller drops, sorted where it lies (no copy).
+    """
+    s = x if scratch else x.copy()
     s.sort(axis=0)  # in place: np.sort's copy and sort without its wrapper
     n = len(s)
     if s.ndim == 1:  # the same float64 sum on Python floats (exact conversions)
@@ -201,7 +204,7 @@ def fit_median(
     # points as complex numbers x + iy: rotation and scale become one complex factor
     zp = points_prev.astype(np.float64).view(np.complex128).ravel()
     zq = points_curr.astype(np.float64).view(np.complex128).ravel()
-    flow = _median((zq - zp).view(np.float64).reshape(n, 2))
+    flow = _median((zq - zp).view(np.float64).reshape(n, 2), scratch=True)
     k = n - n // 2  # disjoint pairs (i, i + k): independent samples, views without copies
     vp = zp[k:] - zp[: n - k]
     vq = zq[k:] - zq[: n - k]
@@ -209,8 +212,9 @@ def fit_median(
     vp_kept = vp[keep]
     if len(vp_kept):
         ratio = vq[keep] / vp_kept  # s e^{i phi} for each pair
-        rotation = float(_median(np.arctan2(ratio.imag, ratio.real)))  # np.angle's own
-        scale = float(np.exp(_median(np.log(np.maximum(np.abs(ratio), 1e-12)))))
+        # the angle as np.angle takes it; each median sorts its temporary in place
+        rotation = float(_median(np.arctan2(ratio.imag, ratio.real), scratch=True))
+        scale = float(np.exp(_median(np.log(np.maximum(np.abs(ratio), 1e-12)), scratch=True)))
     else:  # all tracks within a few px of each other: no rotation information
         rotation, scale = 0.0, 1.0
     zc = complex(centre_px[0], centre_px[1])
