@@ -282,11 +282,10 @@ class ServoController:
         if not all_finite(q_now):
             # There is no finite position to hold at, and guessing one could move the tip.
             raise ValueError(f"q_setpoint_now_mm must be finite, got {q_now}")
-        reason = self._usable(target_px, motion)
+        reason, target, flow = self._usable(target_px, motion)
         if reason != "moving":
             return self._hold(q_now, theta, reason, target_px)
-        assert motion is not None and target_px is not None  # for the type checker
-        flow = np.asarray(motion.flow, dtype=np.float64).reshape(2)
+        assert motion is not None and target is not None and flow is not None  # (types)
 
         # 1. Learn from the interval that just ended.
         accepted = self.estimator.update(
@@ -301,7 +300,6 @@ class ServoController:
         theta = self.estimator.theta_hat_rad
 
         # 2.-4. Error, saturated proportional step, rotation, damped inverse.
-        target = np.asarray(target_px, dtype=np.float64).reshape(2)
         cfg = self.config
         error = self.centre_px - target
         u = saturate(cfg.gain_per_frame * error, cfg.max_step_px)
@@ -333,11 +331,15 @@ class ServoController:
         )
 
     @staticmethod
-    def _usable(target_px: ArrayLike | None, motion: ImageMotionLike | None) -> HoldReason:
+    def _usable(
+        target_px: ArrayLike | None, motion: ImageMotionLike | None
+    ) -> tuple[HoldReason, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+        """Why the step holds (``moving``: it does not), with the target and the flow as
+        float arrays of shape (2,) once both are there (None before)."""
         if target_px is None:
-            return "no_target"
+            return "no_target", None, None
         if motion is None:
-            return "no_motion"
+            return "no_motion", None, None
         target = np.asarray(target_px, dtype=np.float64).reshape(-1)
         flow = np.asarray(motion.flow, dtype=np.float64).reshape(-1)
         if target.shape != (2,) or flow.shape != (2,):
@@ -346,12 +348,12 @@ class ServoController:
                 f"and {flow.shape}"
             )
         if not bool(motion.valid):
-            return "invalid_motion"
+            return "invalid_motion", target, flow
         if not (all_finite(target) and all_finite(flow)):
-            return "non_finite"
+            return "non_finite", target, flow
         if not math.isfinite(float(motion.quality)):
-            return "non_finite"
-        return "moving"
+            return "non_finite", target, flow
+        return "moving", target, flow
 
     def _hold(
         self,
