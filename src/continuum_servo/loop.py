@@ -62,6 +62,8 @@ __all__ = [
 STAGES = ("safety", "detect", "track", "control")
 """The stages of :meth:`ServoLoop.step` whose wall-clock cost is measured."""
 
+_LOST = TargetFix.lost()  # immutable: every held period shares it
+
 
 class TargetProvider(Protocol):
     """Where the controller should drive from, frame by frame."""
@@ -320,7 +322,7 @@ class ServoLoop:
         start = clock()
         verdict = self.monitor.admit(now, delivery)
         t_gate = clock()
-        fix, motion = TargetFix.lost(), None
+        fix, motion = _LOST, None
         t_fix = t_gate
         if verdict.accepted:
             assert delivery is not None
