@@ -1,7 +1,9 @@
 """Issue 11 item 5: how far the dither moves the tip's true image position from its rest.
 
-Run: ``PYTHONPATH=src python benchmarks/dither_bound.py [--seconds 70] [--jobs 2]``.
-Two measurements, printed as JSON lines (simulated quantities only):
+Run: ``PYTHONPATH=src python benchmarks/dither_bound.py [--seconds 70] [--jobs 2]
+[--dither KEY=VALUE ...]`` (``--dither``: a field of ``auto``'s ``DitherParams`` for both
+measurements, e.g. ``bound_px=1``; values read as JSON, else as text). Two measurements,
+printed as JSON lines (simulated quantities only):
 
 - ``sim``: ``auto`` (its default dither) on the three presets with the motors' hunting
   off (``robot.hunting_mm = 0``: the hunting moves the true tip by itself, 0.35 px per
@@ -45,8 +47,8 @@ CASES = {  # dead bands (px of command per axis), hysteresis ramp (px), gain
 }
 
 
-def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
-    env_name, seed, excitation, seconds = job
+def sim_trial(job: tuple[str, int, bool, float, dict]) -> dict[str, object]:
+    env_name, seed, excitation, seconds, dither = job
     env = load_environment(env_name)
     env = env.model_copy(update={"robot": env.robot.model_copy(update={"hunting_mm": 0.0})})
     trial = Trial(
@@ -55,7 +57,7 @@ def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
             seed=seed,
             seconds=seconds,
             estimator="auto",
-            estimator_params={"excitation": excitation},
+            estimator_params={"excitation": excitation, **({"dither": dither} if dither else {})},
         )
     )
     est = trial.estimator
@@ -75,6 +77,7 @@ def sim_trial(job: tuple[str, int, bool, float]) -> dict[str, object]:
         "env": env_name,
         "seed": seed,
         "excitation": excitation,
+        "dither": dither,
         "frames": int(dist.size),
         "max_px": round(float(dist.max()), 3) if dist.size else None,
         "p99_px": round(float(np.percentile(dist, 99)), 3) if dist.size else None,
@@ -125,19 +128,33 @@ def toy_loop(
     return worst, dither
 
 
+def _key_value(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with the value read as JSON (``1``, ``null``), else as text."""
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--dither: expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=70.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--dither", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
+    dither = dict(_key_value(kv) for kv in args.dither)
+    params = AutoParams(dither=dither).dither
     for case, (widths, hyst, gain) in CASES.items():
         rows = [
-            [round(w, 3) for w in toy_loop(widths, hyst, gain, AutoParams().dither, seed)[0]]
+            [round(w, 3) for w in toy_loop(widths, hyst, gain, params, seed)[0]]
             for seed in range(3)
         ]
-        print(json.dumps({"kind": "toy", "case": case, "first_restart": rows}))
+        print(json.dumps({"kind": "toy", "case": case, "dither": dither, "first_restart": rows}))
     jobs = [
-        (env, seed, excitation, args.seconds)
+        (env, seed, excitation, args.seconds, dither)
         for env in ("no-bend", "one-bend", "two-bend")
         for seed in range(3)
         for excitation in (True, False)

@@ -28,7 +28,9 @@ without a dead band), grows by ``min(A_j / 5, step_px)`` a cycle while ``E_j`` i
 ``(E* - E_j) / (2 s_j)`` between (past the dead band the tip's radius grows as
 ``s_j (A_j - r_j)``), and by a Newton step back, at most half of ``A_j``, above ``E*``,
 within ``[A_min, A_max]``. Crossing the dead band's edge the tip's circle overshoots by
-at most ``s_j step_px`` for one cycle; a dead band of ``2 r`` px of command is reached
+at most ``s_j step_px`` for one cycle (with ``bound_px``, by at most ``bound_px - E*``:
+the step inside the band is also at most ``(bound_px - E*) / s_j``, an option, measured
+in docs/results.md, "Session 10"); a dead band of ``2 r`` px of command is reached
 after about ``r / step_px`` cycles (28 s for the presets' widest, once: the amplitude is
 kept from one run of the dither to the next); :attr:`Dither.engaged` says when both axes
 move the tip clear of the tracker's noise.
@@ -67,6 +69,12 @@ class DitherParams(FrozenModel):
         Bounds on ``A``, px of command.
     step_px : float
         Largest growth of ``A`` per cycle, px of command.
+    bound_px : float or None
+        The tip's radius in the image, px, that one growth step inside the dead band may
+        carry the circle to: the step is at most ``(bound_px - E*) / s_j`` as well, so
+        the cycle that leaves the band adds at most ``bound_px - E*`` to the tip's
+        excursion (a play passes a change of its input's amplitude at most one for one).
+        None: ``min(A / 5, step_px)`` alone, whose overshoot is ``s_j step_px``.
     on_below_px : float
         The dither runs while the wanted step ``|u|`` (px/frame) is below this (0.25:
         within 5 px of the target at the default gain 0.05 per frame).
@@ -111,6 +119,7 @@ class DitherParams(FrozenModel):
     min_px: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     max_px: float = Field(40.0, gt=0.0, le=1000.0)
     step_px: float = Field(1.0, gt=0.0, allow_inf_nan=False)
+    bound_px: float | None = Field(None, gt=0.0, le=100.0, allow_inf_nan=False)
     on_below_px: float = Field(0.25, ge=0.0, allow_inf_nan=False)
     engage_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
     release_noise_factor: float | None = Field(None, ge=0.0, le=100.0)
@@ -126,6 +135,8 @@ class DitherParams(FrozenModel):
         start = self.min_px if self.start_px is None else self.start_px
         if not self.min_px <= start <= self.max_px:
             raise ValueError("need min_px <= start_px <= max_px")
+        if self.bound_px is not None and self.bound_px <= self.target_px:
+            raise ValueError("need bound_px > target_px")
         release = self.release_noise_factor
         if release is not None and release > self.engage_noise_factor:
             raise ValueError("need release_noise_factor <= engage_noise_factor")
@@ -489,7 +500,8 @@ class Dither:
         """One axis's next amplitude from its excursion ``E`` (see the module docstring).
 
         Inside the dead band ``E`` is tracking noise (below ``E* / 3``) and ``A`` grows
-        by ``min(A / 5, step_px)`` per cycle; past it the tip's radius grows as
+        by ``min(A / 5, step_px)`` per cycle (and at most ``(bound_px - E*) / s`` with
+        ``bound_px``); past it the tip's radius grows as
         ``s (A - r)``, so a Newton step ``(E* - E) / (2 s)`` (no larger) closes half the
         gap; above ``E*`` a Newton step ``(E* - E) / s`` back, at most half of ``A``
         (``s`` the axis's learned gain).
@@ -499,7 +511,10 @@ class Dither:
         if excursion_px > prm.target_px:
             a -= min(0.5 * a, (excursion_px - prm.target_px) / gain)
         elif excursion_px < prm.target_px / 3.0:
-            a += min(0.2 * a, prm.step_px)
+            grow = min(0.2 * a, prm.step_px)
+            if prm.bound_px is not None:  # the cycle that leaves the band stays within it
+                grow = min(grow, (prm.bound_px - prm.target_px) / gain)
+            a += grow
         else:
             a += min(0.2 * a, prm.step_px, 0.5 * (prm.target_px - excursion_px) / gain)
         return min(max(a, prm.min_px), prm.max_px)
