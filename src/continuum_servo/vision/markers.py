@@ -225,8 +225,9 @@ class ArucoMarkerDetector:
             x0, y0, x1, y1 = window
             # a view: OpenCV reads the window's rows in place (its row stride is the frame's)
             found = self._find(gray[y0:y1, x0:x1], self._roi_detector)
-            if found is not None:
-                found += (x0, y0)  # quad_centre's array is a new one
+            if found is not None:  # quad_centre's array is a new one: shifted in place
+                found[0] += x0  # (element by element: no array made of the offsets)
+                found[1] += y0
                 return found
         return self._find(gray, self._detector if sweep else self._lost_detector(gray.shape))
 
@@ -249,7 +250,14 @@ class ArucoMarkerDetector:
         ``detector`` defaults to the whole-frame one (all threshold windows).
         """
         detector = self._detector if detector is None else detector
-        corners, ids, _ = detector.detectMarkers(as_gray(frame))
+        return self._quad(as_gray(frame), detector)
+
+    def _quad(
+        self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector
+    ) -> NDArray[np.float64] | None:
+        """:meth:`corners` of a grey image already checked (a window's view is passed as
+        it is: OpenCV copies its rows into the detector's own image either way)."""
+        corners, ids, _ = detector.detectMarkers(gray)
         if ids is None:
             return None
         found = ids.ravel().tolist()
@@ -260,7 +268,7 @@ class ArucoMarkerDetector:
     def _find(
         self, gray: NDArray[np.uint8], detector: cv2.aruco.ArucoDetector
     ) -> NDArray[np.float64] | None:
-        quad = self.corners(gray, detector)
+        quad = self._quad(gray, detector)
         return None if quad is None else quad_centre(quad)
 
 
