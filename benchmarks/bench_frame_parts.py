@@ -8,8 +8,10 @@ inclusive wall time per frame (us) and its number of calls.
 
 A micro-benchmark runs a function warm, with its code and data in the caches; in a
 trial the same Python runs between the frame's big cv2 calls, which evict both
-(``bench_after_cv2.py``), and costs up to twice as much. These are the costs inside the
-trial, where a saving counts. The parts nest (``SimulatedCatheter.step`` holds the
+(``bench_after_cv2.py``), and costs about twice as much (session 10, one-bend:
+``PlayHysteresis.follow`` 29 us a frame here against 14 us alone, ``target_px`` 18
+against 7 us; docs/results.md). These are the costs inside the trial, where a saving
+counts. The parts nest (``SimulatedCatheter.step`` holds the
 render, the render the warp), so the column does not add up to the frame; the cv2
 rows are the calls as the trial makes them, which ``benchmarks/floor.py`` replays warm
 for the floor. Each wrapped call adds about 0.2 us (two ``perf_counter`` calls).
