@@ -20,8 +20,12 @@ from continuum_servo.correction import AutoParams
 from continuum_servo.excitation import Dither, DitherParams
 from continuum_servo.sim.plant import PlayHysteresis
 
-HALF_WIDTHS_PX = np.arange(3.0, 6.0, 0.1)  # steps of 0.1 px: a tenth of step_px
-CYCLES = 40  # past the widest band (6 px from about 0.5 px) and settled
+# One growth step's span in steps of 0.1 px, a tenth of it: from A = 5 px on the amplitude
+# grows by step_px = 1 px a cycle, so the band's edge meets every phase of the amplitude's
+# steps once (bands a whole step wider meet the same phases: 1.094 / 1.131 px unbounded at
+# 4.7 / 5.7, 1.012 / 1.052 at 4.8 / 5.8, measured over 3 to 6 px).
+HALF_WIDTHS_PX = np.arange(4.6, 5.6, 0.1)
+CYCLES = 40  # past the widest band (5.5 px from about 0.5 px) and settled
 
 
 def _worst_radius_px(params: DitherParams, gain: float, half_widths_px: np.ndarray) -> float:
