@@ -829,7 +829,9 @@ class CorrectionEstimator(ABC):
         c = self._undo(u)
         self._dithered_last = False
         if self.dither is not None:
-            step = self.dither.offset_step(u, self.scale, self.matrix, command_px=c)
+            step = self.dither.offset_step(
+                u, self.scale, self.matrix, command_px=c, band_px=self._window.play.width_px
+            )
             self._dithered_last = self.dither.active
             c = c + step
             if self._dithered_last and self.params.dither_axes == "tendons":

@@ -34,6 +34,10 @@ in docs/results.md, "Session 10"); a dead band of ``2 r`` px of command is reach
 after about ``r / step_px`` cycles (28 s for the presets' widest, once: the amplitude is
 kept from one run of the dither to the next); :attr:`Dither.engaged` says when both axes
 move the tip clear of the tracker's noise.
+Options (off by default, docs/method.md): ``centre_circle`` centres each run's circle
+on the dead bands' middles as a play model of the command places them (the square's
+``centre_play``), and ``start_band_fraction`` starts the first run's amplitude that far
+into the take-up model's band instead of at ``E* / s_j``.
 ``E*`` = ``target_px`` (0.5 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
@@ -105,6 +109,19 @@ class DitherParams(FrozenModel):
         ``square``: centre the rectangle on the dead band's middle as a play model of
         the command along each axis predicts it (half-width ``A_j - E* / s_j``), so a
         run that starts with a kept amplitude does not swing the tip by the dead band.
+    centre_circle : bool
+        ``circle``: the same for the circle: each run's circle is centred on the dead
+        band's middle as the play model places it (``centre_play``'s model, run on
+        every frame), so a run does not start by pushing a play that the approach left
+        at one edge of its band by the circle's radius (False: centred on the set-point).
+    start_band_fraction : float or None
+        ``f``: the first run's amplitude starts at ``E* / s_j + f w / 2``, ``w`` the
+        take-up model's dead-band width (``band_px`` of :meth:`Dither.offset_step`),
+        and until then the play model's half-width is ``f w / 2``: the search through
+        the band starts that far in. The take-up model's ``w / 2`` read 1.07 to 2.3
+        times the half-band the amplitude settles at on the presets (docs/results.md,
+        "Session 11"), so ``f`` below ``1 / 2.3`` starts inside the band. None: ``E* /
+        s_j`` (the whole band searched).
     max_chi2 : float
         ``square``: a measurement whose fit's ``chi^2`` (two degrees of freedom) exceeds
         this is dropped (13.8: 0.1 % of consistent fits).
@@ -127,6 +144,8 @@ class DitherParams(FrozenModel):
     settle_frames: int = Field(4, ge=0, le=1000)
     max_step_px: float = Field(20.0, gt=0.0, allow_inf_nan=False)
     centre_play: bool = True
+    centre_circle: bool = False
+    start_band_fraction: float | None = Field(None, gt=0.0, le=1.0, allow_inf_nan=False)
     max_chi2: float = Field(13.8, gt=0.0, allow_inf_nan=False)
     noise_floor_px: float = Field(0.1, gt=0.0, allow_inf_nan=False)
 
@@ -186,6 +205,7 @@ class Dither:
         self._square_engaged = False
         self._measurement: SquareMeasurement | None = None
         self._pos = np.zeros(2)  # square: the tip from the run's start (integrated flow)
+        self._band_px = 0.0  # the take-up model's width (start_band_fraction)
         self._start_cycle()
 
     @property
@@ -242,6 +262,7 @@ class Dither:
         gain: float = 1.0,
         matrix: ArrayLike | None = None,
         command_px: ArrayLike | None = None,
+        band_px: float = 0.0,
     ) -> NDArray[np.float64]:
         """Change of the dither offset for this frame's command, shape (2,) px.
 
@@ -258,8 +279,11 @@ class Dither:
             to the command axes, so that each axis's amplitude is adapted to its own
             dead band (:meth:`_end_cycle`).
         command_px : array_like, shape (2,), optional
-            This frame's command without the dither (``square``: it drives the play
-            model that centres the rectangle); None: zero.
+            This frame's command without the dither (``square``, ``centre_circle``: it
+            drives the play model that centres the offset); None: zero.
+        band_px : float
+            The take-up model's dead-band width, px of command (read only with
+            ``start_band_fraction``).
         """
         g = gain if math.isfinite(gain) and gain > 0 else 1.0
         m = g * np.eye(2) if matrix is None else np.asarray(matrix, dtype=np.float64)
@@ -267,7 +291,10 @@ class Dither:
         self._matrix = m if ok and abs(float(np.linalg.det(m))) > 1e-12 else g * np.eye(2)
         u = np.asarray(u_px, dtype=np.float64).reshape(2)
         on = bool(np.all(np.isfinite(u))) and math.hypot(u[0], u[1]) < self.params.on_below_px
-        square = self.params.shape == "square"
+        prm = self.params
+        square = prm.shape == "square"
+        play = square or prm.centre_circle
+        self._band_px = band_px if math.isfinite(band_px) and band_px > 0 else 0.0
         if not on:
             step = -self._offset
             self._offset = np.zeros(2)
@@ -275,24 +302,32 @@ class Dither:
                 self._start_cycle()
                 self._holds, self._holds_since = [], 0
             self.active = False
-            if square:
+            if play:
                 self._follow_play(command_px, step)
             return step
         started = not self.active
         self.active = True
         if self.amplitude_px is None:
-            prm = self.params
             gains = np.linalg.norm(self._matrix, axis=0)
-            self.amplitude_px = np.clip(prm.target_px / gains, prm.min_px, prm.max_px)
+            start = prm.target_px / gains
+            if prm.start_band_fraction is not None:
+                start = start + prm.start_band_fraction * 0.5 * self._band_px
+            self.amplitude_px = np.clip(start, prm.min_px, prm.max_px)
         if square:
             step = self._square_step(started)
             self._follow_play(command_px, step)
             return step
+        if started and play:
+            self._centre = self._play_centre()
         self._k += 1
         new = self._offset_at(self._k)
+        if play:
+            new = new + self._centre
         step = new - self._offset
         self._offset = new
-        if self._k >= self.params.period_frames:
+        if play:
+            self._follow_play(command_px, step)
+        if self._k >= prm.period_frames:
             self._end_cycle()
         return step
 
@@ -314,9 +349,14 @@ class Dither:
 
     # -- square ---------------------------------------------------------------------------
     def _half_widths(self) -> NDArray[np.float64]:
-        """The play model's half-widths ``A_j - E* / s_j`` (0 before an amplitude), px."""
+        """The play model's half-widths ``A_j - E* / s_j``, px.
+
+        Before an amplitude: ``f w / 2`` with ``start_band_fraction`` (:class:`DitherParams`),
+        else 0.
+        """
         if self.amplitude_px is None:
-            return np.zeros(2)
+            f = self.params.start_band_fraction
+            return np.full(2, 0.0 if f is None else 0.5 * f * self._band_px)
         gains = np.maximum(np.linalg.norm(self._matrix, axis=0), 1e-6)
         return np.maximum(self.amplitude_px - self.params.target_px / gains, 0.0)
 
@@ -330,6 +370,11 @@ class Dither:
         self._play_x = self._play_x + c
         self._play_y = np.minimum(np.maximum(self._play_y, self._play_x - w), self._play_x + w)
 
+    def _play_centre(self) -> NDArray[np.float64]:
+        """Offset of the dead bands' middles from the command, as the play model has them."""
+        w = self._half_widths()
+        return np.clip(self._play_y - self._play_x, -w, w)
+
     def _corner(self, hold: int) -> NDArray[np.float64]:
         sx, sy = _SQUARE_CORNERS[hold % 4]
         return self._centre + self.amplitude_px * np.array([sx, sy])
@@ -341,11 +386,7 @@ class Dither:
             self._pos = np.zeros(2)
             self._hold = 0
             self._start_hold()
-            self._centre = (
-                np.clip(self._play_y - self._play_x, -self._half_widths(), self._half_widths())
-                if prm.centre_play
-                else np.zeros(2)
-            )
+            self._centre = self._play_centre() if prm.centre_play else np.zeros(2)
         hold_frames = prm.period_frames // 4
         if self._hold_k >= hold_frames:
             self._end_hold()
