@@ -23,7 +23,7 @@ from continuum_servo.sim.plant import PlayHysteresis
 
 GAIN = 0.68  # one-bend's learnt gain
 HALF_WIDTH_PX = 10.0  # each band's half-width, px of command
-BAND_PX = 1.5 * 2 * HALF_WIDTH_PX  # the take-up model's width: it reads 1.07 to 2.3 times wide
+BAND_PX = 1.5 * 2 * HALF_WIDTH_PX  # the take-up model's width: it reads 1.08 to 2.33 times wide
 TARGET_PX = np.array([30.0, 24.0])  # the approach pushes both plays to their + edges
 SETTLED = 300  # frames of the loop alone: the tip at the target, the plays at their edges
 FRAMES = SETTLED + 30 * 30

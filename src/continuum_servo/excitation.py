@@ -118,9 +118,9 @@ class DitherParams(FrozenModel):
         ``f``: the first run's amplitude starts at ``E* / s_j + f w / 2``, ``w`` the
         take-up model's dead-band width (``band_px`` of :meth:`Dither.offset_step`),
         and until then the play model's half-width is ``f w / 2``: the search through
-        the band starts that far in. The take-up model's ``w / 2`` read 1.07 to 2.3
+        the band starts that far in. The take-up model's ``w / 2`` read 1.08 to 2.33
         times the half-band the amplitude settles at on the presets (docs/results.md,
-        "Session 11"), so ``f`` below ``1 / 2.3`` starts inside the band. None: ``E* /
+        "Session 10"), so ``f`` below ``1 / 2.33`` starts inside the band. None: ``E* /
         s_j`` (the whole band searched).
     max_chi2 : float
         ``square``: a measurement whose fit's ``chi^2`` (two degrees of freedom) exceeds
