@@ -21,6 +21,8 @@ from continuum_servo.correction import AutoParams
 from continuum_servo.excitation import Dither, DitherParams
 from continuum_servo.sim.plant import PlayHysteresis
 
+# auto's dither with the session 11 options off (each test names the ones it turns on)
+OFF = {"centre_circle": False, "start_band_fraction": None, "debias_noise": False}
 GAIN = 0.68  # one-bend's learnt gain
 HALF_WIDTH_PX = 10.0  # each band's half-width, px of command
 BAND_PX = 1.5 * 2 * HALF_WIDTH_PX  # the take-up model's width: it reads 1.08 to 2.33 times wide
@@ -38,7 +40,7 @@ def _run(**options: object) -> tuple[float, int | None]:
     docs/method.md's closed loop without rendering) and the cycle, counted from the
     dither's first frame, after which it is first engaged (None: never).
     """
-    params = AutoParams().dither.model_copy(update=options)
+    params = AutoParams().dither.model_copy(update={**OFF, **options})
     play = PlayHysteresis(2, 1.0, 0.0)
     play.set_tendon_scale(np.full(2, 2.0 * HALF_WIDTH_PX))  # full widths, px of command
     dither = Dither(params)

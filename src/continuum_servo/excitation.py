@@ -36,8 +36,9 @@ kept from one run of the dither to the next); :attr:`Dither.engaged` says when b
 move the tip clear of the tracker's noise.
 Options (off by default, docs/method.md): ``centre_circle`` centres each run's circle
 on the dead bands' middles as a play model of the command places them (the square's
-``centre_play``), and ``start_band_fraction`` starts the first run's amplitude that far
-into the take-up model's band instead of at ``E* / s_j``.
+``centre_play``), ``start_band_fraction`` starts the first run's amplitude that far into
+the take-up model's band instead of at ``E* / s_j``, and ``debias_noise`` adapts the
+amplitude from the excursion less the lock-in's noise.
 ``E*`` = ``target_px`` (0.5 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
@@ -122,6 +123,15 @@ class DitherParams(FrozenModel):
         times the half-band the amplitude settles at on the presets (docs/results.md,
         "Session 10"), so ``f`` below ``1 / 2.33`` starts inside the band. None: ``E* /
         s_j`` (the whole band searched).
+    debias_noise : bool
+        ``circle``: the amplitude is adapted from each axis's excursion less the
+        lock-in's noise, ``sqrt(max(E_j^2 - n^2, 0))`` (``n = 2 sigma / sqrt(N)``, the
+        rms of ``|a_j|`` for white noise of rms ``sigma``, which adds ``n^2`` to
+        ``|a_j|^2`` on average): inside a band the tracker's noise and the motors'
+        hunting (``n`` 0.12 to 0.28 px on the presets) read as an excursion of ``E* / 3``
+        to ``E*`` in many cycles, where the amplitude takes the Newton step
+        ``(E* - E_j) / (2 s_j)`` (0.2 px a cycle) instead of the growth step.
+        False: the excursion as read.
     max_chi2 : float
         ``square``: a measurement whose fit's ``chi^2`` (two degrees of freedom) exceeds
         this is dropped (13.8: 0.1 % of consistent fits).
@@ -146,6 +156,7 @@ class DitherParams(FrozenModel):
     centre_play: bool = True
     centre_circle: bool = False
     start_band_fraction: float | None = Field(None, gt=0.0, le=1.0, allow_inf_nan=False)
+    debias_noise: bool = False
     max_chi2: float = Field(13.8, gt=0.0, allow_inf_nan=False)
     noise_floor_px: float = Field(0.1, gt=0.0, allow_inf_nan=False)
 
@@ -526,12 +537,13 @@ class Dither:
             self.last_axis_excursion_px = np.abs(b) * gains
             self._recent = [*self._recent[-1:], (self.last_axis_excursion_px, self.last_noise_px)]
             self._circle_engaged = self._engagement()
+            e_adapt = self.last_axis_excursion_px
+            if self.params.debias_noise:  # white noise adds n^2 to |a_j|^2 on average
+                e_adapt = np.sqrt(np.maximum(e_adapt**2 - self.last_noise_px**2, 0.0))
             self.amplitude_px = np.array(
                 [
                     self._adapted(float(a), float(e), float(g))
-                    for a, e, g in zip(
-                        self.amplitude_px, self.last_axis_excursion_px, gains, strict=True
-                    )
+                    for a, e, g in zip(self.amplitude_px, e_adapt, gains, strict=True)
                 ]
             )
         self._cycle += 1
