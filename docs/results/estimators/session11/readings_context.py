@@ -1,7 +1,8 @@
 """Each fused dither reading of one ``auto`` trial with its context (session 11).
 
 Run from the repository root: ``PYTHONPATH=src python .../readings_context.py ENV SEED
-[PARAMS_JSON]``; one JSON line per fused dither reading after 10 s: ``t`` (s), ``read``
+[PARAMS_JSON] [--moves]``; one JSON line per fused dither reading after 10 s (with
+``--moves`` every fused window of moves too, ``kind`` saying which): ``t`` (s), ``read``
 (deg against the probe at the time), ``play`` (whether the fit chose a play model over
 the lag model), ``amp`` (the dither's amplitudes, px of command), ``tip`` (the marker's
 true image position, px), ``psi`` (the estimate against the probe, deg, after the
@@ -19,8 +20,10 @@ import continuum_servo.correction as corr
 from continuum_servo.experiments.trial import Trial, TrialConfig
 from continuum_servo.geometry import polar_parts, wrap_angle
 
-env, seed = sys.argv[1], int(sys.argv[2])
-params = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
+MOVES = "--moves" in sys.argv  # also every fused window of moves (``kind`` "move")
+args = [a for a in sys.argv[1:] if a != "--moves"]
+env, seed = args[0], int(args[1])
+params = json.loads(args[2]) if len(args) > 2 else {}
 trial = Trial(
     TrialConfig(env=env, seed=seed, seconds=70, estimator="auto", estimator_params=params)
 )
@@ -37,11 +40,18 @@ def _play(d, y):
 
 def _fuse(pair):
     ok = fuse(pair)
-    if ok and pair.dithered and est._frame > 300 and state["probe"] is not None:
+    kinds = ("dither", "move") if MOVES else ("dither",)
+    kind = "dither" if pair.dithered else "move"
+    if ok and kind in kinds and est._frame > 300 and state["probe"] is not None:
+        # the angle auto fuses (AutoEstimator._fuse): the fit's, or V against the engaged C
         ang = pair.angle_rad
+        against = pair.command_px
+        if ang is None and pair.engaged_px is not None and np.any(pair.engaged_px):
+            against = pair.engaged_px
         if ang is None:
-            ang = cmath.phase(corr._cplx(pair.flow_px) / corr._cplx(pair.command_px))
+            ang = cmath.phase(corr._cplx(pair.flow_px) / corr._cplx(against))
         row = {
+            "kind": kind,
             "t": round(est._frame / 30, 2),
             "read": round(math.degrees(wrap_angle(ang - state["probe"])), 2),
             "play": state["play"],
@@ -49,6 +59,8 @@ def _fuse(pair):
             "tip": state["tip"],
             "psi": round(math.degrees(wrap_angle(est._psi - state["probe"])), 2),
             "rate": round(math.degrees(est.rate_rad_per_frame) * 30, 4),
+            "taken_up": pair.taken_up,
+            "c_px": round(float(np.hypot(*pair.command_px)), 2),
         }
         print(json.dumps(row), flush=True)
     return ok
