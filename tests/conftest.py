@@ -46,6 +46,8 @@ one thread (alternated, load average 3 to 4, session 9).
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 import pytest
 from xdist.scheduler import LoadGroupScheduling
@@ -182,10 +184,37 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):
     return scheduler if scheduler.numnodes >= 3 else None
 
 
+def _compile_package() -> None:
+    """Write the bytecode of the package under test once, before any test process starts.
+
+    Where Python writes no ``.pyc`` files on import (``PYTHONDONTWRITEBYTECODE``, as in
+    this container), every process compiles the package's modules from source again: the
+    xdist workers and every process the tests start (servers, spawned trial workers, Ray
+    workers). Written once here (what ``pip install`` does for a regular install), they
+    load the package's bytecode instead; numba's cache is written beside them in
+    ``__pycache__`` already. Only the checkout's own package, and nothing if its folder
+    is read-only.
+    """
+    if not sys.dont_write_bytecode:
+        return  # Python writes them itself on the first import
+    import compileall
+    import importlib.util
+
+    spec = importlib.util.find_spec("continuum_servo")  # found, not imported
+    if spec is None or spec.origin is None:
+        return
+    package = Path(spec.origin).parent
+    if package.parent.parent == Path(__file__).resolve().parent.parent:
+        compileall.compile_dir(package, quiet=2)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """OpenCV on one thread where tests run; on the workers that do not run the waiting
-    groups, a lower priority (module doc)."""
+    groups, a lower priority (module doc). The package's bytecode written before any
+    test process starts (:func:`_compile_package`)."""
     workerinput = getattr(config, "workerinput", None)
+    if workerinput is None:
+        _compile_package()
     if workerinput is not None or not config.getoption("numprocesses", None):
         import cv2  # not in the xdist controller, which runs no test
 
