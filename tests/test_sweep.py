@@ -2,6 +2,8 @@
 
 import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -192,9 +194,18 @@ def _sweep(tmp_path, *extra):
     return exc.value.code
 
 
-def test_sweep_cli_writes_the_table_and_resumes_without_rerunning(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def default_sweep(tmp_path_factory) -> Path:
+    """The folder of :func:`_sweep`'s sweep with no other option, run once for the tests
+    that read it (each copies it before changing it)."""
+    out = tmp_path_factory.mktemp("default") / "sw"
+    assert _sweep(None, "--out", str(out)) == 0
+    return out
+
+
+def test_sweep_cli_writes_the_table_and_resumes_without_rerunning(tmp_path, capsys, default_sweep):
     out = tmp_path / "sw"
-    assert _sweep(tmp_path, "--out", str(out)) == 0
+    shutil.copytree(default_sweep, out)
     table = pq.read_table(out / "sweep.parquet").to_pylist()
     assert list(table[0]) == list(RESULT_COLUMNS)
     assert [r["roll_deg"] for r in table] == [-60.0, 0.0]
@@ -319,10 +330,9 @@ def test_plant_reaches_every_trial_and_its_environment():
     assert len(fingerprints) == 2
 
 
-def test_sweep_on_the_effects_plant_is_the_default_sweep(tmp_path, capsys):
+def test_sweep_on_the_effects_plant_is_the_default_sweep(tmp_path, capsys, default_sweep):
     assert load_environment("no-bend").plant == "effects"
-    plain, effects = tmp_path / "plain", tmp_path / "effects"
-    assert _sweep(tmp_path, "--out", str(plain)) == 0
+    plain, effects = default_sweep, tmp_path / "effects"
     assert _sweep(tmp_path, "--out", str(effects), "--plant", "effects") == 0
     assert json.loads((effects / "sweep.json").read_text())["design"]["plant"] == "effects"
     drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
