@@ -304,7 +304,13 @@ def test_coil_routing_is_at_rest_after_the_settle():
 
 
 def _fastest_node_m_s(plant: PhysicsPlant, target, *, rate_limit_mm_s: float, tau_s: float):
-    """The largest node speed over 0.4 s toward ``target`` with these motors, from a copy."""
+    """The largest node speed over one camera frame (ten sub-steps of 1/300 s) toward
+    ``target`` with these motors, from a copy.
+
+    One frame, not the 0.4 s of the ramped pull: a step set-point whips the tip at once
+    (1.9 m/s in its first sub-step), and the motors' ramp keeps it at 0.069 m/s over the
+    frame as over the pull (measured), so the frame tells the two apart as the pull does.
+    """
     import copy
 
     twin = copy.copy(plant)
@@ -312,7 +318,7 @@ def _fastest_node_m_s(plant: PhysicsPlant, target, *, rate_limit_mm_s: float, ta
     twin.rate_limit_mm_s, twin.motor_tau_s = rate_limit_mm_s, tau_s
     twin.reset()
     fastest = 0.0
-    for _ in range(10 * 12):
+    for _ in range(10):
         twin.substep(twin.clip_setpoint(target), 1 / 300)
         fastest = max(fastest, float(np.linalg.norm(twin.state[1], axis=0).max()))
     return fastest
