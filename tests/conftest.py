@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -208,13 +209,51 @@ def _compile_package() -> None:
         compileall.compile_dir(package, quiet=2)
 
 
+def _rewrite_test_modules(config: pytest.Config) -> None:
+    """Write pytest's cache of the rewritten test modules, in the xdist controller.
+
+    pytest rewrites each test module's asserts as it imports it and caches the result in
+    ``tests/__pycache__``, unless Python writes no bytecode (``PYTHONDONTWRITEBYTECODE``,
+    as in this container): then each worker rewrites all 64 modules again (1.6 to 1.9 s
+    of CPU a worker), all of them at once before the first test. The controller, which
+    runs no test, writes the cache while the workers start, in the order they import
+    the modules (a worker that gets there first rewrites the module itself, as before;
+    a cache file is written whole or not at all). pytest's own functions, so the cache
+    is the one it would write; with another pytest that lacks them, nothing is done.
+    """
+    try:
+        from _pytest.assertion import rewrite
+
+        state = config.stash[rewrite.assertstate_key]
+        tail, read, write = rewrite.PYC_TAIL, rewrite._read_pyc, rewrite._write_pyc
+        rewrite_module, cache_dir = rewrite._rewrite_test, rewrite.get_cache_dir
+    except (ImportError, AttributeError, KeyError):
+        return
+    folder = Path(__file__).resolve().parent
+    cache = cache_dir(folder / "conftest.py")
+    try:
+        cache.mkdir(exist_ok=True)
+    except OSError:
+        return  # a read-only checkout: the workers rewrite, as before
+    for module in sorted(folder.glob("test_*.py")):
+        pyc = cache / (module.name[:-3] + tail)
+        if read(module, pyc) is None:
+            source_stat, code = rewrite_module(module, config)
+            write(state, code, source_stat, pyc)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """OpenCV on one thread where tests run; on the workers that do not run the waiting
     groups, a lower priority (module doc). The package's bytecode written before any
-    test process starts (:func:`_compile_package`)."""
+    test process starts (:func:`_compile_package`); the controller writes the rewritten
+    test modules while the workers start (:func:`_rewrite_test_modules`)."""
     workerinput = getattr(config, "workerinput", None)
     if workerinput is None:
         _compile_package()
+        if config.getoption("numprocesses", None) and sys.dont_write_bytecode:
+            writer = threading.Thread(target=_rewrite_test_modules, args=(config,), daemon=True)
+            writer.start()
+            config.add_cleanup(writer.join)
     if workerinput is not None or not config.getoption("numprocesses", None):
         import cv2  # not in the xdist controller, which runs no test
 
