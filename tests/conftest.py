@@ -204,7 +204,7 @@ def _compile_package() -> None:
     spec = importlib.util.find_spec("continuum_servo")  # found, not imported
     if spec is None or spec.origin is None:
         return
-    package = Path(spec.origin).parent
+    package = Path(spec.origin).resolve().parent
     if package.parent.parent == Path(__file__).resolve().parent.parent:
         compileall.compile_dir(package, quiet=2)
 
