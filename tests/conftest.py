@@ -186,7 +186,7 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):
 
 
 def _compile_package() -> None:
-    """Write the bytecode of the package under test once, before any test process starts.
+    """Write the bytecode of the package under test once, for every test process after it.
 
     Where Python writes no ``.pyc`` files on import (``PYTHONDONTWRITEBYTECODE``, as in
     this container), every process compiles the package's modules from source again: the
@@ -196,8 +196,6 @@ def _compile_package() -> None:
     ``__pycache__`` already. Only the checkout's own package, and nothing if its folder
     is read-only.
     """
-    if not sys.dont_write_bytecode:
-        return  # Python writes them itself on the first import
     import compileall
     import importlib.util
 
@@ -242,18 +240,26 @@ def _rewrite_test_modules(config: pytest.Config) -> None:
             write(state, code, source_stat, pyc)
 
 
+def _write_bytecode(config: pytest.Config) -> None:
+    """The package's bytecode, then the rewritten test modules (the workers import the
+    package as they import the test modules)."""
+    _compile_package()
+    _rewrite_test_modules(config)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """OpenCV on one thread where tests run; on the workers that do not run the waiting
-    groups, a lower priority (module doc). The package's bytecode written before any
-    test process starts (:func:`_compile_package`); the controller writes the rewritten
-    test modules while the workers start (:func:`_rewrite_test_modules`)."""
+    groups, a lower priority (module doc). Where Python writes no bytecode, the xdist
+    controller writes it while the workers start (:func:`_write_bytecode`), a process
+    without workers the package's before its tests start processes."""
     workerinput = getattr(config, "workerinput", None)
-    if workerinput is None:
-        _compile_package()
-        if config.getoption("numprocesses", None) and sys.dont_write_bytecode:
-            writer = threading.Thread(target=_rewrite_test_modules, args=(config,), daemon=True)
+    if workerinput is None and sys.dont_write_bytecode:
+        if config.getoption("numprocesses", None):
+            writer = threading.Thread(target=_write_bytecode, args=(config,), daemon=True)
             writer.start()
             config.add_cleanup(writer.join)
+        else:
+            _compile_package()
     if workerinput is not None or not config.getoption("numprocesses", None):
         import cv2  # not in the xdist controller, which runs no test
 
