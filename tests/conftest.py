@@ -10,6 +10,8 @@ runs on one worker:
 - every test that needs a local Ray (a fixture of :data:`RAY_FIXTURES`) joins the group
   ``ray``, so that at most one local Ray cluster runs at a time; the other tests of those
   files (spawned local workers, no Ray) form their file's group;
+- the files of :data:`WITH_PHYSICS` join the group of ``test_physics.py``, whose physics
+  plants they build too: a process settles a plant (and loads the compiled kernels) once;
 - a file that alone takes a large share of the suite would cap the speed-up of two
   workers, so its tests are grouped by test function instead (the parametrized cases of
   a function share their cached trials; a trial two functions share is computed on each
@@ -58,6 +60,10 @@ RAY_FILES = frozenset({"test_executor.py", "test_executor_cluster.py"})
 RAY_FIXTURES = frozenset({"local_ray", "cluster", "local_killed"})
 BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.py"})
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
+# Files whose tests build a plant that test_physics.py settles, in its group: a process
+# settles a plant once (and loads the compiled kernels once), so the one-bend coil
+# example's frame costs 0.2 s of CPU there against 2.3 s in a process of its own.
+WITH_PHYSICS = frozenset({"test_sim_environment.py"})
 # The groups that mostly wait (module doc): the Ray group and the real-time servos.
 WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixel.py"})
 # 19, not 5: the waiting worker's groups are the suite's critical path (quiet fresh clone
@@ -102,12 +108,17 @@ def _group(item: pytest.Item) -> str | None:
         return None
     if name in BY_FUNCTION_FILES:
         return f"{name}::{getattr(item, 'originalname', item.name)}"
+    if name in WITH_PHYSICS:
+        return "test_physics.py"
     return name
 
 
 def _rank(item: pytest.Item) -> int:
     """Where a test's group comes in the schedule (see :data:`LONGEST_FIRST`)."""
-    return _RANK.get("ray" if _uses_ray(item) else item.path.name, len(LONGEST_FIRST))
+    if _uses_ray(item):
+        return _RANK["ray"]
+    name = "test_physics.py" if item.path.name in WITH_PHYSICS else item.path.name
+    return _RANK.get(name, len(LONGEST_FIRST))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
