@@ -223,8 +223,8 @@ def _rewrite_test_modules(config: pytest.Config) -> None:
 
     pytest rewrites each test module's asserts as it imports it and caches the result in
     ``tests/__pycache__``, unless Python writes no bytecode (``PYTHONDONTWRITEBYTECODE``,
-    as in this container): then each worker rewrites all 64 modules again (1.6 to 1.9 s
-    of CPU a worker), all of them at once before the first test. The controller, which
+    as in this container): then each worker rewrites every test module again (1.6 to
+    1.9 s of CPU a worker for 64 of them), all of them before its first test. The controller, which
     runs no test, writes the cache while the workers start, in the order they import
     the modules (a worker that gets there first rewrites the module itself, as before;
     a cache file is written whole or not at all). pytest's own functions, so the cache
