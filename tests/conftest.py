@@ -71,25 +71,33 @@ WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixe
 # took 66 s there against 42 s on -n 2 beside one busy worker), so the CPU-bound workers
 # take the cycles it leaves.
 CPU_WORKER_NICE = 19
-# Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
-# measured on the shared machine. The physics kernels compile in about 21 s of CPU on a
-# fresh clone (session 8); the Ray group is mostly Ray starting up and shutting down. The
-# files not named here follow in file order.
+# Longest first: a group's (or an ungrouped file's tests') CPU in a serial run (one
+# process each, session 11; the waiting groups, which only the last worker takes, by
+# their wall time). The physics kernels compile in some 16 s of CPU on a fresh clone; the
+# Ray group is mostly Ray starting up and shutting down. The files not named here (under
+# 2.2 s each) follow in file order.
 LONGEST_FIRST = (
-    "test_physics.py",
+    "test_physics.py",  # 27 s with the compile
     "ray",
-    "test_study_cli.py",
-    "test_correction_closed_loop.py",
     "test_hardware_processes.py",
     "test_hardware_dynamixel.py",
-    "test_sweep.py",
-    "test_study.py",
-    "test_closed_loop.py",
-    "test_faults_closed_loop.py",
-    "test_export.py",
-    "test_sim_render.py",
-    "test_hardware_teleop.py",
-    "test_sim_realism.py",
+    "test_sweep.py",  # 10.5 s
+    "test_correction_closed_loop.py",  # 9.5 s
+    "test_study_cli.py",  # 9.3 s
+    "test_closed_loop.py",  # 8.4 s
+    "test_study.py",  # 7.8 s
+    "test_export.py",  # 6.9 s
+    "test_correction.py",  # 5.9 s
+    "test_keep_learning.py",  # 5.8 s
+    "test_properties.py",  # 4.3 s
+    "test_bit_identity.py",  # 4.2 s
+    "test_sim_realism.py",  # 4.0 s
+    "test_faults_closed_loop.py",  # 3.7 s
+    "test_correction_cli.py",  # 3.1 s
+    "test_sim_render.py",  # 2.8 s
+    "test_hardware_teleop.py",  # 2.4 s
+    "test_dither_growth_bound.py",  # 2.4 s
+    "test_gym.py",  # 2.3 s
 )
 _RANK = {name: rank for rank, name in enumerate(LONGEST_FIRST)}
 
