@@ -62,7 +62,7 @@ BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.p
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
 # Files whose tests build a plant that test_physics.py settles, in its group: a process
 # settles a plant once (and loads the compiled kernels once), so the one-bend coil
-# example's frame costs 0.2 s of CPU there against 2.3 s in a process of its own.
+# example's test costs 0.08 s of CPU there against 2.3 s in a process of its own.
 WITH_PHYSICS = frozenset({"test_sim_environment.py"})
 # The groups that mostly wait (module doc): the Ray group and the real-time servos.
 WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixel.py"})
