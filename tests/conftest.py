@@ -236,7 +236,8 @@ def _rewrite_test_modules(config: pytest.Config) -> None:
     runs no test, writes the cache while the workers start, in the order they import
     the modules (a worker that gets there first rewrites the module itself, as before;
     a cache file is written whole or not at all). pytest's own functions, so the cache
-    is the one it would write; with another pytest that lacks them, nothing is done.
+    is the one it would write; with another pytest whose functions are missing or fail,
+    the cache stops there (the workers rewrite what is left, as before).
     """
     try:
         from _pytest.assertion import rewrite
@@ -254,9 +255,12 @@ def _rewrite_test_modules(config: pytest.Config) -> None:
         return  # a read-only checkout: the workers rewrite, as before
     for module in sorted(folder.glob("test_*.py")):
         pyc = cache / (module.name[:-3] + tail)
-        if read(module, pyc) is None:
-            source_stat, code = rewrite_module(module, config)
-            write(state, code, source_stat, pyc)
+        try:
+            if read(module, pyc) is None:
+                source_stat, code = rewrite_module(module, config)
+                write(state, code, source_stat, pyc)
+        except Exception:  # never fail the suite over its cache: the workers rewrite
+            return
 
 
 def _write_bytecode(config: pytest.Config) -> None:
