@@ -10,6 +10,8 @@ runs on one worker:
 - every test that needs a local Ray (a fixture of :data:`RAY_FIXTURES`) joins the group
   ``ray``, so that at most one local Ray cluster runs at a time; the other tests of those
   files (spawned local workers, no Ray) form their file's group;
+- the files of :data:`WITH_PHYSICS` join the group of ``test_physics.py``, whose physics
+  plants they build too: a process settles a plant (and loads the compiled kernels) once;
 - a file that alone takes a large share of the suite would cap the speed-up of two
   workers, so its tests are grouped by test function instead (the parametrized cases of
   a function share their cached trials; a trial two functions share is computed on each
@@ -46,6 +48,9 @@ one thread (alternated, load average 3 to 4, session 9).
 from __future__ import annotations
 
 import os
+import sys
+import threading
+from pathlib import Path
 
 import pytest
 from xdist.scheduler import LoadGroupScheduling
@@ -55,6 +60,10 @@ RAY_FILES = frozenset({"test_executor.py", "test_executor_cluster.py"})
 RAY_FIXTURES = frozenset({"local_ray", "cluster", "local_killed"})
 BY_FUNCTION_FILES = frozenset({"test_closed_loop.py", "test_faults_closed_loop.py"})
 UNGROUPED_FILES = frozenset({"test_hardware_processes.py", "test_study.py"})
+# Files whose tests build a plant that test_physics.py settles, in its group: a process
+# settles a plant once (and loads the compiled kernels once), so the one-bend coil
+# example's test costs 0.08 s of CPU there against 2.3 s in a process of its own.
+WITH_PHYSICS = frozenset({"test_sim_environment.py"})
 # The groups that mostly wait (module doc): the Ray group and the real-time servos.
 WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixel.py"})
 # 19, not 5: the waiting worker's groups are the suite's critical path (quiet fresh clone
@@ -62,25 +71,33 @@ WAITING_FILES = frozenset({"test_hardware_processes.py", "test_hardware_dynamixe
 # took 66 s there against 42 s on -n 2 beside one busy worker), so the CPU-bound workers
 # take the cycles it leaves.
 CPU_WORKER_NICE = 19
-# Longest first: a group's (or an ungrouped file's tests') wall time in a serial run,
-# measured on the shared machine. The physics kernels compile in about 21 s of CPU on a
-# fresh clone (session 8); the Ray group is mostly Ray starting up and shutting down. The
-# files not named here follow in file order.
+# Longest first: a group's (or an ungrouped file's tests') CPU in a serial run (one
+# process each, session 11; the waiting groups, which only the last worker takes, by
+# their wall time). The physics kernels compile in some 16 s of CPU on a fresh clone; the
+# Ray group is mostly Ray starting up and shutting down. The files not named here (under
+# 2.2 s each) follow in file order.
 LONGEST_FIRST = (
-    "test_physics.py",
+    "test_physics.py",  # 27 s with the compile
     "ray",
-    "test_study_cli.py",
-    "test_correction_closed_loop.py",
     "test_hardware_processes.py",
     "test_hardware_dynamixel.py",
-    "test_sweep.py",
-    "test_study.py",
-    "test_closed_loop.py",
-    "test_faults_closed_loop.py",
-    "test_export.py",
-    "test_sim_render.py",
-    "test_hardware_teleop.py",
-    "test_sim_realism.py",
+    "test_sweep.py",  # 10.5 s
+    "test_correction_closed_loop.py",  # 9.5 s
+    "test_study_cli.py",  # 9.3 s
+    "test_closed_loop.py",  # 8.4 s
+    "test_study.py",  # 7.8 s
+    "test_export.py",  # 6.9 s
+    "test_correction.py",  # 5.9 s
+    "test_keep_learning.py",  # 5.8 s
+    "test_properties.py",  # 4.3 s
+    "test_bit_identity.py",  # 4.2 s
+    "test_sim_realism.py",  # 4.0 s
+    "test_faults_closed_loop.py",  # 3.7 s
+    "test_correction_cli.py",  # 3.1 s
+    "test_sim_render.py",  # 2.8 s
+    "test_hardware_teleop.py",  # 2.4 s
+    "test_dither_growth_bound.py",  # 2.4 s
+    "test_gym.py",  # 2.3 s
 )
 _RANK = {name: rank for rank, name in enumerate(LONGEST_FIRST)}
 
@@ -99,12 +116,17 @@ def _group(item: pytest.Item) -> str | None:
         return None
     if name in BY_FUNCTION_FILES:
         return f"{name}::{getattr(item, 'originalname', item.name)}"
+    if name in WITH_PHYSICS:
+        return "test_physics.py"
     return name
 
 
 def _rank(item: pytest.Item) -> int:
     """Where a test's group comes in the schedule (see :data:`LONGEST_FIRST`)."""
-    return _RANK.get("ray" if _uses_ray(item) else item.path.name, len(LONGEST_FIRST))
+    if _uses_ray(item):
+        return _RANK["ray"]
+    name = "test_physics.py" if item.path.name in WITH_PHYSICS else item.path.name
+    return _RANK.get(name, len(LONGEST_FIRST))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -182,10 +204,85 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):
     return scheduler if scheduler.numnodes >= 3 else None
 
 
+def _compile_package() -> None:
+    """Write the bytecode of the package under test once, for every test process after it.
+
+    Where Python writes no ``.pyc`` files on import (``PYTHONDONTWRITEBYTECODE``, as in
+    this container), every process compiles the package's modules from source again: the
+    xdist workers and every process the tests start (servers, spawned trial workers, Ray
+    workers). Written once here (what ``pip install`` does for a regular install), they
+    load the package's bytecode instead; numba's cache is written beside them in
+    ``__pycache__`` already. Only the checkout's own package, and nothing if its folder
+    is read-only.
+    """
+    import compileall
+    import importlib.util
+
+    spec = importlib.util.find_spec("continuum_servo")  # found, not imported
+    if spec is None or spec.origin is None:
+        return
+    package = Path(spec.origin).resolve().parent
+    if package.parent.parent == Path(__file__).resolve().parent.parent:
+        compileall.compile_dir(package, quiet=2)
+
+
+def _rewrite_test_modules(config: pytest.Config) -> None:
+    """Write pytest's cache of the rewritten test modules, in the xdist controller.
+
+    pytest rewrites each test module's asserts as it imports it and caches the result in
+    ``tests/__pycache__``, unless Python writes no bytecode (``PYTHONDONTWRITEBYTECODE``,
+    as in this container): then each worker rewrites every test module again (1.6 to
+    1.9 s of CPU a worker for 64 of them), all of them before its first test. The controller, which
+    runs no test, writes the cache while the workers start, in the order they import
+    the modules (a worker that gets there first rewrites the module itself, as before;
+    a cache file is written whole or not at all). pytest's own functions, so the cache
+    is the one it would write; with another pytest whose functions are missing or fail,
+    the cache stops there (the workers rewrite what is left, as before).
+    """
+    try:
+        from _pytest.assertion import rewrite
+
+        state = config.stash[rewrite.assertstate_key]
+        tail, read, write = rewrite.PYC_TAIL, rewrite._read_pyc, rewrite._write_pyc
+        rewrite_module, cache_dir = rewrite._rewrite_test, rewrite.get_cache_dir
+    except (ImportError, AttributeError, KeyError):
+        return
+    folder = Path(__file__).resolve().parent
+    cache = cache_dir(folder / "conftest.py")
+    try:
+        cache.mkdir(exist_ok=True)
+    except OSError:
+        return  # a read-only checkout: the workers rewrite, as before
+    for module in sorted(folder.glob("test_*.py")):
+        pyc = cache / (module.name[:-3] + tail)
+        try:
+            if read(module, pyc) is None:
+                source_stat, code = rewrite_module(module, config)
+                write(state, code, source_stat, pyc)
+        except Exception:  # never fail the suite over its cache: the workers rewrite
+            return
+
+
+def _write_bytecode(config: pytest.Config) -> None:
+    """The package's bytecode, then the rewritten test modules (the workers import the
+    package as they import the test modules)."""
+    _compile_package()
+    _rewrite_test_modules(config)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """OpenCV on one thread where tests run; on the workers that do not run the waiting
-    groups, a lower priority (module doc)."""
+    groups, a lower priority (module doc). Where Python writes no bytecode, the xdist
+    controller writes it while the workers start (:func:`_write_bytecode`), a process
+    without workers the package's before its tests start processes."""
     workerinput = getattr(config, "workerinput", None)
+    if workerinput is None and sys.dont_write_bytecode:
+        if config.getoption("numprocesses", None):
+            writer = threading.Thread(target=_write_bytecode, args=(config,), daemon=True)
+            writer.start()
+            config.add_cleanup(writer.join)
+        else:
+            _compile_package()
     if workerinput is not None or not config.getoption("numprocesses", None):
         import cv2  # not in the xdist controller, which runs no test
 
