@@ -8,7 +8,7 @@ places it (``centre_circle``) it moves the tip by at most ``E*`` at the start an
 searches the rest of the band as before, from ``A_0`` instead of ``E* / s``. Plant: each
 command axis through a play operator (a sharp band, no hysteresis ramp), the tip
 ``s P(set-point + dither)``, the set-point ramped past both bands (the approach) and then
-held, the tip's flow observed exactly.
+held, the tip's flow observed exactly (`dither_loop.py`).
 """
 
 from __future__ import annotations
@@ -16,10 +16,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from continuum_servo.control import saturate
 from continuum_servo.correction import AutoParams
-from continuum_servo.excitation import Dither, DitherParams
-from continuum_servo.sim.plant import PlayHysteresis
+from continuum_servo.excitation import DitherParams
+from dither_loop import settled_dither_loop
 
 # auto's dither with the session 11 options off (each test names the ones it turns on)
 OFF = {"centre_circle": False, "start_band_fraction": None, "debias_noise": False}
@@ -41,22 +40,12 @@ def _run(**options: object) -> tuple[float, int | None]:
     dither's first frame, after which it is first engaged (None: never).
     """
     params = AutoParams().dither.model_copy(update={**OFF, **options})
-    play = PlayHysteresis(2, 1.0, 0.0)
-    play.set_tendon_scale(np.full(2, 2.0 * HALF_WIDTH_PX))  # full widths, px of command
-    dither = Dither(params)
-    matrix = GAIN * np.eye(2)
-    setpoint, tip, flow = np.zeros(2), np.zeros(2), np.zeros(2)
     worst, engaged_at = 0.0, None
-    for k in range(FRAMES):
-        dither.observe(flow)
-        u = saturate(0.05 * (TARGET_PX - tip), 4.0)
-        c = u / GAIN
-        # before SETTLED a wanted step above on_below_px keeps the dither off
-        gate = u if k >= SETTLED else np.ones(2)
-        step = dither.offset_step(gate, GAIN, matrix, command_px=c, band_px=BAND_PX)
-        setpoint = setpoint + c + step
-        new_tip = GAIN * play(setpoint)
-        flow, tip = new_tip - tip, new_tip
+    loop = settled_dither_loop(
+        params, FRAMES, gain=GAIN, half_width_px=HALF_WIDTH_PX, target_px=TARGET_PX,
+        settled=SETTLED, band_px=BAND_PX,
+    )  # fmt: skip
+    for k, tip, dither in loop:
         if k < SETTLED:
             continue
         if k < SETTLED + 2 * params.period_frames:

@@ -7,11 +7,12 @@ which reads between ``E* / 3`` and ``E*`` in many cycles, where the amplitude ta
 Newton step ``(E* - E) / (2 s)`` instead of the growth step. With ``debias_noise`` the
 amplitude is adapted from ``sqrt(max(E^2 - n^2, 0))``. Plant: a proportional loop
 through a sharp play per axis (half-width 10 px of command, gain 0.68), the observed
-tip jittering, the true tip not; the loop settles first, then the dither runs. Without
-jitter the amplitude grows from ``E* / s = 0.74`` px by ``min(A / 5, 1)`` a cycle (16
-steps to 10 px) and reaches the band's edge after 18 cycles, with ``debias_noise`` or
-without (measured; ``n`` is then the loop's own residual, near 0). With 0.6 px of
-jitter it did not within 45 cycles as read (seeds 0 to 2), and after 22 to 36 debiased.
+tip jittering, the true tip not; the loop settles first, then the dither runs
+(`dither_loop.py`). Without jitter the amplitude grows from ``E* / s = 0.74`` px by
+``min(A / 5, 1)`` a cycle (16 steps to 10 px) and reaches the band's edge after 18
+cycles, with ``debias_noise`` or without (measured; ``n`` is then the loop's own
+residual, near 0). With 0.6 px of jitter it did not within 45 cycles as read (seeds 0
+to 2), and after 22 to 36 debiased.
 """
 
 from __future__ import annotations
@@ -19,10 +20,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from continuum_servo.control import saturate
 from continuum_servo.correction import AutoParams
-from continuum_servo.excitation import Dither
-from continuum_servo.sim.plant import PlayHysteresis
+from dither_loop import settled_dither_loop
 
 # auto's dither with the session 11 options off (each test names the ones it turns on)
 OFF = {"centre_circle": False, "start_band_fraction": None, "debias_noise": False}
@@ -37,22 +36,12 @@ def _cycles_to_band_edge(seed: int, jitter_px: float, **options: object) -> int 
     """Cycles of the dither until both amplitudes reach the band's half-width (None:
     not within ``CYCLES``)."""
     params = AutoParams().dither.model_copy(update={**OFF, **options})
-    rng = np.random.default_rng(seed)
-    play = PlayHysteresis(2, 1.0, 0.0)
-    play.set_tendon_scale(np.full(2, 2.0 * HALF_WIDTH_PX))
-    dither = Dither(params)
-    matrix = GAIN * np.eye(2)
-    setpoint, tip, seen = np.zeros(2), np.zeros(2), None
-    for k in range(SETTLED + CYCLES * params.period_frames):
-        observed = tip + jitter_px * rng.standard_normal(2)
-        if seen is not None:
-            dither.observe(observed - seen)
-        seen = observed
-        u = saturate(0.05 * (TARGET_PX - observed), 4.0)
-        c = u / GAIN
-        gate = u if k >= SETTLED else np.ones(2)  # above on_below_px: no dither yet
-        setpoint = setpoint + c + dither.offset_step(gate, GAIN, matrix, command_px=c)
-        tip = GAIN * play(setpoint)
+    loop = settled_dither_loop(
+        params, SETTLED + CYCLES * params.period_frames, gain=GAIN,
+        half_width_px=HALF_WIDTH_PX, target_px=TARGET_PX, settled=SETTLED,
+        jitter_px=jitter_px, seed=seed,
+    )  # fmt: skip
+    for k, _, dither in loop:
         done = k >= SETTLED and (k - SETTLED + 1) % params.period_frames == 0
         if done and np.min(dither.amplitude_px) >= HALF_WIDTH_PX:
             return (k - SETTLED + 1) // params.period_frames
