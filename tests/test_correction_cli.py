@@ -153,7 +153,8 @@ def test_bad_estimate_file_exits_2(tmp_path, capsys, frames_dir, text, needle):
 def test_run_with_a_new_estimator_logs_gain_and_truth(tmp_path, capsys):
     out = tmp_path / "r"
     argv = ["run", "--env", "one-bend", "--estimator", "affine", "--seconds", "1.5"]
-    code, _, _ = _cli([*argv, "--estimator-param", "travel_px=200", "--out", str(out)], capsys)
+    argv += ["--estimator-param", "travel_px=200", "--no-figures"]
+    code, _, _ = _cli([*argv, "--out", str(out)], capsys)
     assert code == 0
     (csv_path,) = (out / "trials").glob("*.csv")
     import csv

@@ -42,7 +42,9 @@ def _run_and_kill(executor, out, find_victim):
     """Run DESIGN on ``executor`` in a thread; SIGKILL the first worker found mid-trial."""
     box = {}
     thread = threading.Thread(
-        target=lambda: box.update(result=run_sweep(DESIGN, out, executor, show_progress=False))
+        target=lambda: box.update(
+            result=run_sweep(DESIGN, out, executor, show_progress=False, figures=False)
+        )
     )
     thread.start()
     killed = None
@@ -143,8 +145,9 @@ def test_reproduce_on_ray_gives_the_records_of_the_process_pool(local_ray, tmp_p
     from continuum_servo.experiments.study import StudyConfig, run_study
 
     cfg = StudyConfig(envs=("no-bend",), alphas=(0.95, 1.0), seconds=1.0)
-    pool = run_study(cfg, tmp_path / "pool", jobs=1, show_progress=False)
-    remote = run_study(cfg, tmp_path / "ray", executor=local_ray, show_progress=False)
+    kw = {"show_progress": False, "figures": False}  # the records are compared, not drawn
+    pool = run_study(cfg, tmp_path / "pool", jobs=1, **kw)
+    remote = run_study(cfg, tmp_path / "ray", executor=local_ray, **kw)
     strip = ("wall_s",)
     assert [{k: v for k, v in r.items() if k not in strip} for r in remote.records] == [
         {k: v for k, v in r.items() if k not in strip} for r in pool.records

@@ -82,7 +82,7 @@ def test_two_local_nodes_share_the_trials(cluster, tmp_path):
         params={"roll_deg": parse_param("roll_deg=-90:90:90")[1]},
         seconds=1.0,
     )
-    result = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+    result = run_sweep(design, tmp_path / "sw", ex, show_progress=False, figures=False)
     assert not result.errors and sorted(r["trial_id"] for r in result.rows) == [
         "000000",
         "000001",
@@ -107,6 +107,7 @@ def _trials_on(node) -> int:
 
 _SWEEP_ARGS = ["sweep", "--env", "no-bend", "--param", "roll_deg=-90:90:90"]
 _SWEEP_ARGS += ["--estimator", "iir", "--estimator", "kalman", "--seconds", "1", "--no-progress"]
+_SWEEP_ARGS += ["--no-figures"]  # the tables are compared; the figures are test_sweep.py's
 
 
 # Should the fork race strike all the same (_CLUSTER_ENV), the join fails before anything
@@ -172,7 +173,7 @@ def test_a_node_lost_mid_sweep_costs_retries_not_rows(cluster, tmp_path):
     box = {}
 
     def sweep() -> None:
-        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False)
+        box["result"] = run_sweep(design, tmp_path / "sw", ex, show_progress=False, figures=False)
 
     thread = threading.Thread(target=sweep)
     thread.start()

@@ -94,9 +94,8 @@ def sim_run(tmp_path_factory):
     """``run --record`` in simulation: a trial folder and a recording of the same trial."""
     base = tmp_path_factory.mktemp("sim")
     argv = ["run", "--env", "one-bend", "--seconds", "0.5", "--out", base / "res"]
-    code = _run_main(
-        [*argv, "--record", base / "rec", "--no-progress", "--rerun-save", base / "live.rrd"]
-    )
+    argv += ["--no-progress", "--no-figures"]
+    code = _run_main([*argv, "--record", base / "rec", "--rerun-save", base / "live.rrd"])
     assert code == 0
     return base
 

@@ -42,7 +42,8 @@ def test_env_faults_and_cli_faults_reach_the_trial_log(tmp_path, capsys):
     env.write_text('name = "faulty"\n[faults]\nblank = "0.5-0.7"\n')
     out = tmp_path / "r"
     argv = ["run", "--env", str(env), "--faults", "drop=1-1.2", "--seconds", "1.5"]
-    code, _, _ = _cli([*argv, "--seed", "2", "--out", str(out), "--no-progress"], capsys)
+    argv += ["--seed", "2", "--no-progress", "--no-figures"]
+    code, _, _ = _cli([*argv, "--out", str(out)], capsys)
     assert code == 0
     (csv_path,) = (out / "trials").glob("*.csv")
     with csv_path.open() as fh:

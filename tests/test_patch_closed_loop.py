@@ -69,7 +69,7 @@ def test_bad_target_exits_2_with_one_line(tmp_path, capsys, command, target, nee
 def test_run_logs_the_true_target_of_a_patch(tmp_path, capsys):
     out = tmp_path / "r"
     argv = ["run", "--env", "no-bend", "--seconds", "1", "--target", "patch:auto"]
-    code, _, _ = _cli([*argv, "--out", str(out), "--no-progress"], capsys)
+    code, _, _ = _cli([*argv, "--out", str(out), "--no-progress", "--no-figures"], capsys)
     assert code == 0
     (csv_path,) = (out / "trials").glob("*.csv")
     with csv_path.open() as fh:

@@ -562,7 +562,7 @@ def test_run_with_plant_physics_closes_the_loop_one_frame_per_step(tmp_path):
     out = tmp_path / "run"
     argv = ["run", "--env", "one-bend", "--plant", "physics", "--seconds", "0.5"]
     with pytest.raises(SystemExit) as exc:
-        main([*argv, "--no-progress", "--out", str(out)])
+        main([*argv, "--no-progress", "--no-figures", "--out", str(out)])
     assert exc.value.code == 0
     assert json.loads((out / "study.json").read_text())["plant"] == "physics"
     (trial,) = (out / "trials").glob("*.csv")

@@ -141,7 +141,9 @@ def test_reproduce_in_parallel_then_resume_skips_done_trials(tmp_path, capsys, m
     # A missing record is rerun on --resume, the complete one is not.
     (out / "trials" / "no-bend_iir_a1_s0.json").unlink()
     stamp = (out / "trials" / "no-bend_iir_a0.95_s0.csv").stat().st_mtime_ns
-    result = run_study(StudyConfig(), out, resume=True, jobs=1, show_progress=False)
+    figure = (out / "fig_distance.png").stat().st_mtime_ns
+    result = run_study(StudyConfig(), out, resume=True, jobs=1, show_progress=False, figures=False)
+    assert result.figures == [] and (out / "fig_distance.png").stat().st_mtime_ns == figure
     assert result.ran == ["no-bend_iir_a1_s0"]
     assert result.skipped == ["no-bend_iir_a0.95_s0"]
     assert (out / "trials" / "no-bend_iir_a0.95_s0.csv").stat().st_mtime_ns == stamp
@@ -184,7 +186,8 @@ def test_sigterm_keeps_rows_and_marks_interrupted_then_resume_completes(tmp_path
     study["seconds"] = 2.0
     (out / "study.json").write_text(json.dumps(study))
     spec = TrialSpec(env="no-bend", alpha=0.95, seconds=2.0)
-    result = run_study(StudyConfig(), out, resume=True, jobs=1, show_progress=False, specs=[spec])
+    kw = {"jobs": 1, "show_progress": False, "specs": [spec], "figures": False}
+    result = run_study(StudyConfig(), out, resume=True, **kw)
     assert result.ran == [spec.trial_id]
     rec = json.loads((out / "summary.json").read_text())["trials"][0]
     assert rec["interrupted"] is False and rec["frames"] == 60
@@ -315,10 +318,12 @@ def test_run_records_for_replay_and_writes_video(tmp_path, capsys):
             "--video",
             str(video),
             "--no-progress",
+            "--no-figures",
         ],
         capsys,
     )
     assert code == 0, err
+    assert not list(out.glob("*.png")) and (out / "summary.md").is_file()
     recording = load_recording(rec_dir)
     assert len(recording) == 60
     # The recording's rows are the trial log's rows (same commands, same times).

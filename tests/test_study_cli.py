@@ -58,8 +58,9 @@ def test_paper_outcomes_in_short_trials_after_ctrl_c_and_resume(tmp_path, capsys
     # (which trials a resume reruns does not depend on --jobs; test_study.py resumes a
     # parallel run too).
     with pytest.raises(SystemExit) as done:
-        main(["reproduce", "--resume", str(out), "--jobs", "1", "--no-progress"])
+        main(["reproduce", "--resume", str(out), "--jobs", "1", "--no-progress", "--no-figures"])
     assert done.value.code == 0, capsys.readouterr().err
+    assert not list(out.glob("*.png"))  # nor did the interrupted run draw any
     trials = json.loads((out / "summary.json").read_text())["trials"]
     outcome = {(t["env"], t["alpha"]): t["outcome"] for t in trials}
     assert len(outcome) == 9 and not any(t.get("interrupted") for t in trials)
@@ -79,7 +80,8 @@ def test_run_with_texture_and_faults_end_to_end(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(
             ["run", "--env", "no-bend", "--seconds", "6", "--texture", str(texture),
-             "--faults", "drop=0.1,blank=0.02", "--out", str(out), "--no-progress"]
+             "--faults", "drop=0.1,blank=0.02", "--out", str(out), "--no-progress",
+             "--no-figures"]
         )  # fmt: skip
     assert info.value.code == 0, capsys.readouterr().err
     (record,) = json.loads((out / "summary.json").read_text())["trials"]

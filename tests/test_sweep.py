@@ -215,11 +215,17 @@ def test_sweep_cli_writes_the_table_and_resumes_without_rerunning(tmp_path, caps
     for name in ("summary.md", "fig_success_vs_roll.png"):
         assert (out / name).is_file()
     before = (out / "rows.jsonl").read_text()
+    figure = (out / "fig_success_vs_roll.png").stat().st_mtime_ns
+    (out / "summary.md").unlink()
     capsys.readouterr()
-    # Resume with the same design: nothing runs, nothing changes.
-    assert _sweep(tmp_path, "--out", str(out), "--resume") == 0
-    assert "0 run now, 2 kept" in capsys.readouterr().out
+    # Resume with the same design: nothing runs, nothing changes; --no-figures writes the
+    # summary again but leaves the figure as it was.
+    assert _sweep(tmp_path, "--out", str(out), "--resume", "--no-figures") == 0
+    stdout = capsys.readouterr().out
+    assert "0 run now, 2 kept" in stdout and ".png" not in stdout
     assert (out / "rows.jsonl").read_text() == before
+    assert (out / "summary.md").is_file()
+    assert (out / "fig_success_vs_roll.png").stat().st_mtime_ns == figure
     # Another design, or the same folder without --resume: exit 2, one line, nothing lost.
     assert _sweep(tmp_path, "--out", str(out), "--resume", "--seconds", "2") == 2
     err = capsys.readouterr().err.strip()
@@ -279,7 +285,7 @@ def test_sigterm_keeps_the_rows_and_resume_finishes_without_duplicates(tmp_path)
     assert len(csv_rows) == len(kept)
     # The resume through the same entry point in-process: only the SIGTERM needs a process.
     with pytest.raises(SystemExit) as done:
-        main([*args[3:], "--out", str(out), "--resume"])
+        main([*args[3:], "--out", str(out), "--resume", "--no-figures"])
     assert done.value.code == 0
     ids = [json.loads(line)["trial_id"] for line in rows.read_text().splitlines()]
     assert sorted(ids) == [f"{i:06d}" for i in range(4)]
@@ -333,7 +339,7 @@ def test_plant_reaches_every_trial_and_its_environment():
 def test_sweep_on_the_effects_plant_is_the_default_sweep(tmp_path, capsys, default_sweep):
     assert load_environment("no-bend").plant == "effects"
     plain, effects = default_sweep, tmp_path / "effects"
-    assert _sweep(tmp_path, "--out", str(effects), "--plant", "effects") == 0
+    assert _sweep(tmp_path, "--out", str(effects), "--plant", "effects", "--no-figures") == 0
     assert json.loads((effects / "sweep.json").read_text())["design"]["plant"] == "effects"
     drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
     tables = [pq.read_table(d / "sweep.parquet").to_pylist() for d in (plain, effects)]
@@ -351,7 +357,7 @@ def test_new_estimators_run_in_a_sweep_selected_by_name_or_label(tmp_path, capsy
         extra += ["--estimator", name]
     # 2 rolls x (iir 0.95, iir 0.5, vector, affine, auto) = 10 trials; run 3 of them.
     args = ["--out", str(out), *extra, "--only-estimator", "iir_a0.5", "--only-estimator"]
-    assert _sweep(tmp_path, *args, "auto", "--max-trials", "3") == 0
+    assert _sweep(tmp_path, *args, "auto", "--max-trials", "3", "--no-figures") == 0
     rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
     assert sorted((r["estimator"], r["alpha"]) for r in rows) == [
         ("auto", None),
@@ -365,7 +371,7 @@ def test_new_estimators_run_in_a_sweep_selected_by_name_or_label(tmp_path, capsy
     assert err.startswith("error: --only-estimator: 'magic'") and "\n" not in err
     assert _sweep(tmp_path, *resume, "--max-trials", "0") == 2
     assert capsys.readouterr().err.startswith("error: --max-trials")
-    assert _sweep(tmp_path, *resume) == 0
+    assert _sweep(tmp_path, *resume, "--no-figures") == 0
     table = pq.read_table(out / "sweep.parquet").to_pylist()
     assert len(table) == 10 and len({r["trial_id"] for r in table}) == 10
     labels = {"iir_a0.95", "iir_a0.5", "vector", "affine", "auto"}

@@ -618,6 +618,9 @@ _OUT_OPTION = typer.Option(
     None, "--out", help="Results folder (default: a new folder under ./results/)."
 )
 _PROGRESS_OPTION = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+_FIGURES_OPTION = typer.Option(
+    True, "--figures/--no-figures", help="Draw the PNG figures (or only logs and tables)."
+)
 _TASK_OPTION = typer.Option(
     "target",
     "--task",
@@ -673,6 +676,7 @@ def reproduce(
     motion: str = _MOTION_OPTION,
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
+    figures: bool = _FIGURES_OPTION,
 ) -> None:
     """Run the paper's study in simulation: 3 environments x 4 alphas, 70 s each."""
     from continuum_servo.estimate_file import build_estimator, parse_estimator_params
@@ -714,7 +718,13 @@ def reproduce(
         out_dir = out or _default_out()
     from continuum_servo.experiments.executor import make_executor
 
-    kw = {"jobs": jobs, "resume": resume is not None, "video": video, "show_progress": progress}
+    kw = {
+        "jobs": jobs,
+        "resume": resume is not None,
+        "video": video,
+        "show_progress": progress,
+        "figures": figures,
+    }
     if engine == "local" and address is None:  # today's process pool
         result = run_study(cfg, out_dir, **kw)
     else:
@@ -748,6 +758,7 @@ def run(
     task: str = _TASK_OPTION,
     dwell: float = _DWELL_OPTION,
     motion: str = _MOTION_OPTION,
+    figures: bool = _FIGURES_OPTION,
 ) -> None:
     """Run one closed-loop trial and write the same files as 'reproduce'."""
     from continuum_servo.estimate_file import build_estimator, parse_estimator_params
@@ -803,6 +814,7 @@ def run(
         rerun=view,
         show_progress=progress,
         specs=[spec],
+        figures=figures,
     )
     _report_study(result, out_dir)
 
@@ -843,6 +855,7 @@ def sweep(
     engine: str = _ENGINE_OPTION,
     address: str | None = _ADDRESS_OPTION,
     progress: bool = _PROGRESS_OPTION,
+    figures: bool = _FIGURES_OPTION,
 ) -> None:
     """Sweep environment parameters x estimators: one table, success maps (docs/robustness.md)."""
     from continuum_servo.experiments.executor import make_executor
@@ -886,6 +899,7 @@ def sweep(
             only_estimators=only_estimator,
             max_trials=max_trials,
             show_progress=progress,
+            figures=figures,
         )
     n = len(result.rows)
     conv = sum(bool(r["converged"]) for r in result.rows)

@@ -259,6 +259,7 @@ def run_study(
     show_progress: bool = True,
     specs: Sequence[TrialSpec] | None = None,
     executor: Any = None,
+    figures: bool = True,
 ) -> StudyResult:
     """Run a study (or one trial) into ``out_dir``: logs, summary and figures.
 
@@ -285,6 +286,9 @@ def run_study(
     executor : Executor, optional
         Run the trials there (``reproduce --engine ray``,
         :mod:`continuum_servo.experiments.study_remote`) instead of the process pool.
+    figures : bool
+        Draw the figures at the end (``--no-figures``: False). Without them matplotlib is
+        never imported; the logs and summaries are the same either way.
 
     Returns
     -------
@@ -379,7 +383,7 @@ def run_study(
                     errors[trial_id] = str(payload)
                 else:
                     finished(trial_id, *payload)
-                if len(todo) - len(ran) - len(errors) < jobs:  # a core is idle from now on
+                if figures and len(todo) - len(ran) - len(errors) < jobs:  # a core idles now
                     prefetch.start_once()
 
             task = functools.partial(
@@ -395,7 +399,7 @@ def run_study(
     records = summarize()
     figures_start = time.perf_counter()
     prefetch.join()
-    figures = [] if interrupted else [str(p) for p in make_figures(out, specs, results)]
+    drawn = [] if interrupted or not figures else make_figures(out, specs, results)
     end = time.perf_counter()
     return StudyResult(
         records=records,
@@ -403,7 +407,7 @@ def run_study(
         skipped=skipped,
         errors=errors,
         interrupted=interrupted,
-        figures=figures,
+        figures=[str(p) for p in drawn],
         wall_s=end - started,
         frames=frames,
         phase_s={

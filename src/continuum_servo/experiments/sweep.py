@@ -764,6 +764,7 @@ def run_sweep(
     max_trials: int | None = None,
     show_progress: bool = True,
     report: bool = True,
+    figures: bool = True,
 ) -> SweepResult:
     """Run a sweep into ``out_dir``: rows, tables, summary and figures.
 
@@ -787,6 +788,9 @@ def run_sweep(
         A progress bar over the trials' frames.
     report : bool
         Write ``summary.md`` and the figures at the end.
+    figures : bool
+        With ``report``, draw the figures too (``--no-figures``: False, ``summary.md``
+        only; matplotlib is never imported).
 
     Returns
     -------
@@ -839,7 +843,8 @@ def run_sweep(
     if report:
         from continuum_servo.experiments.sweep_report import write_report
 
-        files += [str(p) for p in write_report(out, rows, design, missing=len(trials) - len(rows))]
+        missing = len(trials) - len(rows)
+        files += [str(p) for p in write_report(out, rows, design, missing=missing, figures=figures)]
     return SweepResult(
         rows=rows,
         ran=ran,

@@ -184,9 +184,18 @@ def _by_estimator(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[s
 
 
 def write_report(
-    out_dir: str | Path, rows: Sequence[Mapping[str, Any]], design: Any, *, missing: int = 0
+    out_dir: str | Path,
+    rows: Sequence[Mapping[str, Any]],
+    design: Any,
+    *,
+    missing: int = 0,
+    figures: bool = True,
 ) -> list[Path]:
-    """Write ``summary.md``, ``fig_success_vs_roll.png`` and ``fig_map_<estimator>.png``."""
+    """Write ``summary.md``, ``fig_success_vs_roll.png`` and ``fig_map_<estimator>.png``.
+
+    Returns the figures' paths; with ``figures=False`` only ``summary.md`` is written and
+    the list is empty.
+    """
     out = Path(out_dir)
     groups = _by_estimator(rows)
     swept = design.swept()
@@ -227,6 +236,8 @@ def write_report(
     if missing:
         lines += ["", f"{missing} trial(s) of the design have no row yet (`--resume`)."]
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
+    if not figures:
+        return []
     paths = [_plot_success_vs_roll(per_label, out / "fig_success_vs_roll.png")]
     for label, params in maps.items():
         if len(params) == 2:
