@@ -42,7 +42,8 @@ already take both cores, and the committed results are one-thread runs' (the poo
 workers, ``benchmarks/bit_identity.py``). Ten of the files
 (``test_bit_identity.py``, ``test_export.py`` and eight vision and task files), serially
 on one core, took 33.7 and 35.3 s of CPU with OpenCV's default and 29.0 and 27.7 s on
-one thread (alternated, load average 3 to 4, session 9).
+one thread (alternated, load average 3 to 4, session 9). For the same reason every process
+the suite starts gets :data:`SUITE_ENVIRONMENT` (numpy's BLAS on one thread too).
 """
 
 from __future__ import annotations
@@ -100,6 +101,20 @@ LONGEST_FIRST = (
     "test_gym.py",  # 2.3 s
 )
 _RANK = {name: rank for rank, name in enumerate(LONGEST_FIRST)}
+# Set in the environment of every process from the first pytest_configure on (the xdist
+# workers start after the controller's, and the tests' servers, CLI runs, trial workers and
+# Ray after that); a value the user set is kept.
+SUITE_ENVIRONMENT = {
+    # OpenBLAS's threads (started with numpy's import) on cores that the suite's workers
+    # already fill: a 3 s `run` process took 1.13 s of CPU with one thread against 1.33 s
+    # with the default (4 runs each, alternated, load average 3 to 4, session 12)
+    "OPENBLAS_NUM_THREADS": "1",
+    # numba's type inference raises some 14,500 errors while it compiles the physics
+    # kernels, and with colorama installed each message's highlighting re-initialises
+    # colorama (0.77 s of a 31.6 s profile of the cold compile); only the messages' escape
+    # codes change (numba's own test suite sets it)
+    "NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING": "1",
+}
 
 
 def _uses_ray(item: pytest.Item) -> bool:
@@ -274,7 +289,10 @@ def pytest_configure(config: pytest.Config) -> None:
     """OpenCV on one thread where tests run; on the workers that do not run the waiting
     groups, a lower priority (module doc). Where Python writes no bytecode, the xdist
     controller writes it while the workers start (:func:`_write_bytecode`), a process
-    without workers the package's before its tests start processes."""
+    without workers the package's before its tests start processes. Every process started
+    from here on gets :data:`SUITE_ENVIRONMENT`."""
+    for name, value in SUITE_ENVIRONMENT.items():
+        os.environ.setdefault(name, value)
     workerinput = getattr(config, "workerinput", None)
     if workerinput is None and sys.dont_write_bytecode:
         if config.getoption("numprocesses", None):

@@ -52,7 +52,12 @@ import math
 import numba
 import numpy as np
 
-from continuum_servo.sim.physics.rod import dynamic_update, internal_loads, kinematic_half_step
+from continuum_servo.sim.physics.rod import (
+    dynamic_update,
+    inner_kernel,
+    internal_loads,
+    kinematic_half_step,
+)
 from continuum_servo.sim.physics.tube import closest_on_tube
 
 __all__ = ["advance", "chain_size", "tendon_chain", "tendon_step"]
@@ -65,12 +70,12 @@ P_C_TENDON, P_K_STICK, P_K_SHEATH = 20, 21, 22
 N_PARAMS = 23
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _cross(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` (world) at point ``p`` on element ``k``: halves to its nodes, its torque."""
     forces[0, k] += 0.5 * f0
@@ -87,7 +92,7 @@ def _add_at_element(forces, torques, x, q, k, p0, p1, p2, f0, f1, f2):  # type: 
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # type: ignore[no-untyped-def]
     """Force ``f`` at point ``p`` carried by node ``node``, its torque on element ``k``."""
     forces[0, node] += f0
@@ -98,7 +103,7 @@ def _add_at_node(forces, torques, x, q, node, k, p0, p1, p2, f0, f1, f2):  # typ
         torques[a, k] += q[a, 0, k] * t0 + q[a, 1, k] * t1 + q[a, 2, k] * t2
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques, contact):  # type: ignore[no-untyped-def]
     """Inner-wall contact with stick/slip friction for the elements inside the tube."""
     dt = par[P_DT]
@@ -157,7 +162,7 @@ def wall_contact(x, v, q, w, rest_l, pieces, hints, stick, par, forces, torques,
         )
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _tendon_points(x, q, beta, r, first, pts):  # type: ignore[no-untyped-def]
     """A tendon's lumen points, ``pts`` (3, M + 1): its entry at node ``first`` (node 0 in
     lumen routing, the section's base in coil routing, where the sheath ends), the element
@@ -177,7 +182,7 @@ def _tendon_points(x, q, beta, r, first, pts):  # type: ignore[no-untyped-def]
             pts[i, j] = base + cb * q[0, i, k] + sb * q[1, i, k]
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _turn(a0, a1, a2, b0, b1, b2):  # type: ignore[no-untyped-def]
     """Angle between unit vectors, ``2 atan2(|a - b|, |a + b|)`` (exact near 0 and pi)."""
     d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2)
@@ -217,7 +222,7 @@ def tendon_workspace(n_tendons, n_elements, first, n_pre):  # type: ignore[no-un
     )
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g):  # type: ignore[no-untyped-def]
     """One tendon's points, directions, chain lengths and capstan factors; its rod path."""
     first = int(par[P_FIRST])
@@ -254,7 +259,7 @@ def _tendon_geometry(x, q, rest_l, beta, q_m, shift, par, n_pre, pts, u, lam, g)
     return path
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _load_tendon(x, q, pts, u, tens, t_in, par, forces, torques):  # type: ignore[no-untyped-def]
     """Loads of one tendon with rod-segment tensions ``tens`` (m,) and entry tension ``t_in``.
 
@@ -295,7 +300,7 @@ def _load_tendon(x, q, pts, u, tens, t_in, par, forces, torques):  # type: ignor
 STICK, SLIP_IN, SLIP_OUT = 0.0, 1.0, -1.0  # a point's state (SLIP_IN: toward the motor)
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _chain_sweep(lam, g, kf, anchor, comp, t_tip, t, a, state):  # type: ignore[no-untyped-def]
     """The chain from the tip to the motor for a tip tension ``t_tip >= 0``: ``t``, ``a``, states.
 
@@ -549,7 +554,7 @@ def _tendon_damping(seg_t, pre_t, lumen, mass, par, forces, torques, unit_f, uni
                 torques[d, k] += t_i * unit_t[i, d, k]
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # type: ignore[no-untyped-def]
     """The straight shaft outside the model: axial and torsional springs at node 0.
 
@@ -569,7 +574,7 @@ def proximal_spring(x, v, q, w, x0, axis, d1_rest, par, forces, torques):  # typ
     return shift
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _constrain_base(x, v, q, w, x0, axis):  # type: ignore[no-untyped-def]
     """Node 0 moves along the axis only; element 0 turns about its axis only."""
     along = (x[0, 0] - x0[0]) * axis[0] + (x[1, 0] - x0[1]) * axis[1] + (x[2, 0] - x0[2]) * axis[2]

@@ -36,7 +36,13 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["RodArrays", "internal_loads", "kinematic_half_step", "rod_arrays"]
+__all__ = ["RodArrays", "inner_kernel", "internal_loads", "kinematic_half_step", "rod_arrays"]
+
+inner_kernel = numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+"""The decorator of a kernel that only other kernels call: ``numba.njit(cache=True)``
+without the wrappers that let Python call it (the compiled code it runs is the same). On a
+fresh clone each wrapper costs its share of the kernels' compile: the 12 inner kernels
+compiled in about 1.5 s less (of some 19 s, cold cache, two runs each, session 12)."""
 
 
 class RodArrays:
@@ -238,7 +244,7 @@ def internal_loads(
         torques[2, k + 1] += x2
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _relative_rotation(q: NDArray[np.float64], k: int) -> tuple[float, float, float, float]:
     """``R = Q_{k+1} Q_k^T``: its skew part ``(R_21 - R_12, R_02 - R_20, R_10 - R_01)`` and
     its trace (one function: a row-index helper would compile once per literal index)."""
