@@ -489,7 +489,7 @@ def tendon_step(x, q, rest_l, mass, betas, q_motor, shift, par, forces, torques,
     _tendon_damping(seg_t, pre_t, lumen, mass, par, forces, torques, unit_f, unit_t, rate)
 
 
-@numba.njit(cache=True)
+@inner_kernel
 def _tendon_damping(seg_t, pre_t, lumen, mass, par, forces, torques, unit_f, unit_t, rate):  # type: ignore[no-untyped-def]
     r"""The tendons' internal damping, a uniform tension ``t_i = c_t \dot s_i`` per tendon.
 

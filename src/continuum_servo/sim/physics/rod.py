@@ -41,8 +41,8 @@ __all__ = ["RodArrays", "inner_kernel", "internal_loads", "kinematic_half_step",
 inner_kernel = numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 """The decorator of a kernel that only other kernels call: ``numba.njit(cache=True)``
 without the wrappers that let Python call it (the compiled code it runs is the same). On a
-fresh clone each wrapper costs its share of the kernels' compile: the 12 inner kernels
-compiled in about 1.5 s less (of some 19 s, cold cache, two runs each, session 12)."""
+fresh clone each wrapper costs its share of the kernels' compile (docs/physics.md,
+"Compile time")."""
 
 
 class RodArrays:
