@@ -43,7 +43,7 @@ workers, ``benchmarks/bit_identity.py``). Ten of the files
 (``test_bit_identity.py``, ``test_export.py`` and eight vision and task files), serially
 on one core, took 33.7 and 35.3 s of CPU with OpenCV's default and 29.0 and 27.7 s on
 one thread (alternated, load average 3 to 4, session 9). For the same reason every process
-the suite starts gets :data:`SUITE_ENVIRONMENT` (numpy's BLAS on one thread too).
+the suite starts gets :data:`SUITE_ENVIRONMENT` (OpenCV's and numpy's BLAS on one thread).
 """
 
 from __future__ import annotations
@@ -109,6 +109,10 @@ SUITE_ENVIRONMENT = {
     # already fill: a 3 s `run` process took 1.13 s of CPU with one thread against 1.33 s
     # with the default (4 runs each, alternated, load average 3 to 4, session 12)
     "OPENBLAS_NUM_THREADS": "1",
+    # OpenCV's default thread count in the processes the tests start (servers, servos,
+    # CLI runs), as cv2.setNumThreads(1) sets it in the test processes: a 6 s `run`
+    # process took 1.46 s of CPU against 1.67 s (6 runs each, alternated, session 12)
+    "OPENCV_FOR_THREADS_NUM": "1",
     # numba's type inference raises some 14,500 errors while it compiles the physics
     # kernels, and with colorama installed each message's highlighting re-initialises
     # colorama (0.77 s of a 31.6 s profile of the cold compile); only the messages' escape
