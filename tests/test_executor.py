@@ -4,11 +4,14 @@ A worker killed mid-sweep (a local worker process, a Ray worker process) costs a
 of its trial: the table still has every trial exactly once, and the same rows as on
 the other engine.
 
-Ray is imported by the executor, not by this file: every xdist worker collects it, and
-each spawned worker that runs ``_fails_on_three`` imports it, neither of which needs Ray.
+Ray is imported by the executor, not by this file, which every xdist worker collects
+without needing Ray. The local executor's own tests run built-in functions (``abs``;
+``math.sqrt``, which raises on a negative number), so that their spawned workers import
+no test module (this one imports the sweep, and with it the whole trial).
 """
 
 import ipaddress
+import math
 import os
 import signal
 import threading
@@ -26,12 +29,6 @@ DESIGN = SweepDesign(
     estimators=("iir", "broyden"),
     seconds=1.0,
 )  # 2 rolls x 2 estimators = 4 trials
-
-
-def _fails_on_three(x: int) -> int:
-    if x == 3:
-        raise ValueError("three is bad")
-    return x
 
 
 def _table(result):
@@ -78,7 +75,7 @@ def test_local_workers_serve_every_call_until_closed():
     with LocalExecutor(2) as ex:
         first = sorted(c.value for c in ex.imap_unordered(abs, range(-2, 2)))
         pids = list(ex.worker_pids)
-        second = sorted(c.value for c in ex.imap_unordered(_fails_on_three, range(3)))
+        second = sorted(c.value for c in ex.imap_unordered(math.sqrt, [0, 1, 4]))
         assert ex.worker_pids == pids and len(pids) == 2  # the same two processes
         procs = [psutil.Process(pid) for pid in pids]
         assert all(p.is_running() for p in procs)
@@ -89,9 +86,9 @@ def test_local_workers_serve_every_call_until_closed():
 
 def test_local_executor_reports_errors_without_retrying():
     with LocalExecutor(2) as ex:
-        done = sorted(ex.imap_unordered(_fails_on_three, range(5)), key=lambda c: c.index)
+        done = sorted(ex.imap_unordered(math.sqrt, [0, 1, 4, -1, 16]), key=lambda c: c.index)
     assert [c.value for c in done] == [0, 1, 2, None, 4]
-    assert done[3].error == "ValueError: three is bad" and done[3].attempts == 1
+    assert done[3].error == "ValueError: math domain error" and done[3].attempts == 1
 
 
 @pytest.fixture(scope="module")
