@@ -13,8 +13,9 @@ frame by the rate), ``gated`` (dropped by ``dither_gate``), ``rate`` (deg/s) and
 (the rate's sd, deg/s); a dither reading's ``cycles``: the dither's cycle sense (0, 1)
 and amplitudes (px) mid-way through the two cycles before it. With ``--freeze`` the
 dither readings after 10 s are logged but not fused; with ``--true-flow`` the loop is
-handed the marker's true image motion instead of the tracker's flow; with ``--no-
-hunting`` the motors' hunting is off.
+handed the marker's true image motion instead of the tracker's flow; with
+``--no-hunting`` the motors' hunting is off; ``--robot KEY=VALUE`` sets a field of the
+environment's robot (e.g. ``motor_tau_s=0``).
 """
 
 import cmath
@@ -34,6 +35,7 @@ from continuum_servo.sim import load_environment
 
 FREEZE = "--freeze" in sys.argv  # dither readings after 10 s logged, not fused
 SECONDS = 70.0  # --seconds S
+ROBOT: dict = {}  # --robot KEY=VALUE (a float field of the environment's robot), repeatable
 NOHUNT = "--no-hunting" in sys.argv  # the motors' hunting off
 TRUEFLOW = "--true-flow" in sys.argv  # the loop sees the marker's true image motion
 
@@ -46,9 +48,12 @@ def trace(job):
     env, seed, params = job
     task = "sequence" if env.endswith(".toml") else "target"
     env_cfg = env
+    robot = dict(ROBOT)
     if NOHUNT:  # the motors' hunting off (as benchmarks/dither_bound.py)
+        robot["hunting_mm"] = 0.0
+    if robot:
         e = load_environment(env)
-        env_cfg = e.model_copy(update={"robot": e.robot.model_copy(update={"hunting_mm": 0.0})})
+        env_cfg = e.model_copy(update={"robot": e.robot.model_copy(update=robot)})
     trial = Trial(
         TrialConfig(
             env=env_cfg,
@@ -172,6 +177,11 @@ if __name__ == "__main__":
     if "--out" in args:
         i = args.index("--out")
         out = args[i + 1]
+        del args[i : i + 2]
+    while "--robot" in args:
+        i = args.index("--robot")
+        key, value = args[i + 1].split("=")
+        ROBOT[key] = float(value)
         del args[i : i + 2]
     if "--seconds" in args:
         i = args.index("--seconds")
