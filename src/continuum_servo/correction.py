@@ -898,8 +898,10 @@ class CorrectionEstimator(ABC):
         else:
             axes = self._axes_last if dithered else None
             closed = self._window.add(c, v, dithered, axes=axes)
-        if self.dither is not None and not self.dither.engaged:
-            closed = [w for w in closed if not w.dithered]  # still inside a dead band
+        if self.dither is not None and not (self.dither.engaged and self.dither.steady):
+            # still inside a dead band, or (warm_up_cycles) spanning the run's warm-up,
+            # which the fit's periodic plays do not model
+            closed = [w for w in closed if not w.dithered]
         closed = self._dither_directions(closed)
         if not self._fuses_take_up:
             closed = [w for w in closed if not w.taken_up]

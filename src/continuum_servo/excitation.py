@@ -132,6 +132,16 @@ class DitherParams(FrozenModel):
         to ``E*`` in many cycles, where the amplitude takes the Newton step
         ``(E* - E_j) / (2 s_j)`` (0.2 px a cycle) instead of the growth step.
         False: the excursion as read.
+    warm_up_cycles : int
+        ``circle``: :attr:`Dither.steady` is false until the dither has completed this
+        many cycles more than a measurement's two since its amplitude was first set, and
+        the estimators fuse a dither measurement only while it holds, so no measurement
+        spans the first run's first ``warm_up_cycles`` cycles: an amplitude not adapted
+        yet (wide, with ``start_band_fraction``) stepping out from the set-point and
+        the plays' first take-up, which the position fit's periodic plays
+        (:func:`~continuum_servo.correction.periodic_play`) do not model (read 10 deg
+        off on a play per tendon, docs/results.md, "Session 12"). Later runs start
+        with the adapted amplitude. 0 (default): every engaged measurement is fused.
     max_chi2 : float
         ``square``: a measurement whose fit's ``chi^2`` (two degrees of freedom) exceeds
         this is dropped (13.8: 0.1 % of consistent fits).
@@ -157,6 +167,7 @@ class DitherParams(FrozenModel):
     centre_circle: bool = False
     start_band_fraction: float | None = Field(None, gt=0.0, le=1.0, allow_inf_nan=False)
     debias_noise: bool = False
+    warm_up_cycles: int = Field(0, ge=0, le=1000)
     max_chi2: float = Field(13.8, gt=0.0, allow_inf_nan=False)
     noise_floor_px: float = Field(0.1, gt=0.0, allow_inf_nan=False)
 
@@ -201,6 +212,7 @@ class Dither:
         self.last_axis_excursion_px: NDArray[np.float64] | None = None
         self.last_noise_px: float | None = None
         self._recent: list[tuple[NDArray[np.float64], float]] = []
+        self._cycles_adapted = 0  # cycles completed since the amplitude was first set
         self._circle_engaged = False
         self.active = False
         self._offset = np.zeros(2)
@@ -236,6 +248,16 @@ class Dither:
         if self.params.shape == "square":
             return self._square_engaged
         return self._circle_engaged
+
+    @property
+    def steady(self) -> bool:
+        """Whether ``warm_up_cycles`` + 2 cycles (:class:`DitherParams`) have been completed
+        since the amplitude was first set, so that the last measurement's two cycles
+        follow the warm-up; True for ``square``."""
+        warm_up = self.params.warm_up_cycles
+        if self.params.shape == "square" or warm_up == 0:
+            return True
+        return self._cycles_adapted >= warm_up + 2
 
     def _engagement(self) -> bool:
         """The circle's engagement after a cycle (see :attr:`engaged`)."""
@@ -537,6 +559,7 @@ class Dither:
             self.last_axis_excursion_px = np.abs(b) * gains
             self._recent = [*self._recent[-1:], (self.last_axis_excursion_px, self.last_noise_px)]
             self._circle_engaged = self._engagement()
+            self._cycles_adapted += 1
             e_adapt = self.last_axis_excursion_px
             if self.params.debias_noise:  # white noise adds n^2 to |a_j|^2 on average
                 e_adapt = np.sqrt(np.maximum(e_adapt**2 - self.last_noise_px**2, 0.0))
