@@ -37,8 +37,10 @@ move the tip clear of the tracker's noise.
 Options (off by default, docs/method.md): ``centre_circle`` centres each run's circle
 on the dead bands' middles as a play model of the command places them (the square's
 ``centre_play``), ``start_band_fraction`` starts the first run's amplitude that far into
-the take-up model's band instead of at ``E* / s_j``, and ``debias_noise`` adapts the
-amplitude from the excursion less the lock-in's noise.
+the take-up model's band instead of at ``E* / s_j``, ``debias_noise`` adapts the
+amplitude from the excursion less the lock-in's noise, and ``warm_up_cycles`` keeps the
+estimators from fusing a measurement over the first run's first cycles
+(:attr:`Dither.steady`).
 ``E*`` = ``target_px`` (0.5 px by default, so the tip's circle about where it rested
 stays within 1 px: measured in docs/method.md).
 """
